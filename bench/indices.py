@@ -8,7 +8,11 @@ Single core: the kernel is not parallelised and BLAS is limited to one thread.
 from __future__ import annotations
 
 import os
+import sys
 
+# bench/plant.py is named like the package: keep bench/ off the import path.
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 

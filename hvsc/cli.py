@@ -11,7 +11,7 @@ from plant.config import ConfigError, ParameterError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hvsc import indices_cmd
+    from hvsc import indices_cmd, linearize_cmd
 
     parser = argparse.ArgumentParser(
         prog="hvsc",
@@ -20,6 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"hvsc {__version__}")
     sub = parser.add_subparsers(title="subcommands", metavar="COMMAND", required=True)
     indices_cmd.add_parser(sub)
+    linearize_cmd.add_parser(sub)
     return parser
 
 

@@ -30,9 +30,17 @@ F64 = NDArray[np.float64]
 @njit(cache=True)
 def rotation_into(psi: float, theta: float, phi: float, r: F64) -> None:
     """R = Rz(phi) Ry(theta) Rx(psi) into ``r`` (3, 3)."""
-    cps, sps = math.cos(psi), math.sin(psi)
-    cth, sth = math.cos(theta), math.sin(theta)
-    cph, sph = math.cos(phi), math.sin(phi)
+    rotation_from_trig_into(
+        math.cos(psi), math.sin(psi), math.cos(theta), math.sin(theta), math.cos(phi),
+        math.sin(phi), r,
+    )  # fmt: skip
+
+
+@njit(cache=True)
+def rotation_from_trig_into(
+    cps: float, sps: float, cth: float, sth: float, cph: float, sph: float, r: F64
+) -> None:
+    """R from the cosines and sines of (psi, theta, phi), into ``r`` (3, 3)."""
     r[0, 0] = cph * cth
     r[0, 1] = cph * sth * sps - sph * cps
     r[0, 2] = cph * sth * cps + sph * sps
@@ -118,6 +126,16 @@ def solve3_into(a: F64, rhs: F64, out: F64) -> bool:
 
 
 @njit(cache=True)
+def make_scratch() -> tuple[F64, F64, F64, F64, F64, F64, F64, F64, F64, F64]:
+    """Work arrays for the kernels below, allocated once by the caller:
+    (r 3x3, e 3x3, b 4x3, lengths 4, units 4x3, J 4x3, JE 4x3, JtJ 3x3, v3, w3)."""
+    return (
+        np.empty((3, 3)), np.empty((3, 3)), np.empty((4, 3)), np.empty(4), np.empty((4, 3)),
+        np.empty((4, 3)), np.empty((4, 3)), np.empty((3, 3)), np.empty(3), np.empty(3),
+    )  # fmt: skip
+
+
+@njit(cache=True)
 def fk_into(
     base: F64,
     plat_m: F64,
@@ -125,25 +143,16 @@ def fk_into(
     q: F64,
     tol_rad: float,
     max_iter: int,
-    scratch: F64,
+    scratch: tuple[F64, F64, F64, F64, F64, F64, F64, F64, F64, F64],
 ) -> tuple[bool, float, int]:
     """Gauss-Newton forward kinematics from four leg lengths, in place.
 
     ``q`` (3,) holds the start pose on entry and the solution on exit.
-    ``scratch`` is a work array of at least 64 floats. Returns
+    ``scratch`` comes from :func:`make_scratch`. Returns
     (converged, residual_m, iterations) with residual the 2-norm of
     l(q) - l_meas at the solution.
     """
-    r = scratch[0:9].reshape((3, 3))
-    e = scratch[9:18].reshape((3, 3))
-    b = scratch[18:30].reshape((4, 3))
-    ln = scratch[30:34]
-    u = scratch[34:46].reshape((4, 3))
-    jac = scratch[46:58].reshape((4, 3))
-    jtj = np.empty((3, 3))
-    jtr = np.empty(3)
-    dq = np.empty(3)
-    je = np.empty((4, 3))
+    r, e, b, ln, u, jac, je, jtj, jtr, dq = scratch
     converged = False
     it = 0
     while it < max_iter:
@@ -196,7 +205,7 @@ def _ik_batch(base: F64, plat_m: F64, q: F64, b: F64, ln: F64, u: F64, jac: F64,
 
 @njit(cache=True)
 def _fk_batch(base, plat_m, lengths, q, tol_rad, max_iter, converged, residual, iters):
-    scratch = np.empty(64)
+    scratch = make_scratch()
     for n in range(lengths.shape[0]):
         ok, res, it = fk_into(base, plat_m, lengths[n], q[n], tol_rad, max_iter, scratch)
         converged[n] = ok

@@ -1,7 +1,11 @@
 """Top-level plant configuration file: one TOML with one table per part.
 
-    [geometry]   hinge points            (plant.geometry.Geometry)
-    [workspace]  task workspace, degrees (plant.workspace.Workspace)
+    [geometry]    hinge points               (plant.geometry.Geometry)
+    [workspace]   task workspace, degrees    (plant.workspace.Workspace)
+    [payload]     mass properties            (plant.rigid_body.Payload)
+    [cylinder]    cylinder and servo valve   (plant.hydraulics.CylinderParams)
+    [sensors]     drive sensors              (plant.sensors.SensorParams)
+    [simulation]  integration step, seed     (SimulationParams)
 
 Omitted tables and keys keep the SPEC defaults; anything unknown is an
 error naming the key and the file (see plant.config).
@@ -12,9 +16,29 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from plant.config import build, read_toml
+from plant.config import ParameterError, build, read_toml, require_positive
 from plant.geometry import Geometry
+from plant.hydraulics import CylinderParams
+from plant.rigid_body import Payload
+from plant.sensors import SensorParams
 from plant.workspace import Workspace
+
+
+@dataclass(frozen=True)
+class SimulationParams:
+    """Fixed-step integration settings."""
+
+    step_s: float = 1e-4
+    """RK4 step; must resolve the 120 Hz spool and the hydraulic modes."""
+    seed: int = 0
+    """Seed of the sensor noise."""
+
+    def __post_init__(self) -> None:
+        require_positive("step_s", self.step_s)
+        if self.step_s > 2e-3:
+            raise ParameterError("step_s", f"{self.step_s} s cannot resolve the 120 Hz spool")
+        if self.seed < 0:
+            raise ParameterError("seed", "must be non-negative")
 
 
 @dataclass(frozen=True)
@@ -23,6 +47,10 @@ class PlantConfig:
 
     geometry: Geometry = field(default_factory=Geometry)
     workspace: Workspace = field(default_factory=Workspace)
+    payload: Payload = field(default_factory=Payload)
+    cylinder: CylinderParams = field(default_factory=CylinderParams)
+    sensors: SensorParams = field(default_factory=SensorParams)
+    simulation: SimulationParams = field(default_factory=SimulationParams)
 
 
 def load_plant_config(path: str | Path | None) -> PlantConfig:

@@ -114,3 +114,26 @@ def test_singular_geometry_in_toml_names_file(tmp_path):
     with pytest.raises(ConfigError, match="passes through O") as info:
         load_plant_config(path)
     assert str(path) in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("text", "field", "message"),
+    [
+        ("[cylinder]\nbore = 0.07\n", "cylinder.bore", "unknown key"),
+        ("[cylinder]\nrod_m = 0.07\n", "cylinder.rod_m", "thinner than the bore"),
+        ("[cylinder]\nrelief_pressure_pa = 20e6\n", "cylinder.relief_pressure_pa", "exceed"),
+        ("[cylinder]\nbulk_modulus_pa = 0\n", "cylinder.bulk_modulus_pa", "positive"),
+        ("[payload]\nmass_kg = -1\n", "payload.mass_kg", "positive"),
+        ("[payload]\ninertia_kg_m2 = [1, 1, 5, 0, 0, 0]\n", "payload.inertia_kg_m2", "I1 + I2"),
+        ("[sensors]\npressure_noise_pa = -1\n", "sensors.pressure_noise_pa", "non-negative"),
+        ("[simulation]\nstep_s = 0.01\n", "simulation.step_s", "120 Hz"),
+        ("[simulation]\nseed = 1.5\n", "simulation.seed", "integer"),
+    ],
+)
+def test_bad_plant_parameters_name_field_and_file(tmp_path, text, field, message):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        load_plant_config(path)
+    assert info.value.field == field
+    assert message in info.value.message
+    assert str(path) in str(info.value)

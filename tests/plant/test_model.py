@@ -1,0 +1,256 @@
+"""The assembled plant against conservation laws, closed forms and bounds."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from plant.kinematics import jacobian, jacobian_rates, leg_lengths, rotation_matrix
+from plant.model import S_PA, S_PB, S_Q, S_W, S_Y, Plant, SimulationError
+from plant.numpy_reference import derivatives as numpy_derivatives
+from plant.numpy_reference import reference_params
+from plant.params import PlantConfig, SimulationParams
+from plant.rigid_body import GRAVITY_M_PER_S2, gravity_torque
+
+
+def plant_with(sim: SimulationParams | None = None, **cylinder) -> Plant:
+    cfg = PlantConfig()
+    cfg = dataclasses.replace(cfg, cylinder=dataclasses.replace(cfg.cylinder, **cylinder))
+    if sim is not None:
+        cfg = dataclasses.replace(cfg, simulation=sim)
+    return Plant(cfg)
+
+
+def held(u_valves, tau=(0.0, 0.0, 0.0), n=1):
+    u = np.zeros((n, 7))
+    u[:, :4] = u_valves
+    u[:, 4:] = tau
+    return u
+
+
+def test_compiled_derivative_equals_numpy_reference(rng):
+    plant = Plant()
+    params = reference_params(plant.config)
+    for _ in range(20):
+        x = plant.equilibrium(np.radians(rng.uniform(-5, 5, 3)))
+        x[S_W : S_W + 3] = rng.normal(0, 0.05, 3)
+        x[6:14] = rng.normal(0, 0.3, 8)
+        x[14:] += rng.normal(0, 1e6, 8)
+        u = np.concatenate([rng.uniform(-1, 1, 4), rng.normal(0, 500, 3)])
+        np.testing.assert_allclose(
+            plant.derivatives(0, x, u), numpy_derivatives(0, x, u, params), rtol=1e-10, atol=1e-9
+        )
+
+
+def test_equilibrium_is_at_rest(rng):
+    plant = Plant()
+    for _ in range(5):
+        x = plant.equilibrium(np.radians(rng.uniform(-3, 3, 3)))
+        dx = plant.derivatives(0, x, plant.holding_command(x))
+        assert np.abs(dx[:6]).max() < 1e-9
+        assert np.abs(dx[S_PA:]).max() < 1e-3  # Pa/s
+
+
+def test_fluid_mass_conserved_with_closed_valves():
+    # Valves closed, no leakage: rho V = const with rho ~ exp(p / beta), while
+    # an external torque swings the platform on its oil columns.
+    plant = plant_with(leakage_m3_per_s_pa=0.0)
+    cyl = plant.config.cylinder
+    x0 = plant.equilibrium()
+    t = np.arange(500) * 1e-3
+    u = held(0.0, n=500)
+    u[:, 4] = 8000 * np.sin(2 * np.pi * 3 * t)
+    u[:, 5] = 6000 * np.sin(2 * np.pi * 2 * t)
+    u[:, 6] = 5000 * np.sin(2 * np.pi * 5 * t)
+    _, xs = plant.simulate(x0, u, 1e-3)
+    pistons = leg_lengths(plant.config.geometry, xs[:, S_Q : S_Q + 3]) - leg_lengths(
+        plant.config.geometry, np.zeros(3)
+    )
+    assert np.abs(pistons).max() > 1e-5  # the pistons really moved
+    va = cyl.volume_a0_m3 + cyl.area_a_m2 * pistons
+    vb = cyl.volume_b0_m3 - cyl.area_b_m2 * pistons
+    beta = cyl.bulk_modulus_pa
+    mass_a = va * np.exp(xs[:, S_PA : S_PA + 4] / beta)
+    mass_b = vb * np.exp(xs[:, S_PB : S_PB + 4] / beta)
+    np.testing.assert_allclose(mass_a / mass_a[0], 1.0, atol=1e-10)
+    np.testing.assert_allclose(mass_b / mass_b[0], 1.0, atol=1e-10)
+    assert np.ptp(xs[:, S_PA : S_PA + 4], axis=0).min() > 1e5  # pressures followed volumes
+
+
+def test_spool_step_matches_second_order_closed_form():
+    plant = plant_with(sim=SimulationParams(step_s=1e-5))
+    cyl = plant.config.cylinder
+    x0 = plant.equilibrium()
+    x0[S_Y : S_Y + 4] = 0.0
+    _, xs = plant.simulate(x0, held(0.5, n=3000), 1e-5)
+    y = xs[:, S_Y]
+    zeta, wn = cyl.spool_damping, 2 * np.pi * cyl.spool_frequency_hz
+    overshoot = np.exp(-zeta * np.pi / np.sqrt(1 - zeta**2))
+    peak_time = np.pi / (wn * np.sqrt(1 - zeta**2))
+    k = int(np.argmax(y))
+    assert (y[k] - 0.5) / 0.5 == pytest.approx(overshoot, rel=1e-3)
+    assert k * 1e-5 == pytest.approx(peak_time, abs=1e-5)
+
+
+def hydraulic_energy(plant: Plant, xs: np.ndarray) -> np.ndarray:
+    """Elastic energy of the oil, V (beta (exp(p/beta) - 1) - p) per chamber
+    (exact for a constant bulk modulus, zero at p = 0)."""
+    cyl = plant.config.cylinder
+    x = leg_lengths(plant.config.geometry, xs[:, :3]) - leg_lengths(
+        plant.config.geometry, np.zeros(3)
+    )
+    beta = cyl.bulk_modulus_pa
+    total = np.zeros(len(xs))
+    for v, p in (
+        (cyl.volume_a0_m3 + cyl.area_a_m2 * x, xs[:, S_PA : S_PA + 4]),
+        (cyl.volume_b0_m3 - cyl.area_b_m2 * x, xs[:, S_PB : S_PB + 4]),
+    ):
+        total += np.sum(v * (beta * np.expm1(p / beta) - p), axis=1)
+    return total
+
+
+def mechanical_energy(plant: Plant, xs: np.ndarray) -> np.ndarray:
+    pay = plant.config.payload
+    r = rotation_matrix(xs[:, :3])
+    ib = r @ pay.inertia_matrix @ np.swapaxes(r, 1, 2)
+    w = xs[:, S_W : S_W + 3]
+    kinetic = 0.5 * np.einsum("ni,nij,nj->n", w, ib, w)
+    height = np.einsum("nij,j->ni", r, np.asarray(pay.com_m))[:, 2]
+    return kinetic + pay.mass_kg * GRAVITY_M_PER_S2 * height
+
+
+def test_free_response_with_closed_valves_loses_energy_monotonically():
+    plant = Plant()
+    x0 = plant.equilibrium(np.radians([1.0, -0.5, 0.5]))
+    x0[S_Y : S_Y + 4] = 0.0  # closed, not the leak-compensating opening
+    x0[S_W : S_W + 3] = [0.05, -0.03, 0.04]  # a kick
+    _, xs = plant.simulate(x0, held(0.0, n=2000), 1e-3)
+    energy = mechanical_energy(plant, xs) + hydraulic_energy(plant, xs)
+    steps = np.diff(energy)
+    assert energy[0] - energy[-1] > 1.0  # J: it really dissipates
+    assert steps.max() <= 1e-9 * np.abs(energy).max()
+
+
+def test_free_response_without_dissipation_conserves_energy():
+    # Integrator check: no friction, no leakage -> RK4 must neither add nor
+    # (at this step) visibly remove energy.
+    plant = plant_with(
+        leakage_m3_per_s_pa=0.0, viscous_n_s_per_m=0.0, coulomb_n=0.0, stribeck_peak_n=0.0
+    )
+    x0 = plant.equilibrium()
+    x0[S_Y : S_Y + 4] = 0.0
+    x0[S_W : S_W + 3] = [0.05, -0.03, 0.04]
+    _, xs = plant.simulate(x0, held(0.0, n=1000), 1e-3)
+    energy = mechanical_energy(plant, xs) + hydraulic_energy(plant, xs)
+    swing = 0.5 * 435.0 * 0.05**2  # order of the kinetic energy exchanged
+    assert np.abs(energy - energy[0]).max() < 1e-6 * swing + 1e-9 * np.abs(energy[0])
+    assert energy[-1] <= energy[0] + 1e-9 * np.abs(energy[0])
+
+
+def test_static_sag_matches_hydraulic_compliance():
+    # Start tilted with no leg force, valves blocked: the platform sags until
+    # the compressed oil columns carry gravity. Linear statics:
+    # (J^T K J E - dtau_g/dq) dq = tau_g(q0).
+    plant = plant_with(
+        leakage_m3_per_s_pa=0.0, coulomb_n=0.0, stribeck_peak_n=0.0, viscous_n_s_per_m=2e5
+    )
+    geom, pay, cyl = plant.config.geometry, plant.config.payload, plant.config.cylinder
+    q0 = np.radians([2.0, 1.5, 0.0])
+    x0 = plant.equilibrium(q0, leg_forces_n=np.zeros(4))
+    x0[S_Y : S_Y + 4] = 0.0
+    _, xs = plant.simulate(x0, held(0.0, n=1500), 1e-3)
+    dq_sim = xs[-1, :3] - q0
+    assert np.abs(xs[-1, S_W : S_W + 3]).max() < 1e-6  # settled
+
+    x_leg = leg_lengths(geom, q0) - leg_lengths(geom, np.zeros(3))
+    k = np.diag([cyl.stiffness_n_per_m(float(v)) for v in x_leg])
+    stiffness = jacobian(geom, q0).T @ k @ jacobian_rates(geom, q0)
+    h = 1e-6
+    dtau = np.column_stack(
+        [
+            (gravity_torque(pay, rotation_matrix(q0 + h * e))
+             - gravity_torque(pay, rotation_matrix(q0 - h * e))) / (2 * h)
+            for e in np.eye(3)
+        ]
+    )  # fmt: skip
+    dq_closed = np.linalg.solve(stiffness - dtau, gravity_torque(pay, rotation_matrix(q0)))
+    assert np.linalg.norm(dq_closed) > 1e-5  # a real, measurable sag
+    np.testing.assert_allclose(dq_sim, dq_closed, rtol=0.02, atol=0.02 * np.abs(dq_closed).max())
+
+
+def test_bang_bang_keeps_pressures_and_pistons_in_bounds(rng):
+    plant = Plant()
+    cyl = plant.config.cylinder
+    n = 5000  # 5 s at 1 ms
+    switch = np.repeat(rng.choice([-1.0, 1.0], size=(n // 50, 4)), 50, axis=0)
+    _, xs = plant.simulate(plant.equilibrium(), held(switch, n=n), 1e-3)
+    p = xs[:, S_PA:]
+    assert p.min() >= cyl.vapour_pressure_pa and p.max() <= cyl.relief_pressure_pa
+    assert p.max() > 0.9 * cyl.supply_pressure_pa  # the test was violent
+    pistons = leg_lengths(plant.config.geometry, xs[:, :3]) - leg_lengths(
+        plant.config.geometry, np.zeros(3)
+    )
+    assert np.abs(pistons).max() > 0.049  # reached the stops
+    assert np.abs(pistons).max() < cyl.stroke_m / 2 + 1e-3  # and stayed at them
+    assert np.abs(xs[:, S_Y : S_Y + 4]).max() <= 1.0
+
+
+def test_same_inputs_and_seed_reproduce_bit_for_bit(rng):
+    u = held(rng.uniform(-0.05, 0.05, size=(300, 4)), n=300)
+    runs = []
+    for _ in range(2):
+        plant = Plant()
+        _, xs = plant.simulate(plant.equilibrium(), u, 1e-3)
+        sensor = plant.sensor_rng(7)
+        readings = [plant.measure(x, sensor) for x in xs[::30]]
+        runs.append((xs, np.array([r.p_a for r in readings])))
+    assert np.array_equal(runs[0][0], runs[1][0])
+    assert np.array_equal(runs[0][1], runs[1][1])
+    other = Plant().sensor_rng(8)
+    assert not np.array_equal(Plant().measure(runs[0][0][0], other).p_a, runs[0][1][0])
+
+
+def test_sensors_quantise_offset_and_noise():
+    cfg = PlantConfig()
+    sens = dataclasses.replace(cfg.sensors, pressure_a_offset_pa=(1e5, 0.0, 0.0, -2e5))
+    plant = Plant(dataclasses.replace(cfg, sensors=sens))
+    x = plant.equilibrium(np.radians([0.7, 0.3, -0.2]))
+    rng = plant.sensor_rng()
+    reads = [plant.measure(x, rng) for _ in range(4000)]
+    pos = np.array([r.piston_position for r in reads])
+    true_pos = plant.outputs(x).piston_position
+    assert np.allclose(pos / 1e-6, np.round(pos / 1e-6), atol=1e-6)
+    assert np.abs(pos[0] - true_pos).max() <= 0.5e-6 + 1e-12
+    pa = np.array([r.p_a for r in reads])
+    np.testing.assert_allclose(pa.mean(0) - x[S_PA : S_PA + 4], [1e5, 0, 0, -2e5], atol=1e3)
+    np.testing.assert_allclose(pa.std(0), 1e4, rtol=0.06)
+
+
+def test_too_large_step_stops_with_a_named_state():
+    plant = plant_with(sim=SimulationParams(step_s=1e-3), spool_frequency_hz=1000.0)
+    with pytest.raises(SimulationError, match=r"t = [\d.]+ s: state spool(_rate)?_\d = ") as info:
+        plant.simulate(plant.equilibrium(), held(0.5, n=200), 1e-3)
+    assert "reduce [simulation] step_s" in str(info.value)
+
+
+def test_nan_input_is_reported():
+    plant = Plant()
+    with pytest.raises(SimulationError, match="input valve_command_1 is not finite"):
+        plant.advance(plant.equilibrium(), np.array([np.nan, 0, 0, 0, 0, 0, 0]), 1e-3)
+    u = np.zeros((5, 7))
+    u[3, 5] = np.inf
+    with pytest.raises(SimulationError, match="input tau_ext_y is not finite at t = 0.003"):
+        plant.simulate(plant.equilibrium(), u, 1e-3)
+
+
+def test_linearised_modes_match_closed_form():
+    from plant.linearize import closed_form_modes, linearize, platform_modes, without_dry_friction
+
+    plant = without_dry_friction(Plant())
+    x0 = plant.equilibrium()
+    f_lin, _ = platform_modes(linearize(plant, x0, plant.holding_command(x0)))
+    f_cf = closed_form_modes(plant).platform_frequency_hz
+    assert len(f_lin) == 3
+    np.testing.assert_allclose(np.sort(f_lin), f_cf, rtol=0.05)
