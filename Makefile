@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/hvsc indices --out $(OUT)
+	$(BIN)/hvsc run --out $(OUT)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

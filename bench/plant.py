@@ -29,18 +29,18 @@ import control  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.integrate import solve_ivp  # noqa: E402
 
-from plant.model import N_STATES, Plant  # noqa: E402
+from plant.model import N_INPUTS, N_STATES, Plant  # noqa: E402
 from plant.numpy_reference import derivatives, reference_params  # noqa: E402
 
 HOLD_S = 1e-3
 
 
 def command_pattern(duration_s: float, seed: int = 1) -> np.ndarray:
-    """(M, 7) inputs: valve multi-sine + noise, no external torque."""
+    """(M, 11) inputs: valve multi-sine + noise, no external torque, bypasses closed."""
     n = int(round(duration_s / HOLD_S))
     t = np.arange(n) * HOLD_S
     rng = np.random.default_rng(seed)
-    u = np.zeros((n, 7))
+    u = np.zeros((n, N_INPUTS))
     for i in range(4):
         u[:, i] = (
             0.03 * np.sin(2 * np.pi * (0.7 + 0.4 * i) * t + i)
@@ -85,7 +85,7 @@ def run_solve_ivp(params, x0, u):  # type: ignore[no-untyped-def]
 
 def run_python_control(params, x0, u):  # type: ignore[no-untyped-def]
     sys = control.nlsys(
-        derivatives, None, inputs=7, outputs=N_STATES, states=N_STATES, params=params,
+        derivatives, None, inputs=N_INPUTS, outputs=N_STATES, states=N_STATES, params=params,
         name="platform",
     )  # fmt: skip
     # A held command as samples: each value at the start and just before the

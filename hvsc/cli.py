@@ -11,7 +11,7 @@ from plant.config import ConfigError, ParameterError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hvsc import indices_cmd, linearize_cmd
+    from hvsc import indices_cmd, linearize_cmd, run_cmd
 
     parser = argparse.ArgumentParser(
         prog="hvsc",
@@ -21,6 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(title="subcommands", metavar="COMMAND", required=True)
     indices_cmd.add_parser(sub)
     linearize_cmd.add_parser(sub)
+    run_cmd.add_parsers(sub)
     return parser
 
 

@@ -14,7 +14,8 @@ and always names the offending field *and* the file in the message.
 Supported field types: ``float`` (TOML int accepted), ``int``, ``bool``,
 ``str``, ``Literal[...]`` of strings, ``tuple[float, ...]`` /
 fixed-length ``tuple[float, float, float]``, ``Optional[X]`` (omitted keys
-stay None), and nested dataclasses (TOML tables).
+stay None), nested dataclasses (TOML tables) and ``tuple[Dataclass, ...]``
+(TOML arrays of tables).
 """
 
 from __future__ import annotations
@@ -153,6 +154,8 @@ def _convert(tp: Any, value: Any, source: str, dotted: str) -> Any:
             raise ConfigError(source, dotted, f"must be an array, got {_tname(value)}")
         if len(args) == 2 and args[1] is Ellipsis:
             item_types = [args[0]] * len(value)
+            if dataclasses.is_dataclass(args[0]) and not value:
+                raise ConfigError(source, dotted, "must have at least one entry")
         else:
             if len(value) != len(args):
                 raise ConfigError(

@@ -140,6 +140,7 @@ def fk_into(
     base: F64,
     plat_m: F64,
     lengths_meas: F64,
+    weights: F64,
     q: F64,
     tol_rad: float,
     max_iter: int,
@@ -148,9 +149,10 @@ def fk_into(
     """Gauss-Newton forward kinematics from four leg lengths, in place.
 
     ``q`` (3,) holds the start pose on entry and the solution on exit.
-    ``scratch`` comes from :func:`make_scratch`. Returns
-    (converged, residual_m, iterations) with residual the 2-norm of
-    l(q) - l_meas at the solution.
+    ``weights`` (4,) weigh each leg's equation (0 drops a leg whose sensor is
+    lost; the other three must then determine q). ``scratch`` comes from
+    :func:`make_scratch`. Returns (converged, residual_m, iterations) with
+    residual the weighted 2-norm of l(q) - l_meas at the solution.
     """
     r, e, b, ln, u, jac, je, jtj, jtr, dq = scratch
     converged = False
@@ -164,12 +166,12 @@ def fk_into(
         for j in range(3):
             acc = 0.0
             for i in range(4):
-                acc += je[i, j] * (ln[i] - lengths_meas[i])
+                acc += weights[i] * je[i, j] * (ln[i] - lengths_meas[i])
             jtr[j] = acc
             for k in range(3):
                 acc = 0.0
                 for i in range(4):
-                    acc += je[i, j] * je[i, k]
+                    acc += weights[i] * je[i, j] * je[i, k]
                 jtj[j, k] = acc
         if not solve3_into(jtj, jtr, dq):
             break
@@ -183,7 +185,7 @@ def fk_into(
     ik_into(base, plat_m, r, b, ln, u, jac)
     res = 0.0
     for i in range(4):
-        res += (ln[i] - lengths_meas[i]) ** 2
+        res += weights[i] * (ln[i] - lengths_meas[i]) ** 2
     return converged, math.sqrt(res), it
 
 
@@ -206,8 +208,9 @@ def _ik_batch(base: F64, plat_m: F64, q: F64, b: F64, ln: F64, u: F64, jac: F64,
 @njit(cache=True)
 def _fk_batch(base, plat_m, lengths, q, tol_rad, max_iter, converged, residual, iters):
     scratch = make_scratch()
+    weights = np.ones(4)
     for n in range(lengths.shape[0]):
-        ok, res, it = fk_into(base, plat_m, lengths[n], q[n], tol_rad, max_iter, scratch)
+        ok, res, it = fk_into(base, plat_m, lengths[n], weights, q[n], tol_rad, max_iter, scratch)
         converged[n] = ok
         residual[n] = res
         iters[n] = it

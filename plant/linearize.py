@@ -23,7 +23,7 @@ F64 = NDArray[np.float64]
 
 #: Perturbation per state group: angles, rates, spool, spool rate, pressures.
 _STATE_STEPS = np.array([1e-7] * 3 + [1e-6] * 3 + [1e-6] * 4 + [1e-4] * 4 + [10.0] * 8)
-_INPUT_STEPS = np.array([1e-6] * 4 + [1e-2] * 3)
+_INPUT_STEPS = np.array([1e-6] * 4 + [1e-2] * 3 + [1e-6] * 4)
 OUTPUT_NAMES = ("psi", "theta", "phi")
 
 

@@ -9,8 +9,12 @@ State vector x (22,), SI, in this order (``STATE_NAMES``):
     14:18  p_A,i                     piston-side pressures (absolute), Pa
     18:22  p_B,i                     rod-side pressures (absolute), Pa
 
-Input vector u (7,): four valve commands in [-1, 1] (clipped) and the
-external torque about O in the fixed frame, N m (``INPUT_NAMES``).
+Input vector u (11,): four valve commands in [-1, 1] (clipped), the
+external torque about O in the fixed frame, N m, and four bypass openings
+in [0, 1] (``INPUT_NAMES``). A bypass connects both chambers of its
+cylinder to tank through an orifice the size of a servo-valve land: it is
+the fail-safe "float" of a faulted drive, which leaves that cylinder
+passive so that the other three can move the platform.
 
 The legs are massless (piston and rod mass can be lumped into the payload);
 piston position and velocity follow from the leg kinematics:
@@ -38,17 +42,25 @@ from plant.hydraulics import (
     effective_bulk_modulus,
     end_stop_force,
     friction_force,
+    signed_sqrt,
     valve_flows,
 )
-from plant.kinematics import ik_into, leg_lengths, make_scratch, rotation_from_trig_into
+from plant.kinematics import (
+    ik_into,
+    leg_lengths,
+    make_scratch,
+    rotation_from_trig_into,
+    rotation_into,
+)
 from plant.params import PlantConfig
 from plant.rigid_body import GRAVITY_M_PER_S2
+from plant.sensors import N_MEASUREMENTS, N_NOISE, measure_into, pack_sensor_params
 
 F64 = NDArray[np.float64]
 Scratch = tuple[F64, F64, F64, F64, F64, F64, F64, F64, F64, F64]
 
 N_STATES = 22
-N_INPUTS = 7
+N_INPUTS = 11
 STATE_NAMES: tuple[str, ...] = (
     "psi", "theta", "phi", "omega_x", "omega_y", "omega_z",
     *(f"spool_{i}" for i in range(1, 5)),
@@ -58,6 +70,7 @@ STATE_NAMES: tuple[str, ...] = (
 )  # fmt: skip
 INPUT_NAMES: tuple[str, ...] = (
     *(f"valve_command_{i}" for i in range(1, 5)), "tau_ext_x", "tau_ext_y", "tau_ext_z",
+    *(f"bypass_{i}" for i in range(1, 5)),
 )  # fmt: skip
 S_Q, S_W, S_Y, S_YD, S_PA, S_PB = 0, 3, 6, 10, 14, 18
 
@@ -148,6 +161,10 @@ def plant_derivatives_into(
         va = p[C_VA0] + aa * xi
         vb = p[C_VB0] - ab * xi
         ql = p[C_CIN] * (pa - pb)
+        byp = min(1.0, max(0.0, u[7 + i]))
+        if byp > 0.0:
+            qa -= p[C_KV] * byp * signed_sqrt(pa - pt, p[C_PCR])
+            qb += p[C_KV] * byp * signed_sqrt(pb - pt, p[C_PCR])
         dpa = effective_bulk_modulus(pa, p[C_BETA], p[C_AIR]) / va * (qa - aa * vi - ql)
         dpb = effective_bulk_modulus(pb, p[C_BETA], p[C_AIR]) / vb * (-qb + ab * vi + ql)
         if (pa >= prel and dpa > 0.0) or (pa <= pvap and dpa < 0.0):
@@ -280,7 +297,7 @@ def rk4_simulate(
     x0: F64, inputs: F64, p: F64, base: F64, plat: F64, h: float, steps_per_sample: int,
     states: F64, work: F64, scratch: Scratch,
 ) -> tuple[int, int]:  # fmt: skip
-    """Run a whole input sequence (M, 7), each row held for ``steps_per_sample``
+    """Run a whole input sequence (M, 11), each row held for ``steps_per_sample``
     steps; writes the state at every sample boundary into ``states`` (M + 1, 22)."""
     x = states[0]
     x[:] = x0
@@ -292,6 +309,16 @@ def rk4_simulate(
         if bad >= 0:
             return bad, m * steps_per_sample + step
     return -1, 0
+
+
+@njit(cache=True)
+def _leg_motion_into(x: F64, base: F64, plat: F64, home: F64, scratch: Scratch, out: F64) -> None:
+    r, b, ln, un, jac = scratch[0], scratch[2], scratch[3], scratch[4], scratch[5]
+    rotation_into(x[0], x[1], x[2], r)
+    ik_into(base, plat, r, b, ln, un, jac)
+    for i in range(4):
+        out[i] = ln[i] - home[i]
+        out[4 + i] = jac[i, 0] * x[3] + jac[i, 1] * x[4] + jac[i, 2] * x[5]
 
 
 # --------------------------------------------------------------------------
@@ -349,10 +376,11 @@ class Plant:
         self._work = np.zeros((5, N_STATES))
         self._scratch = make_scratch()
         self._home_lengths = self.constants[C_LHOME : C_LHOME + 4].copy()
+        self._sensor_params = pack_sensor_params(self.config.sensors)
 
     # -- dynamics ---------------------------------------------------------
     def derivatives(self, t: float, x: F64, u: F64) -> F64:
-        """f(t, x, u): state derivative (22,) for state (22,) and input (7,)."""
+        """f(t, x, u): state derivative (22,) for state (22,) and input (11,)."""
         del t  # autonomous
         dx = np.empty(N_STATES)
         plant_derivatives_into(
@@ -392,7 +420,7 @@ class Plant:
             self._raise(bad, t0_s + step * self.step_s, x)
 
     def simulate(self, x0: F64, inputs: F64, sample_s: float) -> tuple[F64, F64]:
-        """Open-loop run with inputs (M, 7) held for ``sample_s`` each.
+        """Open-loop run with inputs (M, 11) held for ``sample_s`` each.
 
         Returns times (M + 1,) and states (M + 1, 22) at the sample boundaries.
         """
@@ -464,7 +492,7 @@ class Plant:
 
     @staticmethod
     def holding_command(x: F64) -> F64:
-        """Input (7,) that holds an equilibrium state: valve commands = spool positions."""
+        """Input (11,) that holds an equilibrium state: valve commands = spool positions."""
         u = np.zeros(N_INPUTS)
         u[:4] = x[S_Y : S_Y + 4]
         return u
@@ -485,23 +513,24 @@ class Plant:
             force=x[S_PA : S_PA + 4] * c.area_a_m2 - x[S_PB : S_PB + 4] * c.area_b_m2,
         )
 
+    def leg_motion_into(self, x: F64, out: F64) -> None:
+        """True piston positions (4, m) and velocities (4, m/s) into ``out`` (8,)."""
+        _leg_motion_into(x, self._base, self._plat, self._home_lengths, self._scratch, out)
+
     def sensor_rng(self, seed: int | None = None) -> np.random.Generator:
         """The seeded noise source of the sensors (seed from [simulation] by default)."""
         return np.random.default_rng(self.config.simulation.seed if seed is None else seed)
 
     def measure(self, x: F64, rng: np.random.Generator) -> SensorReadings:
-        """Sensor readings at state ``x``; draws 13 normal variates from ``rng``."""
-        from plant.kinematics import leg_lengths
+        """Sensor readings at state ``x``; draws N_NOISE normal variates from ``rng``."""
+        out = np.empty(N_MEASUREMENTS)
+        self.measure_into(x, rng.standard_normal(N_NOISE), out)
+        return SensorReadings(out[0:4], out[4:8], out[8:12], out[12:16])
 
-        s = self.config.sensors
-        noise = rng.standard_normal(13)
-        pos = leg_lengths(self.config.geometry, x[S_Q : S_Q + 3]) - self._home_lengths
-        pos = pos + s.position_noise_m * noise[0:4]
-        if s.position_resolution_m > 0.0:
-            pos = np.round(pos / s.position_resolution_m) * s.position_resolution_m
-        p_a = x[S_PA : S_PA + 4] + np.asarray(s.pressure_a_offset_pa)
-        p_b = x[S_PB : S_PB + 4] + np.asarray(s.pressure_b_offset_pa)
-        p_a = p_a + s.pressure_noise_pa * noise[4:8]
-        p_b = p_b + s.pressure_noise_pa * noise[8:12]
-        spool = x[S_Y : S_Y + 4] + s.spool_noise * noise[12]
-        return SensorReadings(pos, p_a, p_b, spool)
+    def measure_into(self, x: F64, noise: F64, out: F64) -> None:
+        """Readings (16,) = positions, p_A, p_B, spool into ``out`` from given
+        standard-normal ``noise`` (N_NOISE,) (the closed loop's hot path)."""
+        measure_into(
+            x, self._base, self._plat, self._home_lengths, self._sensor_params, noise,
+            self._scratch, out,
+        )  # fmt: skip

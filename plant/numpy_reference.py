@@ -50,7 +50,7 @@ def _rot(q: np.ndarray) -> np.ndarray:
 
 
 def derivatives(t: float, x: np.ndarray, u: np.ndarray, params: dict[str, Any]) -> np.ndarray:
-    """dx/dt for state (22,) and input (7,), layout as in :mod:`plant.model`."""
+    """dx/dt for state (22,) and input (11,), layout as in :mod:`plant.model`."""
     P = params
     q, w = x[0:3], x[3:6]
     y, yd = np.clip(x[6:10], -1, 1), x[10:14]
@@ -73,6 +73,9 @@ def derivatives(t: float, x: np.ndarray, u: np.ndarray, params: dict[str, Any]) 
     va = P["V_A0"] + P["A_A"] * xp
     vb = P["V_B0"] - P["A_B"] * xp
     ql = P["C_in"] * (pa - pb)
+    byp = np.clip(u[7:11], 0, 1)
+    qa = qa - P["K_v"] * byp * sq(pa - P["p_T"])
+    qb = qb + P["K_v"] * byp * sq(pb - P["p_T"])
     dpa = P["beta"] / va * (qa - P["A_A"] * v - ql)
     dpb = P["beta"] / vb * (-qb + P["A_B"] * v + ql)
 

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+from numba import njit
+
 from plant.config import require_finite, require_non_negative
+from plant.kinematics import ik_into, rotation_into
 
 Vec4 = tuple[float, float, float, float]
 
@@ -36,3 +40,47 @@ class SensorParams:
     def ideal(cls) -> SensorParams:
         """Noise-free, unquantised sensors (for checks against the true state)."""
         return cls(position_resolution_m=0.0, pressure_noise_pa=0.0, spool_noise=0.0)
+
+
+# Packed sensor parameters for the compiled measurement kernel.
+SP_RES, SP_POS_NOISE, SP_P_NOISE, SP_SPOOL_NOISE, SP_OFFSET_A, SP_OFFSET_B = 0, 1, 2, 3, 4, 8
+N_SENSOR_PARAMS = 12
+#: Standard-normal variates one measurement consumes.
+N_NOISE = 16
+#: Measurement vector layout: piston positions (4), p_A (4), p_B (4), spool (4).
+N_MEASUREMENTS = 16
+
+
+def pack_sensor_params(s: SensorParams) -> np.ndarray:
+    v = np.zeros(N_SENSOR_PARAMS)
+    v[SP_RES], v[SP_POS_NOISE] = s.position_resolution_m, s.position_noise_m
+    v[SP_P_NOISE], v[SP_SPOOL_NOISE] = s.pressure_noise_pa, s.spool_noise
+    v[SP_OFFSET_A : SP_OFFSET_A + 4] = s.pressure_a_offset_pa
+    v[SP_OFFSET_B : SP_OFFSET_B + 4] = s.pressure_b_offset_pa
+    return v
+
+
+@njit(cache=True)
+def measure_into(
+    x: np.ndarray,
+    base: np.ndarray,
+    plat: np.ndarray,
+    home_lengths: np.ndarray,
+    sp: np.ndarray,
+    noise: np.ndarray,
+    scratch: tuple,  # type: ignore[type-arg,unused-ignore]
+    out: np.ndarray,
+) -> None:
+    """Drive sensor readings (16,) at plant state ``x`` from N_NOISE normal variates."""
+    r, _, b, ln, un, jac = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], scratch[5]
+    rotation_into(x[0], x[1], x[2], r)
+    ik_into(base, plat, r, b, ln, un, jac)
+    res = sp[SP_RES]
+    for i in range(4):
+        pos = ln[i] - home_lengths[i] + sp[SP_POS_NOISE] * noise[i]
+        if res > 0.0:
+            pos = np.round(pos / res) * res
+        out[i] = pos
+        out[4 + i] = x[14 + i] + sp[SP_OFFSET_A + i] + sp[SP_P_NOISE] * noise[4 + i]
+        out[8 + i] = x[18 + i] + sp[SP_OFFSET_B + i] + sp[SP_P_NOISE] * noise[8 + i]
+        out[12 + i] = x[6 + i] + sp[SP_SPOOL_NOISE] * noise[12 + i]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from plant.kinematics import jacobian, jacobian_rates, leg_lengths, rotation_matrix
-from plant.model import S_PA, S_PB, S_Q, S_W, S_Y, Plant, SimulationError
+from plant.model import N_INPUTS, S_PA, S_PB, S_Q, S_W, S_Y, Plant, SimulationError
 from plant.numpy_reference import derivatives as numpy_derivatives
 from plant.numpy_reference import reference_params
 from plant.params import PlantConfig, SimulationParams
@@ -23,10 +23,11 @@ def plant_with(sim: SimulationParams | None = None, **cylinder) -> Plant:
     return Plant(cfg)
 
 
-def held(u_valves, tau=(0.0, 0.0, 0.0), n=1):
-    u = np.zeros((n, 7))
+def held(u_valves, tau=(0.0, 0.0, 0.0), n=1, bypass=(0.0, 0.0, 0.0, 0.0)):
+    u = np.zeros((n, N_INPUTS))
     u[:, :4] = u_valves
-    u[:, 4:] = tau
+    u[:, 4:7] = tau
+    u[:, 7:11] = bypass
     return u
 
 
@@ -38,7 +39,7 @@ def test_compiled_derivative_equals_numpy_reference(rng):
         x[S_W : S_W + 3] = rng.normal(0, 0.05, 3)
         x[6:14] = rng.normal(0, 0.3, 8)
         x[14:] += rng.normal(0, 1e6, 8)
-        u = np.concatenate([rng.uniform(-1, 1, 4), rng.normal(0, 500, 3)])
+        u = np.concatenate([rng.uniform(-1, 1, 4), rng.normal(0, 500, 3), rng.uniform(0, 1, 4)])
         np.testing.assert_allclose(
             plant.derivatives(0, x, u), numpy_derivatives(0, x, u, params), rtol=1e-10, atol=1e-9
         )
@@ -237,9 +238,11 @@ def test_too_large_step_stops_with_a_named_state():
 
 def test_nan_input_is_reported():
     plant = Plant()
+    u1 = np.zeros(N_INPUTS)
+    u1[0] = np.nan
     with pytest.raises(SimulationError, match="input valve_command_1 is not finite"):
-        plant.advance(plant.equilibrium(), np.array([np.nan, 0, 0, 0, 0, 0, 0]), 1e-3)
-    u = np.zeros((5, 7))
+        plant.advance(plant.equilibrium(), u1, 1e-3)
+    u = np.zeros((5, N_INPUTS))
     u[3, 5] = np.inf
     with pytest.raises(SimulationError, match="input tau_ext_y is not finite at t = 0.003"):
         plant.simulate(plant.equilibrium(), u, 1e-3)
@@ -254,3 +257,16 @@ def test_linearised_modes_match_closed_form():
     f_cf = closed_form_modes(plant).platform_frequency_hz
     assert len(f_lin) == 3
     np.testing.assert_allclose(np.sort(f_lin), f_cf, rtol=0.05)
+
+
+def test_bypass_floats_the_cylinder():
+    # With its bypass open a cylinder's chambers drain to tank: its force
+    # falls to about p_T (A_A - A_B) and the leg no longer holds the platform.
+    plant = Plant()
+    cyl = plant.config.cylinder
+    x0 = plant.equilibrium()
+    _, xs = plant.simulate(x0, held(0.0, n=200, bypass=(1.0, 0.0, 0.0, 0.0)), 1e-3)
+    f1 = xs[-1, S_PA] * cyl.area_a_m2 - xs[-1, S_PB] * cyl.area_b_m2
+    assert abs(xs[-1, S_PA] - cyl.tank_pressure_pa) < 0.2e6
+    assert abs(xs[-1, S_PB] - cyl.tank_pressure_pa) < 0.2e6
+    assert abs(f1) < 1000.0

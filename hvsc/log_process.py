@@ -1,0 +1,123 @@
+"""Run-log writing in a second process.
+
+Encoding a message (JSON) and adding it to the MCAP writer costs a few
+microseconds in Python; at ten channels per 1 ms cycle that is most of a
+run's time. A forked writer process does it on the other core while the
+simulation goes on: the run sends each block of rows down a pipe.
+
+If the run process dies, the writer sees the pipe close and finishes the
+file properly (with everything it received); if both die, the file still
+holds every chunk written so far (see hvsc.mcap_log).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import traceback
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from hvsc.mcap_log import LogBlock, RunLogWriter
+
+
+class LogWriterError(RuntimeError):
+    """The writer process failed; the message carries its traceback."""
+
+
+def _serve(conn: Connection, path: str, chunk_size: int) -> None:
+    writer = None
+    try:
+        writer = RunLogWriter(path, chunk_size)
+        while True:
+            try:
+                item = conn.recv()
+            except EOFError:  # the run died: finish what we have
+                break
+            kind = item[0]
+            if kind == "block":
+                writer.write_block(item[1])
+            elif kind == "meta":
+                writer.add_metadata(item[1], item[2])
+            elif kind == "channel":
+                writer.add_channel(item[1], item[2])
+            elif kind == "msgs":
+                for topic, t, msg in item[1]:
+                    writer.write(topic, t, msg)
+            elif kind == "close":
+                break
+        writer.close()
+        conn.send(("ok", None))
+    except Exception:  # report it to the run instead of dying silently
+        try:
+            if writer is not None:
+                writer.close()
+        finally:
+            try:
+                conn.send(("error", traceback.format_exc()))
+            except OSError:
+                pass
+
+
+class BackgroundRunLog:
+    """Same interface as RunLogWriter (add_metadata, add_channel, write_block,
+    write_messages, close); the work happens in a forked process."""
+
+    def __init__(self, path: str | Path, chunk_size: int = 32768) -> None:
+        self.path = Path(path)
+        ctx = mp.get_context("fork")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_serve, args=(child, str(self.path), chunk_size), daemon=True,
+            name="hvsc-log-writer",
+        )  # fmt: skip
+        self._proc.start()
+        child.close()
+        self._closed = False
+
+    def _send(self, item: Any) -> None:
+        if self._conn.poll():
+            self._raise_reply()
+        try:
+            self._conn.send(item)
+        except (BrokenPipeError, OSError):
+            self._raise_reply()
+
+    def _raise_reply(self) -> None:
+        try:
+            status, detail = self._conn.recv()
+        except EOFError:
+            raise LogWriterError(f"log writer for {self.path} died without a word") from None
+        raise LogWriterError(f"log writer for {self.path} failed:\n{detail}")
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._send(("meta", name, data))
+
+    def add_channel(self, topic: str, schema: dict[str, Any]) -> None:
+        self._send(("channel", topic, schema))
+
+    def write_block(self, block: LogBlock) -> None:
+        self._send(("block", block))
+
+    def write_messages(self, msgs: list[tuple[str, float, dict[str, Any]]]) -> None:
+        self._send(("msgs", msgs))
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._send(("close",))
+        try:
+            status, detail = self._conn.recv()
+        except EOFError:
+            status, detail = "error", "writer exited without finishing the file"
+        self._proc.join(timeout=30)
+        self._conn.close()
+        if status != "ok":
+            raise LogWriterError(f"log writer for {self.path} failed:\n{detail}")
+
+    def __enter__(self) -> BackgroundRunLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
