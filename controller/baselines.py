@@ -65,8 +65,8 @@ Vec3 = tuple[float, float, float]
 class PidGains:
     """Per-leg position loop: u = K_p e + K_i int e + K_d de/dt (e in m)."""
 
-    kp_per_m: float = 20.0
-    ki_per_m_s: float = 40.0
+    kp_per_m: float = 60.0
+    ki_per_m_s: float = 80.0
     kd_s_per_m: float = 0.0
     integral_limit: float = 0.2
     """Anti-windup: the integral term's contribution is kept within +-this."""

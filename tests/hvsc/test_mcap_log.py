@@ -1,0 +1,119 @@
+"""Run logs: schemas, round trip, truncated and killed runs."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from hvsc.closed_loop import run_closed_loop
+from hvsc.log_process import BackgroundRunLog
+from hvsc.mcap_log import CHANNELS, RunLogWriter, read_run
+
+from .conftest import shortened
+
+REQUIRED = [
+    "/platform/state", "/platform/reference", "/controller/sliding_surface",
+    "/controller/torque", "/allocation/forces", "/cylinder/1", "/cylinder/2", "/cylinder/3",
+    "/cylinder/4",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def logged_run(tmp_path_factory, default_scenario):
+    path = tmp_path_factory.mktemp("log") / "run.mcap"
+    sc = shortened(default_scenario, 0.6)
+    with RunLogWriter(path, chunk_size=4096) as log:
+        log.add_metadata("scenario", {"json": "{}"})
+        result = run_closed_loop(sc, log=log, show_progress=False)
+    return path, result
+
+
+def test_every_channel_has_a_json_schema(logged_run):
+    log = read_run(logged_run[0])
+    for topic in REQUIRED:
+        schema = log.schemas[topic]
+        assert schema["type"] == "object"
+        assert set(schema["properties"]) == set(log.channels[topic])
+    assert set(CHANNELS) >= set(REQUIRED)
+
+
+def test_round_trip_values_are_equal(logged_run):
+    path, result = logged_run
+    log = read_run(path)
+    rows = result.rows
+    assert not log.truncated
+    assert log.message_count == len(rows.t) * len(CHANNELS)
+    np.testing.assert_array_equal(log.field("/platform/state", "t"), rows.t)
+    np.testing.assert_array_equal(log.field("/platform/state", "q"), rows.x[:, 0:3])
+    np.testing.assert_array_equal(log.field("/platform/state", "omega"), rows.x[:, 3:6])
+    np.testing.assert_array_equal(log.field("/platform/reference", "qddot_d"), rows.ref[:, 6:9])
+    np.testing.assert_array_equal(log.field("/cylinder/3", "p_B"), rows.x[:, 20])
+    np.testing.assert_array_equal(log.field("/cylinder/2", "command"), rows.u[:, 1])
+    np.testing.assert_array_equal(log.field("/allocation/forces", "f_desired"),
+                                  rows.diag[:, 13:17])  # fmt: skip
+    assert log.metadata["scenario"] == {"json": "{}"}
+
+
+def test_truncated_log_reads_up_to_its_last_complete_chunk(logged_run, tmp_path):
+    path, result = logged_run
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.55)])
+    log = read_run(cut)
+    assert log.truncated and log.notes
+    t = log.field("/platform/state", "t")
+    assert 0 < len(t) < len(result.rows.t)
+    np.testing.assert_array_equal(log.field("/platform/state", "q"), result.rows.x[: len(t), :3])
+    for topic in REQUIRED:
+        assert len(log.channels[topic]["t"]) == len(t)  # trimmed to a common end
+
+
+def test_not_a_log_is_rejected(tmp_path):
+    from hvsc.mcap_log import LogFormatError
+
+    p = tmp_path / "x.mcap"
+    p.write_bytes(b"hello")
+    with pytest.raises(LogFormatError):
+        read_run(p)
+
+
+def test_background_writer_equals_direct_writer(default_scenario, tmp_path):
+    sc = shortened(default_scenario, 0.3)
+    with BackgroundRunLog(tmp_path / "bg.mcap") as log:
+        r = run_closed_loop(sc, log=log, show_progress=False)
+    got = read_run(tmp_path / "bg.mcap")
+    np.testing.assert_array_equal(got.field("/platform/state", "q"), r.rows.x[:, :3])
+
+
+@pytest.mark.slow
+def test_killed_run_leaves_a_readable_log(tmp_path):
+    scen = tmp_path / "long.toml"
+    scen.write_text("duration_s = 600.0\n[log]\nchunk_size_bytes = 4096\n")
+    out = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hvsc.cli", "run", str(scen), "--out", str(out), "--no-progress"],
+        start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    log_path = out / "run.mcap"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if log_path.exists() and log_path.stat().st_size > 300_000:
+            break
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)  # the run and its log writer, no clean-up
+    proc.wait()
+    log = read_run(log_path)
+    assert log.truncated
+    assert len(log.field("/platform/state", "t")) > 100
+    report = subprocess.run(
+        [sys.executable, "-m", "hvsc.cli", "report", str(log_path), "--out", str(tmp_path / "r")],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert report.returncode == 0, report.stderr
+    assert (tmp_path / "r" / "report.md").read_text().count("ends early") == 1

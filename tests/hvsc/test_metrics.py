@@ -1,0 +1,102 @@
+"""Metrics on synthetic logs with closed-form answers."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from hvsc.mcap_log import LogBlock, RunLogWriter, read_run
+from hvsc.metrics import compute_metrics
+
+T = 1e-3
+
+
+def synthetic_log(tmp_path, q, qd, scenario, u=None):
+    n = len(q)
+    t = np.arange(n) * T
+    x = np.zeros((n, 22))
+    x[:, :3] = q
+    x[:, 14:22] = 5e6
+    ref = np.zeros((n, 9))
+    ref[:, :3] = qd
+    block = LogBlock(
+        t=t, x=x, ref=ref, meas=np.zeros((n, 16)), diag=np.zeros((n, 31)),
+        u=np.zeros((n, 4)) if u is None else u, tau_ext=np.zeros((n, 3)),
+        bypass=np.zeros((n, 4)), health=np.ones((n, 4)), legs=np.zeros((n, 8)),
+        cycle_time_us=np.ones(n),
+    )  # fmt: skip
+    path = tmp_path / "syn.mcap"
+    with RunLogWriter(path) as w:
+        w.add_metadata("scenario", {"json": json.dumps(scenario)})
+        w.add_metadata("run", {"controller": "synthetic"})
+        w.write_block(block)
+    return compute_metrics(read_run(path)), t
+
+
+def test_sine_error_rms_iae_itae(tmp_path):
+    n = 4000  # 4 s: whole periods of 1 Hz
+    t = np.arange(n) * T
+    a = np.radians(0.01)
+    e = a * np.sin(2 * np.pi * t)
+    sc = {"reference": {"kind": "sine", "amplitude_deg": [2.0, 2.0, 4.0]}, "period_s": T}
+    m, t = synthetic_log(tmp_path, np.c_[e, 2 * e, 0 * e], np.zeros((n, 3)), sc)
+    assert m["psi"]["rms_error_deg"] == pytest.approx(0.01 / np.sqrt(2), rel=1e-3)
+    assert m["theta"]["max_error_deg"] == pytest.approx(0.02, rel=1e-4)
+    assert m["psi"]["iae_deg_s"] == pytest.approx(0.01 * 2 / np.pi * 4, rel=1e-3)
+    # int_0^4 t |sin 2 pi t| dt = (2/pi) * int_0^4 t dt (averaged over whole periods) = 16/pi
+    assert m["psi"]["itae_deg_s2"] == pytest.approx(0.01 * 16 / np.pi, rel=2e-3)
+    assert m["psi"]["rms_error_pct_of_amplitude"] == pytest.approx(100 * 0.00707107 / 2, rel=1e-3)
+
+
+def test_step_overshoot_and_settling(tmp_path):
+    n = 3000
+    t = np.arange(n) * T
+    zeta, wn = 0.5, 20.0
+    wd = wn * np.sqrt(1 - zeta**2)
+    tt = np.maximum(t - 0.5, 0)
+    y = 1 - np.exp(-zeta * wn * tt) * (
+        np.cos(wd * tt) + zeta / np.sqrt(1 - zeta**2) * np.sin(wd * tt)
+    )
+    step = np.radians(1.0)
+    q = np.c_[step * y, np.zeros(n), np.zeros(n)]
+    sc = {
+        "reference": {
+            "kind": "steps",
+            "offset_deg": [0, 0, 0],
+            "steps": [{"time_s": 0.5, "target_deg": [1.0, 0, 0], "duration_s": 0.01}],
+        }
+    }
+    m, _ = synthetic_log(tmp_path, q, q, sc)  # fmt: skip
+    st = m["steps"][0]["axes"]["psi"]
+    assert st["overshoot_pct"] == pytest.approx(100 * np.exp(-zeta * np.pi / np.sqrt(1 - zeta**2)),
+                                                rel=1e-3)  # fmt: skip
+    env = -np.log(0.02 * np.sqrt(1 - zeta**2)) / (zeta * wn)  # envelope bound of the 2 % time
+    assert 0.5 * env < st["settling_time_s"] <= env + 1e-3
+    assert abs(st["steady_state_error_deg"]) < 1e-6
+
+
+def test_disturbance_recovery_time(tmp_path):
+    n = 4000
+    t = np.arange(n) * T
+    tau = 0.2
+    e = np.where(t >= 2.0, np.radians(0.05) * np.exp(-(t - 2.0) / tau), 0.0)
+    sc = {"disturbance": {"torque_step_time_s": 2.0, "torque_step_nm": [500, 0, 0]}}
+    m, _ = synthetic_log(tmp_path, np.c_[e, e * 0, e * 0], np.zeros((n, 3)), sc)
+    d = m["disturbance"]["psi"]
+    assert d["peak_error_deg"] == pytest.approx(0.05)
+    assert d["recovery_time_s"] == pytest.approx(tau * np.log(10), abs=2e-3)
+
+
+def test_chattering_index_sees_only_high_frequency(tmp_path):
+    n = 4000
+    t = np.arange(n) * T
+    u = np.zeros((n, 4))
+    u[:, 0] = 0.1 * np.sin(2 * np.pi * 2 * t)  # 2 Hz: not chattering
+    u[:, 1] = 0.1 * np.sin(2 * np.pi * 100 * t)  # 100 Hz: power 0.005
+    m, _ = synthetic_log(tmp_path, np.zeros((n, 3)), np.zeros((n, 3)), {"period_s": T}, u=u)
+    legs = m["effort"]["legs"]
+    assert legs["1"]["chattering_index"] < 1e-5
+    assert legs["2"]["chattering_index"] == pytest.approx(0.005, rel=0.05)
+    assert legs["2"]["command_rms"] == pytest.approx(0.1 / np.sqrt(2), rel=1e-3)
