@@ -11,7 +11,7 @@ from plant.config import ConfigError, ParameterError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hvsc import indices_cmd, linearize_cmd, run_cmd
+    from hvsc import hil_cmd, indices_cmd, linearize_cmd, run_cmd
 
     parser = argparse.ArgumentParser(
         prog="hvsc",
@@ -22,6 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
     indices_cmd.add_parser(sub)
     linearize_cmd.add_parser(sub)
     run_cmd.add_parsers(sub)
+    hil_cmd.add_parsers(sub)
     return parser
 
 

@@ -16,6 +16,7 @@ Top-level keys and tables (all optional; defaults in brackets):
     [disturbance]                external torque step
     [fault]                      a drive fault or loss
     [log]                        logging options
+    [hil], [[hil.faults]]        CAN link for hvsc hil (hil.params)
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from typing import Literal
 from controller.baselines import PdGains, PidGains
 from controller.reference import ReferenceConfig
 from controller.vsc import VscGains
+from hil.params import HilParams
 from plant.config import ParameterError, build, read_toml, require_non_negative, require_positive
 from plant.params import PlantConfig
 
@@ -96,6 +98,7 @@ class Scenario:
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     fault: FaultConfig = field(default_factory=FaultConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    hil: HilParams = field(default_factory=HilParams)
 
     def __post_init__(self) -> None:
         require_positive("duration_s", self.duration_s)

@@ -1,0 +1,187 @@
+"""HIL runs: the scenario's closed loop with the controller behind CAN.
+
+* lockstep: simulation time drives everything in one process (python-can
+  ``virtual`` bus, or a real SocketCAN channel); deterministic; the bus
+  model arbitrates, times and faults every frame.
+* realtime: see hil.realtime.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from hil import protocol as p
+from hil.busmodel import BusParams
+from hil.link import LockstepSegment
+from hil.machine import Machine
+from hil.params import HilParams
+from hvsc.closed_loop import (
+    RunResult,
+    initial_state,
+    make_controller,
+    reference_samples,
+    run_closed_loop,
+)
+from hvsc.scenario import Scenario
+from plant.model import Plant
+
+FRAMES_TOPIC = "/can/frames"
+FRAMES_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "can.frames",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number", "description": "bus time at the frame's end, s"},
+        "id": {"type": "integer"},
+        "data": {"type": "string", "description": "payload, hex"},
+        "dlc": {"type": "integer"},
+        "node": {"type": "integer", "description": "sender: 0 controller, 1-4 drives"},
+        "fate": {"type": "string", "description": "ok, dropped, delayed, corrupted, ..."},
+    },
+    "required": ["t", "id", "data", "dlc", "node", "fate"],
+}
+LOAD_WARNING = 0.70
+
+
+@dataclass
+class HilResult:
+    run: RunResult
+    segment: LockstepSegment
+    bus_load_config: float
+    bus_load_measured: float
+    info: dict[int, dict[str, Any]]
+
+    def summary(self) -> dict[str, Any]:
+        st = self.segment.link.stats
+        lat = np.array(st.sync_to_tpdo_s) if st.sync_to_tpdo_s else np.zeros(1)
+        drive_malformed = sum(d.malformed for d in self.segment.drives)
+        return {
+            "bus_load_configured_pct": 100 * self.bus_load_config,
+            "bus_load_measured_pct": 100 * self.bus_load_measured,
+            "sync_to_tpdo_median_us": float(np.median(lat) * 1e6),
+            "sync_to_tpdo_p99_us": float(np.percentile(lat, 99) * 1e6),
+            "sync_to_tpdo_max_us": float(lat.max() * 1e6),
+            "frames": len(self.segment.arbiter.records),
+            "fault_counts": dict(self.segment.arbiter.counts),
+            "malformed_at_controller": st.malformed_frames,
+            "implausible_at_controller": st.implausible_frames,
+            "unknown_at_controller": st.unknown_frames,
+            "malformed_at_drives": drive_malformed,
+            "emcy": [{"t": t, "node": n, "code": f"0x{c:04X}"} for t, n, c in st.emcy],
+            "lost_at_s": {str(k): v for k, v in st.lost_at.items()},
+            "recovered_at_s": {str(k): v for k, v in st.recovered_at.items()},
+        }
+
+
+def with_rate(scenario: Scenario, rate_hz: float) -> Scenario:
+    period = 1.0 / rate_hz
+    return dataclasses.replace(scenario, period_s=period)
+
+
+def run_lockstep(
+    scenario: Scenario,
+    hil: HilParams,
+    bus_spec: str = "virtual",
+    *,
+    kind: str | None = None,
+    log: Any = None,
+    base_dir: str | None = None,
+    show_progress: bool = True,
+) -> HilResult:
+    """The scenario's closed loop with every exchange over CAN in simulation time."""
+    controller = make_controller(scenario, kind)
+    plant = Plant(scenario.plant)
+    _, ref = reference_samples(scenario, base_dir)
+    x0 = initial_state(plant, controller, scenario, ref[0, 0:3])
+    machine = Machine(plant, x0, scenario.seed, scenario.n_cycles)
+    fault = (scenario.fault.leg, scenario.fault.time_s) if scenario.fault.leg else None
+    seg = LockstepSegment(
+        bus_spec,
+        machine,
+        scenario.plant.cylinder.stroke_m / 2,
+        BusParams(bitrate=hil.bitrate, faults=hil.faults, seed=scenario.seed),
+        fail_safe=scenario.fault.valve,
+        drive_fault=fault,
+        recv_timeout_s=0.0 if bus_spec.startswith("virtual") else 0.02,
+    )
+    seg.period_s = scenario.period_s
+    try:
+        info = seg.start()
+        if log is not None:
+            log.add_channel(FRAMES_TOPIC, FRAMES_SCHEMA)
+            log = _FrameLog(log, seg)
+        result = run_closed_loop(
+            scenario,
+            controller,
+            log=log,
+            link=seg,
+            base_dir=base_dir,
+            show_progress=show_progress,
+        )
+        if log is not None:
+            log.flush_frames()
+    finally:
+        seg.shutdown()
+    load_cfg = p.bus_load(1.0 / scenario.period_s, hil.bitrate)
+    return HilResult(result, seg, load_cfg, seg.arbiter.load(scenario.duration_s), info)
+
+
+class _FrameLog:
+    """Adds the frames that crossed the bus to each block written."""
+
+    def __init__(self, log: Any, seg: LockstepSegment) -> None:
+        self.log = log
+        self.seg = seg
+        self.sent = 0
+
+    def write_block(self, block: Any) -> None:
+        self.log.write_block(block)
+        self.flush_frames()
+
+    def flush_frames(self) -> None:
+        recs = self.seg.arbiter.records[self.sent :]
+        self.sent += len(recs)
+        if recs:
+            self.log.write_messages(
+                [
+                    (
+                        FRAMES_TOPIC,
+                        r.t_end,
+                        {
+                            "t": r.t_end,
+                            "id": r.cob_id,
+                            "data": r.data.hex(),
+                            "dlc": len(r.data),
+                            "node": r.node,
+                            "fate": r.fate,
+                        },
+                    )
+                    for r in recs
+                ]
+            )
+
+
+def write_candump(records: list[Any], path: Path, channel: str = "can0") -> int:
+    """Frames that reached the wire, as a candump -L log (python-can's writer)."""
+    n = 0
+    with can.Logger(str(path)) as writer:  # .log -> CanutilsLogWriter
+        for r in records:
+            if r.fate.startswith(("dropped", "silent", "bus_off", "babble")):
+                continue
+            writer.on_message_received(
+                can.Message(
+                    timestamp=r.t_end,
+                    arbitration_id=r.cob_id,
+                    data=r.data,
+                    is_extended_id=False,
+                    channel=channel,
+                )
+            )
+            n += 1
+    return n

@@ -1,0 +1,161 @@
+"""`hvsc hil`: the scenario with the controller behind CAN, and `hvsc vcan`."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from hvsc.log_process import BackgroundRunLog
+from hvsc.mcap_log import read_run
+from hvsc.report import write_report
+from hvsc.run_cmd import print_summary, run_metadata
+from hvsc.scenario import default_scenario_path, load_scenario
+from plant.model import SimulationError
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    h = sub.add_parser(
+        "hil",
+        help="run a scenario with the controller talking CANopen to emulated drives",
+        description="Run a scenario over CAN: lockstep (simulation time, deterministic) or "
+        "realtime (wall clock). Writes the same log and report as hvsc run, plus the raw "
+        "frames (/can/frames in the MCAP and DIR/frames.log in candump format) and "
+        "DIR/hil.json (bus load, SYNC-to-TPDO latency, jitter, faults).",
+    )
+    h.add_argument("scenario", nargs="?", type=Path, help="scenario TOML (default: embedded)")
+    h.add_argument("--bus", default="virtual", help="virtual[:NAME] or socketcan:CHANNEL")
+    h.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    h.add_argument("--rate", type=float, help="control cycle in Hz (default: [hil] rate_hz)")
+    h.add_argument("--duration", type=float, help="override the scenario's duration (s)")
+    h.add_argument("--controller", choices=("vsc", "pid", "pd"))
+    h.add_argument("--out", type=Path, default=Path("out/hil"))
+    h.add_argument("--no-progress", action="store_true")
+    h.set_defaults(func=run_hil)
+
+    v = sub.add_parser(
+        "vcan",
+        help="run a command inside a small Linux VM where vcan0 is up",
+        description="Boot a QEMU (TCG) virtual machine that mounts this machine's root "
+        "read-only, brings up vcan0, runs COMMAND in the current directory and returns its "
+        "exit status and output. Installs what it needs on first use (root).",
+    )
+    v.add_argument("command", nargs=argparse.REMAINDER, help="-- COMMAND [ARGS...]")
+    v.add_argument("--memory", default="1024M")
+    v.add_argument("--timeout", type=float, default=1800.0, help="seconds before the VM is killed")
+    v.set_defaults(func=run_vcan)
+
+
+def run_hil(args: argparse.Namespace) -> int:
+    from hil.params import HilParams
+    from hil.protocol import bus_load
+    from hil.run import LOAD_WARNING, run_lockstep, with_rate, write_candump
+
+    scenario, base_dir = load_scenario(args.scenario)
+    source = args.scenario or default_scenario_path()
+    hil: HilParams = scenario.hil
+    rate = args.rate or hil.rate_hz
+    if not rate > 0:
+        raise SystemExit("hvsc hil: error: --rate must be positive")
+    scenario = with_rate(scenario, rate)
+    if args.duration:
+        scenario = dataclasses.replace(scenario, duration_s=args.duration)
+    load = bus_load(rate, hil.bitrate)
+    print(
+        f"bus load of this configuration: {100 * load:.1f} % of {hil.bitrate / 1e6:g} Mbit/s "
+        f"at {rate:g} Hz"
+    )
+    if load > LOAD_WARNING:
+        print(
+            f"hvsc hil: warning: bus load {100 * load:.0f} % exceeds {100 * LOAD_WARNING:.0f} %: "
+            "frames will be late or lost",
+            file=sys.stderr,
+        )
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    from hvsc.closed_loop import make_controller
+
+    controller = make_controller(scenario, args.controller)
+    log = BackgroundRunLog(out / "run.mcap", scenario.log.chunk_size_bytes)
+    error = None
+    summary: dict[str, object] = {}
+    try:
+        for name, data in run_metadata(scenario, source, controller).items():
+            log.add_metadata(name, data)
+        log.add_metadata("hil", {"bus": args.bus, "mode": args.mode, "rate_hz": str(rate)})
+        if args.mode == "lockstep":
+            try:
+                res = run_lockstep(
+                    scenario,
+                    hil,
+                    args.bus,
+                    kind=args.controller,
+                    log=log,
+                    base_dir=str(base_dir),
+                    show_progress=not args.no_progress,
+                )
+            except SimulationError as exc:
+                error = str(exc)
+            else:
+                summary = res.summary()
+                n = write_candump(
+                    res.segment.arbiter.records,
+                    out / "frames.log",
+                    args.bus.partition(":")[2] or "vcan0",
+                )
+                summary["candump_frames"] = n
+        else:
+            from hil.realtime import run_realtime
+
+            rt = run_realtime(
+                scenario,
+                hil,
+                args.bus,
+                kind=args.controller,
+                log=log,
+                base_dir=str(base_dir),
+                out_dir=out,
+            )
+            summary = rt.summary()
+    finally:
+        log.close()
+    (out / "hil.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    metrics = write_report([read_run(out / "run.mcap")], out)
+    print_summary(metrics)
+    for key in (
+        "bus_load_measured_pct",
+        "sync_to_tpdo_median_us",
+        "sync_to_tpdo_p99_us",
+        "sync_to_tpdo_max_us",
+        "jitter_median_us",
+        "jitter_p99_us",
+        "jitter_max_us",
+        "overruns",
+    ):
+        if key in summary:
+            print(f"  {key}: {float(summary[key]):.1f}")  # type: ignore[arg-type]
+    print(
+        f"wrote {out / 'run.mcap'}, {out / 'frames.log'}, {out / 'hil.json'}, "
+        f"{out / 'report.md'} and plots in {out}/"
+    )
+    if error:
+        print(f"hvsc hil: error: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run_vcan(args: argparse.Namespace) -> int:
+    from hil.vm import VmError, run_in_vm
+
+    cmd = list(args.command)
+    if cmd and cmd[0] == "--":
+        cmd = cmd[1:]
+    if not cmd:
+        raise SystemExit("hvsc vcan: error: give a command after --, e.g. hvsc vcan -- ip link")
+    try:
+        return run_in_vm(cmd, memory=args.memory, timeout_s=args.timeout)
+    except VmError as exc:
+        print(f"hvsc vcan: error: {exc}", file=sys.stderr)
+        return 3
