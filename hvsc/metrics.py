@@ -194,7 +194,8 @@ def _effort(log: RunLog, sc: dict[str, Any], t: np.ndarray) -> dict[str, Any]:
         }
     res["hydraulic_power_mean_kw"] = float(power.mean() / 1e3)
     res["hydraulic_power_peak_kw"] = float(power.max() / 1e3)
-    res["chattering_index_mean"] = float(np.nanmean(chatter)) if chatter else float("nan")
+    finite = [c for c in chatter if np.isfinite(c)]
+    res["chattering_index_mean"] = float(np.mean(finite)) if finite else float("nan")
     res["command_rms_mean"] = float(
         np.mean([v["command_rms"] for v in res["legs"].values()]) if res["legs"] else 0.0
     )
