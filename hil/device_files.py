@@ -317,7 +317,7 @@ def dbc_text(n_nodes: int = 4) -> str:
         cdb.can.Node(f"Drive{n}") for n in range(1, n_nodes + 1)
     ]
     db = cdb.can.Database(messages=msgs, nodes=nodes)
-    return str(db.as_dbc_string())
+    return str(db.as_dbc_string()).replace("\r\n", "\n")
 
 
 def write_files(directory: Path = DATA_DIR) -> list[Path]:

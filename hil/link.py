@@ -251,6 +251,36 @@ class CanDriveLink:
 # --------------------------------------------------------------------------
 
 
+def dispatch(
+    net: canopen.Network,
+    msg: can.Message,
+    link: CanDriveLink | None = None,
+    counter: list[int] | None = None,
+) -> bool:
+    """Hand one received frame to a canopen network, screening it first: a
+    frame whose length the protocol does not allow is counted and dropped
+    (canopen's own handlers would raise on it); a handler that still fails
+    on odd content is counted too. Never raises. Returns whether dispatched."""
+    want = p.expected_dlc(msg.arbitration_id)
+    if link is not None:
+        link.on_unknown(msg)
+    if msg.is_error_frame or msg.is_remote_frame or (want is not None and msg.dlc != want):
+        if link is not None:
+            link.stats.malformed_frames += 1
+        if counter is not None:
+            counter[0] += 1
+        return False
+    try:
+        net.notify(msg.arbitration_id, msg.data, msg.timestamp)
+    except Exception:  # a malformed payload must never stop the run
+        if link is not None:
+            link.stats.malformed_frames += 1
+        if counter is not None:
+            counter[0] += 1
+        return False
+    return True
+
+
 def open_bus(spec: str, **kwargs: Any) -> can.BusABC:
     """``virtual`` / ``virtual:NAME`` or ``socketcan:CHANNEL``."""
     kind, _, channel = spec.partition(":")
@@ -299,6 +329,7 @@ class LockstepSegment:
         ]
         self.link = CanDriveLink(self.master_net, half_stroke_m=half_stroke_m)
         self.drive_fault = drive_fault
+        self.drive_malformed = [0]
         self.k = 0
 
     def _machine_sync(self, can_id: int, data: bytearray, ts: float) -> None:
@@ -346,9 +377,7 @@ class LockstepSegment:
                     raise StartupError(f"bus delivered {n} of {expected} frames")
                 return n
             n += 1
-            if link is not None:
-                link.on_unknown(msg)
-            net.notify(msg.arbitration_id, msg.data, msg.timestamp)
+            dispatch(net, msg, link, None if link is not None else self.drive_malformed)
         return n
 
     def _deliver(self, until: float | None = None) -> list[Any]:

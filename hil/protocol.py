@@ -61,6 +61,26 @@ TPDO1 = struct.Struct("<Hih")
 TPDO2 = struct.Struct("<hh")
 
 
+def expected_dlc(cob_id: int) -> int | None:
+    """Payload length the protocol defines for an identifier (None: any/unknown)."""
+    if cob_id == SYNC_ID:
+        return 0
+    if cob_id == NMT_ID:
+        return 2
+    base, node = cob_id & 0x780, cob_id & 0x7F
+    if not 1 <= node <= 127:
+        return None
+    return {
+        EMCY_BASE: 8,
+        TPDO1_BASE: TPDO1.size,
+        RPDO1_BASE: RPDO1.size,
+        TPDO2_BASE: TPDO2.size,
+        SDO_TX_BASE: 8,
+        SDO_RX_BASE: 8,
+        HEARTBEAT_BASE: 1,
+    }.get(base)
+
+
 def clamp_int(v: float, lo: int, hi: int) -> int:
     return int(max(lo, min(hi, round(v))))
 

@@ -34,7 +34,7 @@ import numpy as np
 from controller.base import N_DIAG
 from hil import protocol as p
 from hil.drive import DriveEmulator
-from hil.link import CanDriveLink, StartupError, open_bus
+from hil.link import CanDriveLink, StartupError, dispatch, open_bus
 from hil.machine import Machine
 from hil.params import HilParams
 from hvsc.closed_loop import initial_state, make_controller, reference_samples
@@ -177,12 +177,24 @@ def run_realtime(
         if scenario_file is None:
             raise ValueError("a separate drive process needs the scenario file")
         hist = (out_dir or Path(".")) / "drive_history.npz"
+        ready = hist.with_suffix(".ready")
+        ready.unlink(missing_ok=True)
+        args = ["--bus", bus_spec, "--scenario", str(scenario_file), "--rate", str(1 / period),
+                "--duration", str(scenario.duration_s), "--history", str(hist),
+                "--ready", str(ready)]  # fmt: skip
         proc = subprocess.Popen(
-            [sys.executable, "-m", "hil.realtime", "drives", "--bus", bus_spec,
-             "--scenario", str(scenario_file), "--rate", str(1 / period),
-             "--duration", str(scenario.duration_s), "--history", str(hist)],
+            [sys.executable, "-m", "hil.realtime", "drives", *args],
+            stdout=hist.with_suffix(".log").open("w"),
+            stderr=subprocess.STDOUT,
         )
-        time.sleep(1.5)  # let it import, boot and listen
+        deadline = time.monotonic() + 600  # imports and kernels can be slow under emulation
+        while not ready.exists():
+            if proc.poll() is not None:
+                raise StartupError(f"the drive process exited with status {proc.returncode}")
+            if time.monotonic() > deadline:
+                proc.kill()
+                raise StartupError("the drive process did not get ready within 600 s")
+            time.sleep(0.05)
     else:
         drive_side = DriveSide(bus_spec, scenario, base_dir)
         drive_side.start()
@@ -211,9 +223,7 @@ def run_realtime(
             msg = raw.recv(timeout)
             if msg is None:
                 return n_tpdo, t_last
-            link.on_unknown(msg)
-            net.notify(msg.arbitration_id, msg.data, msg.timestamp)
-            if msg.arbitration_id in tpdo_ids:
+            if dispatch(net, msg, link) and msg.arbitration_id in tpdo_ids:
                 n_tpdo += 1
                 t_last = time.perf_counter()
 
@@ -291,8 +301,16 @@ def run_realtime(
         for k in range(n):
             plant.leg_motion_into(hx[k], legs[k])
         block = LogBlock(
-            t=t_grid, x=hx[:n], ref=ref, meas=rows_meas, diag=rows_diag, u=hu[:n, 0:4],
-            tau_ext=hu[:n, 4:7], bypass=hu[:n, 7:11], health=rows_health, legs=legs,
+            t=t_grid,
+            x=hx[:n],
+            ref=ref,
+            meas=rows_meas,
+            diag=rows_diag,
+            u=hu[:n, 0:4],
+            tau_ext=hu[:n, 4:7],
+            bypass=hu[:n, 7:11],
+            health=rows_health,
+            legs=legs,
             cycle_time_us=cycle_us,
         )
         for a in range(0, n, scenario.log.flush_every_cycles):
@@ -311,6 +329,7 @@ def _drives_main(argv: list[str]) -> int:
     ap.add_argument("--rate", type=float, required=True)
     ap.add_argument("--duration", type=float, required=True)
     ap.add_argument("--history", type=Path, required=True)
+    ap.add_argument("--ready", type=Path, help="file to create once the drives listen")
     args = ap.parse_args(argv)
     sc, base = load_scenario(args.scenario)
     sc = dataclasses.replace(sc, period_s=1 / args.rate, duration_s=args.duration)
@@ -322,6 +341,8 @@ def _drives_main(argv: list[str]) -> int:
     for nid in (1, 2, 3, 4):
         side.net.subscribe(p.RPDO1_BASE + nid, record)
     side.start()
+    if args.ready:
+        args.ready.touch()
     last = time.monotonic()
     seen = 0
     while not side.done.is_set():
@@ -342,4 +363,3 @@ if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "drives":
         sys.exit(_drives_main(sys.argv[2:]))
     raise SystemExit("usage: python -m hil.realtime drives --bus ... (the drive process)")
-_ = StartupError

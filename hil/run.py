@@ -61,6 +61,7 @@ class HilResult:
         st = self.segment.link.stats
         lat = np.array(st.sync_to_tpdo_s) if st.sync_to_tpdo_s else np.zeros(1)
         drive_malformed = sum(d.malformed for d in self.segment.drives)
+        drive_malformed += self.segment.drive_malformed[0]
         return {
             "bus_load_configured_pct": 100 * self.bus_load_config,
             "bus_load_measured_pct": 100 * self.bus_load_measured,

@@ -30,8 +30,20 @@ from pathlib import Path
 PROJECT = Path(__file__).resolve().parents[1]
 CACHE = Path(os.environ.get("HVSC_VCAN_CACHE", PROJECT / ".cache" / "vcan"))
 WANTED_MODULES = (
-    "virtio_ring", "virtio", "virtio_pci_legacy_dev", "virtio_pci_modern_dev", "virtio_pci",
-    "netfs", "fscache", "9pnet", "9pnet_virtio", "9p", "overlay", "can", "can-raw", "can-dev",
+    "virtio_ring",
+    "virtio",
+    "virtio_pci_legacy_dev",
+    "virtio_pci_modern_dev",
+    "virtio_pci",
+    "netfs",
+    "fscache",
+    "9pnet",
+    "9pnet_virtio",
+    "9p",
+    "overlay",
+    "can",
+    "can-raw",
+    "can-dev",
     "vcan",
 )
 BEGIN, END = "@@HVSC-BEGIN@@", "@@HVSC-END rc="
@@ -43,7 +55,7 @@ class VmError(RuntimeError):
 
 
 def _run(cmd: list[str], **kw: object) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(cmd, capture_output=True, text=True, **kw)  # type: ignore[call-overload,no-any-return]
+    return subprocess.run(cmd, capture_output=True, text=True, **kw)  # type: ignore[call-overload]
 
 
 def ensure_tools() -> None:
@@ -107,9 +119,13 @@ def _elf_modinfo(path: Path) -> dict[str, str]:
         raw = lzma.decompress(raw)
     shoff = struct.unpack_from("<Q", raw, 0x28)[0]
     shentsize, shnum, shstrndx = struct.unpack_from("<HHH", raw, 0x3A)
+
     def section(i: int) -> tuple[int, int, int]:
-        name, _type, _flags, _addr, off, size = struct.unpack_from("<IIQQQQ", raw, shoff + i * shentsize)
+        name, _type, _flags, _addr, off, size = struct.unpack_from(
+            "<IIQQQQ", raw, shoff + i * shentsize
+        )
         return name, off, size
+
     _, stroff, _ = section(shstrndx)
     info: dict[str, str] = {}
     for i in range(shnum):
@@ -133,8 +149,11 @@ def module_order(moddir: Path, wanted: tuple[str, ...] = WANTED_MODULES) -> list
     The unpacked package has no modules.dep (depmod runs at install), so the
     dependencies come from each module's own .modinfo ``depends=``.
     """
-    paths = {_norm(line): moddir / line.strip()
-             for line in (moddir / "modules.order").read_text().splitlines() if line.strip()}
+    paths = {
+        _norm(line): moddir / line.strip()
+        for line in (moddir / "modules.order").read_text().splitlines()
+        if line.strip()
+    }
     order: list[str] = []
 
     def visit(m: str) -> None:
@@ -186,8 +205,9 @@ def _cpio_newc(root: Path) -> bytes:
     def entry(name: str, mode: int, data: bytes) -> None:
         nonlocal ino
         nb = name.encode() + b"\0"
-        hdr = "070701" + "".join(f"{v:08X}" for v in (
-            ino, mode, 0, 0, 1, 0, len(data), 0, 0, 0, 0, len(nb), 0))
+        hdr = "070701" + "".join(
+            f"{v:08X}" for v in (ino, mode, 0, 0, 1, 0, len(data), 0, 0, 0, 0, len(nb), 0)
+        )
         out.extend(hdr.encode() + nb)
         out.extend(b"\0" * ((4 - len(out) % 4) % 4))
         out.extend(data)
@@ -262,21 +282,42 @@ def run_in_vm(cmd: list[str], memory: str = "1024M", timeout_s: float = 1800.0) 
     numba_cache = CACHE / "numba-vm"
     numba_cache.mkdir(parents=True, exist_ok=True)
     qemu = [
-        "qemu-system-x86_64", "-accel", "tcg", "-cpu", "max", "-m", memory, "-smp", "1",
+        "qemu-system-x86_64",
+        "-accel",
+        "tcg",
+        "-cpu",
+        "max",
+        "-m",
+        memory,
+        "-smp",
+        "1",
         "-nographic",
-        "-no-reboot", "-nic", "none", "-kernel", str(vmlinuz), "-initrd", str(initrd),
-        "-append", f"console=ttyS0 quiet loglevel=1 panic=-1 hvsc_job={job}",
-        "-virtfs", "local,path=/,mount_tag=hostroot,security_model=none,readonly=on,"
-        "multidevs=remap",
-        "-virtfs", f"local,path={numba_cache},mount_tag=numbacache,security_model=none,"
-        "multidevs=remap",
+        "-no-reboot",
+        "-nic",
+        "none",
+        "-kernel",
+        str(vmlinuz),
+        "-initrd",
+        str(initrd),
+        "-append",
+        f"console=ttyS0 quiet loglevel=1 panic=-1 hvsc_job={job}",
+        "-virtfs",
+        "local,path=/,mount_tag=hostroot,security_model=none,readonly=on,multidevs=remap",
+        "-virtfs",
+        f"local,path={numba_cache},mount_tag=numbacache,security_model=none,multidevs=remap",
     ]
     rc: int | None = None
     inside = False
     errors = []
     try:
-        proc = subprocess.Popen(qemu, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, text=True, errors="replace")
+        proc = subprocess.Popen(
+            qemu,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            errors="replace",
+        )
         assert proc.stdout is not None
         deadline = time.monotonic() + timeout_s
         for line in proc.stdout:
@@ -299,8 +340,35 @@ def run_in_vm(cmd: list[str], memory: str = "1024M", timeout_s: float = 1800.0) 
     finally:
         job.unlink(missing_ok=True)
     if rc is None:
-        raise VmError("the VM stopped without reporting the command's status"
-                      + (f" ({'; '.join(errors)})" if errors else ""))
+        raise VmError(
+            "the VM stopped without reporting the command's status"
+            + (f" ({'; '.join(errors)})" if errors else "")
+        )
     for e in errors:
         print(f"hvsc vcan: warning: {e}", file=sys.stderr)
     return rc
+
+
+def socketcan_tests(extra: list[str] | None = None) -> int:
+    """Run the tests marked socketcan: natively where vcan0 exists, else in the VM."""
+    args = [
+        sys.executable,
+        "-m",
+        "pytest",
+        "-m",
+        "socketcan",
+        "-p",
+        "no:cacheprovider",
+        "tests/hil/test_socketcan.py",
+        *(extra or []),
+    ]
+    if Path("/sys/class/net/vcan0").exists():
+        return subprocess.call(args)
+    print("no vcan0 on this kernel: running the socketcan tests inside the VM", flush=True)
+    return run_in_vm(args)
+
+
+if __name__ == "__main__":
+    if sys.argv[1:2] == ["socketcan-tests"]:
+        sys.exit(socketcan_tests(sys.argv[2:]))
+    raise SystemExit("usage: python -m hil.vm socketcan-tests [PYTEST ARGS]")

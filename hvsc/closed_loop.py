@@ -198,7 +198,7 @@ def run_closed_loop(
     diag = np.zeros(N_DIAG)
     # Warm-up on throwaway copies: the first call loads the compiled kernel,
     # which would otherwise show up as the run's slowest controller cycle.
-    drive.read(x, 0, 0.0, meas, health)
+    plant.measure_into(x, np.zeros(N_NOISE), meas)  # not through the link: no side effects
     ctl.step(state.copy(), meas[:12], ref[0], health.copy(), u_cmd, diag)
     u_cmd[:] = 0.0
     flush = scenario.log.flush_every_cycles

@@ -1,0 +1,52 @@
+"""The shipped EDS and DBC: current, importable, consistent with the mapping."""
+
+from __future__ import annotations
+
+import canopen
+import cantools
+
+from hil import protocol as p
+from hil.device_files import DATA_DIR, DBC_NAME, EDS_NAME, dbc_text, eds_text
+
+
+def test_shipped_files_are_generated_from_the_mapping():
+    assert (DATA_DIR / EDS_NAME).read_text() == eds_text()
+    assert (DATA_DIR / DBC_NAME).read_text() == dbc_text()
+
+
+def test_eds_imports_with_the_cia301_and_cia408_objects():
+    od = canopen.import_od(str(DATA_DIR / EDS_NAME), node_id=3)
+    assert od[0x1000].default == p.DEVICE_TYPE
+    assert od[0x1400][1].default == p.RPDO1_BASE + 3
+    assert od[0x1800][1].default == p.TPDO1_BASE + 3
+    assert od[0x1801][1].default == p.TPDO2_BASE + 3
+    for idx in (0x1001, 0x1016, 0x1017, 0x1018, 0x6040, 0x6041, 0x6042, 0x6043, 0x6300, 0x6301,
+                0x6381, 0x6500, 0x6501, 0x6601):  # fmt: skip
+        assert idx in od, hex(idx)
+
+
+def test_pdo_mappings_match_the_packed_frames():
+    od = canopen.import_od(str(DATA_DIR / EDS_NAME), node_id=1)
+    for mapping, frame in ((0x1600, p.RPDO1), (0x1A00, p.TPDO1), (0x1A01, p.TPDO2)):
+        n = od[mapping][0].default
+        bits = [od[mapping][i].default & 0xFF for i in range(1, n + 1)]
+        assert sum(bits) == 8 * frame.size
+        for i in range(1, n + 1):
+            entry = od[mapping][i].default
+            obj = od[entry >> 16]
+            var = (
+                obj[(entry >> 8) & 0xFF]
+                if isinstance(obj, canopen.objectdictionary.ODArray)
+                else obj
+            )
+            assert var.pdo_mappable
+
+
+def test_dbc_decodes_packed_frames():
+    db = cantools.database.load_file(str(DATA_DIR / DBC_NAME))
+    msg = db.get_message_by_frame_id(p.TPDO1_BASE + 2)
+    d = msg.decode(p.pack_tpdo1(p.STATE_ACTIVE, -0.0123, 0.5))
+    assert d["StatusWord"] == p.STATE_ACTIVE
+    assert abs(d["PositionActual"] + 0.0123) < 1e-9 and d["SpoolActual"] == 0.5
+    d2 = db.get_message_by_frame_id(p.TPDO2_BASE + 4).decode(p.pack_tpdo2(12.5e6, 3e5))
+    assert d2["PressureA"] == 12.5e6 and d2["PressureB"] == 3e5

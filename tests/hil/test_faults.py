@@ -1,0 +1,106 @@
+"""Injected bus faults: detection, the controller's reaction, recovery,
+counts, and nothing crashes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controller.base import D_MODE, MODE_FOUR_LEGS, MODE_HOLD, MODE_THREE_LEGS
+from hil import protocol as p
+from hil.params import BusFault, HilParams
+from hil.run import run_lockstep
+
+
+def run(sc, *faults):
+    r = run_lockstep(sc, HilParams(faults=faults), show_progress=False)
+    rows = r.run.rows
+    mode = rows.diag[:, D_MODE]
+    err = np.degrees(np.abs(rows.x[:, :3] - rows.ref[:, :3]).max())
+    return r, r.summary(), mode, err
+
+
+def cycle(sc, t):
+    return int(round(t / sc.period_s))
+
+
+def test_silent_node_is_detected_reallocated_and_recovers(hil_scenario):
+    sc = hil_scenario
+    r, s, mode, err = run(sc, BusFault(kind="silent", node=2, start_s=0.5, end_s=1.0))
+    detect = s["lost_at_s"]["2"] - 0.5
+    assert 0 < detect <= 3 * sc.period_s  # the miss limit: three cycles
+    assert s["recovered_at_s"]["2"] == pytest.approx(1.0, abs=2 * sc.period_s)
+    assert np.all(mode[cycle(sc, 0.51) : cycle(sc, 0.99)] == MODE_THREE_LEGS)
+    assert np.all(mode[cycle(sc, 1.01) :] == MODE_FOUR_LEGS)
+    assert err < 1.0 and s["fault_counts"]["silent"] > 0
+
+
+def test_bus_off_for_a_period(hil_scenario):
+    sc = hil_scenario
+    r, s, mode, err = run(sc, BusFault(kind="bus_off", node=3, start_s=0.5, end_s=0.8))
+    assert s["lost_at_s"]["3"] - 0.5 <= 3 * sc.period_s
+    assert np.all(mode[cycle(sc, 0.52) : cycle(sc, 0.79)] == MODE_THREE_LEGS)
+    assert mode[-1] == MODE_FOUR_LEGS and err < 0.5
+
+
+def test_losing_leg_4_on_the_bus_holds_safely(hil_scenario):
+    sc = hil_scenario
+    r, s, mode, err = run(sc, BusFault(kind="silent", node=4, start_s=0.5))
+    assert np.all(mode[cycle(sc, 0.52) :] == MODE_HOLD)
+    assert np.all(r.run.rows.u[cycle(sc, 0.52) :, :3] == 0.0)  # commands of legs 1-3: centred
+    v = r.run.rows.x[-50:, 3:6]
+    assert np.abs(v).max() < 0.02  # the platform came to rest
+
+
+def test_babbling_node_starves_the_bus_and_the_controller_holds(hil_scenario):
+    sc = hil_scenario
+    r, s, mode, err = run(sc, BusFault(kind="babble", node=9, babble_id=0x001, start_s=0.5,
+                                       end_s=0.7))  # fmt: skip
+    assert set(s["lost_at_s"]) == {"1", "2", "3", "4"}
+    assert all(v - 0.5 <= 3 * sc.period_s for v in s["lost_at_s"].values())
+    assert np.all(mode[cycle(sc, 0.52) :] == MODE_HOLD)  # latched: an operator re-enables
+    # The drives' watchdogs centred their spools when the setpoints stopped.
+    assert {e["code"] for e in s["emcy"]} == {f"0x{p.EMCY_SETPOINT_TIMEOUT:04X}"}
+    assert s["fault_counts"]["babble"] > 1000
+
+
+def test_dropped_frames_are_survived(hil_scenario):
+    r, s, mode, err = run(hil_scenario, BusFault(kind="drop", cob_id=0x181, probability=0.2,
+                                                 burst=2))  # fmt: skip
+    assert s["fault_counts"]["dropped"] > 100
+    assert err < 0.1  # leg 1 drops in and out; tracking holds
+
+
+def test_corrupted_payloads_are_screened(hil_scenario):
+    r, s, mode, err = run(hil_scenario, BusFault(kind="corrupt", node=1, probability=0.3))
+    assert s["fault_counts"]["corrupted"] > 100
+    assert s["implausible_at_controller"] > 10
+    assert err < 1.0
+
+
+@pytest.mark.parametrize("node", [0, 2])
+def test_wrong_dlc_frames_are_counted_never_fatal(hil_scenario, node):
+    r, s, mode, err = run(hil_scenario, BusFault(kind="wrong_dlc", node=node, probability=0.3))
+    counted = s["malformed_at_drives"] if node == 0 else s["malformed_at_controller"]
+    assert counted == s["fault_counts"]["wrong_dlc"] > 100
+    assert err < 0.5
+
+
+def test_delay_and_jitter_raise_latency(hil_scenario):
+    base = run(hil_scenario)[1]
+    # Delays shorter than the other drives' TPDOs hide in the bus queue; 1 ms shows.
+    r, s, mode, err = run(hil_scenario, BusFault(kind="delay", node=4, delay_s=1e-3,
+                                                 jitter_s=2e-4))  # fmt: skip
+    assert s["sync_to_tpdo_median_us"] > base["sync_to_tpdo_median_us"] + 250
+    assert err < 0.1 and np.all(mode == MODE_FOUR_LEGS)
+
+
+def test_lost_setpoints_trip_the_drive_watchdog(hil_scenario):
+    sc = hil_scenario
+    r, s, mode, err = run(sc, BusFault(kind="silent", node=0, cob_id=p.RPDO1_BASE + 2,
+                                       start_s=0.5, end_s=0.8))  # fmt: skip
+    emcy = [e for e in s["emcy"] if e["node"] == 2]
+    assert emcy and emcy[0]["code"] == f"0x{p.EMCY_SETPOINT_TIMEOUT:04X}"
+    assert 0.5 < emcy[0]["t"] <= 0.5 + 0.02 + 2 * sc.period_s  # 0x2000 = 20 ms
+    assert np.all(mode[cycle(sc, 0.53) : cycle(sc, 0.79)] == MODE_THREE_LEGS)
+    assert mode[-1] == MODE_FOUR_LEGS  # setpoints back: ACTIVE again

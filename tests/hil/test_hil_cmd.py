@@ -1,0 +1,65 @@
+"""`hvsc hil` end to end, and the capture decoded with cantools."""
+
+from __future__ import annotations
+
+import json
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from hil import protocol as p
+from hil.device_files import DATA_DIR, DBC_NAME
+from hvsc.cli import main
+from hvsc.mcap_log import read_run
+
+
+@pytest.fixture(scope="module")
+def hil_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("hil")
+    assert main(["hil", "--duration", "0.4", "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+def test_hil_writes_the_run_outputs_and_frames(hil_run):
+    for name in ("run.mcap", "metrics.json", "report.md", "report.html", "frames.log",
+                 "hil.json", "tracking.png"):  # fmt: skip
+        assert (hil_run / name).stat().st_size > 0, name
+    summary = json.loads((hil_run / "hil.json").read_text())
+    assert summary["bus_load_configured_pct"] == pytest.approx(100 * p.bus_load(500))
+    log = read_run(hil_run / "run.mcap")
+    frames = log.channels["/can/frames"]
+    assert len(frames["id"]) == summary["frames"]
+    assert log.schemas["/can/frames"]["properties"]["id"]["type"] == "integer"
+    assert log.metadata["hil"]["mode"] == "lockstep"
+
+
+def test_capture_decoded_with_cantools_equals_logged_values(hil_run):
+    db = cantools.database.load_file(str(DATA_DIR / DBC_NAME))
+    decoded: dict[int, list[dict]] = {n: [] for n in range(1, 5)}
+    positions: dict[int, list[float]] = {n: [] for n in range(1, 5)}
+    for msg in can.LogReader(str(hil_run / "frames.log")):
+        if p.TPDO2_BASE < msg.arbitration_id <= p.TPDO2_BASE + 4:
+            decoded[msg.arbitration_id - p.TPDO2_BASE].append(
+                db.decode_message(msg.arbitration_id, msg.data)
+            )
+        elif p.TPDO1_BASE < msg.arbitration_id <= p.TPDO1_BASE + 4:
+            sig = db.decode_message(msg.arbitration_id, msg.data)
+            positions[msg.arbitration_id - p.TPDO1_BASE].append(sig["PositionActual"])
+    log = read_run(hil_run / "run.mcap")
+    for n in range(1, 5):
+        cyl = log.channels[f"/cylinder/{n}"]
+        k = len(cyl["t"])
+        pa = np.array([d["PressureA"] for d in decoded[n]])[:k]
+        pb = np.array([d["PressureB"] for d in decoded[n]])[:k]
+        np.testing.assert_allclose(pa, cyl["p_A_measured"], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(pb, cyl["p_B_measured"], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(np.array(positions[n])[:k], cyl["position_measured"], atol=1e-12)
+
+
+def test_high_rate_warns_about_bus_load(tmp_path, capsys):
+    assert main(["hil", "--rate", "1000", "--duration", "0.05", "--out", str(tmp_path),
+                 "--no-progress"]) == 0  # fmt: skip
+    captured = capsys.readouterr()
+    assert "135.8 %" in captured.out and "warning: bus load" in captured.err

@@ -1,0 +1,71 @@
+"""Lockstep HIL over the virtual bus: equal to the direct link, deterministic,
+drive state machine and start-up."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from hil import protocol as p
+from hil.params import HilParams
+from hil.run import run_lockstep
+from hvsc.closed_loop import run_closed_loop
+
+
+def errors(rows):
+    return rows.x[:, :3] - rows.ref[:, :3]
+
+
+def test_lockstep_tracking_equals_direct_link_up_to_can_quantisation(hil_scenario):
+    can_run = run_lockstep(hil_scenario, HilParams(), show_progress=False)
+    # RPDOs are synchronous: a setpoint acts from the next SYNC, i.e. one cycle
+    # late, which the direct link reproduces with its computation delay.
+    direct = run_closed_loop(dataclasses.replace(hil_scenario, computation_delay=True),
+                             show_progress=False)  # fmt: skip
+    e_can, e_dir = errors(can_run.run.rows), errors(direct.rows)
+    rms_can = np.sqrt(np.mean(e_can**2, axis=0))
+    rms_dir = np.sqrt(np.mean(e_dir**2, axis=0))
+    np.testing.assert_allclose(rms_can, rms_dir, rtol=0.02)
+    # Pointwise the two differ only by what 1 kPa pressure and 1/16384 spool
+    # counts change: far below the tracking error itself.
+    assert np.abs(e_can - e_dir).max() < 0.1 * np.abs(e_dir).max()
+    # The measurements the controller saw are the direct ones, quantised.
+    m_can, m_dir = can_run.run.rows.meas, direct.rows.meas
+    assert np.abs(m_can[5:, 0:4] - m_dir[5:, 0:4]).max() < 2e-6
+
+
+def test_lockstep_is_deterministic(hil_scenario):
+    sc = dataclasses.replace(hil_scenario, duration_s=0.5)
+    a = run_lockstep(sc, HilParams(), show_progress=False)
+    b = run_lockstep(sc, HilParams(), show_progress=False)
+    assert np.array_equal(a.run.rows.x, b.run.rows.x)
+    assert [r.cob_id for r in a.segment.arbiter.records] == [
+        r.cob_id for r in b.segment.arbiter.records
+    ]
+
+
+def test_startup_brings_every_drive_to_active(hil_scenario):
+    sc = dataclasses.replace(hil_scenario, duration_s=0.05)
+    r = run_lockstep(sc, HilParams(), show_progress=False)
+    assert set(r.info) == {1, 2, 3, 4}
+    assert all(v["device_type"] == p.DEVICE_TYPE for v in r.info.values())
+    assert all(d.state == p.STATE_ACTIVE for d in r.segment.drives)
+    assert all(v["heartbeat_ms"] == 50 for v in r.info.values())
+    assert np.all(r.run.rows.health == 1.0)
+    s = r.summary()
+    assert 50 < s["bus_load_measured_pct"] < 80
+    assert 0 < s["sync_to_tpdo_median_us"] < 2000
+
+
+def test_drive_fault_emcy_drops_the_leg(hil_scenario):
+    from controller.base import D_MODE, MODE_THREE_LEGS
+    from hvsc.scenario import FaultConfig
+
+    sc = dataclasses.replace(hil_scenario, fault=FaultConfig(leg=2, time_s=0.5))
+    r = run_lockstep(sc, HilParams(), show_progress=False)
+    st = r.segment.link.stats
+    assert (0.5, 2, 0xFF00) in [(round(t, 3), n, c) for t, n, c in st.emcy]
+    assert st.lost_at[2] - 0.5 <= 2 * sc.period_s  # detected within a cycle or two
+    assert np.all(r.run.rows.diag[260:, D_MODE] == MODE_THREE_LEGS)
+    assert r.segment.drives[1].state == p.STATE_FAULT
