@@ -58,6 +58,28 @@ def node_of(cob_id: int, from_controller: bool) -> int:
     return cob_id & 0x7F
 
 
+class _WireMessage(can.Message):
+    """A delivered frame. python-can's virtual bus deep-copies every frame
+    for every receiver, and the generic deep copy of a Message is its most
+    expensive step in a lockstep run; this copy is exact and several times
+    cheaper."""
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: Any) -> can.Message:
+        return can.Message(
+            timestamp=self.timestamp,
+            arbitration_id=self.arbitration_id,
+            is_extended_id=self.is_extended_id,
+            is_remote_frame=self.is_remote_frame,
+            is_error_frame=self.is_error_frame,
+            channel=self.channel,
+            dlc=self.dlc,
+            data=bytes(self.data),
+            check=False,
+        )
+
+
 class Arbiter:
     """Shared wire of one simulated bus segment (single process)."""
 
@@ -174,6 +196,7 @@ class Arbiter:
             if self.t0 is None:
                 self.t0 = start
             msg.timestamp = end
+            msg.__class__ = _WireMessage
             target.inner.send(msg)
             rec = FrameRecord(
                 ready_t, start, end, cob, bytes(msg.data), node, self._fates.pop(seq, "ok")

@@ -119,6 +119,8 @@ class RealtimeResult:
     overrun: np.ndarray
     link: CanDriveLink
     cycles: int
+    slips_s: np.ndarray
+    """Stalls longer than a cycle after which the schedule was re-based."""
 
     def summary(self) -> dict[str, Any]:
         jitter = np.abs(self.t_sync - self.t_sched) * 1e6
@@ -137,6 +139,8 @@ class RealtimeResult:
             "sync_to_tpdo_p99_us": float(np.percentile(lat, 99)),
             "sync_to_tpdo_max_us": float(lat.max()),
             "overruns": int(self.overrun.sum()),
+            "schedule_slips": int(self.slips_s.size),
+            "schedule_slip_max_ms": float(self.slips_s.max() * 1e3) if self.slips_s.size else 0.0,
             "malformed_at_controller": st.malformed_frames,
             "unknown_at_controller": st.unknown_frames,
             "emcy": [{"t": t, "node": n, "code": f"0x{c:04X}"} for t, n, c in st.emcy],
@@ -240,6 +244,7 @@ def run_realtime(
     rows_diag = np.zeros((n, N_DIAG))
     rows_health = np.zeros((n, 4))
     cycle_us = np.zeros(n)
+    slips: list[float] = []
     try:
         link.configure()
         for cw in (p.CW_ENABLE, p.CW_ENABLE | p.CW_ACTIVE):
@@ -259,6 +264,13 @@ def run_realtime(
         start = time.perf_counter() + 0.05
         for k in range(n):
             t_sched[k] = start + k * period
+            behind = time.perf_counter() - t_sched[k]
+            if behind > period:
+                # The machine stalled us by more than a cycle: count the slip and
+                # re-base the schedule instead of firing missed cycles back to back.
+                slips.append(behind)
+                start += behind
+                t_sched[k] += behind
             receive(None)  # heartbeats, EMCY and stragglers since the last cycle
             _sleep_until(t_sched[k])
             link.begin_cycle(t_grid[k])
@@ -316,7 +328,7 @@ def run_realtime(
         for a in range(0, n, scenario.log.flush_every_cycles):
             z = min(n, a + scenario.log.flush_every_cycles)
             log.write_block(LogBlock(**{f: v[a:z] for f, v in vars(block).items()}))
-    return RealtimeResult(t_sched, t_sync, latency, overrun, link, n)
+    return RealtimeResult(t_sched, t_sync, latency, overrun, link, n, np.array(slips))
 
 
 # ------------------------------------------------------- drive process ----
