@@ -98,7 +98,7 @@ class DriveEmulator:
         self.now = 0.0
         self._next_heartbeat = 0.0
         self.emcy_sent: list[tuple[float, int]] = []
-        self.timeout_s = float(self.node.sdo[0x2000].raw) / 1000.0  # type: ignore[union-attr]
+        self.timeout_s = float(self.node.sdo[0x2000].raw) / 1000.0  # type: ignore[union-attr,unused-ignore]
         node.add_write_callback(self._on_write)
 
     def _on_write(
@@ -158,7 +158,7 @@ class DriveEmulator:
     def _fault(self, code: int) -> None:
         if self.state != p.STATE_FAULT:
             self.state = p.STATE_FAULT
-            self.node.sdo[0x1001].raw = 0x01  # type: ignore[union-attr]
+            self.node.sdo[0x1001].raw = 0x01  # type: ignore[union-attr,unused-ignore]
             self.node.emcy.send(code, 0x01)
             self.emcy_sent.append((self.now, code))
 
