@@ -19,7 +19,6 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from controller.allocation import ALLOC_RANK_DEFICIENT, allocate_into
 from controller.base import (
     D_E,
     D_FD,
@@ -35,7 +34,6 @@ from controller.base import (
     D_U,
     MEAS_PA,
     MEAS_PB,
-    MODE_HOLD,
     REF_Q,
     REF_QD,
     SampledController,
@@ -48,9 +46,8 @@ from controller.estimator import (
     derivative_filter_coefficient,
     estimate_into,
 )
-from controller.force_loop import force_command
-from controller.nominal import M_AA, M_AB, M_FMAX, M_FMIN, M_LHOME, NominalModel
-from controller.vsc import ForceLoopGains, nominal_dynamics_into, update_mode
+from controller.nominal import M_AA, M_AB, M_LHOME, NominalModel
+from controller.vsc import ForceLoopGains, allocate_and_drive, nominal_dynamics_into, update_mode
 from plant.config import require_non_negative, require_positive
 from plant.kinematics import ik_into, make_scratch, matmul43_33_into, rate_map_into, rotation_into
 
@@ -205,27 +202,10 @@ def pd_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u_out,
     for k in range(3):
         err[k] = q[k] - ref[REF_Q + k]
         tau[k] = -gains[k] * err[k] - gains[3 + k] * (qdot[k] - ref[REF_QD + k]) + h[k]
-    f_d = np.zeros(4)
-    n = np.zeros(4)
-    status, lam = ALLOC_RANK_DEFICIENT, 0.0
-    if mode != MODE_HOLD:
-        status, lam = allocate_into(
-            je, health, tau, model[M_FMIN : M_FMIN + 4], model[M_FMAX : M_FMAX + 4], gains[10],
-            f_d, n, w33, w3b,
-        )  # fmt: skip
-        if status == ALLOC_RANK_DEFICIENT:
-            mode = MODE_HOLD
-            state[PD_MODE] = MODE_HOLD
-    for i in range(4):
-        pa, pb = meas[MEAS_PA + i], meas[MEAS_PB + i]
-        diag[D_FMEAS + i] = pa * model[M_AA] - pb * model[M_AB]
-        if mode == MODE_HOLD or health[i] <= 0.0:
-            u_out[i] = 0.0
-        else:
-            v = je[i, 0] * qdot[0] + je[i, 1] * qdot[1] + je[i, 2] * qdot[2]
-            u_out[i] = force_command(f_d[i], pa, pb, v, gains[7], gains[8], model)
-        diag[D_FD + i] = f_d[i]
-        diag[D_U + i] = u_out[i]
+    allocate_and_drive(
+        state, PD_MODE, PD_HOLD, mode, je, health, tau, qdot, meas, model, gains[10], gains[7],
+        gains[8], w33, w3b, u_out, diag,
+    )  # fmt: skip
     for k in range(3):
         diag[D_Q + k] = q[k]
         diag[D_QDOT + k] = qdot[k]
@@ -233,9 +213,6 @@ def pd_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u_out,
         diag[D_S + k] = 0.0
         diag[D_TAU + k] = tau[k]
     diag[D_RESIDUAL] = state[E_RESIDUAL]
-    diag[D_LAMBDA] = lam
-    diag[D_STATUS] = status
-    diag[D_MODE] = mode
 
 
 class TaskPdController(SampledController):

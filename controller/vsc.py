@@ -211,6 +211,45 @@ def nominal_dynamics_into(
 
 
 @njit(cache=True)
+def allocate_and_drive(
+    state: F64, mode_index: int, hold_index: int, mode: int, je: F64, health: F64, tau: F64,
+    qdot: F64, meas: F64, model: F64, preload_n: float, force_gain: float, feedforward: float,
+    w33: F64, w3: F64, u_out: F64, diag: F64,
+) -> int:  # fmt: skip
+    """The task-space controllers' common tail: allocate tau onto the healthy
+    legs (falling back to the safe hold when that is impossible), run the
+    inner force loops, and fill the force/command/mode part of ``diag``.
+    Returns the (possibly changed) structure mode."""
+    f_d = np.zeros(4)
+    n = np.zeros(4)
+    status, lam = ALLOC_RANK_DEFICIENT, 0.0
+    if mode != MODE_HOLD:
+        status, lam = allocate_into(
+            je, health, tau, model[M_FMIN : M_FMIN + 4], model[M_FMAX : M_FMAX + 4], preload_n,
+            f_d, n, w33, w3,
+        )  # fmt: skip
+        if status == ALLOC_RANK_DEFICIENT:
+            mode = MODE_HOLD
+            state[mode_index] = MODE_HOLD
+            for k in range(3):
+                state[hold_index + k] = state[E_Q + k]
+    for i in range(4):
+        pa, pb = meas[MEAS_PA + i], meas[MEAS_PB + i]
+        diag[D_FMEAS + i] = pa * model[M_AA] - pb * model[M_AB]
+        if mode == MODE_HOLD or health[i] <= 0.0:
+            u_out[i] = 0.0
+        else:
+            v = je[i, 0] * qdot[0] + je[i, 1] * qdot[1] + je[i, 2] * qdot[2]
+            u_out[i] = force_command(f_d[i], pa, pb, v, force_gain, feedforward, model)
+        diag[D_FD + i] = f_d[i]
+        diag[D_U + i] = u_out[i]
+    diag[D_LAMBDA] = lam
+    diag[D_STATUS] = status
+    diag[D_MODE] = mode
+    return mode
+
+
+@njit(cache=True)
 def vsc_cycle(
     state: F64,
     meas: F64,
@@ -259,29 +298,10 @@ def vsc_cycle(
             - gains[G_K + k] * sat - gains[G_KD + k] * s[k]
         )  # fmt: skip
 
-    f_d = np.zeros(4)
-    n = np.zeros(4)
-    status, lam = ALLOC_RANK_DEFICIENT, 0.0
-    if mode != MODE_HOLD:
-        status, lam = allocate_into(
-            je, health, tau, model[M_FMIN : M_FMIN + 4], model[M_FMAX : M_FMAX + 4],
-            gains[G_PRELOAD], f_d, n, w33, w3b,
-        )  # fmt: skip
-        if status == ALLOC_RANK_DEFICIENT:
-            mode = MODE_HOLD
-            state[CS_MODE] = MODE_HOLD
-            for k in range(3):
-                state[CS_HOLD + k] = q[k]
-    for i in range(4):
-        pa, pb = meas[MEAS_PA + i], meas[MEAS_PB + i]
-        f_meas = pa * model[M_AA] - pb * model[M_AB]
-        diag[D_FMEAS + i] = f_meas
-        if mode == MODE_HOLD or health[i] <= 0.0:
-            u_out[i] = 0.0
-            continue
-        v = je[i, 0] * qdot[0] + je[i, 1] * qdot[1] + je[i, 2] * qdot[2]
-        u_out[i] = force_command(f_d[i], pa, pb, v, gains[G_KF], gains[G_KFF], model)
-
+    mode = allocate_and_drive(
+        state, CS_MODE, CS_HOLD, mode, je, health, tau, qdot, meas, model, gains[G_PRELOAD],
+        gains[G_KF], gains[G_KFF], w33, w3b, u_out, diag,
+    )  # fmt: skip
     for k in range(3):
         diag[D_Q + k] = q[k]
         diag[D_QDOT + k] = qdot[k]
@@ -289,12 +309,6 @@ def vsc_cycle(
         diag[D_TAU + k] = tau[k]
         diag[D_E + k] = err[k]
     diag[D_RESIDUAL] = state[E_RESIDUAL]
-    for i in range(4):
-        diag[D_FD + i] = f_d[i]
-        diag[D_U + i] = u_out[i]
-    diag[D_LAMBDA] = lam
-    diag[D_STATUS] = status
-    diag[D_MODE] = mode
 
 
 class VariableStructureController(SampledController):
