@@ -5,7 +5,8 @@ The host kernel here has no CAN support. The VM boots Debian's kernel
 busybox initramfs that loads the CAN, vcan, virtio, 9p and overlay modules
 (in modules.dep order), mounts the host's root read-only over 9p under a
 tmpfs overlay (so everything is readable and scratch writes stay in RAM),
-chroots into it, brings up vcan0, runs the job script in the caller's
+chroots into it (the whole tree, /tmp included, is the host's as seen
+through the overlay), brings up vcan0, runs the job script in the caller's
 working directory and powers off. The command's output is streamed back
 between markers on the serial console, and its exit status returned.
 
@@ -183,10 +184,8 @@ if ! mount -t overlay overlay -o lowerdir=/host,upperdir=/rw/upper,workdir=/rw/w
   echo "@@HVSC-ERROR overlay@@"; mount --bind /host /newroot
 fi
 for d in proc sys dev; do mount --bind /$d /newroot/$d 2>/dev/null || mount --move /$d /newroot/$d; done
-mount -t tmpfs tmpfs /newroot/tmp
-mount -t tmpfs tmpfs /newroot/run 2>/dev/null
-mkdir -p /newroot/tmp/numba
-mount -t 9p -o trans=virtio,version=9p2000.L numbacache /newroot/tmp/numba || echo "@@HVSC-ERROR numba cache@@"
+mkdir -p /newroot/var/cache/hvsc-numba
+mount -t 9p -o trans=virtio,version=9p2000.L numbacache /newroot/var/cache/hvsc-numba || echo "@@HVSC-ERROR numba cache@@"
 ip link add dev vcan0 type vcan && ip link set up vcan0 || echo "@@HVSC-ERROR vcan@@"
 JOB=$(sed -n 's/.*hvsc_job=\([^ ]*\).*/\1/p' /proc/cmdline)
 echo "@@HVSC-BEGIN@@"
@@ -265,7 +264,9 @@ def _job_script(cmd: list[str], workdir: Path) -> Path:
     keep = ("PATH", "VIRTUAL_ENV", "CI", "LANG", "PYTHONPATH", "HVSC_VCAN_CACHE")
     env = "".join(f"export {k}={shlex.quote(os.environ[k])}\n" for k in keep if k in os.environ)
     job.write_text(
-        "#!/bin/sh\n" + env + "export HOME=/tmp HVSC_IN_VM=1 NUMBA_CACHE_DIR=/tmp/numba\n"
+        "#!/bin/sh\n"
+        + env
+        + "export HOME=/tmp HVSC_IN_VM=1 NUMBA_CACHE_DIR=/var/cache/hvsc-numba\n"
         f"cd {shlex.quote(str(workdir))} || exit 97\n" + shlex.join(cmd) + "\n"
     )
     return job
