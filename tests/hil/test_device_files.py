@@ -50,3 +50,31 @@ def test_dbc_decodes_packed_frames():
     assert abs(d["PositionActual"] + 0.0123) < 1e-9 and d["SpoolActual"] == 0.5
     d2 = db.get_message_by_frame_id(p.TPDO2_BASE + 4).decode(p.pack_tpdo2(12.5e6, 3e5))
     assert d2["PressureA"] == 12.5e6 and d2["PressureB"] == 3e5
+
+
+def test_canopen_pdo_maps_encode_the_same_bytes_as_our_packer():
+    # The drive packs its cyclic frames with struct (9x cheaper per frame);
+    # canopen's own PDO machinery, reading the EDS mapping, must agree.
+    import can
+
+    bus = can.Bus(interface="virtual", channel="pdo-eq")
+    try:
+        net = canopen.Network(bus)
+        node = canopen.LocalNode(2, str(DATA_DIR / EDS_NAME))
+        net.add_node(node)
+        node.tpdo.read(from_od=True)
+        node.rpdo.read(from_od=True)
+        t1, t2, r1 = node.tpdo[1], node.tpdo[2], node.rpdo[1]
+        assert t1.cob_id == p.TPDO1_BASE + 2 and t2.cob_id == p.TPDO2_BASE + 2
+        t1["Status word"].raw = p.STATE_ACTIVE
+        t1["Axis position actual (1 um)"].raw = -12345
+        t1["Spool actual (16384 = 100 %)"].raw = 4096
+        assert bytes(t1.data) == p.pack_tpdo1(p.STATE_ACTIVE, -12345e-6, 0.25)
+        t2["Pressure actual (1 kPa).Pressure A (1 kPa)"].raw = 12500
+        t2["Pressure actual (1 kPa).Pressure B (1 kPa)"].raw = 300
+        assert bytes(t2.data) == p.pack_tpdo2(12.5e6, 0.3e6)
+        r1["Control word"].raw = 3
+        r1["Spool setpoint (16384 = 100 %)"].raw = -8192
+        assert bytes(r1.data) == p.pack_rpdo1(3, -0.5)
+    finally:
+        bus.shutdown()
