@@ -47,9 +47,9 @@ from controller.estimator import (
     estimate_into,
 )
 from controller.nominal import M_AA, M_AB, M_LHOME, NominalModel
-from controller.vsc import ForceLoopGains, allocate_and_drive, nominal_dynamics_into, update_mode
+from controller.vsc import ForceLoopGains, allocate_and_drive, nominal_dynamics_into, observe_into
 from plant.config import require_non_negative, require_positive
-from plant.kinematics import ik_into, make_scratch, matmul43_33_into, rate_map_into, rotation_into
+from plant.kinematics import ik_into, make_scratch, rotation_into
 
 F64 = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
@@ -179,24 +179,14 @@ N_PD_STATE = E_SIZE + 4
 @njit(cache=True)
 def pd_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u_out, diag):  # type: ignore[no-untyped-def,unused-ignore]
     r, e, b, ln, un, jac, je, w33, w3, w3b = scratch
-    lengths = np.empty(4)
-    qn = np.empty(3)
-    estimate_into(
-        base, plat, model[M_LHOME : M_LHOME + 4], meas[0:4], health, gains[9], gains[6], state,
-        lengths, qn, scratch,
-    )  # fmt: skip
+    mode = observe_into(
+        state, meas, health, model, base, plat, gains[9], gains[6], scratch, PD_MODE, PD_HOLD
+    )
     q = state[E_Q : E_Q + 3]
     qdot = state[E_QDOT : E_QDOT + 3]
-    rotation_into(q[0], q[1], q[2], r)
-    rate_map_into(q[1], q[2], e)
-    ik_into(base, plat, r, b, ln, un, jac)
-    matmul43_33_into(jac, e, je)
-    mode = update_mode(state, health, je, PD_MODE, PD_HOLD)
     m = np.empty((3, 3))
     h = np.empty(3)
-    zero = np.zeros(3)
-    nominal_dynamics_into(q, zero, model, r, e, m, h)  # h(q, 0) = -E^T tau_g: gravity only
-    rate_map_into(q[1], q[2], e)
+    nominal_dynamics_into(q, np.zeros(3), model, r, e, m, h)  # h(q, 0): gravity only
     tau = np.empty(3)
     err = np.empty(3)
     for k in range(3):

@@ -162,12 +162,44 @@ def update_mode(state: F64, health: F64, je: F64, mode_index: int, hold_index: i
 
 
 @njit(cache=True)
+def observe_into(
+    state: F64, meas: F64, health: F64, model: F64, base: F64, plat: F64, period_s: float,
+    filter_a: float, scratch: tuple[F64, F64, F64, F64, F64, F64, F64, F64, F64, F64],
+    mode_index: int, hold_index: int,
+) -> int:  # fmt: skip
+    """The task-space controllers' common front: update the estimate from the
+    measured piston positions, leave R(q), E(q), J(q) and J E(q) in
+    ``scratch`` (slots 0, 1, 5, 6) and switch the structure. Returns the mode."""
+    r, e, b, ln, un, jac, je = (
+        scratch[0],
+        scratch[1],
+        scratch[2],
+        scratch[3],
+        scratch[4],
+        scratch[5],
+        scratch[6],
+    )
+    lengths = np.empty(4)
+    qn = np.empty(3)
+    estimate_into(
+        base, plat, model[M_LHOME : M_LHOME + 4], meas[0:4], health, period_s, filter_a, state,
+        lengths, qn, scratch,
+    )  # fmt: skip
+    rotation_into(state[E_Q], state[E_Q + 1], state[E_Q + 2], r)
+    rate_map_into(state[E_Q + 1], state[E_Q + 2], e)
+    ik_into(base, plat, r, b, ln, un, jac)
+    matmul43_33_into(jac, e, je)
+    return update_mode(state, health, je, mode_index, hold_index)
+
+
+@njit(cache=True)
 def nominal_dynamics_into(
     q: F64, qdot: F64, model: F64, r: F64, e: F64, m_out: F64, h_out: F64
 ) -> None:
-    """M(q) = E^T I_B E (3, 3) and h(q, qdot) (3,) of the nominal model."""
-    rotation_into(q[0], q[1], q[2], r)
-    rate_map_into(q[1], q[2], e)
+    """M(q) = E^T I_B E (3, 3) and h(q, qdot) (3,) of the nominal model.
+
+    ``r`` and ``e`` must hold R(q) and E(q) (the caller has them already).
+    """
     th, ph = q[1], q[2]
     thd, phd = qdot[1], qdot[2]
     cth, sth, cph, sph = math.cos(th), math.sin(th), math.cos(ph), math.sin(ph)
@@ -265,19 +297,12 @@ def vsc_cycle(
 ) -> None:
     """One VSC cycle; see the module docstring. Writes ``u_out`` (4) and ``diag``."""
     r, e, b, ln, un, jac, je, w33, w3, w3b = scratch
-    lengths = np.empty(4)
-    qn = np.empty(3)
-    estimate_into(
-        base, plat, model[M_LHOME : M_LHOME + 4], meas[0:4], health, gains[G_PERIOD],
-        gains[G_FILTER_A], state, lengths, qn, scratch,
+    mode = observe_into(
+        state, meas, health, model, base, plat, gains[G_PERIOD], gains[G_FILTER_A], scratch,
+        CS_MODE, CS_HOLD,
     )  # fmt: skip
     q = state[E_Q : E_Q + 3]
     qdot = state[E_QDOT : E_QDOT + 3]
-    rotation_into(q[0], q[1], q[2], r)
-    rate_map_into(q[1], q[2], e)
-    ik_into(base, plat, r, b, ln, un, jac)
-    matmul43_33_into(jac, e, je)
-    mode = update_mode(state, health, je, CS_MODE, CS_HOLD)
 
     err = np.empty(3)
     s = np.empty(3)
