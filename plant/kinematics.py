@@ -206,6 +206,18 @@ def _ik_batch(base: F64, plat_m: F64, q: F64, b: F64, ln: F64, u: F64, jac: F64,
 
 
 @njit(cache=True)
+def _rotation_batch(q: F64, out: F64) -> None:
+    for n in range(q.shape[0]):
+        rotation_into(q[n, 0], q[n, 1], q[n, 2], out[n])
+
+
+@njit(cache=True)
+def _rate_map_batch(q: F64, out: F64) -> None:
+    for n in range(q.shape[0]):
+        rate_map_into(q[n, 1], q[n, 2], out[n])
+
+
+@njit(cache=True)
 def _fk_batch(base, plat_m, lengths, q, tol_rad, max_iter, converged, residual, iters):
     scratch = make_scratch()
     weights = np.ones(4)
@@ -233,38 +245,18 @@ def _as_poses(q: ArrayLike) -> tuple[F64, tuple[int, ...]]:
 
 def rotation_matrix(q: ArrayLike) -> F64:
     """Rotation matrix R(q), shape (..., 3, 3), for poses q (..., 3) in rad."""
-    arr = np.asarray(q, dtype=np.float64)
-    psi, theta, phi = arr[..., 0], arr[..., 1], arr[..., 2]
-    rx = _axis_rotation(psi, 0)
-    ry = _axis_rotation(theta, 1)
-    rz = _axis_rotation(phi, 2)
-    return rz @ ry @ rx
-
-
-def _axis_rotation(angle: F64, axis: int) -> F64:
-    c, s = np.cos(angle), np.sin(angle)
-    out = np.zeros((*np.shape(angle), 3, 3))
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    out[..., axis, axis] = 1.0
-    out[..., i, i] = c
-    out[..., j, j] = c
-    out[..., i, j] = -s
-    out[..., j, i] = s
-    return out
+    poses, lead = _as_poses(q)
+    out = np.empty((poses.shape[0], 3, 3))
+    _rotation_batch(poses, out)
+    return out.reshape(*lead, 3, 3)
 
 
 def rate_map(q: ArrayLike) -> F64:
     """E(q), shape (..., 3, 3), with omega = E(q) qdot (SPEC section 1)."""
-    arr = np.asarray(q, dtype=np.float64)
-    theta, phi = arr[..., 1], arr[..., 2]
-    e = np.zeros((*arr.shape[:-1], 3, 3))
-    e[..., 0, 0] = np.cos(phi) * np.cos(theta)
-    e[..., 1, 0] = np.sin(phi) * np.cos(theta)
-    e[..., 2, 0] = -np.sin(theta)
-    e[..., 0, 1] = -np.sin(phi)
-    e[..., 1, 1] = np.cos(phi)
-    e[..., 2, 2] = 1.0
-    return e
+    poses, lead = _as_poses(q)
+    out = np.empty((poses.shape[0], 3, 3))
+    _rate_map_batch(poses, out)
+    return out.reshape(*lead, 3, 3)
 
 
 @dataclass(frozen=True)

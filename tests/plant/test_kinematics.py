@@ -22,7 +22,7 @@ def test_rotation_matches_scipy_extrinsic_xyz(rng):
     np.testing.assert_allclose(kin.rotation_matrix(q), expected, atol=1e-14)
 
 
-def test_compiled_rotation_equals_numpy_rotation(rng, geometry):
+def test_ik_platform_points_are_the_rotated_hinges(rng, geometry):
     q = random_poses(rng, 20, 30.0)
     legs = kin.inverse_kinematics(geometry, q)
     expected_b = np.einsum("nij,kj->nki", kin.rotation_matrix(q), geometry.platform_points)
