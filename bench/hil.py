@@ -26,7 +26,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hil.params import HilParams  # noqa: E402
-from hil.realtime import run_realtime  # noqa: E402
+from hil.realtime import run_realtime, sleep_until  # noqa: E402
 from hil.run import run_lockstep, with_rate  # noqa: E402
 from hvsc.log_process import BackgroundRunLog  # noqa: E402
 from hvsc.scenario import load_scenario  # noqa: E402
@@ -38,12 +38,7 @@ def timer_baseline(period: float, seconds: float) -> np.ndarray:
     late = np.zeros(n)
     for k in range(n):
         t = start + k * period
-        while True:
-            left = t - time.perf_counter()
-            if left <= 0:
-                break
-            if left > 0.0006:
-                time.sleep(left - 0.0005)
+        sleep_until(t)  # the real-time loop's own timer
         late[k] = time.perf_counter() - t
     return late * 1e6
 

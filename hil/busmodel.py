@@ -17,7 +17,6 @@ high-priority identifier, bus-off of a node for a period.
 
 from __future__ import annotations
 
-import heapq
 import random
 from dataclasses import dataclass, field
 from typing import Any
@@ -89,13 +88,13 @@ class Arbiter:
         self.bus_free_s = 0.0
         self.busy_s = 0.0
         self.t0: float | None = None
-        self._pending: list[tuple[float, int, int, Any, Any, int]] = []
+        # (ready time, identifier, submission order, message, target bus, node, fate)
+        self._pending: list[tuple[float, int, int, Any, Any, int, str]] = []
         self._seq = 0
         self.records: list[FrameRecord] = []
         self._burst_left: dict[int, int] = {}
         self.passthrough = True
         self.counts: dict[str, int] = {}
-        self._fates: dict[int, str] = {}
 
     def _record(
         self, t_submit: float, start: float, end: float, msg: can.Message, node: int, fate: str
@@ -149,9 +148,7 @@ class Arbiter:
                 fate = "wrong_dlc"
                 self._count("wrong_dlc")
         self._seq += 1
-        heapq.heappush(self._pending, (ready, msg.arbitration_id, self._seq, msg, target, node))
-        if fate != "ok":
-            self._fates[self._seq] = fate
+        self._pending.append((ready, msg.arbitration_id, self._seq, msg, target, node, fate))
 
     def babble(self, now: float, until: float) -> None:
         """Babbling nodes fill the bus between now and ``until`` with their identifier."""
@@ -184,13 +181,12 @@ class Arbiter:
                 entry = min(ready, key=lambda e: (e[1], e[2]))
             else:
                 entry = min(self._pending, key=lambda e: (e[0], e[1], e[2]))
-            ready_t, cob, seq, msg, target, node = entry
+            ready_t, cob, _, msg, target, node, fate = entry
             start = max(free, ready_t)
             end = start + frame_bits(msg.dlc) / bitrate
             if until is not None and end > until + 1e-12:
                 break
             self._pending.remove(entry)
-            heapq.heapify(self._pending)
             self.bus_free_s = end
             self.busy_s += end - start
             if self.t0 is None:
@@ -198,9 +194,7 @@ class Arbiter:
             msg.timestamp = end
             msg.__class__ = _WireMessage
             target.inner.send(msg)
-            rec = FrameRecord(
-                ready_t, start, end, cob, bytes(msg.data), node, self._fates.pop(seq, "ok")
-            )
+            rec = FrameRecord(ready_t, start, end, cob, bytes(msg.data), node, fate)
             self.records.append(rec)
             delivered.append(rec)
         return delivered

@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from plant.model import N_INPUTS, Plant
-from plant.sensors import N_MEASUREMENTS, N_NOISE
+from plant.sensors import N_MEASUREMENTS
 
 F64 = NDArray[np.float64]
 
@@ -26,7 +26,7 @@ class Machine:
     def __init__(self, plant: Plant, x0: F64, seed: int, n_cycles: int) -> None:
         self.plant = plant
         self.x = np.array(x0, dtype=np.float64)
-        self.noise = plant.sensor_rng(seed).standard_normal((n_cycles + 1, N_NOISE))
+        self.noise = plant.sensor_noise(seed, n_cycles + 1)
         self.inputs = np.zeros(N_INPUTS)
         self.meas = np.zeros(N_MEASUREMENTS)
         self.cycle = 0

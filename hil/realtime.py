@@ -52,7 +52,7 @@ class DriveSide:
         self.plant = Plant(scenario.plant)
         controller = make_controller(scenario)
         _, ref = reference_samples(scenario, base_dir)
-        x0 = initial_state(self.plant, controller, scenario, ref[0, 0:3])
+        x0 = initial_state(self.plant, controller, ref[0, 0:3])
         n = scenario.n_cycles
         self.machine = Machine(self.plant, x0, scenario.seed, n + 1)
         self.raw = open_bus(bus_spec)
@@ -148,7 +148,8 @@ class RealtimeResult:
         }
 
 
-def _sleep_until(t: float) -> None:
+def sleep_until(t: float) -> None:
+    """Sleep to 0.5 ms before ``t`` (perf_counter time), then spin to it."""
     while True:
         left = t - time.perf_counter()
         if left <= 0:
@@ -272,7 +273,7 @@ def run_realtime(
                 start += behind
                 t_sched[k] += behind
             receive(None)  # heartbeats, EMCY and stragglers since the last cycle
-            _sleep_until(t_sched[k])
+            sleep_until(t_sched[k])
             link.begin_cycle(t_grid[k])
             t_sync[k] = time.perf_counter()
             link.sync()

@@ -99,7 +99,7 @@ def run_lockstep(
     controller = make_controller(scenario, kind)
     plant = Plant(scenario.plant)
     _, ref = reference_samples(scenario, base_dir)
-    x0 = initial_state(plant, controller, scenario, ref[0, 0:3])
+    x0 = initial_state(plant, controller, ref[0, 0:3])
     machine = Machine(plant, x0, scenario.seed, scenario.n_cycles)
     fault = (scenario.fault.leg, scenario.fault.time_s) if scenario.fault.leg else None
     seg = LockstepSegment(

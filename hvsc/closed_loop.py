@@ -32,8 +32,9 @@ from controller.vsc import VariableStructureController
 from hvsc.mcap_log import LogBlock
 from hvsc.progress import progress
 from hvsc.scenario import Scenario
-from plant.kinematics import jacobian_rates
+from plant.kinematics import jacobian_rates, rate_map, rotation_matrix
 from plant.model import N_INPUTS, Plant
+from plant.rigid_body import gravity_torque
 from plant.sensors import N_MEASUREMENTS, N_NOISE
 
 F64 = NDArray[np.float64]
@@ -80,9 +81,7 @@ class DirectLink:
     def __init__(self, plant: Plant, scenario: Scenario, n_cycles: int) -> None:
         self.plant = plant
         self.fault = scenario.fault
-        # Noise for every cycle drawn up front from the seeded generator, so a
-        # run is reproducible whatever the controller does.
-        self.noise = plant.sensor_rng(scenario.seed).standard_normal((n_cycles, N_NOISE))
+        self.noise = plant.sensor_noise(scenario.seed, n_cycles)
 
     def _faulted(self, t: float) -> int:
         f = self.fault
@@ -128,29 +127,22 @@ def reference_samples(scenario: Scenario, base_dir: str | None = None) -> tuple[
     return t, np.hstack([q, qd, qdd])
 
 
-def initial_state(plant: Plant, controller: SampledController, scenario: Scenario, q0: F64) -> F64:
+def initial_state(plant: Plant, controller: SampledController, q0: F64) -> F64:
     """The plant at rest at the first reference pose, with the leg forces the
     controller's allocation asks for there (gravity and internal preload), so
-    the run does not start with a force transient."""
+    the run does not start with a force transient. Controllers without an
+    allocation (the PID) start from the minimum-norm holding forces."""
+    force_loop = getattr(getattr(controller, "gains", None), "force_loop", None)
     model = getattr(controller, "model", None)
-    gains = getattr(controller, "gains", None)
-    preload = getattr(getattr(gains, "force_loop", None), "preload_n", 0.0)
-    if model is None or not hasattr(gains, "force_loop"):
+    if force_loop is None or model is None:
         return plant.equilibrium(q0)
-    from plant.kinematics import rotation_matrix
-    from plant.rigid_body import gravity_torque
-
-    je = jacobian_rates(plant.config.geometry, q0)
-    from plant.kinematics import rate_map
-
     tau_g = gravity_torque(plant.config.payload, rotation_matrix(q0))
-    tau = -rate_map(q0).T @ tau_g
     f, _, _, _ = allocate(
-        je,
-        tau,
+        jacobian_rates(plant.config.geometry, q0),
+        -rate_map(q0).T @ tau_g,
         model.constants[M_FMIN : M_FMIN + 4],
         model.constants[M_FMAX : M_FMAX + 4],
-        preload,
+        force_loop.preload_n,
     )
     return plant.equilibrium(q0, f)
 
@@ -170,7 +162,7 @@ def run_closed_loop(
     n = scenario.n_cycles
     t, ref = reference_samples(scenario, base_dir)
     drive = link or DirectLink(plant, scenario, n)
-    x = initial_state(plant, ctl, scenario, ref[0, 0:3])
+    x = initial_state(plant, ctl, ref[0, 0:3])
     state = ctl.initial_state(ref[0, 0:3])
     steps = scenario.steps_per_cycle
     dist = scenario.disturbance

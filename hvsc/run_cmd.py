@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from hvsc import __version__
-from hvsc.closed_loop import RunLog, make_controller, run_closed_loop
+from hvsc.closed_loop import make_controller, run_closed_loop
 from hvsc.log_process import BackgroundRunLog
 from hvsc.mcap_log import LogFormatError, read_run
 from hvsc.metrics import AXES
@@ -84,7 +84,7 @@ def execute(
         run_closed_loop(
             scenario,
             controller,
-            log=_as_runlog(log),
+            log=log,
             base_dir=str(base_dir),
             show_progress=show_progress,
         )
@@ -93,10 +93,6 @@ def execute(
     finally:
         log.close()
     return path, error
-
-
-def _as_runlog(log: BackgroundRunLog) -> RunLog:
-    return log
 
 
 def run(args: argparse.Namespace) -> int:

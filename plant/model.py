@@ -521,6 +521,12 @@ class Plant:
         """The seeded noise source of the sensors (seed from [simulation] by default)."""
         return np.random.default_rng(self.config.simulation.seed if seed is None else seed)
 
+    def sensor_noise(self, seed: int, n_samples: int) -> F64:
+        """Standard-normal variates for ``n_samples`` measurements (n, N_NOISE),
+        drawn up front from the seeded generator so that a run's noise does not
+        depend on what else consumes random numbers."""
+        return self.sensor_rng(seed).standard_normal((n_samples, N_NOISE))
+
     def measure(self, x: F64, rng: np.random.Generator) -> SensorReadings:
         """Sensor readings at state ``x``; draws N_NOISE normal variates from ``rng``."""
         out = np.empty(N_MEASUREMENTS)
