@@ -308,7 +308,9 @@ class LockstepSegment:
         fail_safe: str = "float",
         drive_fault: tuple[int, float] | None = None,
         recv_timeout_s: float = 0.0,
+        period_s: float = 1e-3,
     ) -> None:
+        self.period_s = period_s
         self.arbiter = Arbiter(bus_params)
         self.clock_t = 0.0
         self.recv_timeout_s = recv_timeout_s
@@ -414,8 +416,6 @@ class LockstepSegment:
         if tpdo_ends:
             self.link.stats.sync_to_tpdo_s.append(max(tpdo_ends) - t)
         self.link.collect(meas_out, health_out)
-
-    period_s = 1e-3
 
     def write(self, u_cmd: F64, t: float, valve_out: F64, bypass_out: F64) -> None:
         self.clock_t = max(self.arbiter.bus_free_s, t)

@@ -110,8 +110,8 @@ def run_lockstep(
         fail_safe=scenario.fault.valve,
         drive_fault=fault,
         recv_timeout_s=0.0 if bus_spec.startswith("virtual") else 0.02,
+        period_s=scenario.period_s,
     )
-    seg.period_s = scenario.period_s
     try:
         info = seg.start()
         if log is not None:
