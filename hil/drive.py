@@ -35,7 +35,7 @@ OVER_PRESSURE_PA = 22.5e6
 
 class _SimTimeNmtSlave(NmtSlave):
     """canopen's NMT slave, but with the heartbeat ticked by the emulator
-    instead of a wall-clock periodic task."""
+    instead of a wall-clock periodic task, and resets that boot the node."""
 
     def start_heartbeat(self, heartbeat_time_ms: int) -> None:
         self._heartbeat_time_ms = heartbeat_time_ms
@@ -50,15 +50,20 @@ class _SimTimeNmtSlave(NmtSlave):
         cmd, node = data[0], data[1]
         if node not in (0, self.id):
             return
-        if cmd in (0x81, 0x82):  # reset node / communication: boot up again
-            self.send_command(cmd)
-            self.send_command(0x80)
+        before = self._state
+        if cmd in (p.NMT_RESET_NODE, p.NMT_RESET_COMMUNICATION):
             if self.on_reset is not None:
-                self.on_reset()
-            return
-        super().on_command(can_id, data, timestamp)
+                self.on_reset(cmd)
+            self.send_command(0x81)  # INITIALISING: sends the boot-up message
+            self.send_command(0x80)  # then PRE-OPERATIONAL
+            self.start_heartbeat(int(self._local_node.sdo[0x1017].raw))  # type: ignore[union-attr,unused-ignore]
+        elif cmd in (p.NMT_START, p.NMT_STOP, p.NMT_PRE_OPERATIONAL):
+            super().on_command(can_id, data, timestamp)
+        if self.on_state is not None and self._state != before:
+            self.on_state(before, self._state)
 
     on_reset = None
+    on_state = None
 
 
 class DriveEmulator:
@@ -83,8 +88,12 @@ class DriveEmulator:
         node.nmt = nmt
         node.add_write_callback(nmt.on_write)
         nmt.on_reset = self._on_reset  # type: ignore[assignment]
+        nmt.on_state = self._on_nmt_state  # type: ignore[assignment]
         self.node = node
         network.add_node(node)
+        # In STOPPED a CiA 301 node serves no SDO: screen the server's requests.
+        network.unsubscribe(node.sdo.rx_cobid, node.sdo.on_request)
+        network.subscribe(node.sdo.rx_cobid, self._on_sdo_request)
         nmt.network = network
         self.network = network
         network.subscribe(p.SYNC_ID, self.on_sync)
@@ -114,22 +123,54 @@ class DriveEmulator:
         self.node.nmt.send_command(0x81)  # INITIALISING: sends the boot-up message
         self.node.nmt.send_command(0x80)  # then PRE-OPERATIONAL, heartbeat from 0x1017
         self.state = p.STATE_DISABLED
+        self.machine.set_valve(self.leg, 0.0, 0.0)
         self._next_heartbeat = t
 
-    def _on_reset(self) -> None:
-        self.state = p.STATE_DISABLED
+    def _on_reset(self, cmd: int) -> None:
+        """Reset node restores every object to its EDS default, reset
+        communication the communication profile (0x1000-0x1FFF)."""
+        store = self.node.data_store
+        for index in list(store):
+            if cmd == p.NMT_RESET_NODE or 0x1000 <= index <= 0x1FFF:
+                del store[index]
+        self.timeout_s = float(self.node.sdo[0x2000].raw) / 1000.0  # type: ignore[union-attr,unused-ignore]
+        self._go_safe()
         self.control_word = 0
         self.setpoint = 0.0
         self.timed_out = False
         self._next_heartbeat = self.now
+
+    def _on_nmt_state(self, before: int, after: int) -> None:
+        """Leaving OPERATIONAL: stop following setpoints and centre the spool at
+        once (the valve's own fail-safe), not at the next SYNC, which a
+        non-operational node ignores; the heartbeat shows the new state."""
+        if before == p.NMT_OPERATIONAL and after != p.NMT_OPERATIONAL:
+            self._go_safe()
+        self._next_heartbeat = self.now  # report the change with the next tick
+
+    def _go_safe(self) -> None:
+        if self.state != p.STATE_FAULT:
+            self.state = p.STATE_DISABLED
+            self.machine.set_valve(self.leg, 0.0, 0.0)
+        else:
+            self.machine.set_valve(self.leg, 0.0, 1.0 if self.fail_safe == "float" else 0.0)
+
+    def _on_sdo_request(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.node.nmt._state == p.NMT_STOPPED:
+            return
+        self.node.sdo.on_request(can_id, data, timestamp)
 
     def inject_fault(self, code: int = 0xFF00) -> None:
         """An internal drive fault (e.g. valve electronics): FAULT with its EMCY."""
         self._fault(code)
 
     @property
+    def nmt_state(self) -> int:
+        return int(self.node.nmt._state)
+
+    @property
     def operational(self) -> bool:
-        return self.node.nmt._state == 5  # OPERATIONAL
+        return self.nmt_state == p.NMT_OPERATIONAL
 
     def tick(self, t: float) -> None:
         """Advance the drive's clock: heartbeats are due by ``t``."""

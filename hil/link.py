@@ -1,38 +1,47 @@
-"""Controller side of the CAN link, and the lockstep bus segment.
+"""Controller side of the CAN link: a careful CANopen master for the four drives.
 
 ``CanDriveLink`` is a ``DriveLink`` (see hvsc.closed_loop): the closed loop
 and the controller are the same as with the direct link. Per cycle it
 produces SYNC, collects every drive's TPDOs into the controller's
 measurement vector, judges each drive's health, and sends the setpoints.
 
-Health of a drive is lost when: its TPDOs are missing for ``miss_limit``
-cycles in a row (silent, dropped, bus-off), its heartbeat is older than
-the consumer time, it reports a fault (EMCY, status FAULT) or is not ACTIVE
-(HOLD after a setpoint timeout). It comes back when its frames do and it is
-ACTIVE again. Malformed frames (wrong length) and implausible values
-(position beyond the stroke, pressure out of range) are counted and
-ignored; unknown identifiers are counted.
+It shares the bus with nodes it does not know, so it trusts nothing by
+identifier alone. Every received frame is counted in exactly one class of
+``protocol.FRAME_CLASSES``; only valid frames reach the measurement vector.
+
+* A drive is lost when its TPDOs are missing (or untrusted) for
+  ``miss_limit`` cycles in a row, its heartbeat is stale or reports a state
+  other than OPERATIONAL, it is not ACTIVE, its fault is confirmed, or its
+  position sensor disagrees with the other three.
+* A fault report is confirmed by a second, independent indication (EMCY and
+  a FAULT status word, or FAULT in two cycles); one that the drive's next
+  TPDOs contradict is counted and the drive kept. A confirmed fault stays
+  until the drive boots again and is re-configured.
+* A drive that boots (reset by any node), or is stopped or put into
+  pre-operational by another node, is re-configured over SDO, checked and
+  started again (recovery, with its time in ``stats.events``).
+* SDO writes by other nodes to the objects the master depends on (0x1017,
+  0x2000) are seen on the bus and undone at once; an audit reads one of
+  them per node and heartbeat period.
 """
 
 from __future__ import annotations
 
-import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import can
-import canopen
 import numpy as np
 from numpy.typing import NDArray
 
 from hil import protocol as p
-from hil.busmodel import Arbiter, BusParams, ModeledBus
-from hil.device_files import DATA_DIR, EDS_NAME
-from hil.drive import DriveEmulator
-from hil.machine import Machine
+from hil.plausibility import ParityCheck, PlausibilityLimits
+from hil.sdo import SdoClient, SdoJob, is_download_request
 
 F64 = NDArray[np.float64]
-MAX_PRESSURE_PLAUSIBLE_PA = 30e6
+WATCHED_OBJECTS = (0x1017, 0x2000)
+MAX_RECOVERIES = 5
 
 
 class StartupError(RuntimeError):
@@ -41,14 +50,61 @@ class StartupError(RuntimeError):
 
 @dataclass
 class LinkStats:
-    unknown_frames: int = 0
-    malformed_frames: int = 0
-    implausible_frames: int = 0
+    frames: dict[str, int] = field(default_factory=lambda: dict.fromkeys(p.FRAME_CLASSES, 0))
+    """Received frames by class (protocol.FRAME_CLASSES)."""
     emcy: list[tuple[float, int, int]] = field(default_factory=list)
     """(time, node, code) of every EMCY received."""
     lost_at: dict[int, float] = field(default_factory=dict)
     recovered_at: dict[int, float] = field(default_factory=dict)
     sync_to_tpdo_s: list[float] = field(default_factory=list)
+    events: list[tuple[float, int, str]] = field(default_factory=list)
+    """(time, node, what) of everything the master noticed and did."""
+    counters: dict[str, int] = field(default_factory=dict)
+    safe_hold_at: float | None = None
+    """When the master asked for a safe hold (sensors inconsistent)."""
+
+    def count(self, what: str) -> None:
+        self.counters[what] = self.counters.get(what, 0) + 1
+
+    @property
+    def malformed_frames(self) -> int:
+        return self.frames["malformed"]
+
+    @property
+    def implausible_frames(self) -> int:
+        return self.frames["implausible"]
+
+    @property
+    def unknown_frames(self) -> int:
+        return self.frames["unknown"]
+
+
+@dataclass
+class NodeWatch:
+    """What the master knows of one drive."""
+
+    phase: str = "starting"  # starting, configuring, up, down, failed
+    booted: bool = False
+    nmt_state: int = -1
+    last_heartbeat: float = -1.0
+    status: int = 0
+    fault: str = "none"  # none, suspect, confirmed
+    fault_cycles: int = 0
+    misses: int = 0
+    tpdo1: p.Tpdo1 | None = None
+    tpdo2: p.Tpdo2 | None = None
+    got1: int = 0
+    got2: int = 0
+    x_accepted: float | None = None
+    t_accepted: float = 0.0
+    setpoints: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    spool_bad: int = 0
+    step_bad_at: float = -1.0
+    sensor_fault: bool = False
+    recoveries: int = 0
+    config: dict[str, Any] = field(default_factory=dict)
+    audit_next: float = 0.0
+    audit_k: int = 0
 
 
 class CanDriveLink:
@@ -56,375 +112,456 @@ class CanDriveLink:
 
     def __init__(
         self,
-        network: canopen.Network,
+        send: Callable[[int, bytes], None],
+        limits: PlausibilityLimits,
+        parity: ParityCheck,
         node_ids: tuple[int, ...] = (1, 2, 3, 4),
-        half_stroke_m: float = 0.05,
-        heartbeat_ms: int = 50,
-        setpoint_timeout_ms: int = 20,
+        heartbeat_ms: int = p.HEARTBEAT_MS,
+        setpoint_timeout_ms: int = p.SETPOINT_TIMEOUT_MS,
         miss_limit: int = 3,
     ) -> None:
-        self.network = network
+        self._send = send
+        self.limits = limits
+        self.parity = parity
         self.node_ids = node_ids
-        self.half_stroke_m = half_stroke_m
         self.heartbeat_ms = heartbeat_ms
         self.setpoint_timeout_ms = setpoint_timeout_ms
         self.miss_limit = miss_limit
-        self.nodes = {n: network.add_node(n, str(DATA_DIR / EDS_NAME)) for n in node_ids}
+        self.sdo = SdoClient(send, timeout_s=0.05)
         self.stats = LinkStats()
-        n = len(node_ids)
+        self.nodes = {n: NodeWatch() for n in node_ids}
         self.meas = np.zeros(16)
-        self._tpdo1: dict[int, p.Tpdo1 | None] = dict.fromkeys(node_ids)
-        self._tpdo2: dict[int, p.Tpdo2 | None] = dict.fromkeys(node_ids)
-        self._got1 = dict.fromkeys(node_ids, False)
-        self._got2 = dict.fromkeys(node_ids, False)
-        self.misses = dict.fromkeys(node_ids, 0)
-        self.faulted = dict.fromkeys(node_ids, False)
-        self.last_heartbeat = dict.fromkeys(node_ids, -1.0)
-        self.status = dict.fromkeys(node_ids, 0)
-        self.health = np.ones(n)
+        self.health = np.ones(len(node_ids))
         self.now = 0.0
-        self.sync_time = 0.0
-        self.last_tpdo_time = 0.0
         self.cw = p.CW_ENABLE | p.CW_ACTIVE
-        self.booted: set[int] = set()
-        known = {p.SYNC_ID, p.NMT_ID}
+        self.hold_requested = False
+        self._parity_bad = 0
+        self.residual_m = 0.0
+        self._handlers: dict[int, Callable[[int, bytes], str]] = {}
         for nid in node_ids:
-            network.subscribe(p.TPDO1_BASE + nid, self._on_tpdo1)
-            network.subscribe(p.TPDO2_BASE + nid, self._on_tpdo2)
-            network.subscribe(p.EMCY_BASE + nid, self._on_emcy)
-            network.subscribe(p.HEARTBEAT_BASE + nid, self._on_heartbeat)
-            known |= {
-                p.TPDO1_BASE + nid,
-                p.TPDO2_BASE + nid,
-                p.EMCY_BASE + nid,
-                p.HEARTBEAT_BASE + nid,
-                p.SDO_TX_BASE + nid,
-                p.SDO_RX_BASE + nid,
-                p.RPDO1_BASE + nid,
-            }
-        self._known = known
+            self._handlers[p.TPDO1_BASE + nid] = self._on_tpdo1
+            self._handlers[p.TPDO2_BASE + nid] = self._on_tpdo2
+            self._handlers[p.EMCY_BASE + nid] = self._on_emcy
+            self._handlers[p.HEARTBEAT_BASE + nid] = self._on_heartbeat
+            self._handlers[p.SDO_TX_BASE + nid] = self._on_sdo_response
+            self._handlers[p.SDO_RX_BASE + nid] = self._on_sdo_request
+            self._handlers[p.RPDO1_BASE + nid] = self._on_master_frame
+        self._handlers[p.SYNC_ID] = self._on_master_frame
+        self._handlers[p.NMT_ID] = self._on_nmt
 
-    # -- start-up (SDO/NMT with canopen's blocking clients) ---------------
-    def configure(self) -> dict[int, dict[str, Any]]:
-        """NMT reset, boot-up, SDO check and configuration, NMT start.
+    def event(self, node: int, what: str) -> None:
+        self.stats.events.append((float(self.now), node, what))
 
-        Needs a running notifier on the network (canopen's SDO client blocks).
-        Returns what was read from each node.
-        """
-        info = {}
-        self.booted.clear()
-        self.network.nmt.send_command(0x82)  # reset communication, all nodes
-        deadline = time.monotonic() + 2.0
-        while len(self.booted) < len(self.node_ids) and time.monotonic() < deadline:
-            time.sleep(0.005)
-        missing = sorted(set(self.node_ids) - self.booted)
-        if missing:
-            raise StartupError(f"drive(s) {missing}: no boot-up message within 2 s")
-        for nid, node in self.nodes.items():
-            try:
-                device_type = node.sdo[0x1000].raw
-                name = node.sdo[0x1008].raw
-                node.sdo[0x1017].raw = self.heartbeat_ms
-                node.sdo[0x2000].raw = self.setpoint_timeout_ms
-                hb = node.sdo[0x1017].raw
-                cob = node.sdo[0x1800][1].raw
-            except (canopen.SdoAbortedError, canopen.SdoCommunicationError) as exc:
-                raise StartupError(f"drive {nid}: SDO configuration failed: {exc}") from None
-            if device_type != p.DEVICE_TYPE:
-                raise StartupError(
-                    f"drive {nid}: device type 0x{device_type:08X}, expected 0x{p.DEVICE_TYPE:08X}"
-                )
-            if hb != self.heartbeat_ms or cob != p.TPDO1_BASE + nid:
-                raise StartupError(f"drive {nid}: configuration did not stick (0x1017={hb})")
-            info[nid] = {"device_type": device_type, "name": name, "heartbeat_ms": hb}
-        self.network.nmt.send_command(0x01)  # start all: OPERATIONAL
-        return info
+    # -- receiving ----------------------------------------------------------
+    def receive(self, msg: can.Message) -> str:
+        """Classify and handle one received frame; returns its class. Never raises."""
+        if not p.is_classic_data_frame(msg):
+            cls = "foreign"
+        else:
+            handler = self._handlers.get(msg.arbitration_id)
+            if handler is None:
+                cls = "unknown"
+            else:
+                want = p.expected_dlc(msg.arbitration_id)
+                if want is not None and msg.dlc != want:
+                    cls = "malformed"
+                else:
+                    try:
+                        cls = handler(msg.arbitration_id, bytes(msg.data))
+                    except Exception:  # an odd payload must never stop the run
+                        cls = "malformed"
+        self.stats.frames[cls] += 1
+        return cls
 
-    # -- frame handlers ----------------------------------------------------
-    def _on_tpdo1(self, can_id: int, data: bytearray, ts: float) -> None:
-        nid = can_id - p.TPDO1_BASE
-        if len(data) != p.TPDO1.size:
-            self.stats.malformed_frames += 1
-            return
-        t1 = p.unpack_tpdo1(bytes(data))
-        if abs(t1.position_m) > self.half_stroke_m + 0.01 or abs(t1.spool) > 1.2:
-            self.stats.implausible_frames += 1
-            return
-        self._tpdo1[nid] = t1
-        self._got1[nid] = True
-        self.status[nid] = t1.status_word
-        self.last_tpdo_time = max(self.last_tpdo_time, ts)
+    def _on_master_frame(self, cob_id: int, data: bytes) -> str:
+        # Only this master sends SYNC and RPDOs, and a socket does not receive
+        # its own frames: another producer is on the bus.
+        self.stats.count(f"foreign_{'sync' if cob_id == p.SYNC_ID else 'rpdo'}")
+        return "intruding"
 
-    def _on_tpdo2(self, can_id: int, data: bytearray, ts: float) -> None:
-        nid = can_id - p.TPDO2_BASE
-        if len(data) != p.TPDO2.size:
-            self.stats.malformed_frames += 1
-            return
-        t2 = p.unpack_tpdo2(bytes(data))
-        if not (
-            -0.2e6 <= t2.p_a_pa <= MAX_PRESSURE_PLAUSIBLE_PA
-            and -0.2e6 <= t2.p_b_pa <= MAX_PRESSURE_PLAUSIBLE_PA
-        ):
-            self.stats.implausible_frames += 1
-            return
-        self._tpdo2[nid] = t2
-        self._got2[nid] = True
-        self.last_tpdo_time = max(self.last_tpdo_time, ts)
+    def _on_nmt(self, cob_id: int, data: bytes) -> str:
+        cmd, target = data[0], data[1]
+        self.stats.count("foreign_nmt")
+        for nid in self.node_ids if target == 0 else [target] if target in self.nodes else []:
+            self.event(nid, f"NMT 0x{cmd:02X} from another node")
+            if cmd != p.NMT_START:
+                self._node_down(nid, f"NMT 0x{cmd:02X} from another node")
+        return "intruding"
 
-    def _on_emcy(self, can_id: int, data: bytearray, ts: float) -> None:
-        nid = can_id - p.EMCY_BASE
-        if len(data) != 8:
-            self.stats.malformed_frames += 1
-            return
-        code = int.from_bytes(bytes(data[0:2]), "little")
+    def _on_sdo_request(self, cob_id: int, data: bytes) -> str:
+        nid = cob_id - p.SDO_RX_BASE
+        self.stats.count("foreign_sdo")
+        mux = is_download_request(data)
+        if mux is not None and mux[0] in WATCHED_OBJECTS and self.nodes[nid].phase == "up":
+            self.event(nid, f"SDO write to 0x{mux[0]:04X} by another node: restoring")
+            self.stats.count("config_tampered")
+            self._write_config(nid, then_start=False)
+        return "intruding"
+
+    def _on_sdo_response(self, cob_id: int, data: bytes) -> str:
+        nid = cob_id - p.SDO_TX_BASE
+        if self.sdo.on_response(nid, data, self.now):
+            return "valid"
+        return "intruding"
+
+    def _on_tpdo1(self, cob_id: int, data: bytes) -> str:
+        nid = cob_id - p.TPDO1_BASE
+        w = self.nodes[nid]
+        w.got1 += 1
+        if w.got1 > 1:
+            return "intruding"
+        t1 = p.unpack_tpdo1(data)
+        lim = self.limits
+        if not lim.position_ok(t1.position_m) or abs(t1.spool) > 1.05:
+            w.got1 = -99
+            return "implausible"
+        w.tpdo1 = t1
+        return "valid"
+
+    def _on_tpdo2(self, cob_id: int, data: bytes) -> str:
+        nid = cob_id - p.TPDO2_BASE
+        w = self.nodes[nid]
+        w.got2 += 1
+        if w.got2 > 1:
+            return "intruding"
+        t2 = p.unpack_tpdo2(data)
+        if not self.limits.pressures_ok(t2.p_a_pa, t2.p_b_pa):
+            w.got2 = -99
+            return "implausible"
+        w.tpdo2 = t2
+        return "valid"
+
+    def _on_emcy(self, cob_id: int, data: bytes) -> str:
+        nid = cob_id - p.EMCY_BASE
+        code = int.from_bytes(data[0:2], "little")
         self.stats.emcy.append((self.now, nid, code))
+        w = self.nodes[nid]
         # A setpoint timeout is a warning (the drive holds and resumes on new
-        # setpoints); anything else is a fault until the drive is reset.
-        if code not in (p.EMCY_RESET, p.EMCY_SETPOINT_TIMEOUT):
-            self.faulted[nid] = True
-        elif code == p.EMCY_RESET:
-            self.faulted[nid] = False
+        # setpoints); a reset is no proof of health; anything else is a fault
+        # report that the drive's own status word must confirm.
+        if code not in (p.EMCY_RESET, p.EMCY_SETPOINT_TIMEOUT) and w.fault == "none":
+            w.fault, w.fault_cycles = "suspect", 0
+        return "valid"
 
-    def _on_heartbeat(self, can_id: int, data: bytearray, ts: float) -> None:
-        nid = can_id - p.HEARTBEAT_BASE
-        if len(data) != 1:
-            self.stats.malformed_frames += 1
+    def _on_heartbeat(self, cob_id: int, data: bytes) -> str:
+        nid = cob_id - p.HEARTBEAT_BASE
+        state = data[0] & 0x7F
+        if state not in p.NMT_STATE_NAMES:
+            return "implausible"
+        w = self.nodes[nid]
+        w.last_heartbeat = self.now
+        prev, w.nmt_state = w.nmt_state, state
+        if state == p.NMT_BOOTUP:
+            w.booted = True
+            if w.phase not in ("starting",):
+                self.event(nid, "boot-up")
+                self._node_down(nid, "boot-up", booted=True)
+        elif state != p.NMT_OPERATIONAL and w.phase == "up":
+            name = p.NMT_STATE_NAMES[state]
+            self._node_down(nid, f"heartbeat reports {name}")
+        elif prev != state and state == p.NMT_OPERATIONAL and w.phase == "down":
+            pass
+        return "valid"
+
+    # -- configuration and recovery ------------------------------------------
+    def _node_down(self, nid: int, why: str, booted: bool = False) -> None:
+        w = self.nodes[nid]
+        if booted:
+            w.fault = "none"  # a boot clears the drive's fault; the master checks it anew
+            w.sensor_fault = False
+            self.sdo.cancel(nid)
+        if w.phase in ("configuring",) and not booted:
             return
-        if data[0] == 0:
-            self.booted.add(nid)
-        self.last_heartbeat[nid] = self.now
+        if w.phase == "up":
+            self.stats.lost_at.setdefault(nid, self.now)
+        w.phase = "down"
+        self.event(nid, f"down: {why}")
+        if w.recoveries >= MAX_RECOVERIES:
+            self.event(nid, "not recovered: too many restarts")
+            return
+        w.recoveries += 1
+        self.configure_node(nid)
 
-    def on_unknown(self, msg: can.Message) -> None:
-        if msg.arbitration_id not in self._known:
-            self.stats.unknown_frames += 1
+    def configure_node(self, nid: int) -> None:
+        """Check the device, write and read back the configuration, start it."""
+        w = self.nodes[nid]
+        w.phase = "configuring"
+        w.config = {}
+        # A stopped node serves no SDO: bring it to pre-operational first.
+        self._send(p.NMT_ID, bytes([p.NMT_PRE_OPERATIONAL, nid]))
+
+        def check(job: SdoJob) -> None:
+            if job.error:
+                self._config_failed(nid, job.error)
+                return
+            w.config[f"0x{job.index:04X}.{job.subindex}"] = job.result
+            if job.index == 0x1000 and job.value != p.DEVICE_TYPE:
+                self._config_failed(nid, f"device type 0x{job.value:08X}, expected 0x{p.DEVICE_TYPE:08X}")
+
+        self.sdo.upload(nid, 0x1000, 0, check)
+        self.sdo.upload(nid, 0x1008, 0, check)
+        self.sdo.upload(nid, 0x1800, 1, check)
+        self._write_config(nid, then_start=True)
+
+    def _write_config(self, nid: int, then_start: bool) -> None:
+        w = self.nodes[nid]
+
+        def verify(job: SdoJob) -> None:
+            if job.error:
+                self._config_failed(nid, job.error)
+                return
+            want = self.heartbeat_ms if job.index == 0x1017 else self.setpoint_timeout_ms
+            w.config[f"0x{job.index:04X}"] = job.value
+            if job.value != want:
+                self._config_failed(nid, f"0x{job.index:04X} reads {job.value}, wrote {want}")
+            elif job.index == 0x2000 and then_start and w.phase == "configuring":
+                self._started(nid)
+
+        def written(job: SdoJob) -> None:
+            if job.error:
+                self._config_failed(nid, job.error)
+
+        self.sdo.download(nid, 0x1017, 0, self.heartbeat_ms.to_bytes(2, "little"), written)
+        self.sdo.download(nid, 0x2000, 0, self.setpoint_timeout_ms.to_bytes(2, "little"), written)
+        self.sdo.upload(nid, 0x1017, 0, verify)
+        self.sdo.upload(nid, 0x2000, 0, verify)
+
+    def _config_failed(self, nid: int, why: str) -> None:
+        w = self.nodes[nid]
+        if w.phase == "failed":
+            return
+        self.sdo.cancel(nid)
+        w.phase = "failed"
+        self.event(nid, f"configuration failed: {why}")
+
+    def _started(self, nid: int) -> None:
+        w = self.nodes[nid]
+        tpdo = w.config.get("0x1800.1")
+        if tpdo is not None and int.from_bytes(tpdo, "little") & 0x7FF != p.TPDO1_BASE + nid:
+            self._config_failed(nid, f"TPDO1 identifier 0x{int.from_bytes(tpdo, 'little'):X}")
+            return
+        self._send(p.NMT_ID, bytes([p.NMT_START, nid]))
+        w.phase = "up"
+        w.misses = 0
+        w.audit_next = self.now + self.heartbeat_ms / 1000.0
+        self.event(nid, "configured and started")
+
+    def start_up(self, poll: Callable[[], float], max_polls: int) -> dict[int, dict[str, Any]]:
+        """NMT reset of every node, boot-up, SDO check and configuration, NMT
+        start. ``poll`` moves the bus on by one step and returns the time."""
+        self._send(p.NMT_ID, bytes([p.NMT_RESET_COMMUNICATION, 0]))
+        for w in self.nodes.values():
+            w.phase, w.booted = "starting", False
+        booted: set[int] = set()
+        for _ in range(max_polls):
+            self.now = poll()
+            booted = {n for n, w in self.nodes.items() if w.booted}
+            if len(booted) == len(self.node_ids):
+                break
+        missing = sorted(set(self.node_ids) - booted)
+        if missing:
+            raise StartupError(f"drive(s) {missing}: no boot-up message within {max_polls} polls")
+        for nid in self.node_ids:
+            self.configure_node(nid)
+        for _ in range(max_polls):
+            self.sdo.poll(self.now)
+            self.now = poll()
+            if all(w.phase in ("up", "failed") for w in self.nodes.values()):
+                break
+        bad = {n: w for n, w in self.nodes.items() if w.phase != "up"}
+        if bad:
+            why = [e for _, n, e in self.stats.events if n in bad and "failed" in e]
+            raise StartupError(f"drive(s) {sorted(bad)}: {why[-1] if why else 'configuration did not finish'}")
+        for w in self.nodes.values():
+            w.recoveries = 0
+        return {
+            n: {
+                "device_type": int.from_bytes(w.config["0x1000.0"], "little"),
+                "name": w.config["0x1008.0"].decode(errors="replace"),
+                "heartbeat_ms": w.config["0x1017"],
+                "setpoint_timeout_ms": w.config["0x2000"],
+            }
+            for n, w in self.nodes.items()
+        }
 
     # -- per cycle ---------------------------------------------------------
     def begin_cycle(self, t: float) -> None:
         self.now = t
-        for nid in self.node_ids:
-            self._got1[nid] = self._got2[nid] = False
+        for w in self.nodes.values():
+            w.got1 = w.got2 = 0
 
     def sync(self) -> None:
-        self.sync_time = self.now
-        self.network.send_message(p.SYNC_ID, b"")
+        self._send(p.SYNC_ID, b"")
 
     def collect(self, meas_out: F64, health_out: F64) -> None:
         """Fold this cycle's TPDOs into the measurement vector and judge health."""
         hb_limit = 1.5 * self.heartbeat_ms / 1000.0 + 1e-9
+        fresh = np.zeros(len(self.node_ids), dtype=bool)
         for k, nid in enumerate(self.node_ids):
-            ok = self._got1[nid] and self._got2[nid]
-            self.misses[nid] = 0 if ok else self.misses[nid] + 1
-            t1, t2 = self._tpdo1[nid], self._tpdo2[nid]
-            if t1 is not None:
-                self.meas[k], self.meas[12 + k] = t1.position_m, t1.spool
-            if t2 is not None:
-                self.meas[4 + k], self.meas[8 + k] = t2.p_a_pa, t2.p_b_pa
-            state = self.status[nid] & p.SW_STATE_MASK
-            silent = self.misses[nid] >= self.miss_limit
-            hb_old = (
-                self.last_heartbeat[nid] >= 0 and self.now - self.last_heartbeat[nid] > hb_limit
+            w = self.nodes[nid]
+            fresh[k] = self._accept(k, nid, w)
+            hb_old = w.last_heartbeat >= 0 and self.now - w.last_heartbeat > hb_limit
+            state = w.status & p.SW_STATE_MASK
+            healthy = (
+                w.phase == "up"
+                and w.misses < self.miss_limit
+                and not hb_old
+                and w.fault != "confirmed"
+                and not w.sensor_fault
+                and state == p.STATE_ACTIVE
             )
-            healthy = not (silent or hb_old or self.faulted[nid]) and state == p.STATE_ACTIVE
-            if state == p.STATE_FAULT:
-                self.faulted[nid] = True
-                healthy = False
-            was = self.health[k] > 0
-            if was and not healthy:
-                self.stats.lost_at.setdefault(nid, self.now)
-            elif healthy and not was:
-                self.stats.recovered_at[nid] = self.now
-            self.health[k] = 1.0 if healthy else 0.0
+            self._set_health(k, nid, healthy)
+        self._check_parity(fresh)
+        if self.hold_requested:
+            self.health[:] = 0.0
         meas_out[:] = self.meas
         health_out[:] = self.health
+        self._audit()
+
+    def _accept(self, k: int, nid: int, w: NodeWatch) -> bool:
+        """Take this cycle's TPDOs of a drive when they are unique and plausible."""
+        ok = w.got1 == 1 and w.got2 == 1 and w.tpdo1 is not None and w.tpdo2 is not None
+        if w.got1 > 1 or w.got2 > 1:
+            self.stats.count("duplicate_producer")
+            self.event(nid, "two producers on one TPDO identifier")
+        if ok:
+            assert w.tpdo1 is not None and w.tpdo2 is not None
+            t1 = w.tpdo1
+            if w.x_accepted is not None and not self.limits.step_ok(
+                t1.position_m, w.x_accepted, self.now - w.t_accepted
+            ):
+                self.stats.count("position_step")
+                self.stats.frames["valid"] -= 1
+                self.stats.frames["implausible"] += 1
+                w.step_bad_at = self.now
+                ok = False
+            elif not self.limits.spool_ok(t1.spool, w.setpoints):
+                w.spool_bad += 1
+                if w.spool_bad >= self.miss_limit:
+                    self.stats.count("spool_inconsistent")
+                    ok = False
+            else:
+                w.spool_bad = 0
+        if ok:
+            assert w.tpdo1 is not None and w.tpdo2 is not None
+            w.misses = 0
+            w.x_accepted, w.t_accepted = w.tpdo1.position_m, self.now
+            self._judge_status(nid, w, w.tpdo1.status_word)
+            self.meas[k], self.meas[12 + k] = w.tpdo1.position_m, w.tpdo1.spool
+            self.meas[4 + k], self.meas[8 + k] = w.tpdo2.p_a_pa, w.tpdo2.p_b_pa
+        else:
+            w.misses += 1
+        w.tpdo1 = w.tpdo2 = None
+        return ok
+
+    def _judge_status(self, nid: int, w: NodeWatch, status_word: int) -> None:
+        state = status_word & p.SW_STATE_MASK
+        w.status = status_word
+        if w.fault == "confirmed":
+            return
+        if state == p.STATE_FAULT:
+            w.fault_cycles += 1
+            if w.fault == "suspect" or w.fault_cycles >= 2:
+                w.fault = "confirmed"
+                self.event(nid, "fault confirmed")
+            else:
+                w.fault = "suspect"
+                # One FAULT status alone: not followed this cycle, like a miss.
+                w.status = p.STATE_ACTIVE
+                w.misses += 1
+        elif w.fault == "suspect":
+            w.fault_cycles += 1
+            if w.fault_cycles >= 2:
+                self.stats.count("fault_report_contradicted")
+                self.event(nid, "fault report contradicted by the drive's status")
+                w.fault, w.fault_cycles = "none", 0
+        else:
+            w.fault_cycles = 0
+
+    def _set_health(self, k: int, nid: int, healthy: bool) -> None:
+        was = self.health[k] > 0
+        if was and not healthy:
+            self.stats.lost_at.setdefault(nid, self.now)
+            self.event(nid, "lost")
+        elif healthy and not was:
+            self.stats.recovered_at[nid] = self.now
+            self.event(nid, "recovered")
+        self.health[k] = 1.0 if healthy else 0.0
+
+    def _check_parity(self, fresh: NDArray[np.bool_]) -> None:
+        """All four positions fresh and trusted: they must agree with one pose."""
+        if not fresh.all() or not (self.health > 0).all():
+            self._parity_bad = 0
+            return
+        self.residual_m = self.parity.residual(self.meas[0:4])
+        if self.residual_m <= self.parity.threshold_m:
+            self._parity_bad = 0
+            return
+        self._parity_bad += 1
+        if self._parity_bad < 2:
+            return
+        recent = [
+            (k, nid)
+            for k, nid in enumerate(self.node_ids)
+            if self.now - self.nodes[nid].step_bad_at < 0.2 and self.nodes[nid].step_bad_at >= 0
+        ]
+        self.stats.count("sensors_inconsistent")
+        if len(recent) == 1:
+            k, nid = recent[0]
+            self.nodes[nid].sensor_fault = True
+            self.event(nid, f"position sensor disagrees (residual {self.residual_m * 1e3:.2f} mm): dropped")
+            self._set_health(k, nid, False)
+        elif not self.hold_requested:
+            self.hold_requested = True
+            self.stats.safe_hold_at = self.now
+            self.event(0, f"position sensors disagree (residual {self.residual_m * 1e3:.2f} mm), leg unknown: safe hold")
+
+    def _audit(self) -> None:
+        """One read of a watched object per node every AUDIT_HEARTBEATS heartbeat periods."""
+        for nid, w in self.nodes.items():
+            if w.phase != "up" or self.now < w.audit_next or self.sdo.busy(nid):
+                continue
+            w.audit_next = self.now + p.AUDIT_HEARTBEATS * self.heartbeat_ms / 1000.0
+            index = WATCHED_OBJECTS[w.audit_k % len(WATCHED_OBJECTS)]
+            w.audit_k += 1
+
+            def audited(job: SdoJob, nid: int = nid) -> None:
+                want = self.heartbeat_ms if job.index == 0x1017 else self.setpoint_timeout_ms
+                if job.error is None and job.value != want:
+                    self.stats.count("config_tampered")
+                    self.event(nid, f"0x{job.index:04X} found at {job.value}: restoring")
+                    self._write_config(nid, then_start=False)
+
+            self.sdo.upload(nid, index, 0, audited)
 
     def send_setpoints(self, u_cmd: F64) -> None:
         for k, nid in enumerate(self.node_ids):
-            self.network.send_message(p.RPDO1_BASE + nid, p.pack_rpdo1(self.cw, float(u_cmd[k])))
+            w = self.nodes[nid]
+            u = float(u_cmd[k])
+            w.setpoints = [w.setpoints[1], w.setpoints[2], u]
+            self._send(p.RPDO1_BASE + nid, p.pack_rpdo1(self.cw, u))
+        self.sdo.poll(self.now)
 
     def send_control_word(self, cw: int) -> None:
         for nid in self.node_ids:
-            self.network.send_message(p.RPDO1_BASE + nid, p.pack_rpdo1(cw, 0.0))
+            self._send(p.RPDO1_BASE + nid, p.pack_rpdo1(cw, 0.0))
 
+    # -- outcome -------------------------------------------------------------
+    def unrecovered(self) -> list[int]:
+        """Drives lost and not back at the end."""
+        return [nid for k, nid in enumerate(self.node_ids) if self.health[k] <= 0]
 
-# --------------------------------------------------------------------------
-# Lockstep segment: both sides in one process, simulation time drives all
-# --------------------------------------------------------------------------
-
-
-def dispatch(
-    net: canopen.Network,
-    msg: can.Message,
-    link: CanDriveLink | None = None,
-    counter: list[int] | None = None,
-) -> bool:
-    """Hand one received frame to a canopen network, screening it first: a
-    frame whose length the protocol does not allow is counted and dropped
-    (canopen's own handlers would raise on it); a handler that still fails
-    on odd content is counted too. Never raises. Returns whether dispatched."""
-    want = p.expected_dlc(msg.arbitration_id)
-    if link is not None:
-        link.on_unknown(msg)
-    if msg.is_error_frame or msg.is_remote_frame or (want is not None and msg.dlc != want):
-        if link is not None:
-            link.stats.malformed_frames += 1
-        if counter is not None:
-            counter[0] += 1
-        return False
-    try:
-        net.notify(msg.arbitration_id, msg.data, msg.timestamp)
-    except Exception:  # a malformed payload must never stop the run
-        if link is not None:
-            link.stats.malformed_frames += 1
-        if counter is not None:
-            counter[0] += 1
-        return False
-    return True
-
-
-def open_bus(spec: str, **kwargs: Any) -> can.BusABC:
-    """``virtual`` / ``virtual:NAME`` or ``socketcan:CHANNEL``."""
-    kind, _, channel = spec.partition(":")
-    if kind == "virtual":
-        return can.Bus(
-            interface="virtual", channel=channel or "hvsc", preserve_timestamps=True, **kwargs
-        )
-    if kind == "socketcan":
-        if not channel:
-            raise ValueError("socketcan needs a channel, e.g. socketcan:vcan0")
-        return can.Bus(interface="socketcan", channel=channel, **kwargs)
-    raise ValueError(f"unknown bus {spec!r}: use virtual[:NAME] or socketcan:CHANNEL")
-
-
-class LockstepSegment:
-    """Controller network, drive network and machine on one bus, stepped by
-    simulation time; implements the DriveLink protocol of hvsc.closed_loop."""
-
-    def __init__(
-        self,
-        bus_spec: str,
-        machine: Machine,
-        half_stroke_m: float,
-        bus_params: BusParams | None = None,
-        fail_safe: str = "float",
-        drive_fault: tuple[int, float] | None = None,
-        recv_timeout_s: float = 0.0,
-        period_s: float = 1e-3,
-    ) -> None:
-        self.period_s = period_s
-        self.arbiter = Arbiter(bus_params)
-        self.clock_t = 0.0
-        self.recv_timeout_s = recv_timeout_s
-        self._raw_master = open_bus(bus_spec)
-        self._raw_drives = open_bus(bus_spec)
-        clock = lambda: self.clock_t  # noqa: E731
-        self.master_bus = ModeledBus(self._raw_master, self.arbiter, True, clock)
-        self.drive_bus = ModeledBus(self._raw_drives, self.arbiter, False, clock)
-        self.master_net = canopen.Network(self.master_bus)
-        self.drive_net = canopen.Network(self.drive_bus)
-        for net in (self.master_net, self.drive_net):
-            net.NOTIFIER_CYCLE = 0.02  # quick notifier shutdown after start-up
-        self.machine = machine
-        self.drive_net.subscribe(p.SYNC_ID, self._machine_sync)
-        self.drives = [
-            DriveEmulator(n, self.drive_net, machine, half_stroke_m, fail_safe)  # type: ignore[arg-type]
-            for n in (1, 2, 3, 4)
-        ]
-        self.link = CanDriveLink(self.master_net, half_stroke_m=half_stroke_m)
-        self.drive_fault = drive_fault
-        self.drive_malformed = [0]
-        self.k = 0
-
-    def _machine_sync(self, can_id: int, data: bytearray, ts: float) -> None:
-        self.machine.sample(self.k)
-
-    def start(self) -> dict[int, dict[str, Any]]:
-        """Boot and configure the drives (SDO/NMT through canopen's blocking
-        clients on notifier threads), then switch to stepped operation."""
-        self.master_net.connect()
-        self.drive_net.connect()
-        try:
-            for d in self.drives:
-                d.boot(0.0)
-            info = self.link.configure()
-            time.sleep(0.05)
-        finally:
-            for net in (self.master_net, self.drive_net):
-                if net.notifier is not None:
-                    net.notifier.stop()
-                    net.notifier = None
-        time.sleep(0.05)
-        self._pump(self._raw_drives, self.drive_net, None)
-        self._pump(self._raw_master, self.master_net, self.link)
-        self.arbiter.passthrough = False
-        # Control word sequence DISABLED -> HOLD -> ACTIVE, checked below.
-        for cw in (p.CW_ENABLE, p.CW_ENABLE | p.CW_ACTIVE):
-            self.link.send_control_word(cw)
-            self._deliver()
-        return info
-
-    def _pump(
-        self,
-        raw: can.BusABC,
-        net: canopen.Network,
-        link: CanDriveLink | None,
-        expected: int | None = None,
-    ) -> int:
-        """Dispatch received frames: ``expected`` of them (waiting up to a
-        second for each; they were just delivered), or whatever is queued."""
-        n = 0
-        while expected is None or n < expected:
-            msg = raw.recv(1.0 if expected is not None else 0.0)
-            if msg is None:
-                if expected is not None:
-                    raise StartupError(f"bus delivered {n} of {expected} frames")
-                return n
-            n += 1
-            dispatch(net, msg, link, None if link is not None else self.drive_malformed)
-        return n
-
-    def _deliver(self, until: float | None = None) -> list[Any]:
-        """Put pending frames on the wire and dispatch each at the other side
-        (a frame reaches every socket but its sender's)."""
-        records = self.arbiter.flush(until)
-        from_controller = sum(1 for r in records if r.node == 0)
-        self._pump(self._raw_drives, self.drive_net, None, from_controller)
-        self._pump(self._raw_master, self.master_net, self.link, len(records) - from_controller)
-        return records
-
-    # -- DriveLink -------------------------------------------------------
-    def read(self, x: F64, k: int, t: float, meas_out: F64, health_out: F64) -> None:
-        self.k = k
-        self.clock_t = t
-        self.machine.x = x
-        if self.drive_fault and t >= self.drive_fault[1] - 1e-12:
-            self.drives[self.drive_fault[0] - 1].inject_fault()
-        for d in self.drives:
-            d.tick(t)
-        self.link.begin_cycle(t)
-        self.link.sync()
-        self.arbiter.babble(t, t + self.period_s)
-        # SYNC reaches the drives; they sample and answer.
-        self._deliver(until=t + self.period_s)
-        self.clock_t = self.arbiter.bus_free_s
-        recs = self._deliver(until=t + self.period_s)
-        tpdo_ends = [
-            r.t_end
-            for r in recs
-            if p.TPDO1_BASE < r.cob_id <= p.TPDO2_BASE + 0x7F
-            and r.cob_id & 0x780 in (p.TPDO1_BASE, p.TPDO2_BASE)
-        ]
-        if tpdo_ends:
-            self.link.stats.sync_to_tpdo_s.append(max(tpdo_ends) - t)
-        self.link.collect(meas_out, health_out)
-
-    def write(self, u_cmd: F64, t: float, valve_out: F64, bypass_out: F64) -> None:
-        self.clock_t = max(self.arbiter.bus_free_s, t)
-        self.link.send_setpoints(u_cmd)
-        self._deliver(until=t + self.period_s)
-        # The drives applied their previous setpoints at this cycle's SYNC.
-        valve_out[:] = self.machine.inputs[0:4]
-        bypass_out[:] = self.machine.inputs[7:11]
-
-    def shutdown(self) -> None:
-        for b in (self.master_bus, self.drive_bus):
-            b.shutdown()
+    def summary(self) -> dict[str, Any]:
+        st = self.stats
+        return {
+            "frames_by_class": dict(st.frames),
+            "master_counters": dict(st.counters),
+            "emcy": [{"t": t, "node": n, "code": f"0x{c:04X}"} for t, n, c in st.emcy],
+            "lost_at_s": {str(k): v for k, v in st.lost_at.items()},
+            "recovered_at_s": {str(k): v for k, v in st.recovered_at.items()},
+            "events": [{"t": t, "node": n, "what": w} for t, n, w in st.events],
+            "safe_hold_requested_at_s": st.safe_hold_at,
+            "unrecovered_drives": self.unrecovered(),
+            "sdo_timeouts": self.sdo.timeouts,
+            "sdo_aborts": self.sdo.aborts,
+        }

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from typing import Any
 
 SYNC_ID = 0x080
 NMT_ID = 0x000
@@ -43,11 +44,10 @@ PRESSURE_UNIT_PA = 1e3
 CW_ENABLE = 0x0001  # DISABLED -> HOLD
 CW_ACTIVE = 0x0002  # HOLD -> ACTIVE (follow the setpoint)
 CW_RESET_FAULT = 0x0008  # FAULT -> DISABLED (edge)
-# Status word (0x6041): device state in bits 0-2, warning bit 3, setpoint timeout bit 4.
+# Status word (0x6041): device state in bits 0-2, setpoint timeout bit 4.
 STATE_INIT, STATE_DISABLED, STATE_HOLD, STATE_ACTIVE, STATE_FAULT = 0, 1, 2, 3, 4
 STATE_NAMES = {0: "INIT", 1: "DISABLED", 2: "HOLD", 3: "ACTIVE", 4: "FAULT"}
 SW_STATE_MASK = 0x0007
-SW_WARNING = 0x0008
 SW_SETPOINT_TIMEOUT = 0x0010
 
 # EMCY error codes (CiA 301 ranges; fluid-power specifics in the manufacturer range).
@@ -55,6 +55,13 @@ EMCY_OVER_PRESSURE = 0xFF01
 EMCY_END_STOP = 0xFF02
 EMCY_SETPOINT_TIMEOUT = 0x8250  # RPDO timeout (CiA 301)
 EMCY_RESET = 0x0000
+
+# NMT (CiA 301): commands of the master's frame 0x000, and the node states a
+# heartbeat reports.
+NMT_START, NMT_STOP, NMT_PRE_OPERATIONAL = 0x01, 0x02, 0x80
+NMT_RESET_NODE, NMT_RESET_COMMUNICATION = 0x81, 0x82
+NMT_BOOTUP, NMT_STOPPED, NMT_OPERATIONAL, NMT_PREOP_STATE = 0x00, 0x04, 0x05, 0x7F
+NMT_STATE_NAMES = {0x00: "BOOTUP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
 
 RPDO1 = struct.Struct("<Hh")
 TPDO1 = struct.Struct("<Hih")
@@ -153,12 +160,41 @@ def quantise_measurements(meas: list[float] | tuple[float, ...], n_legs: int = 4
 # ------------------------------------------------------------------ frames
 
 
-#: Standard-frame length in bits with worst-case bit stuffing, including the
-#: 3-bit interframe space: 8n + 47 + floor((34 + 8n - 1) / 4) (Davis et al.).
 def frame_bits(dlc: int, extended: bool = False) -> int:
+    """Classic data frame length in bits with worst-case bit stuffing, including
+    the 3-bit interframe space: 8n + 47 + floor((34 + 8n - 1) / 4) for 11-bit
+    identifiers (Davis et al.), 8n + 67 + floor((54 + 8n - 1) / 4) for 29-bit."""
     if extended:
         return 8 * dlc + 67 + (54 + 8 * dlc - 1) // 4
     return 8 * dlc + 47 + (34 + 8 * dlc - 1) // 4
+
+
+def fd_frame_time_s(
+    n_bytes: int, extended: bool, bitrate: float, data_bitrate: float, brs: bool
+) -> float:
+    """Duration of a CAN FD frame: the arbitration phase (and ACK, EOF, IFS) at
+    the nominal rate, the data phase (ESI, DLC, data, stuff count, CRC) at the
+    data rate when the bit-rate switch is set; worst-case stuffing (1 in 4)."""
+    arb = 36 if extended else 17
+    crc = 17 if n_bytes <= 16 else 21
+    data_phase = 1 + 4 + 8 * n_bytes + 4 + crc + 1
+    nominal_bits = arb + arb // 4 + 12
+    data_bits = data_phase + data_phase // 4
+    return nominal_bits / bitrate + data_bits / (data_bitrate if brs else bitrate)
+
+
+def message_time_s(msg: Any, bitrate: float, data_bitrate: float | None = None) -> float:
+    """Time a python-can Message occupies the wire: remote frames carry no data
+    bits, error frames are 6 + 8 + 3 bits (flag, delimiter, interframe space),
+    FD frames as :func:`fd_frame_time_s`."""
+    if msg.is_error_frame:
+        return 17 / bitrate
+    if msg.is_fd:
+        return fd_frame_time_s(
+            len(msg.data), msg.is_extended_id, bitrate, data_bitrate or bitrate, msg.bitrate_switch
+        )
+    n = 0 if msg.is_remote_frame else len(msg.data)
+    return frame_bits(n, msg.is_extended_id) / bitrate
 
 
 def cycle_frames(n_nodes: int = 4) -> list[tuple[str, int, int]]:
@@ -174,10 +210,44 @@ def cycle_frames(n_nodes: int = 4) -> list[tuple[str, int, int]]:
     return frames
 
 
+HEARTBEAT_MS = 50
+"""Heartbeat producer time the master configures (0x1017)."""
+SETPOINT_TIMEOUT_MS = 20
+"""Setpoint watchdog the master configures (0x2000)."""
+AUDIT_HEARTBEATS = 2
+"""The master reads back one watched object of each node every this many heartbeat periods."""
+
+
 def bus_load(
-    cycle_hz: float, bitrate: float = 1e6, n_nodes: int = 4, heartbeat_ms: float = 100.0
+    cycle_hz: float,
+    bitrate: float = 1e6,
+    n_nodes: int = 4,
+    heartbeat_ms: float = HEARTBEAT_MS,
 ) -> float:
-    """Fraction of the bus the cyclic traffic (plus heartbeats) occupies."""
+    """Fraction of the bus the cyclic traffic occupies: the cycle's frames, the
+    heartbeats, and the master's configuration audit (one SDO read, request
+    and response, per node every AUDIT_HEARTBEATS heartbeat periods)."""
     bits = sum(frame_bits(dlc) for _, _, dlc in cycle_frames(n_nodes)) * cycle_hz
-    bits += n_nodes * frame_bits(1) * (1000.0 / heartbeat_ms if heartbeat_ms > 0 else 0.0)
+    if heartbeat_ms > 0:
+        per_s = 1000.0 / heartbeat_ms
+        bits += n_nodes * (frame_bits(1) + 2 * frame_bits(8) / AUDIT_HEARTBEATS) * per_s
     return bits / bitrate
+
+
+# ----------------------------------------------------- frame classification
+
+#: Every frame the master receives is counted in exactly one of these.
+FRAME_CLASSES = ("valid", "malformed", "unknown", "implausible", "foreign", "intruding")
+"""valid: a protocol frame from its producer, well formed and plausible;
+malformed: a protocol identifier with a length the protocol does not allow;
+unknown: an 11-bit data frame on an identifier the protocol does not use;
+implausible: well formed, but its values are impossible or inconsistent;
+foreign: not a classic 11-bit data frame (29-bit, remote, CAN FD, error);
+intruding: a protocol identifier from a producer other than the protocol's
+(NMT, SYNC, RPDO or SDO requests not sent by this master, a second producer
+of a drive's TPDO in one cycle, an SDO response nobody asked for)."""
+
+
+def is_classic_data_frame(msg: Any) -> bool:
+    """An 11-bit classic CAN data frame: the only kind this protocol uses."""
+    return not (msg.is_extended_id or msg.is_remote_frame or msg.is_fd or msg.is_error_frame)

@@ -17,8 +17,7 @@ import can
 import numpy as np
 
 from hil import protocol as p
-from hil.busmodel import BusParams
-from hil.link import LockstepSegment
+from hil.lockstep import LockstepSegment
 from hil.machine import Machine
 from hil.params import HilParams
 from hvsc.closed_loop import (
@@ -58,26 +57,26 @@ class HilResult:
     info: dict[int, dict[str, Any]]
 
     def summary(self) -> dict[str, Any]:
-        st = self.segment.link.stats
-        lat = np.array(st.sync_to_tpdo_s) if st.sync_to_tpdo_s else np.zeros(1)
-        drive_malformed = sum(d.malformed for d in self.segment.drives)
-        drive_malformed += self.segment.drive_malformed[0]
-        return {
+        seg = self.segment
+        lat = np.array(seg.link.stats.sync_to_tpdo_s) if seg.link.stats.sync_to_tpdo_s else np.zeros(1)
+        out: dict[str, Any] = {
             "bus_load_configured_pct": 100 * self.bus_load_config,
             "bus_load_measured_pct": 100 * self.bus_load_measured,
+            "overloaded": self.bus_load_config > 1.0 or "overrun" in seg.arbiter.counts,
             "sync_to_tpdo_median_us": float(np.median(lat) * 1e6),
             "sync_to_tpdo_p99_us": float(np.percentile(lat, 99) * 1e6),
             "sync_to_tpdo_max_us": float(lat.max() * 1e6),
-            "frames": len(self.segment.arbiter.records),
-            "fault_counts": dict(self.segment.arbiter.counts),
-            "malformed_at_controller": st.malformed_frames,
-            "implausible_at_controller": st.implausible_frames,
-            "unknown_at_controller": st.unknown_frames,
-            "malformed_at_drives": drive_malformed,
-            "emcy": [{"t": t, "node": n, "code": f"0x{c:04X}"} for t, n, c in st.emcy],
-            "lost_at_s": {str(k): v for k, v in st.lost_at.items()},
-            "recovered_at_s": {str(k): v for k, v in st.recovered_at.items()},
+            "frames": len(seg.arbiter.records),
+            "fault_counts": dict(seg.arbiter.counts),
+            "malformed_at_controller": seg.link.stats.malformed_frames,
+            "implausible_at_controller": seg.link.stats.implausible_frames,
+            "unknown_at_controller": seg.link.stats.unknown_frames,
+            "screened_at_drives": dict(seg.drive_screen.counts),
+            "malformed_at_drives": seg.drive_screen.counts.get("malformed", 0)
+            + sum(d.malformed for d in seg.drives),
         }
+        out.update(seg.link.summary())
+        return out
 
 
 def with_rate(scenario: Scenario, rate_hz: float) -> Scenario:
@@ -105,11 +104,11 @@ def run_lockstep(
     seg = LockstepSegment(
         bus_spec,
         machine,
-        scenario.plant.cylinder.stroke_m / 2,
-        BusParams(bitrate=hil.bitrate, faults=hil.faults, seed=scenario.seed),
+        scenario.plant,
+        hil,
+        seed=scenario.seed,
         fail_safe=scenario.fault.valve,
         drive_fault=fault,
-        recv_timeout_s=0.0 if bus_spec.startswith("virtual") else 0.02,
         period_s=scenario.period_s,
     )
     try:

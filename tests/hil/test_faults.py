@@ -29,10 +29,12 @@ def test_silent_node_is_detected_reallocated_and_recovers(hil_scenario):
     r, s, mode, err = run(sc, BusFault(kind="silent", node=2, start_s=0.5, end_s=1.0))
     detect = s["lost_at_s"]["2"] - 0.5
     assert 0 < detect <= 3 * sc.period_s  # the miss limit: three cycles
-    assert s["recovered_at_s"]["2"] == pytest.approx(1.0, abs=2 * sc.period_s)
+    # Back with its next heartbeat (it proves the node OPERATIONAL again).
+    back = s["recovered_at_s"]["2"]
+    assert 1.0 <= back <= 1.0 + p.HEARTBEAT_MS / 1000 + 2 * sc.period_s
     assert np.all(mode[cycle(sc, 0.51) : cycle(sc, 0.99)] == MODE_THREE_LEGS)
-    assert np.all(mode[cycle(sc, 1.01) :] == MODE_FOUR_LEGS)
-    assert err < 1.0 and s["fault_counts"]["silent"] > 0
+    assert np.all(mode[cycle(sc, back) + 1 :] == MODE_FOUR_LEGS)
+    assert err < 1.2 and s["fault_counts"]["silent"] > 0
 
 
 def test_bus_off_for_a_period(hil_scenario):

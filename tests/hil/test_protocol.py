@@ -35,6 +35,9 @@ def test_bus_load_of_the_default_cycle():
     per_cycle = 55 + 4 * 95 + 4 * 135 + 4 * 95  # SYNC, RPDO1, TPDO1, TPDO2
     assert sum(p.frame_bits(d) for _, _, d in p.cycle_frames()) == per_cycle
     assert p.bus_load(500, heartbeat_ms=0) == pytest.approx(per_cycle * 500 / 1e6)
+    # Heartbeats (1 byte) and the SDO audit (request + response, 8 bytes each).
+    extra = 4 * 20 * (p.frame_bits(1) + 2 * p.frame_bits(8) / p.AUDIT_HEARTBEATS)
+    assert p.bus_load(500) == pytest.approx((per_cycle * 500 + extra) / 1e6)
     assert p.bus_load(500) < 0.70 < 1.0 < p.bus_load(1000)  # 1 kHz is infeasible (SPEC 6)
 
 
