@@ -95,6 +95,7 @@ class NodeWatch:
     tpdo2: p.Tpdo2 | None = None
     got1: int = 0
     got2: int = 0
+    rejected: bool = False
     x_accepted: float | None = None
     t_accepted: float = 0.0
     setpoints: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
@@ -209,11 +210,13 @@ class CanDriveLink:
         w = self.nodes[nid]
         w.got1 += 1
         if w.got1 > 1:
-            return "intruding"
+            # A second producer, or the last cycle's frame late on a full bus:
+            # the master cannot tell which, so it trusts neither this cycle.
+            return "implausible"
         t1 = p.unpack_tpdo1(data)
         lim = self.limits
         if not lim.position_ok(t1.position_m) or abs(t1.spool) > 1.05:
-            w.got1 = -99
+            w.rejected = True
             return "implausible"
         w.tpdo1 = t1
         return "valid"
@@ -223,10 +226,10 @@ class CanDriveLink:
         w = self.nodes[nid]
         w.got2 += 1
         if w.got2 > 1:
-            return "intruding"
+            return "implausible"
         t2 = p.unpack_tpdo2(data)
         if not self.limits.pressures_ok(t2.p_a_pa, t2.p_b_pa):
-            w.got2 = -99
+            w.rejected = True
             return "implausible"
         w.tpdo2 = t2
         return "valid"
@@ -389,6 +392,7 @@ class CanDriveLink:
         self.now = t
         for w in self.nodes.values():
             w.got1 = w.got2 = 0
+            w.rejected = False
 
     def sync(self) -> None:
         self._send(p.SYNC_ID, b"")
@@ -420,10 +424,12 @@ class CanDriveLink:
 
     def _accept(self, k: int, nid: int, w: NodeWatch) -> bool:
         """Take this cycle's TPDOs of a drive when they are unique and plausible."""
-        ok = w.got1 == 1 and w.got2 == 1 and w.tpdo1 is not None and w.tpdo2 is not None
+        ok = w.got1 == 1 and w.got2 == 1 and not w.rejected
+        ok = ok and w.tpdo1 is not None and w.tpdo2 is not None
         if w.got1 > 1 or w.got2 > 1:
-            self.stats.count("duplicate_producer")
-            self.event(nid, "two producers on one TPDO identifier")
+            self.stats.count("second_tpdo_in_cycle")
+            if self.stats.counters["second_tpdo_in_cycle"] <= 10:
+                self.event(nid, "two TPDOs on one identifier in a cycle (second producer or late)")
         if ok:
             assert w.tpdo1 is not None and w.tpdo2 is not None
             t1 = w.tpdo1

@@ -28,15 +28,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import can
 import canopen
 import numpy as np
 
-from controller.base import N_DIAG
+from controller.base import D_MODE, N_DIAG
 from hil import protocol as p
+from hil.busmodel import FrameRecord
+from hil.buses import ScreenCounts, open_bus, screen
 from hil.drive import DriveEmulator
-from hil.link import CanDriveLink, StartupError, dispatch, open_bus
+from hil.framelog import FrameLog
+from hil.link import CanDriveLink, StartupError
 from hil.machine import Machine
 from hil.params import HilParams
+from hil.plausibility import ParityCheck, PlausibilityLimits
 from hvsc.closed_loop import initial_state, make_controller, reference_samples
 from hvsc.mcap_log import LogBlock
 from hvsc.scenario import Scenario, load_scenario
@@ -57,7 +62,8 @@ class DriveSide:
         self.machine = Machine(self.plant, x0, scenario.seed, n + 1)
         self.raw = open_bus(bus_spec)
         self.net = canopen.Network(self.raw)
-        self.net.NOTIFIER_CYCLE = 0.02
+        self.screen = ScreenCounts()
+        self._notifier: can.Notifier | None = None
         self.net.subscribe(p.SYNC_ID, self._on_sync)  # before the drives: sample first
         half = scenario.plant.cylinder.stroke_m / 2
         self.drives = [
@@ -75,7 +81,9 @@ class DriveSide:
         self.plant.advance(self.machine.x, self.machine.inputs, self.plant.step_s)
 
     def start(self) -> None:
-        self.net.connect()
+        """Listen (every frame through the screen) and power the drives on."""
+        listener = _ScreenListener(self.net, self.screen)
+        self._notifier = can.Notifier(self.raw, [listener], timeout=0.02)
         for d in self.drives:
             d.boot(0.0)
 
@@ -108,7 +116,18 @@ class DriveSide:
             self.history_u[self.k - 1] = self.machine.inputs
 
     def stop(self) -> None:
-        self.net.disconnect()
+        if self._notifier is not None:
+            self._notifier.stop()
+        self.raw.shutdown()
+
+
+class _ScreenListener(can.Listener):
+    def __init__(self, net: canopen.Network, counts: ScreenCounts) -> None:
+        self.net = net
+        self.counts = counts
+
+    def on_message_received(self, msg: can.Message) -> None:
+        screen(self.net, msg, self.counts)
 
 
 @dataclass
@@ -121,6 +140,10 @@ class RealtimeResult:
     cycles: int
     slips_s: np.ndarray
     """Stalls longer than a cycle after which the schedule was re-based."""
+    records: list[FrameRecord]
+    """Every frame the master sent or received, stamped with the run's time."""
+    final_mode: int
+    """The controller's structure mode in the last cycle (controller.base MODE_*)."""
 
     def summary(self) -> dict[str, Any]:
         jitter = np.abs(self.t_sync - self.t_sched) * 1e6
@@ -142,9 +165,10 @@ class RealtimeResult:
             "schedule_slips": int(self.slips_s.size),
             "schedule_slip_max_ms": float(self.slips_s.max() * 1e3) if self.slips_s.size else 0.0,
             "malformed_at_controller": st.malformed_frames,
+            "implausible_at_controller": st.implausible_frames,
             "unknown_at_controller": st.unknown_frames,
-            "emcy": [{"t": t, "node": n, "code": f"0x{c:04X}"} for t, n, c in st.emcy],
-            "lost_at_s": {str(k): v for k, v in st.lost_at.items()},
+            "frames": len(self.records),
+            **self.link.summary(),
         }
 
 
@@ -206,9 +230,13 @@ def run_realtime(
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(2e-4)  # let the other thread in quickly
     raw = open_bus(bus_spec)
-    net = canopen.Network(raw)
-    net.NOTIFIER_CYCLE = 0.02
-    link = CanDriveLink(net, half_stroke_m=scenario.plant.cylinder.stroke_m / 2)
+    wire = _MasterWire(raw)
+    link = CanDriveLink(
+        wire.send,
+        PlausibilityLimits.for_cylinder(scenario.plant.cylinder, scenario.plant.sensors),
+        ParityCheck(scenario.plant.geometry, hil.consistency_threshold_m),
+    )
+    wire.link = link
     tpdo_ids = {p.TPDO1_BASE + nid for nid in link.node_ids} | {
         p.TPDO2_BASE + nid for nid in link.node_ids
     }
@@ -228,11 +256,10 @@ def run_realtime(
             msg = raw.recv(timeout)
             if msg is None:
                 return n_tpdo, t_last
-            if dispatch(net, msg, link) and msg.arbitration_id in tpdo_ids:
+            if wire.receive(msg) == "valid" and msg.arbitration_id in tpdo_ids:
                 n_tpdo += 1
                 t_last = time.perf_counter()
 
-    net.connect()  # notifier thread for the SDO start-up only
     t_sched = np.zeros(n)
     t_sync = np.zeros(n)
     latency = np.full(n, np.nan)
@@ -247,13 +274,19 @@ def run_realtime(
     cycle_us = np.zeros(n)
     slips: list[float] = []
     try:
-        link.configure()
+        wire.t0 = time.perf_counter()
+
+        def poll() -> float:
+            receive(time.perf_counter() + 1e-3)
+            link.sdo.poll(wire.now())
+            return wire.now()
+
+        link.now = wire.now()
+        link.start_up(poll, max_polls=2000)
         for cw in (p.CW_ENABLE, p.CW_ENABLE | p.CW_ACTIVE):
             link.send_control_word(cw)
-            time.sleep(0.01)
-        if net.notifier is not None:
-            net.notifier.stop()
-            net.notifier = None
+            for _ in range(10):
+                poll()
         state = controller.initial_state(ref[0, 0:3])
         controller.step(state.copy(), meas[:12], ref[0], health.copy(), u, diag)  # warm-up
         u[:] = 0.0
@@ -263,6 +296,7 @@ def run_realtime(
         gc.freeze()
         gc.disable()
         start = time.perf_counter() + 0.05
+        wire.t0 = start  # the run's time: 0 at the first SYNC
         for k in range(n):
             t_sched[k] = start + k * period
             behind = time.perf_counter() - t_sched[k]
@@ -298,7 +332,7 @@ def run_realtime(
         gc.enable()
         gc.unfreeze()
         sys.setswitchinterval(old_switch)
-        net.disconnect()
+        raw.shutdown()
         if drive_side is not None:
             drive_side.stop()
     if proc is not None:
@@ -326,10 +360,45 @@ def run_realtime(
             legs=legs,
             cycle_time_us=cycle_us,
         )
+        log = FrameLog(log, wire.records)
         for a in range(0, n, scenario.log.flush_every_cycles):
             z = min(n, a + scenario.log.flush_every_cycles)
             log.write_block(LogBlock(**{f: v[a:z] for f, v in vars(block).items()}))
-    return RealtimeResult(t_sched, t_sync, latency, overrun, link, n, np.array(slips))
+        log.flush_frames()
+    return RealtimeResult(
+        t_sched, t_sync, latency, overrun, link, n, np.array(slips), wire.records,
+        int(rows_diag[-1, D_MODE]) if n else 0,
+    )  # fmt: skip
+
+
+class _MasterWire:
+    """The master's socket: sends and receives, and records both with the
+    run's time (the wall clock from the first SYNC)."""
+
+    def __init__(self, raw: can.BusABC) -> None:
+        self.raw = raw
+        self.t0 = time.perf_counter()
+        self.records: list[FrameRecord] = []
+        self.link: CanDriveLink | None = None
+
+    def now(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def send(self, cob_id: int, data: bytes) -> None:
+        t = self.now()
+        self.raw.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+        self.records.append(FrameRecord(t, t, t, cob_id, bytes(data), 0, "ok"))
+
+    def receive(self, msg: can.Message) -> str:
+        assert self.link is not None
+        t = self.now()
+        cls = self.link.receive(msg)
+        self.records.append(
+            FrameRecord(t, t, t, msg.arbitration_id, bytes(msg.data), msg.arbitration_id & 0x7F,
+                        "ok" if cls == "valid" else cls, msg.is_extended_id, msg.is_remote_frame,
+                        msg.is_fd)
+        )  # fmt: skip
+        return cls
 
 
 # ------------------------------------------------------- drive process ----

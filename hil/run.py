@@ -17,6 +17,7 @@ import can
 import numpy as np
 
 from hil import protocol as p
+from hil.framelog import FrameLog
 from hil.lockstep import LockstepSegment
 from hil.machine import Machine
 from hil.params import HilParams
@@ -30,21 +31,6 @@ from hvsc.closed_loop import (
 from hvsc.scenario import Scenario
 from plant.model import Plant
 
-FRAMES_TOPIC = "/can/frames"
-FRAMES_SCHEMA = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "title": "can.frames",
-    "type": "object",
-    "properties": {
-        "t": {"type": "number", "description": "bus time at the frame's end, s"},
-        "id": {"type": "integer"},
-        "data": {"type": "string", "description": "payload, hex"},
-        "dlc": {"type": "integer"},
-        "node": {"type": "integer", "description": "sender: 0 controller, 1-4 drives"},
-        "fate": {"type": "string", "description": "ok, dropped, delayed, corrupted, ..."},
-    },
-    "required": ["t", "id", "data", "dlc", "node", "fate"],
-}
 LOAD_WARNING = 0.70
 
 
@@ -114,8 +100,7 @@ def run_lockstep(
     try:
         info = seg.start()
         if log is not None:
-            log.add_channel(FRAMES_TOPIC, FRAMES_SCHEMA)
-            log = _FrameLog(log, seg)
+            log = FrameLog(log, seg.arbiter.records)
         result = run_closed_loop(
             scenario,
             controller,
@@ -130,58 +115,3 @@ def run_lockstep(
         seg.shutdown()
     load_cfg = p.bus_load(1.0 / scenario.period_s, hil.bitrate)
     return HilResult(result, seg, load_cfg, seg.arbiter.load(scenario.duration_s), info)
-
-
-class _FrameLog:
-    """Adds the frames that crossed the bus to each block written."""
-
-    def __init__(self, log: Any, seg: LockstepSegment) -> None:
-        self.log = log
-        self.seg = seg
-        self.sent = 0
-
-    def write_block(self, block: Any) -> None:
-        self.log.write_block(block)
-        self.flush_frames()
-
-    def flush_frames(self) -> None:
-        recs = self.seg.arbiter.records[self.sent :]
-        self.sent += len(recs)
-        if recs:
-            self.log.write_messages(
-                [
-                    (
-                        FRAMES_TOPIC,
-                        r.t_end,
-                        {
-                            "t": r.t_end,
-                            "id": r.cob_id,
-                            "data": r.data.hex(),
-                            "dlc": len(r.data),
-                            "node": r.node,
-                            "fate": r.fate,
-                        },
-                    )
-                    for r in recs
-                ]
-            )
-
-
-def write_candump(records: list[Any], path: Path, channel: str = "can0") -> int:
-    """Frames that reached the wire, as a candump -L log (python-can's writer)."""
-    n = 0
-    with can.Logger(str(path)) as writer:  # .log -> CanutilsLogWriter
-        for r in records:
-            if r.fate.startswith(("dropped", "silent", "bus_off", "babble")):
-                continue
-            writer.on_message_received(
-                can.Message(
-                    timestamp=r.t_end,
-                    arbitration_id=r.cob_id,
-                    data=r.data,
-                    is_extended_id=False,
-                    channel=channel,
-                )
-            )
-            n += 1
-    return n

@@ -33,6 +33,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--controller", choices=("vsc", "pid", "pd"))
     h.add_argument("--out", type=Path, default=Path("out/hil"))
     h.add_argument("--no-progress", action="store_true")
+    h.add_argument(
+        "--allow-overload",
+        action="store_true",
+        help="run even when the cyclic traffic exceeds what the bus can carry",
+    )
     h.set_defaults(func=run_hil)
 
     v = sub.add_parser(
@@ -48,25 +53,50 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     v.set_defaults(func=run_vcan)
 
 
+def _fail(msg: str, status: int = 2) -> int:
+    print(f"hvsc hil: error: {msg}", file=sys.stderr)
+    return status
+
+
 def run_hil(args: argparse.Namespace) -> int:
+    from controller.base import D_MODE, MODE_HOLD
+    from hil.buses import BusSpecError, check_bus_spec
+    from hil.framelog import write_candump
+    from hil.link import StartupError
     from hil.params import HilParams
     from hil.protocol import bus_load
-    from hil.run import LOAD_WARNING, run_lockstep, with_rate, write_candump
+    from hil.run import LOAD_WARNING, run_lockstep, with_rate
+    from plant.config import ParameterError
 
     scenario, base_dir = load_scenario(args.scenario)
     source = args.scenario or default_scenario_path()
     hil: HilParams = scenario.hil
-    rate = args.rate or hil.rate_hz
-    if not rate > 0:
-        raise SystemExit("hvsc hil: error: --rate must be positive")
+    rate = hil.rate_hz if args.rate is None else args.rate
+    if args.rate is not None:
+        try:
+            hil = dataclasses.replace(hil, rate_hz=rate)
+        except ParameterError as exc:
+            return _fail(f"--rate {args.rate:g}: {exc.message}")
+    if args.duration is not None and not (0 < args.duration <= 3600):
+        return _fail(f"--duration {args.duration:g}: must be in (0, 3600] s")
+    try:
+        check_bus_spec(args.bus)
+    except BusSpecError as exc:
+        return _fail(f"--bus {args.bus!r}: {exc}")
     scenario = with_rate(scenario, rate)
-    if args.duration:
+    if args.duration is not None:
         scenario = dataclasses.replace(scenario, duration_s=args.duration)
     load = bus_load(rate, hil.bitrate)
     print(
         f"bus load of this configuration: {100 * load:.1f} % of {hil.bitrate / 1e6:g} Mbit/s "
         f"at {rate:g} Hz"
     )
+    if load > 1.0 and not (args.allow_overload or hil.allow_overload):
+        return _fail(
+            f"the cyclic traffic at {rate:g} Hz needs {100 * load:.0f} % of the "
+            f"{hil.bitrate / 1e6:g} Mbit/s bus: lower --rate, or pass --allow-overload to "
+            "see what an overloaded bus does"
+        )
     if load > LOAD_WARNING:
         print(
             f"hvsc hil: warning: bus load {100 * load:.0f} % exceeds {100 * LOAD_WARNING:.0f} %: "
@@ -81,12 +111,14 @@ def run_hil(args: argparse.Namespace) -> int:
     log = BackgroundRunLog(out / "run.mcap", scenario.log.chunk_size_bytes)
     error = None
     summary: dict[str, object] = {}
+    channel = args.bus.partition(":")[2] or ("hvsc" if args.bus.startswith("virtual") else "can0")
+    final_mode = None
     try:
         for name, data in run_metadata(scenario, source, controller).items():
             log.add_metadata(name, data)
         log.add_metadata("hil", {"bus": args.bus, "mode": args.mode, "rate_hz": str(rate)})
-        if args.mode == "lockstep":
-            try:
+        try:
+            if args.mode == "lockstep":
                 res = run_lockstep(
                     scenario,
                     hil,
@@ -96,29 +128,29 @@ def run_hil(args: argparse.Namespace) -> int:
                     base_dir=str(base_dir),
                     show_progress=not args.no_progress,
                 )
-            except SimulationError as exc:
-                error = str(exc)
-            else:
                 summary = res.summary()
-                n = write_candump(
-                    res.segment.arbiter.records,
-                    out / "frames.log",
-                    args.bus.partition(":")[2] or "vcan0",
-                )
-                summary["candump_frames"] = n
-        else:
-            from hil.realtime import run_realtime
+                records = res.segment.arbiter.records
+                final_mode = int(res.run.rows.diag[-1, D_MODE])
+            else:
+                from hil.realtime import run_realtime
 
-            rt = run_realtime(
-                scenario,
-                hil,
-                args.bus,
-                kind=args.controller,
-                log=log,
-                base_dir=str(base_dir),
-                out_dir=out,
-            )
-            summary = rt.summary()
+                rt = run_realtime(
+                    scenario,
+                    hil,
+                    args.bus,
+                    kind=args.controller,
+                    log=log,
+                    base_dir=str(base_dir),
+                    out_dir=out,
+                    scenario_file=Path(source),
+                )
+                summary = rt.summary()
+                records = rt.records
+                final_mode = rt.final_mode
+        except (SimulationError, StartupError) as exc:
+            error = str(exc)
+        else:
+            summary["candump_frames"] = write_candump(records, out / "frames.log", channel)
     finally:
         log.close()
     (out / "hil.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
@@ -136,13 +168,20 @@ def run_hil(args: argparse.Namespace) -> int:
     ):
         if key in summary:
             print(f"  {key}: {float(summary[key]):.1f}")  # type: ignore[arg-type]
+    if "frames_by_class" in summary:
+        classes = summary["frames_by_class"]
+        print("  frames received by the master: " + ", ".join(f"{k} {v}" for k, v in classes.items()))  # type: ignore[union-attr]
     print(
         f"wrote {out / 'run.mcap'}, {out / 'frames.log'}, {out / 'hil.json'}, "
         f"{out / 'report.md'} and plots in {out}/"
     )
     if error:
-        print(f"hvsc hil: error: {error}", file=sys.stderr)
-        return 1
+        return _fail(error, 1)
+    lost = summary.get("unrecovered_drives") or []
+    if final_mode == MODE_HOLD:
+        return _fail("the controller ended in safe hold (see events in hil.json)", 1)
+    if lost:
+        return _fail(f"drive(s) {lost} lost and not recovered (see events in hil.json)", 1)
     return 0
 
 

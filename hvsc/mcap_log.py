@@ -9,6 +9,7 @@ that :func:`read_run` still reads up to its last complete chunk.
 from __future__ import annotations
 
 import json
+import time
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -124,6 +125,17 @@ class RunLogWriter:
         self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.LZ4)
         self._writer.start(profile="", library="hvsc")
         self._ids: dict[str, int] = {}
+        self._seq: dict[int, int] = {}
+        # log_time is absolute (ns since the epoch): the wall-clock start of the
+        # run plus the simulation time each message also carries in "t".
+        self.epoch_ns = time.time_ns()
+        self._writer.add_metadata(
+            "clock",
+            {
+                "start_epoch_ns": str(self.epoch_ns),
+                "log_time": "start_epoch_ns + simulation time t (s) * 1e9",
+            },
+        )
         for topic in CHANNELS:
             self.add_channel(topic, json_schema(topic))
         self._closed = False
@@ -147,13 +159,20 @@ class RunLogWriter:
             self.write(topic, t, msg)
         self._fh.flush()
 
+    def _next_seq(self, cid: int) -> int:
+        n = self._seq.get(cid, 0) + 1
+        self._seq[cid] = n
+        return n
+
     def write(self, topic: str, t_s: float, message: dict[str, Any]) -> None:
-        ns = int(round(t_s * 1e9))
+        ns = self.epoch_ns + int(round(t_s * 1e9))
+        cid = self._ids[topic]
         self._writer.add_message(
-            self._ids[topic],
+            cid,
             log_time=ns,
             publish_time=ns,
             data=orjson.dumps(message, option=orjson.OPT_SERIALIZE_NUMPY),
+            sequence=self._next_seq(cid),
         )
 
     def write_block(self, b: LogBlock) -> None:
@@ -175,7 +194,7 @@ class RunLogWriter:
         ids = [self._ids[t] for t in CHANNELS]
         for k in range(len(b.t)):
             t = float(b.t[k])
-            ns = int(round(t * 1e9))
+            ns = self.epoch_ns + int(round(t * 1e9))
             x, r, d, m = b.x[k], b.ref[k], b.diag[k], b.meas[k]
             msgs = [
                 {"t": t, "q": x[0:3], "omega": x[3:6]},
@@ -218,7 +237,13 @@ class RunLogWriter:
                     }
                 )
             for cid, msg in zip(ids, msgs, strict=True):
-                add(cid, log_time=ns, publish_time=ns, data=dumps(msg, option=opt))
+                add(
+                    cid,
+                    log_time=ns,
+                    publish_time=ns,
+                    data=dumps(msg, option=opt),
+                    sequence=self._next_seq(cid),
+                )
         self._fh.flush()
 
     def close(self) -> None:

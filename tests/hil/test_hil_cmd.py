@@ -58,8 +58,32 @@ def test_capture_decoded_with_cantools_equals_logged_values(hil_run):
         np.testing.assert_allclose(np.array(positions[n])[:k], cyl["position_measured"], atol=1e-12)
 
 
-def test_high_rate_warns_about_bus_load(tmp_path, capsys):
+def test_a_rate_the_bus_cannot_carry_is_refused_with_its_load(tmp_path, capsys):
+    load = 100 * p.bus_load(1000)
     assert main(["hil", "--rate", "1000", "--duration", "0.05", "--out", str(tmp_path),
-                 "--no-progress"]) == 0  # fmt: skip
-    captured = capsys.readouterr()
-    assert "135.8 %" in captured.out and "warning: bus load" in captured.err
+                 "--no-progress"]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{load:.0f} %" in err[0] and "--allow-overload" in err[0]
+    assert not (tmp_path / "run.mcap").exists()
+
+
+def test_an_overloaded_bus_runs_bounded_says_so_and_fails(tmp_path, capsys):
+    assert main(["hil", "--rate", "1000", "--duration", "0.3", "--out", str(tmp_path),
+                 "--no-progress", "--allow-overload"]) == 1  # fmt: skip
+    s = json.loads((tmp_path / "hil.json").read_text())
+    assert s["overloaded"] and s["fault_counts"]["overrun"] > 0
+    # The transmit queues are bounded: what did not fit was dropped, not queued.
+    assert s["frames"] < 0.3 * 1000 * 20
+    assert "warning: bus load" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags, what", [
+    (["--rate", "0"], "--rate 0"), (["--rate", "10000"], "--rate 10000"),
+    (["--rate", "nan"], "--rate nan"), (["--duration", "0"], "--duration 0"),
+    (["--bus", "nonsense"], "unknown bus"), (["--bus", "socketcan:"], "needs a channel"),
+    (["--bus", "socketcan:doesnotexist"], "no CAN interface"),
+])  # fmt: skip
+def test_bad_flags_are_one_line_errors(tmp_path, capsys, flags, what):
+    assert main(["hil", *flags, "--out", str(tmp_path), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and what in err[0]
