@@ -101,6 +101,7 @@ class NodeWatch:
     setpoints: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     spool_bad: int = 0
     step_bad_at: float = -1.0
+    step_rejects: int = 0
     sensor_fault: bool = False
     recoveries: int = 0
     config: dict[str, Any] = field(default_factory=dict)
@@ -136,6 +137,8 @@ class CanDriveLink:
         self.now = 0.0
         self.cw = p.CW_ENABLE | p.CW_ACTIVE
         self.hold_requested = False
+        self.period_s = 2e-3
+        """The cycle, as the times passed to begin_cycle show it."""
         self._parity_bad = 0
         self.residual_m = 0.0
         self._handlers: dict[int, Callable[[int, bytes], str]] = {}
@@ -389,6 +392,8 @@ class CanDriveLink:
 
     # -- per cycle ---------------------------------------------------------
     def begin_cycle(self, t: float) -> None:
+        if t > self.now:
+            self.period_s = t - self.now
         self.now = t
         for w in self.nodes.values():
             w.got1 = w.got2 = 0
@@ -433,13 +438,19 @@ class CanDriveLink:
         if ok:
             assert w.tpdo1 is not None and w.tpdo2 is not None
             t1 = w.tpdo1
-            if w.x_accepted is not None and not self.limits.step_ok(
-                t1.position_m, w.x_accepted, self.now - w.t_accepted
-            ):
+            # Checked against one cycle of full-flow motion whatever the gap
+            # since the last accepted reading (short, or the reference is reset):
+            # a reading that stays off for miss_limit cycles is a sensor fault.
+            dt = self.period_s
+            if w.x_accepted is not None and not self.limits.step_ok(t1.position_m, w.x_accepted, dt):
                 self.stats.count("position_step")
                 self.stats.frames["valid"] -= 1
                 self.stats.frames["implausible"] += 1
                 w.step_bad_at = self.now
+                w.step_rejects += 1
+                if w.step_rejects >= self.miss_limit and not w.sensor_fault:
+                    w.sensor_fault = True
+                    self.event(nid, "position jumped beyond what the valve can move: sensor fault, dropped")
                 ok = False
             elif not self.limits.spool_ok(t1.spool, w.setpoints):
                 w.spool_bad += 1
@@ -450,13 +461,15 @@ class CanDriveLink:
                 w.spool_bad = 0
         if ok:
             assert w.tpdo1 is not None and w.tpdo2 is not None
-            w.misses = 0
+            w.misses = w.step_rejects = 0
             w.x_accepted, w.t_accepted = w.tpdo1.position_m, self.now
             self._judge_status(nid, w, w.tpdo1.status_word)
             self.meas[k], self.meas[12 + k] = w.tpdo1.position_m, w.tpdo1.spool
             self.meas[4 + k], self.meas[8 + k] = w.tpdo2.p_a_pa, w.tpdo2.p_b_pa
         else:
             w.misses += 1
+            if w.misses > self.miss_limit and w.step_rejects == 0:
+                w.x_accepted = None  # silent for long: the next reading is the new reference
         w.tpdo1 = w.tpdo2 = None
         return ok
 

@@ -1,0 +1,215 @@
+"""Other nodes on the bus: foreign traffic, NMT and SDO from other nodes,
+spoofed frames. Deterministic lockstep runs on the virtual bus; each
+attack comes from a scenario fault (the segment's outside node) or from a
+second python-can node on the same virtual channel."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import can
+import numpy as np
+import pytest
+
+from controller.base import D_MODE, MODE_FOUR_LEGS, MODE_HOLD, MODE_THREE_LEGS
+from hil import protocol as p
+from hil.params import BusFault, HilParams
+from hil.run import run_lockstep
+
+WORKSPACE_DEG = 5.0
+
+
+def run(sc, *faults, bus="virtual"):
+    r = run_lockstep(sc, HilParams(faults=faults), bus, show_progress=False)
+    return r, r.summary(), r.run.rows
+
+
+def angles_deg(rows):
+    return np.degrees(np.abs(rows.x[:, :3])).max()
+
+
+def pressures_mpa(rows):
+    p_all = rows.x[:, 14:22]
+    return p_all.min() / 1e6, p_all.max() / 1e6
+
+
+@pytest.fixture(scope="module")
+def clean(hil_scenario):
+    return run(hil_scenario)
+
+
+def assert_same_trajectory(a, b):
+    assert np.array_equal(a.x, b.x)
+    assert np.array_equal(a.meas, b.meas)
+
+
+@pytest.mark.parametrize(
+    "fault",
+    [
+        BusFault(kind="foreign", cob_id=0x123, period_s=0.002, payload="0102030405060708"),
+        BusFault(kind="foreign", cob_id=0x181, period_s=0.001, payload="00", frame_format="extended"),
+        BusFault(kind="foreign", cob_id=0x181, period_s=0.002, payload="", frame_format="remote"),
+        BusFault(kind="foreign", cob_id=0x281, period_s=0.002, payload="00" * 12, frame_format="fd"),
+        BusFault(kind="foreign", cob_id=0x000, period_s=0.002, payload="0201", frame_format="extended"),
+        BusFault(kind="foreign", cob_id=0x7E0, cob_id_last=0x7FF, period_s=0.0005, payload="ff"),
+    ],
+    ids=["unused-id", "29bit-on-tpdo", "remote-on-tpdo", "fd-on-tpdo2", "29bit-nmt-stop", "range"],
+)
+def test_frames_that_are_not_the_protocols_never_change_the_run(hil_scenario, clean, fault):
+    r, s, rows = run(hil_scenario, fault)
+    assert_same_trajectory(rows, clean[2])
+    classes = s["frames_by_class"]
+    sent = s["fault_counts"].get("ok", 0) + sum(
+        1 for rec in r.segment.arbiter.records if rec.node == 255 and rec.on_wire
+    )
+    assert sent > 100
+    got = classes["foreign"] + classes["unknown"]
+    assert got == sent
+    assert classes["valid"] == clean[1]["frames_by_class"]["valid"]
+
+
+def test_a_second_node_sending_before_and_during_start_up_changes_nothing(hil_scenario, clean):
+    other = can.Bus(interface="virtual", channel="hostile", preserve_timestamps=True)
+    try:
+        for k in range(300):  # like cangen -g 2 already running at start-up
+            other.send(can.Message(arbitration_id=0x123, data=k.to_bytes(2, "little"), is_extended_id=False))
+        r, s, rows = run(hil_scenario, bus="virtual:hostile")
+    finally:
+        other.shutdown()
+    assert_same_trajectory(rows, clean[2])
+    assert s["frames_by_class"]["unknown"] == 300
+
+
+@pytest.mark.parametrize("command", [p.NMT_STOP, p.NMT_PRE_OPERATIONAL])
+def test_nmt_stop_from_another_node_fails_safe_and_the_master_restarts_the_drive(hil_scenario, command):
+    sc = hil_scenario
+    r, s, rows = run(sc, BusFault(kind="nmt", command=command, target=2, start_s=0.5))
+    mode = rows.diag[:, D_MODE]
+    k = int(0.5 / sc.period_s)
+    # The drive centred its spool at once: from the next cycle its valve input is 0.
+    assert np.all(rows.u[k + 1 : k + 3, 1] == 0.0)
+    lost, back = s["lost_at_s"]["2"], s["recovered_at_s"]["2"]
+    assert 0.5 <= lost <= 0.5 + sc.period_s
+    assert lost < back < 0.5 + 0.1
+    assert any("configured and started" in e["what"] and e["t"] > 0.5 for e in s["events"])
+    assert np.all(mode[int(back / sc.period_s) + 1 :] == MODE_FOUR_LEGS)
+    assert s["master_counters"]["foreign_nmt"] == 1 and s["unrecovered_drives"] == []
+    assert angles_deg(rows) < WORKSPACE_DEG
+
+
+@pytest.mark.parametrize("command", [p.NMT_RESET_NODE, p.NMT_RESET_COMMUNICATION])
+def test_a_reset_drive_boots_and_is_reconfigured(hil_scenario, command):
+    sc = hil_scenario
+    r, s, rows = run(sc, BusFault(kind="nmt", command=command, target=3, start_s=0.5))
+    back = s["recovered_at_s"]["3"]
+    assert 0.5 < back < 0.6
+    # The reset restored the EDS default heartbeat (100 ms); the master wrote 50 ms again.
+    assert r.segment.drives[2].node.sdo[0x1017].raw == p.HEARTBEAT_MS
+    assert any(e["what"] == "boot-up" and e["node"] == 3 for e in s["events"])
+    assert angles_deg(rows) < WORKSPACE_DEG
+
+
+def test_broadcast_nmt_stop_holds_the_platform_where_it_is(hil_scenario):
+    sc = hil_scenario
+    r, s, rows = run(sc, BusFault(kind="nmt", command=p.NMT_STOP, target=0, start_s=0.5))
+    mode = rows.diag[:, D_MODE]
+    assert mode[-1] == MODE_HOLD  # leg 4 lost: yaw uncontrollable, latched hold
+    k = int(0.5 / sc.period_s)
+    drift = np.degrees(np.abs(rows.x[k:, :3] - rows.x[k, :3])).max()
+    assert drift < 0.5 and angles_deg(rows) < WORKSPACE_DEG
+    lo, hi = pressures_mpa(rows)
+    assert lo > 0.5 and hi < 23.0
+
+
+@pytest.mark.parametrize("index", [0x2000, 0x1017])
+def test_sdo_writes_by_another_node_are_undone(hil_scenario, index):
+    sc = hil_scenario
+    r, s, rows = run(sc, BusFault(kind="sdo_write", target=1, index=index, value=0, start_s=0.5))
+    assert s["master_counters"]["config_tampered"] >= 1
+    drive = r.segment.drives[0]
+    assert drive.node.sdo[0x2000].raw == p.SETPOINT_TIMEOUT_MS
+    assert drive.node.sdo[0x1017].raw == p.HEARTBEAT_MS
+    restored = [e["t"] for e in s["events"] if "restoring" in e["what"]]
+    assert restored and restored[0] - 0.5 <= p.HEARTBEAT_MS / 1000
+
+
+def test_a_single_spoofed_fault_frame_is_contradicted_and_the_drive_kept(hil_scenario, clean):
+    sc = hil_scenario
+    r, s, rows = run(sc, BusFault(kind="spoof", cob_id=0x182, spoof_field="status_word",
+                                  value=p.STATE_FAULT, start_s=0.5, end_s=0.5 + sc.period_s))  # fmt: skip
+    assert s["master_counters"].get("fault_report_contradicted", 0) == 1
+    assert np.all(rows.diag[:, D_MODE] == MODE_FOUR_LEGS)
+    assert r.segment.drives[1].state == p.STATE_ACTIVE
+
+
+def test_a_spoofed_emcy_alone_does_not_drop_a_healthy_drive(hil_scenario):
+    sc = hil_scenario
+    r, s, rows = run(sc, BusFault(kind="foreign", cob_id=p.EMCY_BASE + 2, payload="00ff010000000000",
+                                  period_s=1.0, start_s=0.5, end_s=0.501))  # fmt: skip
+    assert s["master_counters"].get("fault_report_contradicted", 0) == 1
+    assert np.all(rows.diag[:, D_MODE] == MODE_FOUR_LEGS)
+
+
+def test_a_spoofed_reset_does_not_readmit_a_faulted_drive(hil_scenario):
+    from hvsc.scenario import FaultConfig
+
+    sc = dataclasses.replace(hil_scenario, fault=FaultConfig(leg=2, time_s=0.5, valve="block"))
+    r, s, rows = run(
+        sc,
+        BusFault(kind="foreign", cob_id=p.EMCY_BASE + 2, payload="0000000000000000", period_s=0.002, start_s=0.6),
+        BusFault(kind="spoof", cob_id=0x182, spoof_field="status_word", value=p.STATE_ACTIVE, period_s=0.002, start_s=0.6),
+    )  # fmt: skip
+    k = int(0.52 / sc.period_s)
+    assert np.all(rows.health[k:, 1] == 0.0) and "2" not in s["recovered_at_s"]
+    assert rows.diag[k, D_MODE] == MODE_THREE_LEGS
+
+
+def test_a_position_beyond_the_stroke_is_implausible(hil_scenario):
+    sc = hil_scenario
+    half = sc.plant.cylinder.stroke_m / 2
+    r, s, rows = run(sc, BusFault(kind="spoof", cob_id=0x181, spoof_field="position_m",
+                                  value=half + 0.01, start_s=0.5, end_s=0.6))  # fmt: skip
+    k = int(0.5 / sc.period_s)
+    assert s["frames_by_class"]["implausible"] >= 50
+    assert np.abs(rows.meas[k:, 0]).max() <= half
+    assert s["lost_at_s"]["1"] - 0.5 <= 3 * sc.period_s
+
+
+def test_a_negative_absolute_pressure_is_implausible(hil_scenario):
+    sc = hil_scenario
+    r, s, rows = run(sc, BusFault(kind="spoof", cob_id=0x283, spoof_field="p_a_pa", value=-1e6,
+                                  start_s=0.5, end_s=0.52))  # fmt: skip
+    assert s["frames_by_class"]["implausible"] == 10
+    assert rows.meas[:, 4 + 2].min() > -0.1e6
+
+
+@pytest.mark.parametrize("leg", [1, 4])
+def test_a_position_offset_step_on_one_leg_is_isolated_and_the_leg_dropped(hil_scenario, leg):
+    sc = hil_scenario
+    r, s, rows = run(sc, BusFault(kind="spoof", cob_id=0x180 + leg, spoof_field="position_m",
+                                  offset=0.005, start_s=0.5))  # fmt: skip
+    k = int(0.5 / sc.period_s)
+    assert s["lost_at_s"][str(leg)] - 0.5 <= 3 * sc.period_s
+    assert any("sensor fault" in e["what"] for e in s["events"])
+    assert np.all(rows.health[k + 3 :, leg - 1] == 0.0)  # latched
+    # The forged length never reached the controller: it holds the last good one.
+    assert np.all(rows.meas[k:, leg - 1] == rows.meas[k - 1, leg - 1])
+    assert angles_deg(rows) < WORKSPACE_DEG + 0.5
+
+
+def test_a_slowly_growing_offset_is_caught_by_the_sensor_parity(hil_scenario):
+    sc = hil_scenario
+    faults = [
+        BusFault(kind="spoof", cob_id=0x181, spoof_field="position_m", offset=2e-4 * (k + 1),
+                 start_s=0.5 + 0.05 * k, end_s=0.55 + 0.05 * k)
+        for k in range(20)
+    ]  # fmt: skip
+    r, s, rows = run(sc, *faults)
+    t_hold = s["safe_hold_requested_at_s"]
+    threshold_offset = r.segment.link.parity.detectable_offset_m(0)
+    # 0.2 mm more every 50 ms: the offset crosses the detectable size at
+    # 0.5 + 0.05 (ceil(size / 0.2 mm) - 1) s; detection follows within two cycles.
+    crossing = 0.5 + 0.05 * (np.ceil(threshold_offset / 2e-4 - 1e-9) - 1)
+    assert t_hold is not None and crossing <= t_hold <= crossing + 0.05 + 2 * sc.period_s
+    assert rows.diag[-1, D_MODE] == MODE_HOLD
+    assert angles_deg(rows) < WORKSPACE_DEG
