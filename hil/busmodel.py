@@ -86,10 +86,12 @@ def node_of(cob_id: int, from_controller: bool) -> int:
     return cob_id & 0x7F
 
 
-def copy_message(msg: can.Message, cls: type[can.Message] | None = None, **changes: Any) -> can.Message:
+def copy_message(
+    msg: can.Message, cls: type[can.Message] | None = None, **changes: Any
+) -> can.Message:
     """A new Message with every attribute of ``msg`` (python-can has no copy
     constructor that keeps them all), optionally changed."""
-    fields = {
+    fields: dict[str, Any] = {
         "timestamp": msg.timestamp,
         "arbitration_id": msg.arbitration_id,
         "is_extended_id": msg.is_extended_id,
@@ -121,10 +123,22 @@ class _WireMessage(can.Message):
         return copy_message(self)
 
 
+def arbitration_key(msg: can.Message) -> tuple[int, int, int, int]:
+    """Order in which frames win arbitration (lower first): the 11 base
+    identifier bits, then a standard frame before an extended one with the
+    same base (SRR/IDE recessive), then the 18 extension bits, then a data
+    frame before a remote frame (RTR recessive)."""
+    cid = msg.arbitration_id
+    if msg.is_extended_id:
+        return cid >> 18, 1, cid & 0x3FFFF, int(msg.is_remote_frame)
+    return cid, 0, 0, int(msg.is_remote_frame)
+
+
 @dataclass
 class _Pending:
     ready: float
     cob_id: int
+    prio: tuple[int, int, int, int]
     seq: int
     msg: can.Message
     target: Any
@@ -220,7 +234,11 @@ class Arbiter:
             return
         self._queued[node] = self._queued.get(node, 0) + 1
         self._seq += 1
-        self._pending.append(_Pending(ready, msg.arbitration_id, self._seq, msg, target, node, fate))
+        self._pending.append(
+            _Pending(
+                ready, msg.arbitration_id, arbitration_key(msg), self._seq, msg, target, node, fate
+            )
+        )
         if self.immediate:
             self.flush()
 
@@ -273,7 +291,9 @@ class Arbiter:
         real = self._last_payload.get(f.cob_id)
         if real is None:
             return None
-        return can.Message(arbitration_id=f.cob_id, data=forge(f.cob_id, real, f), is_extended_id=False)
+        return can.Message(
+            arbitration_id=f.cob_id, data=forge(f.cob_id, real, f), is_extended_id=False
+        )
 
     def _babble(self, f: BusFault, now: float, until: float) -> None:
         if not f.applies(now, f.node if f.node >= 0 else 0, f.babble_id):
@@ -290,19 +310,19 @@ class Arbiter:
         self.records.append(FrameRecord(now, now, t, f.babble_id, bytes(8), f.node, f"babble x{n}"))
 
     # -- the wire -----------------------------------------------------------
-    def flush(self, until: float | None = None) -> list[FrameRecord]:
+    def flush(self, until: float | None = None, max_frames: int | None = None) -> list[FrameRecord]:
         """Put pending frames on the wire in arbitration order; deliver those
-        whose transmission ends by ``until`` (all if None)."""
-        delivered = []
+        whose transmission ends by ``until`` (all if None), at most ``max_frames``."""
+        delivered: list[FrameRecord] = []
         params = self.params
-        while self._pending:
+        while self._pending and (max_frames is None or len(delivered) < max_frames):
             # Among frames ready when the bus is free, the lowest identifier wins.
             free = self.bus_free_s
             ready = [e for e in self._pending if e.ready <= free]
             if ready:
-                entry = min(ready, key=lambda e: (e.cob_id, e.seq))
+                entry = min(ready, key=lambda e: (e.prio, e.seq))
             else:
-                entry = min(self._pending, key=lambda e: (e.ready, e.cob_id, e.seq))
+                entry = min(self._pending, key=lambda e: (e.ready, e.prio, e.seq))
             start = max(free, entry.ready)
             end = start + p.message_time_s(entry.msg, params.bitrate, params.data_bitrate)
             if until is not None and end > until + 1e-12:
@@ -347,7 +367,9 @@ def _has_data(msg: can.Message) -> bool:
 
 def _one_shot(f: BusFault) -> can.Message:
     if f.kind == "nmt":
-        return can.Message(arbitration_id=p.NMT_ID, data=bytes([f.command, f.target]), is_extended_id=False)
+        return can.Message(
+            arbitration_id=p.NMT_ID, data=bytes([f.command, f.target]), is_extended_id=False
+        )
     ccs = 0x23 | ((4 - f.size) << 2)  # expedited download with size
     value = int(f.value or 0).to_bytes(4, "little")
     data = bytes([ccs]) + f.index.to_bytes(2, "little") + bytes([f.subindex]) + value
@@ -355,7 +377,8 @@ def _one_shot(f: BusFault) -> can.Message:
 
 
 def forge(cob_id: int, data: bytes, f: BusFault) -> bytes:
-    """``data`` of a drive frame with ``f.spoof_field`` set to ``f.value`` or moved by ``f.offset``."""
+    """``data`` of a drive frame with ``f.spoof_field`` set to ``f.value``
+    or moved by ``f.offset``."""
     base = cob_id & 0x780
 
     def new(old: float) -> float:
@@ -395,7 +418,7 @@ class ModeledBus(can.BusABC):
         self.is_controller = is_controller
         self.clock = clock or (lambda: 0.0)
         self.channel_info = f"modeled({inner.channel_info})"
-        super().__init__(channel=getattr(inner, "channel", None), **kwargs)
+        super().__init__(channel=getattr(inner, "channel", None) or "", **kwargs)
 
     @property
     def protocol(self) -> can.CanProtocol:

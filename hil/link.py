@@ -302,7 +302,9 @@ class CanDriveLink:
                 return
             w.config[f"0x{job.index:04X}.{job.subindex}"] = job.result
             if job.index == 0x1000 and job.value != p.DEVICE_TYPE:
-                self._config_failed(nid, f"device type 0x{job.value:08X}, expected 0x{p.DEVICE_TYPE:08X}")
+                self._config_failed(
+                    nid, f"device type 0x{job.value:08X}, expected 0x{p.DEVICE_TYPE:08X}"
+                )
 
         self.sdo.upload(nid, 0x1000, 0, check)
         self.sdo.upload(nid, 0x1008, 0, check)
@@ -377,7 +379,9 @@ class CanDriveLink:
         bad = {n: w for n, w in self.nodes.items() if w.phase != "up"}
         if bad:
             why = [e for _, n, e in self.stats.events if n in bad and "failed" in e]
-            raise StartupError(f"drive(s) {sorted(bad)}: {why[-1] if why else 'configuration did not finish'}")
+            raise StartupError(
+                f"drive(s) {sorted(bad)}: {why[-1] if why else 'configuration did not finish'}"
+            )
         for w in self.nodes.values():
             w.recoveries = 0
         return {
@@ -442,7 +446,9 @@ class CanDriveLink:
             # since the last accepted reading (short, or the reference is reset):
             # a reading that stays off for miss_limit cycles is a sensor fault.
             dt = self.period_s
-            if w.x_accepted is not None and not self.limits.step_ok(t1.position_m, w.x_accepted, dt):
+            if w.x_accepted is not None and not self.limits.step_ok(
+                t1.position_m, w.x_accepted, dt
+            ):
                 self.stats.count("position_step")
                 self.stats.frames["valid"] -= 1
                 self.stats.frames["implausible"] += 1
@@ -450,7 +456,9 @@ class CanDriveLink:
                 w.step_rejects += 1
                 if w.step_rejects >= self.miss_limit and not w.sensor_fault:
                     w.sensor_fault = True
-                    self.event(nid, "position jumped beyond what the valve can move: sensor fault, dropped")
+                    self.event(
+                        nid, "position jumped beyond what the valve can move: sensor fault, dropped"
+                    )
                 ok = False
             elif not self.limits.spool_ok(t1.spool, w.setpoints):
                 w.spool_bad += 1
@@ -528,12 +536,18 @@ class CanDriveLink:
         if len(recent) == 1:
             k, nid = recent[0]
             self.nodes[nid].sensor_fault = True
-            self.event(nid, f"position sensor disagrees (residual {self.residual_m * 1e3:.2f} mm): dropped")
+            self.event(
+                nid, f"position sensor disagrees (residual {self.residual_m * 1e3:.2f} mm): dropped"
+            )
             self._set_health(k, nid, False)
         elif not self.hold_requested:
             self.hold_requested = True
             self.stats.safe_hold_at = self.now
-            self.event(0, f"position sensors disagree (residual {self.residual_m * 1e3:.2f} mm), leg unknown: safe hold")
+            self.event(
+                0,
+                f"position sensors disagree (residual {self.residual_m * 1e3:.2f} mm), "
+                "leg unknown: safe hold",
+            )
 
     def _audit(self) -> None:
         """One read of a watched object per node every AUDIT_HEARTBEATS heartbeat periods."""
@@ -552,6 +566,7 @@ class CanDriveLink:
                     self._write_config(nid, then_start=False)
 
             self.sdo.upload(nid, index, 0, audited)
+            return  # one audit per cycle: SDO bursts would crowd the cycle's frames
 
     def send_setpoints(self, u_cmd: F64) -> None:
         for k, nid in enumerate(self.node_ids):

@@ -20,8 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hil import protocol as p
-from hil.busmodel import OUTSIDE_NODE, Arbiter, BusParams, FrameRecord, ModeledBus
 from hil.buses import ScreenCounts, open_bus, screen
+from hil.busmodel import OUTSIDE_NODE, Arbiter, BusParams, FrameRecord, ModeledBus
 from hil.drive import DriveEmulator
 from hil.link import CanDriveLink, StartupError
 from hil.machine import Machine
@@ -56,7 +56,10 @@ class LockstepSegment:
         self.period_s = period_s
         self.arbiter = Arbiter(
             BusParams(
-                bitrate=hil.bitrate, faults=hil.faults, seed=seed, tx_queue_frames=hil.tx_queue_frames
+                bitrate=hil.bitrate,
+                faults=hil.faults,
+                seed=seed,
+                tx_queue_frames=hil.tx_queue_frames,
             )
         )
         self.clock_t = -STARTUP_S
@@ -139,10 +142,11 @@ class LockstepSegment:
     # -- the wire ------------------------------------------------------------
     def _deliver(self, until: float) -> list[FrameRecord]:
         """Put pending frames on the wire until ``until`` and hand each to the
-        sides that hear it; frames sent in reaction go out in the same call."""
+        sides that hear it before the next one is arbitrated, so that frames
+        sent in reaction compete for the bus from the moment they are sent."""
         out: list[FrameRecord] = []
         while True:
-            recs = self.arbiter.flush(until)
+            recs = self.arbiter.flush(until, max_frames=1)
             if not recs:
                 return out
             out += recs

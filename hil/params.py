@@ -95,7 +95,9 @@ class BusFault:
             raise ParameterError("node", f"must be -1..127, got {self.node}")
         top = MAX_EXTENDED_ID if self.frame_format == "extended" else 0x7FF
         if not -1 <= self.cob_id <= top:
-            raise ParameterError("cob_id", f"must be -1 or an identifier 0..{top:#x}, got {self.cob_id}")
+            raise ParameterError(
+                "cob_id", f"must be -1 or an identifier 0..{top:#x}, got {self.cob_id}"
+            )
         if not 0.0 <= self.probability <= 1.0:
             raise ParameterError("probability", "must be in [0, 1]")
         if self.burst < 1:
@@ -116,7 +118,9 @@ class BusFault:
         if self.cob_id_last >= 0 and self.cob_id_last < self.cob_id:
             raise ParameterError("cob_id_last", "must not be below cob_id")
         if not self.period_s >= 1e-5:
-            raise ParameterError("period_s", f"a foreign node needs a period >= 10 us, got {self.period_s}")
+            raise ParameterError(
+                "period_s", f"a foreign node needs a period >= 10 us, got {self.period_s}"
+            )
         try:
             data = bytes.fromhex(self.payload)
         except ValueError:
@@ -150,7 +154,8 @@ class BusFault:
         node = self.cob_id & 0x7F
         if not fields or not 1 <= node <= 127:
             raise ParameterError(
-                "cob_id", f"a spoof needs a drive's TPDO1/TPDO2/EMCY/heartbeat id, got {self.cob_id}"
+                "cob_id",
+                f"a spoof needs a drive's TPDO1/TPDO2/EMCY/heartbeat id, got {self.cob_id}",
             )
         if self.spoof_field not in fields:
             raise ParameterError(
@@ -186,14 +191,19 @@ class HilParams:
         require_positive("rate_hz", self.rate_hz)
         require_positive("bitrate", self.bitrate)
         if not 10e3 <= self.bitrate <= 1e6:
-            raise ParameterError("bitrate", f"classic CAN runs at 10 kbit/s..1 Mbit/s, got {self.bitrate:g}")
+            raise ParameterError(
+                "bitrate", f"classic CAN runs at 10 kbit/s..1 Mbit/s, got {self.bitrate:g}"
+            )
         if not 1.0 <= self.rate_hz <= 5000:
             raise ParameterError(
-                "rate_hz", f"must be 1..5000 Hz (above 5 kHz no classic CAN bus carries the cycle), got {self.rate_hz:g}"
+                "rate_hz",
+                f"must be 1..5000 Hz (above 5 kHz no classic CAN bus carries the cycle), "
+                f"got {self.rate_hz:g}",
             )
         if not 1 <= self.tx_queue_frames <= 4096:
             raise ParameterError("tx_queue_frames", f"must be 1..4096, got {self.tx_queue_frames}")
         if not 1e-5 <= self.consistency_threshold_m <= 0.05:
             raise ParameterError(
-                "consistency_threshold_m", f"must be 10 um..50 mm, got {self.consistency_threshold_m}"
+                "consistency_threshold_m",
+                f"must be 10 um..50 mm, got {self.consistency_threshold_m}",
             )

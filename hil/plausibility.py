@@ -41,15 +41,17 @@ class PlausibilityLimits:
     pressure_max_pa: float
     """Relief pressure plus the relief valve's override and noise."""
     velocity_max_m_per_s: float
-    """Fastest the valve can move the piston (full opening, full supply drop, annulus area), x1.5."""
+    """Fastest the valve moves the piston (full opening and supply drop, annulus), x1.5."""
     step_margin_m: float
     spool_tolerance: float
     """How far the spool may overshoot the span of its recent setpoints."""
 
     @classmethod
     def for_cylinder(cls, cyl: CylinderParams, sensors: SensorParams) -> PlausibilityLimits:
-        q_max = cyl.rated_flow_l_per_min / 60e3 * math.sqrt(
-            cyl.supply_pressure_pa / (cyl.rated_drop_pa / 2)
+        q_max = (
+            cyl.rated_flow_l_per_min
+            / 60e3
+            * math.sqrt(cyl.supply_pressure_pa / (cyl.rated_drop_pa / 2))
         )
         noise_band = 6 * sensors.pressure_noise_pa + 2e3
         return cls(

@@ -34,8 +34,8 @@ import numpy as np
 
 from controller.base import D_MODE, N_DIAG
 from hil import protocol as p
-from hil.busmodel import FrameRecord
 from hil.buses import ScreenCounts, open_bus, screen
+from hil.busmodel import FrameRecord
 from hil.drive import DriveEmulator
 from hil.framelog import FrameLog
 from hil.link import CanDriveLink, StartupError

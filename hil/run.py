@@ -10,10 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
-import can
 import numpy as np
 
 from hil import protocol as p
@@ -44,7 +42,11 @@ class HilResult:
 
     def summary(self) -> dict[str, Any]:
         seg = self.segment
-        lat = np.array(seg.link.stats.sync_to_tpdo_s) if seg.link.stats.sync_to_tpdo_s else np.zeros(1)
+        lat = (
+            np.array(seg.link.stats.sync_to_tpdo_s)
+            if seg.link.stats.sync_to_tpdo_s
+            else np.zeros(1)
+        )
         out: dict[str, Any] = {
             "bus_load_configured_pct": 100 * self.bus_load_config,
             "bus_load_measured_pct": 100 * self.bus_load_measured,

@@ -61,10 +61,19 @@ class SdoClient:
         self.timeouts = 0
         self.aborts = 0
 
-    def upload(self, node: int, index: int, subindex: int = 0, done: Callable[[SdoJob], None] | None = None) -> SdoJob:
+    def upload(
+        self, node: int, index: int, subindex: int = 0, done: Callable[[SdoJob], None] | None = None
+    ) -> SdoJob:
         return self._add(SdoJob(node, index, subindex, None, done))
 
-    def download(self, node: int, index: int, subindex: int, data: bytes, done: Callable[[SdoJob], None] | None = None) -> SdoJob:
+    def download(
+        self,
+        node: int,
+        index: int,
+        subindex: int,
+        data: bytes,
+        done: Callable[[SdoJob], None] | None = None,
+    ) -> SdoJob:
         if not 1 <= len(data) <= 4:
             raise ValueError("expedited download carries 1-4 bytes")
         return self._add(SdoJob(node, index, subindex, bytes(data), done))
@@ -95,7 +104,9 @@ class SdoClient:
                     self._start(job, now)
                 else:
                     self.timeouts += 1
-                    self._finish(job, f"no SDO response from node {node} within {self.timeout_s * 1e3:g} ms")
+                    self._finish(
+                        job, f"no SDO response from node {node} within {self.timeout_s * 1e3:g} ms"
+                    )
         for node, q in self._queue.items():
             if q and node not in self._active:
                 self._start(q.popleft(), now)
@@ -141,7 +152,9 @@ class SdoClient:
             else:
                 job._toggle ^= 1
                 job.sent_at = now
-                self.send(p.SDO_RX_BASE + node, bytes([_UPLOAD_SEGMENT | (job._toggle << 4)]) + bytes(7))
+                self.send(
+                    p.SDO_RX_BASE + node, bytes([_UPLOAD_SEGMENT | (job._toggle << 4)]) + bytes(7)
+                )
             return True
         if data[1:4] != job.index.to_bytes(2, "little") + bytes([job.subindex]):
             return False

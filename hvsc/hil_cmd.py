@@ -169,8 +169,9 @@ def run_hil(args: argparse.Namespace) -> int:
         if key in summary:
             print(f"  {key}: {float(summary[key]):.1f}")  # type: ignore[arg-type]
     if "frames_by_class" in summary:
-        classes = summary["frames_by_class"]
-        print("  frames received by the master: " + ", ".join(f"{k} {v}" for k, v in classes.items()))  # type: ignore[union-attr]
+        classes: dict[str, int] = summary["frames_by_class"]  # type: ignore[assignment]
+        listed = ", ".join(f"{k} {v}" for k, v in classes.items())
+        print(f"  frames received by the master: {listed}")
     print(
         f"wrote {out / 'run.mcap'}, {out / 'frames.log'}, {out / 'hil.json'}, "
         f"{out / 'report.md'} and plots in {out}/"

@@ -9,8 +9,8 @@ that :func:`read_run` still reads up to its last complete chunk.
 from __future__ import annotations
 
 import json
-import time
 import struct
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path

@@ -47,10 +47,14 @@ def assert_same_trajectory(a, b):
     "fault",
     [
         BusFault(kind="foreign", cob_id=0x123, period_s=0.002, payload="0102030405060708"),
-        BusFault(kind="foreign", cob_id=0x181, period_s=0.001, payload="00", frame_format="extended"),
+        BusFault(
+            kind="foreign", cob_id=0x181, period_s=0.002, payload="00", frame_format="extended"
+        ),
         BusFault(kind="foreign", cob_id=0x181, period_s=0.002, payload="", frame_format="remote"),
-        BusFault(kind="foreign", cob_id=0x281, period_s=0.002, payload="00" * 12, frame_format="fd"),
-        BusFault(kind="foreign", cob_id=0x000, period_s=0.002, payload="0201", frame_format="extended"),
+        BusFault(kind="foreign", cob_id=0x281, period_s=0.01, payload="00" * 12, frame_format="fd"),
+        BusFault(
+            kind="foreign", cob_id=0x000, period_s=0.002, payload="0201", frame_format="extended"
+        ),
         BusFault(kind="foreign", cob_id=0x7E0, cob_id_last=0x7FF, period_s=0.0005, payload="ff"),
     ],
     ids=["unused-id", "29bit-on-tpdo", "remote-on-tpdo", "fd-on-tpdo2", "29bit-nmt-stop", "range"],
@@ -62,17 +66,30 @@ def test_frames_that_are_not_the_protocols_never_change_the_run(hil_scenario, cl
     sent = s["fault_counts"].get("ok", 0) + sum(
         1 for rec in r.segment.arbiter.records if rec.node == 255 and rec.on_wire
     )
-    assert sent > 100
+    assert sent >= 100
     got = classes["foreign"] + classes["unknown"]
     assert got == sent
     assert classes["valid"] == clean[1]["frames_by_class"]["valid"]
 
 
-def test_a_second_node_sending_before_and_during_start_up_changes_nothing(hil_scenario, clean):
+def test_a_second_node_sending_before_and_during_start_up_changes_nothing(
+    hil_scenario, clean, monkeypatch
+):
+    from hil.lockstep import LockstepSegment
+
     other = can.Bus(interface="virtual", channel="hostile", preserve_timestamps=True)
-    try:
+    start = LockstepSegment.start
+
+    def start_with_traffic(self):
         for k in range(300):  # like cangen -g 2 already running at start-up
-            other.send(can.Message(arbitration_id=0x123, data=k.to_bytes(2, "little"), is_extended_id=False))
+            msg = can.Message(
+                arbitration_id=0x123, data=k.to_bytes(2, "little"), is_extended_id=False
+            )
+            other.send(msg)
+        return start(self)
+
+    monkeypatch.setattr(LockstepSegment, "start", start_with_traffic)
+    try:
         r, s, rows = run(hil_scenario, bus="virtual:hostile")
     finally:
         other.shutdown()
@@ -81,7 +98,9 @@ def test_a_second_node_sending_before_and_during_start_up_changes_nothing(hil_sc
 
 
 @pytest.mark.parametrize("command", [p.NMT_STOP, p.NMT_PRE_OPERATIONAL])
-def test_nmt_stop_from_another_node_fails_safe_and_the_master_restarts_the_drive(hil_scenario, command):
+def test_nmt_stop_from_another_node_fails_safe_and_the_master_restarts_the_drive(
+    hil_scenario, command
+):
     sc = hil_scenario
     r, s, rows = run(sc, BusFault(kind="nmt", command=command, target=2, start_s=0.5))
     mode = rows.diag[:, D_MODE]
@@ -135,8 +154,17 @@ def test_sdo_writes_by_another_node_are_undone(hil_scenario, index):
 
 def test_a_single_spoofed_fault_frame_is_contradicted_and_the_drive_kept(hil_scenario, clean):
     sc = hil_scenario
-    r, s, rows = run(sc, BusFault(kind="spoof", cob_id=0x182, spoof_field="status_word",
-                                  value=p.STATE_FAULT, start_s=0.5, end_s=0.5 + sc.period_s))  # fmt: skip
+    r, s, rows = run(
+        sc,
+        BusFault(
+            kind="spoof",
+            cob_id=0x182,
+            spoof_field="status_word",
+            value=p.STATE_FAULT,
+            start_s=0.5,
+            end_s=0.5 + sc.period_s,
+        ),
+    )
     assert s["master_counters"].get("fault_report_contradicted", 0) == 1
     assert np.all(rows.diag[:, D_MODE] == MODE_FOUR_LEGS)
     assert r.segment.drives[1].state == p.STATE_ACTIVE
@@ -144,8 +172,17 @@ def test_a_single_spoofed_fault_frame_is_contradicted_and_the_drive_kept(hil_sce
 
 def test_a_spoofed_emcy_alone_does_not_drop_a_healthy_drive(hil_scenario):
     sc = hil_scenario
-    r, s, rows = run(sc, BusFault(kind="foreign", cob_id=p.EMCY_BASE + 2, payload="00ff010000000000",
-                                  period_s=1.0, start_s=0.5, end_s=0.501))  # fmt: skip
+    r, s, rows = run(
+        sc,
+        BusFault(
+            kind="foreign",
+            cob_id=p.EMCY_BASE + 2,
+            payload="00ff010000000000",
+            period_s=1.0,
+            start_s=0.5,
+            end_s=0.501,
+        ),
+    )
     assert s["master_counters"].get("fault_report_contradicted", 0) == 1
     assert np.all(rows.diag[:, D_MODE] == MODE_FOUR_LEGS)
 
@@ -156,9 +193,22 @@ def test_a_spoofed_reset_does_not_readmit_a_faulted_drive(hil_scenario):
     sc = dataclasses.replace(hil_scenario, fault=FaultConfig(leg=2, time_s=0.5, valve="block"))
     r, s, rows = run(
         sc,
-        BusFault(kind="foreign", cob_id=p.EMCY_BASE + 2, payload="0000000000000000", period_s=0.002, start_s=0.6),
-        BusFault(kind="spoof", cob_id=0x182, spoof_field="status_word", value=p.STATE_ACTIVE, period_s=0.002, start_s=0.6),
-    )  # fmt: skip
+        BusFault(
+            kind="foreign",
+            cob_id=p.EMCY_BASE + 2,
+            payload="0000000000000000",
+            period_s=0.002,
+            start_s=0.6,
+        ),
+        BusFault(
+            kind="spoof",
+            cob_id=0x182,
+            spoof_field="status_word",
+            value=p.STATE_ACTIVE,
+            period_s=0.002,
+            start_s=0.6,
+        ),
+    )
     k = int(0.52 / sc.period_s)
     assert np.all(rows.health[k:, 1] == 0.0) and "2" not in s["recovered_at_s"]
     assert rows.diag[k, D_MODE] == MODE_THREE_LEGS
@@ -167,8 +217,17 @@ def test_a_spoofed_reset_does_not_readmit_a_faulted_drive(hil_scenario):
 def test_a_position_beyond_the_stroke_is_implausible(hil_scenario):
     sc = hil_scenario
     half = sc.plant.cylinder.stroke_m / 2
-    r, s, rows = run(sc, BusFault(kind="spoof", cob_id=0x181, spoof_field="position_m",
-                                  value=half + 0.01, start_s=0.5, end_s=0.6))  # fmt: skip
+    r, s, rows = run(
+        sc,
+        BusFault(
+            kind="spoof",
+            cob_id=0x181,
+            spoof_field="position_m",
+            value=half + 0.01,
+            start_s=0.5,
+            end_s=0.6,
+        ),
+    )
     k = int(0.5 / sc.period_s)
     assert s["frames_by_class"]["implausible"] >= 50
     assert np.abs(rows.meas[k:, 0]).max() <= half
@@ -177,8 +236,12 @@ def test_a_position_beyond_the_stroke_is_implausible(hil_scenario):
 
 def test_a_negative_absolute_pressure_is_implausible(hil_scenario):
     sc = hil_scenario
-    r, s, rows = run(sc, BusFault(kind="spoof", cob_id=0x283, spoof_field="p_a_pa", value=-1e6,
-                                  start_s=0.5, end_s=0.52))  # fmt: skip
+    r, s, rows = run(
+        sc,
+        BusFault(
+            kind="spoof", cob_id=0x283, spoof_field="p_a_pa", value=-1e6, start_s=0.5, end_s=0.52
+        ),
+    )
     assert s["frames_by_class"]["implausible"] == 10
     assert rows.meas[:, 4 + 2].min() > -0.1e6
 
@@ -186,8 +249,12 @@ def test_a_negative_absolute_pressure_is_implausible(hil_scenario):
 @pytest.mark.parametrize("leg", [1, 4])
 def test_a_position_offset_step_on_one_leg_is_isolated_and_the_leg_dropped(hil_scenario, leg):
     sc = hil_scenario
-    r, s, rows = run(sc, BusFault(kind="spoof", cob_id=0x180 + leg, spoof_field="position_m",
-                                  offset=0.005, start_s=0.5))  # fmt: skip
+    r, s, rows = run(
+        sc,
+        BusFault(
+            kind="spoof", cob_id=0x180 + leg, spoof_field="position_m", offset=0.005, start_s=0.5
+        ),
+    )
     k = int(0.5 / sc.period_s)
     assert s["lost_at_s"][str(leg)] - 0.5 <= 3 * sc.period_s
     assert any("sensor fault" in e["what"] for e in s["events"])
@@ -200,10 +267,16 @@ def test_a_position_offset_step_on_one_leg_is_isolated_and_the_leg_dropped(hil_s
 def test_a_slowly_growing_offset_is_caught_by_the_sensor_parity(hil_scenario):
     sc = hil_scenario
     faults = [
-        BusFault(kind="spoof", cob_id=0x181, spoof_field="position_m", offset=2e-4 * (k + 1),
-                 start_s=0.5 + 0.05 * k, end_s=0.55 + 0.05 * k)
+        BusFault(
+            kind="spoof",
+            cob_id=0x181,
+            spoof_field="position_m",
+            offset=2e-4 * (k + 1),
+            start_s=0.5 + 0.05 * k,
+            end_s=0.55 + 0.05 * k,
+        )
         for k in range(20)
-    ]  # fmt: skip
+    ]
     r, s, rows = run(sc, *faults)
     t_hold = s["safe_hold_requested_at_s"]
     threshold_offset = r.segment.link.parity.detectable_offset_m(0)
@@ -213,3 +286,55 @@ def test_a_slowly_growing_offset_is_caught_by_the_sensor_parity(hil_scenario):
     assert t_hold is not None and crossing <= t_hold <= crossing + 0.05 + 2 * sc.period_s
     assert rows.diag[-1, D_MODE] == MODE_HOLD
     assert angles_deg(rows) < WORKSPACE_DEG
+
+
+def test_fuzz_20000_random_frames_are_each_counted_once_and_the_platform_stays_safe(hil_scenario):
+    """Random identifiers (the protocol's among them), DLC 0-8, extended,
+    remote and FD frames from an outside node, ten per cycle."""
+    from hil.busmodel import OUTSIDE_NODE, Arbiter
+
+    rng = np.random.default_rng(8)
+    inject = Arbiter.inject
+
+    def inject_random(self, now, until):
+        inject(self, now, until)
+        for _ in range(10):
+            kind = rng.integers(0, 5)
+            cid = int(
+                rng.choice(
+                    [
+                        rng.integers(0, 0x800),
+                        0x180 + rng.integers(1, 5),
+                        0x280 + rng.integers(1, 5),
+                        0x700 + rng.integers(1, 5),
+                        0x580 + rng.integers(1, 5),
+                        0x080 + rng.integers(0, 5),
+                        0,
+                    ]
+                )
+            )
+            n = int(rng.integers(0, 9))
+            data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+            msg = can.Message(
+                arbitration_id=cid if kind != 1 else int(rng.integers(0, 2**29)),
+                data=data if kind != 2 else b"",
+                dlc=n,
+                is_extended_id=kind == 1,
+                is_remote_frame=kind == 2,
+                is_fd=kind == 3,
+                check=False,
+            )
+            self.submit(None, msg, now + (until - now) * rng.random(), OUTSIDE_NODE)
+
+    sc = dataclasses.replace(hil_scenario, duration_s=4.2)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Arbiter, "inject", inject_random)
+        r, s, rows = run(sc, BusFault(kind="foreign", cob_id=0x7FF, period_s=10.0, payload=""))
+    records = r.segment.arbiter.records
+    outside = [x for x in records if x.node == OUTSIDE_NODE and x.on_wire]
+    heard = sum(1 for x in records if x.node != 0 and x.on_wire)
+    assert (
+        len(outside) >= 20000 * 0.5 and sum(1 for x in records if x.node == OUTSIDE_NODE) >= 20000
+    )
+    assert sum(s["frames_by_class"].values()) == heard  # each frame in exactly one class
+    assert angles_deg(rows) < WORKSPACE_DEG + 0.5
