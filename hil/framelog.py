@@ -5,8 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import can
-
 from hil.busmodel import FrameRecord
 
 FRAMES_TOPIC = "/can/frames"
@@ -59,25 +57,34 @@ def frame_message(r: FrameRecord) -> dict[str, Any]:
     }
 
 
-def write_candump(records: list[FrameRecord], path: Path, channel: str = "can0") -> int:
-    """Frames that reached the wire, as a candump -L log (python-can's writer)."""
-    n = 0
-    with can.Logger(str(path)) as writer:  # .log -> CanutilsLogWriter
-        for r in records:
-            if not r.on_wire:
-                continue
-            writer.on_message_received(
-                can.Message(
-                    timestamp=r.t_end,
-                    arbitration_id=r.cob_id,
-                    data=r.data,
-                    is_extended_id=r.extended,
-                    is_remote_frame=r.remote,
-                    is_fd=r.fd,
-                    dlc=len(r.data),
-                    channel=channel,
-                    check=False,
-                )
-            )
-            n += 1
-    return n
+def candump_line(r: FrameRecord, epoch_s: float, channel: str) -> str:
+    """One frame as ``candump -L`` prints it (can-utils lib.c, sprint_canframe):
+    ``(seconds.micros) iface ID#DATA``; 3 hex digits for 11-bit, 8 for 29-bit
+    identifiers; ``ID#R`` plus the DLC digit when non-zero for remote frames;
+    ``ID##F`` plus data for CAN FD, F the flags nibble."""
+    t = epoch_s + r.t_end
+    sec = int(t // 1)
+    usec = int(round((t - sec) * 1e6))
+    if usec == 1_000_000:
+        sec, usec = sec + 1, 0
+    ident = f"{r.cob_id:08X}" if r.extended else f"{r.cob_id:03X}"
+    if r.remote:
+        body = "R" + (f"{len(r.data):X}" if 0 < len(r.data) <= 8 else "")
+    elif r.fd:
+        body = "#0" + r.data.hex().upper()
+    else:
+        body = r.data.hex().upper()
+    return f"({sec:010d}.{usec:06d}) {channel} {ident}#{body}\n"
+
+
+def write_candump(
+    records: list[FrameRecord], path: Path, channel: str = "can0", epoch_s: float = 0.0
+) -> int:
+    """Frames that reached the wire, in time order, as a ``candump -L`` log
+    (epoch timestamps: ``epoch_s`` plus each frame's bus time)."""
+    wire = sorted((r for r in records if r.on_wire), key=lambda r: r.t_end)
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w") as fh:
+        fh.writelines(candump_line(r, epoch_s, channel) for r in wire)
+    tmp.replace(path)
+    return len(wire)

@@ -150,7 +150,9 @@ def run_hil(args: argparse.Namespace) -> int:
         except (SimulationError, StartupError) as exc:
             error = str(exc)
         else:
-            summary["candump_frames"] = write_candump(records, out / "frames.log", channel)
+            summary["candump_frames"] = write_candump(
+                records, out / "frames.log", channel, log.epoch_ns / 1e9
+            )
     finally:
         log.close()
     (out / "hil.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")

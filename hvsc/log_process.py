@@ -13,6 +13,7 @@ holds every chunk written so far (see hvsc.mcap_log).
 from __future__ import annotations
 
 import multiprocessing as mp
+import time
 import traceback
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -25,10 +26,15 @@ class LogWriterError(RuntimeError):
     """The writer process failed; the message carries its traceback."""
 
 
-def _serve(conn: Connection, path: str, chunk_size: int) -> None:
+def _serve(
+    conn: Connection, parent_end: Connection, path: str, chunk_size: int, epoch_ns: int
+) -> None:
+    # The fork copied the run's end of the pipe too: close it here, or the
+    # pipe would never report EOF when the run dies.
+    parent_end.close()
     writer = None
     try:
-        writer = RunLogWriter(path, chunk_size)
+        writer = RunLogWriter(path, chunk_size, epoch_ns)
         while True:
             try:
                 item = conn.recv()
@@ -65,11 +71,13 @@ class BackgroundRunLog:
 
     def __init__(self, path: str | Path, chunk_size: int = 32768) -> None:
         self.path = Path(path)
+        self.epoch_ns = time.time_ns()
+        """Wall-clock start of the run: log_time = epoch_ns + t * 1e9."""
         ctx = mp.get_context("fork")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
-            target=_serve, args=(child, str(self.path), chunk_size), daemon=True,
-            name="hvsc-log-writer",
+            target=_serve, args=(child, self._conn, str(self.path), chunk_size, self.epoch_ns),
+            daemon=True, name="hvsc-log-writer",
         )  # fmt: skip
         self._proc.start()
         child.close()

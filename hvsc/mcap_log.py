@@ -119,7 +119,9 @@ class LogBlock:
 class RunLogWriter:
     """Writes one run's channels, metadata and (optionally) extra channels."""
 
-    def __init__(self, path: str | Path, chunk_size: int = 32768) -> None:
+    def __init__(
+        self, path: str | Path, chunk_size: int = 32768, epoch_ns: int | None = None
+    ) -> None:
         self.path = Path(path)
         self._fh: IO[bytes] = self.path.open("wb")
         self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.LZ4)
@@ -128,7 +130,7 @@ class RunLogWriter:
         self._seq: dict[int, int] = {}
         # log_time is absolute (ns since the epoch): the wall-clock start of the
         # run plus the simulation time each message also carries in "t".
-        self.epoch_ns = time.time_ns()
+        self.epoch_ns = time.time_ns() if epoch_ns is None else epoch_ns
         self._writer.add_metadata(
             "clock",
             {
