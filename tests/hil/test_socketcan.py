@@ -75,3 +75,117 @@ def test_realtime_in_two_processes_over_socketcan(short, tmp_path):
     r = run_realtime(sc, HilParams(), "socketcan:vcan0", out_dir=tmp_path, scenario_file=scen)
     s = r.summary()
     assert s["cycles"] == 25 and np.isfinite(s["jitter_max_us"])
+
+
+# ------------------------------------------------ a shared, hostile vcan0
+
+needs_can_utils = pytest.mark.skipif(
+    shutil.which("cangen") is None or shutil.which("candump") is None,
+    reason="can-utils not installed",
+)
+
+
+class Background:
+    """A can-utils command running beside a test, stopped with SIGINT."""
+
+    def __init__(self, *cmd: str, out: Path | None = None) -> None:
+        self.fh = out.open("w") if out else subprocess.DEVNULL
+        self.proc = subprocess.Popen(list(cmd), stdout=self.fh, stderr=subprocess.DEVNULL)
+        time.sleep(0.3)  # let it open its socket
+
+    def stop(self) -> None:
+        self.proc.send_signal(signal.SIGINT)
+        self.proc.wait(timeout=10)
+        if self.fh is not subprocess.DEVNULL:
+            self.fh.close()
+
+
+@needs_can_utils
+def test_lockstep_beside_cangen_equals_the_clean_virtual_run(short):
+    gen = Background("cangen", "vcan0", "-I", "123", "-g", "2")
+    try:
+        real = run_lockstep(short, HilParams(), "socketcan:vcan0", show_progress=False)
+    finally:
+        gen.stop()
+    virt = run_lockstep(short, HilParams(), "virtual:clean", show_progress=False)
+    assert np.array_equal(real.run.rows.x, virt.run.rows.x)
+    s = real.summary()
+    assert s["frames_by_class"]["unknown"] > 0
+    assert s["frames_by_class"]["valid"] == virt.summary()["frames_by_class"]["valid"]
+
+
+PROTOCOL_BASES = (0x000, 0x080, 0x180, 0x200, 0x280, 0x580, 0x600, 0x700)
+
+
+def protocol_frames(path: Path) -> list[tuple[int, bytes]]:
+    return [
+        (m.arbitration_id, bytes(m.data))
+        for m in can.LogReader(str(path))
+        if not m.is_extended_id
+        and (m.arbitration_id in (0x000, 0x080) or m.arbitration_id & 0x780 in PROTOCOL_BASES)
+        and m.arbitration_id & 0x7F <= 4
+    ]
+
+
+@needs_can_utils
+def test_candump_of_vcan0_equals_frames_log_and_log2asc_reads_it(tmp_path):
+    from hvsc.cli import main
+
+    dump = tmp_path / "candump.log"
+    rec = Background("candump", "-L", "vcan0", out=dump)
+    gen = Background("cangen", "vcan0", "-I", "123", "-g", "2")
+    try:
+        status = main(["hil", "--bus", "socketcan:vcan0", "--duration", "0.3",
+                       "--out", str(tmp_path / "run"), "--no-progress"])  # fmt: skip
+        time.sleep(0.3)
+    finally:
+        gen.stop()
+        rec.stop()
+    assert status == 0
+    ours = protocol_frames(tmp_path / "run" / "frames.log")
+    theirs = protocol_frames(dump)
+    assert len(ours) > 500 and ours == theirs
+    line = (tmp_path / "run" / "frames.log").read_text().splitlines()[0]
+    assert line.split()[1] == "vcan0" and line.count(" ") == 2  # no per-line flag
+    asc = tmp_path / "frames.asc"
+    subprocess.run(["log2asc", "-I", str(tmp_path / "run" / "frames.log"), "-O", str(asc),
+                    "vcan0"], check=True, timeout=60)  # fmt: skip
+    assert sum(1 for x in asc.read_text().splitlines() if " Rx " in x or " Tx " in x) >= len(ours)
+
+
+@needs_can_utils
+def test_nmt_stop_sent_with_cansend_mid_run_leaves_the_platform_in_the_workspace(
+    hil_scenario, monkeypatch
+):
+    from hil.lockstep import LockstepSegment
+
+    read = LockstepSegment.read
+
+    def read_and_attack(self, x, k, t, meas_out, health_out):
+        if k == 250:  # 0.5 s: another node stops drive 2 (cansend waits until it is sent)
+            subprocess.run(["cansend", "vcan0", "000#0202"], check=True, timeout=30)
+        read(self, x, k, t, meas_out, health_out)
+
+    monkeypatch.setattr(LockstepSegment, "read", read_and_attack)
+    r = run_lockstep(hil_scenario, HilParams(), "socketcan:vcan0", show_progress=False)
+    s = r.summary()
+    assert s["master_counters"].get("foreign_nmt") == 1
+    assert 0.5 <= s["lost_at_s"]["2"] <= 0.51 and s["unrecovered_drives"] == []
+    assert np.degrees(np.abs(r.run.rows.x[:, :3])).max() < 5.5
+
+
+@needs_can_utils
+def test_realtime_over_vcan0_beside_cangen(short, tmp_path):
+    from hil.realtime import run_realtime
+
+    scen = tmp_path / "s.toml"
+    scen.write_text("duration_s = 0.5\n[disturbance]\ntorque_step_nm = [0, 0, 0]\n")
+    sc = dataclasses.replace(short, period_s=0.02, duration_s=0.5)
+    gen = Background("cangen", "vcan0", "-I", "123", "-g", "2")
+    try:
+        r = run_realtime(sc, HilParams(), "socketcan:vcan0", out_dir=tmp_path, scenario_file=scen)
+    finally:
+        gen.stop()
+    s = r.summary()
+    assert s["cycles"] == 25 and s["frames_by_class"]["unknown"] > 0
+    assert s["unrecovered_drives"] == [] and len(r.records) > 25 * 13
