@@ -14,6 +14,7 @@ shares the VSC's structure switching.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from numba import njit
@@ -50,6 +51,7 @@ from controller.nominal import M_AA, M_AB, M_LHOME, NominalModel
 from controller.vsc import ForceLoopGains, allocate_and_drive, nominal_dynamics_into, observe_into
 from plant.config import require_non_negative, require_positive
 from plant.kinematics import ik_into, make_scratch, rotation_into
+from plant.ranges import Range, check_ranges
 
 F64 = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
@@ -69,7 +71,18 @@ class PidGains:
     """Anti-windup: the integral term's contribution is kept within +-this."""
     derivative_cutoff_hz: float = 60.0
 
+    RANGES: ClassVar[dict[str, Range]] = {
+        "kp_per_m": Range(0.0, 1e5, "1/m", "position gain"),
+        "ki_per_m_s": Range(0.0, 1e7, "1/(m s)", "integral gain"),
+        "kd_s_per_m": Range(0.0, 1e3, "s/m", "derivative gain"),
+        "integral_limit": Range(0.0, 1.0, "", "valve command authority"),
+        "derivative_cutoff_hz": Range(
+            0.1, 5000.0, "Hz", "below the Nyquist rate of the fastest controller"
+        ),
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)
         for name in ("kp_per_m", "ki_per_m_s", "kd_s_per_m", "integral_limit"):
             require_non_negative(name, getattr(self, name))
         require_positive("derivative_cutoff_hz", self.derivative_cutoff_hz)
@@ -165,7 +178,16 @@ class PdGains:
     derivative_cutoff_hz: float = 60.0
     force_loop: ForceLoopGains = field(default_factory=ForceLoopGains)
 
+    RANGES: ClassVar[dict[str, Range]] = {
+        "kp_nm_per_rad": Range(0.0, 1e9, "N m/rad", "stiffness gain"),
+        "kd_nm_s_per_rad": Range(0.0, 1e8, "N m s/rad", "damping gain"),
+        "derivative_cutoff_hz": Range(
+            0.1, 5000.0, "Hz", "below the Nyquist rate of the fastest controller"
+        ),
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)
         for name in ("kp_nm_per_rad", "kd_nm_s_per_rad"):
             for i, v in enumerate(getattr(self, name)):
                 require_non_negative(f"{name}[{i}]", v)

@@ -11,13 +11,20 @@ import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Protocol
+from typing import ClassVar, Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import CubicSpline
 
-from plant.config import ConfigError, ParameterError, require_non_negative, require_positive
+from plant.config import (
+    ConfigError,
+    ParameterError,
+    read_text,
+    require_non_negative,
+    require_positive,
+)
+from plant.ranges import Range, check_ranges
 from plant.workspace import AXES, Workspace
 
 F64 = NDArray[np.float64]
@@ -51,7 +58,16 @@ class SineComponent:
     frequency_hz: Vec3 = (0.0, 0.0, 0.0)
     phase_deg: Vec3 = (0.0, 0.0, 0.0)
 
+    RANGES: ClassVar[dict[str, Range]] = {
+        "amplitude_deg": Range(0.0, 90.0, "deg", "the workspace check bounds it further"),
+        "frequency_hz": Range(
+            0.0, 20.0, "Hz", "above 20 Hz no hydraulic platform of this kind follows"
+        ),
+        "phase_deg": Range(-360.0, 360.0, "deg", "a phase"),
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)
         for i in range(3):
             require_non_negative(f"frequency_hz[{i}]", self.frequency_hz[i])
             require_non_negative(f"amplitude_deg[{i}]", self.amplitude_deg[i])
@@ -65,7 +81,14 @@ class StepSegment:
     target_deg: Vec3 = (0.0, 0.0, 0.0)
     duration_s: float = 1.0
 
+    RANGES: ClassVar[dict[str, Range]] = {
+        "time_s": Range(0.0, 3600.0, "s", "within the longest run"),
+        "target_deg": Range(-90.0, 90.0, "deg", "the workspace check bounds it further"),
+        "duration_s": Range(1e-3, 600.0, "s", "an S-curve move"),
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)
         require_non_negative("time_s", self.time_s)
         require_positive("duration_s", self.duration_s)
 
@@ -77,7 +100,10 @@ class ReferenceConfig:
     kind = "sine"      one sine per axis (amplitude_deg, frequency_hz, phase_deg)
     kind = "multisine" sum of ``[[reference.components]]``
     kind = "steps"     S-curve moves ``[[reference.steps]]`` from ``offset_deg``
-    kind = "csv"       trajectory file ``path`` (time_s, psi_deg, theta_deg, phi_deg)
+    kind = "csv"       trajectory file ``path``: rows time_s, psi_deg, theta_deg,
+                       phi_deg; with ``header = true`` the first line must be
+                       exactly those names, with false (default) every
+                       non-comment line is data
 
     Sines are faded in over ``ramp_s`` with the S-curve envelope; all kinds
     add ``offset_deg``.
@@ -92,8 +118,21 @@ class ReferenceConfig:
     components: tuple[SineComponent, ...] = field(default_factory=tuple)
     steps: tuple[StepSegment, ...] = field(default_factory=tuple)
     path: str = ""
+    header: bool = False
+    """csv: whether the file's first line is the header time_s,psi_deg,theta_deg,phi_deg."""
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "amplitude_deg": Range(0.0, 90.0, "deg", "the workspace check bounds it further"),
+        "frequency_hz": Range(
+            0.0, 20.0, "Hz", "above 20 Hz no hydraulic platform of this kind follows"
+        ),
+        "phase_deg": Range(-360.0, 360.0, "deg", "a phase"),
+        "offset_deg": Range(-90.0, 90.0, "deg", "the workspace check bounds it further"),
+        "ramp_s": Range(0.0, 600.0, "s", "fade-in"),
+    }
 
     def __post_init__(self) -> None:
+        check_ranges(self)
         require_non_negative("ramp_s", self.ramp_s)
         SineComponent(self.amplitude_deg, self.frequency_hz, self.phase_deg)
         if self.kind == "multisine" and not self.components:
@@ -165,19 +204,28 @@ class CsvTrajectory:
     q_rad: F64
 
     @classmethod
-    def load(cls, path: str | Path, workspace: Workspace | None = None) -> CsvTrajectory:
-        """Read ``time_s, psi_deg, theta_deg, phi_deg`` rows (a header line is
-        allowed); reject non-numeric cells, non-increasing time and poses
-        outside the workspace, naming the file, line and column."""
+    def load(
+        cls, path: str | Path, workspace: Workspace | None = None, header: bool = False
+    ) -> CsvTrajectory:
+        """Read ``time_s, psi_deg, theta_deg, phi_deg`` rows (with ``header``
+        the first line must be exactly these names); reject non-numeric cells,
+        non-increasing time and poses outside the workspace, naming the file,
+        line and column."""
         ws = workspace or Workspace()
         p = Path(path)
-        try:
-            text = p.read_text()
-        except OSError as exc:
-            raise ConfigError(str(p), "", f"cannot read trajectory: {exc.strerror}") from None
+        text = read_text(p, "trajectory")
         rows: list[list[float]] = []
         columns = ("time_s", "psi_deg", "theta_deg", "phi_deg")
-        for lineno, row in enumerate(csv.reader(text.splitlines()), start=1):
+        lines = text.splitlines()
+        if header:
+            first = [c.strip().lower() for c in next(csv.reader(lines[:1]), [])]
+            if first != list(columns):
+                got = repr(lines[0][:80]) if lines else "an empty file"
+                raise ConfigError(
+                    str(p), "line 1", f"header must be {','.join(columns)}, got {got}"
+                )
+            lines[0] = ""
+        for lineno, row in enumerate(csv.reader(lines), start=1):
             if not row or all(not c.strip() for c in row) or row[0].lstrip().startswith("#"):
                 continue
             if len(row) != 4:
@@ -185,9 +233,13 @@ class CsvTrajectory:
             try:
                 vals = [float(c) for c in row]
             except ValueError:
-                if not rows and lineno == 1:
-                    continue  # header
                 bad = next(i for i, c in enumerate(row) if not _is_float(c))
+                if lineno == 1 and not header:
+                    raise ConfigError(
+                        str(p),
+                        f"line 1, {columns[bad]}",
+                        f"not a number: {row[bad]!r} (a header line needs header = true)",
+                    ) from None
                 raise ConfigError(
                     str(p), f"line {lineno}, {columns[bad]}", f"not a number: {row[bad]!r}"
                 ) from None
@@ -237,7 +289,8 @@ def build_reference(cfg: ReferenceConfig, workspace: Workspace, base_dir: Path) 
     if cfg.kind == "steps":
         return SmoothSteps(cfg.steps, cfg.offset_deg)
     path = Path(cfg.path)
-    return CsvTrajectory.load(path if path.is_absolute() else base_dir / path, workspace)
+    full = path if path.is_absolute() else base_dir / path
+    return CsvTrajectory.load(full, workspace, cfg.header)
 
 
 def check_inside_workspace(q: F64, workspace: Workspace, source: str) -> None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from numba import njit
@@ -63,6 +64,7 @@ from controller.force_loop import force_command
 from controller.nominal import M_AA, M_AB, M_COM, M_FMAX, M_FMIN, M_IM, M_LHOME, M_MG, NominalModel
 from plant.config import ParameterError, require_non_negative, require_positive
 from plant.kinematics import ik_into, make_scratch, matmul43_33_into, rate_map_into, rotation_into
+from plant.ranges import Range, check_ranges
 
 F64 = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
@@ -90,7 +92,15 @@ class ForceLoopGains:
     force_margin: float = 0.9
     """Fraction of the achievable force range the allocation may use."""
 
+    RANGES: ClassVar[dict[str, Range]] = {
+        "gain_per_kn": Range(1e-6, 10.0, "1/kN", "spool command per kN of force error"),
+        "feedforward": Range(0.0, 2.0, "", "weight of the load-flow feed-forward"),
+        "preload_n": Range(0.0, 1e6, "N", "internal preload"),
+        "force_margin": Range(0.01, 1.0, "", "fraction of the force range"),
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)
         require_positive("gain_per_kn", self.gain_per_kn)
         require_non_negative("feedforward", self.feedforward)
         if not 0.0 < self.force_margin <= 1.0:
@@ -113,7 +123,18 @@ class VscGains:
     """Cut-off of the filtered derivative that estimates qdot."""
     force_loop: ForceLoopGains = field(default_factory=ForceLoopGains)
 
+    RANGES: ClassVar[dict[str, Range]] = {
+        "lambda_per_s": Range(0.01, 1e4, "1/s", "sliding-surface slope below the sampling rate"),
+        "switching_nm": Range(0.0, 1e7, "N m", "switching gain"),
+        "boundary_layer_rad_s": Range(1e-6, 100.0, "rad/s", "boundary layer width"),
+        "damping_nm_s": Range(0.0, 1e8, "N m s/rad", "linear damping"),
+        "derivative_cutoff_hz": Range(
+            0.1, 5000.0, "Hz", "below the Nyquist rate of the fastest controller"
+        ),
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)
         for name in ("lambda_per_s", "boundary_layer_rad_s"):
             for i, v in enumerate(getattr(self, name)):
                 require_positive(f"{name}[{i}]", v)

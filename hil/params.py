@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import ClassVar, Literal
 
 from plant.config import ParameterError, require_non_negative, require_positive
+from plant.ranges import Range, check_ranges
 
 FaultKind = Literal[
     "drop",
@@ -90,7 +91,19 @@ class BusFault:
     spoof_field: str = ""
     """spoof: the field of the frame to forge (see SPOOF_FIELDS)."""
 
+    RANGES: ClassVar[dict[str, Range]] = {
+        "start_s": Range(0.0, 3600.0, "s", "within the longest run"),
+        "end_s": Range(0.0, 1e9, "s", "end of the fault window"),
+        "delay_s": Range(0.0, 10.0, "s", "frame delays"),
+        "jitter_s": Range(0.0, 10.0, "s", "frame jitter"),
+        "period_s": Range(
+            0.0, 3600.0, "s", "interval of injected frames (10 us at least when used)"
+        ),
+        "offset": Range(-1e9, 1e9, "", "forged field offset (SI units of the field)"),
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)
         if not -1 <= self.node <= 127:
             raise ParameterError("node", f"must be -1..127, got {self.node}")
         top = MAX_EXTENDED_ID if self.frame_format == "extended" else 0x7FF
@@ -187,7 +200,15 @@ class HilParams:
     allow_overload: bool = False
     """Run even when the cyclic traffic exceeds the bus capacity."""
 
+    RANGES: ClassVar[dict[str, Range]] = {
+        "rate_hz": Range(1.0, 5000.0, "Hz", "above 5 kHz no classic CAN bus carries the cycle"),
+        "bitrate": Range(10e3, 1e6, "bit/s", "classic CAN bit rates"),
+        "tx_queue_frames": Range(1, 4096, "frames", "a CAN controller and driver queue"),
+        "consistency_threshold_m": Range(1e-5, 0.05, "m", "leg-length parity threshold"),
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)
         require_positive("rate_hz", self.rate_hz)
         require_positive("bitrate", self.bitrate)
         if not 10e3 <= self.bitrate <= 1e6:

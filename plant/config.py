@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import stat
 import tomllib
 import types
 import typing
@@ -73,18 +74,54 @@ def require_finite(field: str, value: float) -> None:
         raise ParameterError(field, f"must be finite, got {value!r}")
 
 
-def read_toml(path: str | Path) -> dict[str, Any]:
-    """Parse a TOML file, turning I/O and syntax errors into ConfigError."""
-    p = Path(path)
+MAX_INPUT_BYTES = 64 * 2**20
+"""Largest input file read (scenarios, plant files, trajectories)."""
+
+
+def read_text(path: str | Path, what: str = "file", limit: int = MAX_INPUT_BYTES) -> str:
+    """The UTF-8 text of a regular file of at most ``limit`` bytes (a leading
+    byte-order mark is dropped); anything else is a ConfigError that says why.
+    A FIFO, a device such as /dev/zero or a folder is refused before it is
+    opened, so reading never blocks or fills the memory."""
+    name = str(path)
+    if "\0" in name:
+        raise ConfigError(repr(name), "", f"the {what} path contains a NUL byte")
+    p = Path(name)
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise ConfigError(name, "", f"{what} not found") from None
+    except OSError as exc:
+        raise ConfigError(name, "", f"cannot read the {what}: {exc.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+        raise ConfigError(name, "", f"the {what} is {kind}")
+    if st.st_size > limit:
+        raise ConfigError(name, "", f"the {what} is {st.st_size} bytes, more than {limit}")
     try:
         with p.open("rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(str(p), "", "file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(p), "", f"invalid TOML: {exc}") from None
+            data = fh.read(limit + 1)
     except OSError as exc:
-        raise ConfigError(str(p), "", f"cannot read: {exc.strerror}") from None
+        raise ConfigError(name, "", f"cannot read the {what}: {exc.strerror}") from None
+    if len(data) > limit:
+        raise ConfigError(name, "", f"the {what} is more than {limit} bytes")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            name, "", f"not UTF-8 text (byte 0x{data[exc.start]:02X} at offset {exc.start})"
+        ) from None
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file, turning I/O and syntax errors into ConfigError."""
+    text = read_text(path, "file")
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), "", f"invalid TOML: {exc}") from None
+    except RecursionError:
+        raise ConfigError(str(path), "", "invalid TOML: nested too deeply") from None
 
 
 def load_toml(cls: type[T], path: str | Path, table: str | None = None) -> T:

@@ -9,11 +9,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import cached_property
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
 
 from plant.config import ParameterError, require_finite, require_positive
+from plant.ranges import Range, check_ranges
 
 Vec3 = tuple[float, float, float]
 
@@ -52,7 +54,19 @@ class Geometry:
     leg4_home_length_m: float = 0.60
     """Home length L4 of the horizontal yaw leg."""
 
+    RANGES: ClassVar[dict[str, Range]] = {
+        "r_base_m": Range(0.02, 20.0, "m", "base circles of real platforms"),
+        "r_platform_m": Range(0.02, 20.0, "m", "platform circles of real platforms"),
+        "h_base_m": Range(0.02, 20.0, "m", "base plane below the centre"),
+        "h_platform_m": Range(-20.0, 20.0, "m", "platform plane about the centre"),
+        "beta_deg": Range(-360.0, 360.0, "deg", "an angle on the circle"),
+        "gamma_deg": Range(-360.0, 360.0, "deg", "an angle on the circle"),
+        "alpha4_deg": Range(-360.0, 360.0, "deg", "an angle on the circle"),
+        "leg4_home_length_m": Range(0.02, 20.0, "m", "cylinders of real platforms"),
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)
         require_positive("r_base_m", self.r_base_m)
         require_positive("r_platform_m", self.r_platform_m)
         require_positive("h_base_m", self.h_base_m)

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 from numba import njit
 
 from plant.config import ParameterError, require_non_negative, require_positive
+from plant.ranges import Range, check_ranges
 
 _L_PER_MIN = 1e-3 / 60.0
 
@@ -55,7 +57,38 @@ class CylinderParams:
     end_stop_stiffness_n_per_m: float = 1e9
     end_stop_damping_n_s_per_m: float = 2e6
 
+    RANGES: ClassVar[dict[str, Range]] = {
+        "bore_m": Range(0.005, 1.0, "m", "industrial cylinder bores"),
+        "rod_m": Range(0.002, 0.9, "m", "industrial rod diameters"),
+        "stroke_m": Range(0.005, 5.0, "m", "industrial strokes"),
+        "dead_volume_m3": Range(1e-8, 1.0, "m^3", "hoses and ports"),
+        "bulk_modulus_pa": Range(1e8, 3e9, "Pa", "mineral oil with air to water-glycol"),
+        "air_fraction": Range(0.0, 0.49, "", "entrained air volume fraction"),
+        "supply_pressure_pa": Range(1e6, 70e6, "Pa", "servo hydraulics runs at 1-70 MPa"),
+        "tank_pressure_pa": Range(1e4, 2e6, "Pa", "return line pressure"),
+        "relief_pressure_pa": Range(1.1e6, 80e6, "Pa", "relief above supply"),
+        "vapour_pressure_pa": Range(0.0, 1e5, "Pa", "absolute vapour pressure of oil"),
+        "rated_flow_l_per_min": Range(
+            0.1, 5000.0, "L/min", "servo valves from micro to main stage"
+        ),
+        "rated_drop_pa": Range(1e5, 35e6, "Pa", "catalogue rating drops"),
+        "laminar_drop_pa": Range(1e2, 5e6, "Pa", "smoothing width of the orifice law"),
+        "spool_frequency_hz": Range(1.0, 1000.0, "Hz", "servo and proportional valve bandwidths"),
+        "spool_damping": Range(0.05, 5.0, "", "valve spool damping ratios"),
+        "leakage_m3_per_s_pa": Range(0.0, 1e-9, "m^3/(s Pa)", "cross-piston leakage"),
+        "viscous_n_s_per_m": Range(0.0, 1e7, "N s/m", "seal and load damping"),
+        "coulomb_n": Range(0.0, 1e5, "N", "seal friction"),
+        "stribeck_peak_n": Range(0.0, 1e5, "N", "breakaway above Coulomb"),
+        "stribeck_velocity_m_per_s": Range(1e-5, 1.0, "m/s", "Stribeck velocities"),
+        "friction_smoothing_m_per_s": Range(1e-6, 0.1, "m/s", "smoothing of the Coulomb sign"),
+        "end_stop_stiffness_n_per_m": Range(
+            1e5, 1e12, "N/m", "end stops; the plant step must resolve them"
+        ),
+        "end_stop_damping_n_s_per_m": Range(0.0, 1e9, "N s/m", "end-stop damping"),
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)
         for name in (
             "bore_m", "rod_m", "stroke_m", "dead_volume_m3", "bulk_modulus_pa",
             "supply_pressure_pa", "tank_pressure_pa", "relief_pressure_pa",

@@ -15,10 +15,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 from plant.config import ParameterError, build, read_toml, require_positive
 from plant.geometry import Geometry
 from plant.hydraulics import CylinderParams
+from plant.ranges import Range, check_ranges
 from plant.rigid_body import Payload
 from plant.sensors import SensorParams
 from plant.workspace import Workspace
@@ -33,7 +35,19 @@ class SimulationParams:
     seed: int = 0
     """Seed of the sensor noise."""
 
+    RANGES: ClassVar[dict[str, Range]] = {
+        "step_s": Range(
+            1e-6,
+            2e-3,
+            "s",
+            "the RK4 step must resolve the spool and the hydraulic modes; "
+            "below 1 us a run takes hours",
+        ),
+        "seed": Range(0, 2**63 - 1, "", "a non-negative 64-bit seed"),
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)
         require_positive("step_s", self.step_s)
         if self.step_s > 2e-3:
             raise ParameterError("step_s", f"{self.step_s} s cannot resolve the 120 Hz spool")

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
 from plant.config import ParameterError, require_finite, require_positive
+from plant.ranges import Range, check_ranges
 
 Vec3 = tuple[float, float, float]
 GRAVITY_M_PER_S2 = 9.81
@@ -27,7 +29,14 @@ class Payload:
         300.0, 300.0, 200.0, 0.0, 0.0, 0.0,
     )  # fmt: skip
 
+    RANGES: ClassVar[dict[str, Range]] = {
+        "mass_kg": Range(1.0, 1e5, "kg", "a desk rig to a flight-simulator cabin"),
+        "com_m": Range(-5.0, 5.0, "m", "centre of mass near the platform"),
+        "inertia_kg_m2": Range(-1e6, 1e6, "kg m^2", "moments of such payloads"),
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)
         require_positive("mass_kg", self.mass_kg)
         for i, c in enumerate(self.com_m):
             require_finite(f"com_m[{i}]", c)

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from numba import njit
 
 from plant.config import require_finite, require_non_negative
 from plant.kinematics import ik_into, rotation_into
+from plant.ranges import Range, check_ranges
 
 Vec4 = tuple[float, float, float, float]
 
@@ -27,7 +29,21 @@ class SensorParams:
     spool_noise: float = 1e-3
     """Standard deviation of the normalised spool position reading."""
 
+    RANGES: ClassVar[dict[str, Range]] = {
+        "position_resolution_m": Range(
+            0.0, 1e-3, "m", "position transducers resolve 0.1 um to 1 mm"
+        ),
+        "position_noise_m": Range(0.0, 1e-3, "m", "position transducer noise"),
+        "pressure_noise_pa": Range(
+            0.0, 1e6, "Pa", "pressure transducer noise (1 MPa is already 5 % of supply)"
+        ),
+        "pressure_a_offset_pa": Range(-5e6, 5e6, "Pa", "transducer offsets"),
+        "pressure_b_offset_pa": Range(-5e6, 5e6, "Pa", "transducer offsets"),
+        "spool_noise": Range(0.0, 0.1, "", "normalised spool position noise"),
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)
         require_non_negative("position_resolution_m", self.position_resolution_m)
         require_non_negative("position_noise_m", self.position_noise_m)
         require_non_negative("pressure_noise_pa", self.pressure_noise_pa)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -10,6 +11,7 @@ from numpy.typing import NDArray
 from plant.config import ParameterError, require_positive
 from plant.geometry import Geometry
 from plant.indices import Indices, performance_indices
+from plant.ranges import Range, check_ranges
 
 F64 = NDArray[np.float64]
 AXES = ("psi", "theta", "phi")
@@ -23,7 +25,18 @@ class Workspace:
     theta_deg: tuple[float, float] = (-3.0, 3.0)
     phi_deg: tuple[float, float] = (-5.0, 5.0)
 
+    RANGES: ClassVar[dict[str, Range]] = {
+        "psi_deg": Range(
+            -45.0, 45.0, "deg", "beyond 45 deg a 4-SPS/S platform is singular or its legs collide"
+        ),
+        "theta_deg": Range(
+            -45.0, 45.0, "deg", "beyond 45 deg a 4-SPS/S platform is singular or its legs collide"
+        ),
+        "phi_deg": Range(-90.0, 90.0, "deg", "yaw of a one-cylinder yaw drive"),
+    }
+
     def __post_init__(self) -> None:
+        check_ranges(self)
         for name in AXES:
             lo, hi = getattr(self, f"{name}_deg")
             if not lo <= hi:

@@ -77,7 +77,7 @@ def write_csv(tmp_path, text):
 def test_csv_trajectory_interpolates_its_points(tmp_path):
     p = write_csv(tmp_path, "time_s,psi_deg,theta_deg,phi_deg\n0,0,0,0\n1,1,0.5,-1\n2,2,1,-2\n"
                   "3,1,0,0\n")  # fmt: skip
-    ref = CsvTrajectory.load(p)
+    ref = CsvTrajectory.load(p, header=True)
     q, qd, _ = ref.evaluate(np.array([0.0, 1.0, 2.0, 3.0, 10.0]))
     np.testing.assert_allclose(np.degrees(q[:4]), [[0, 0, 0], [1, 0.5, -1], [2, 1, -2], [1, 0, 0]],
                                atol=1e-12)  # fmt: skip
@@ -94,6 +94,10 @@ def test_csv_trajectory_interpolates_its_points(tmp_path):
         ("0,0,0\n", "line 1", "expected 4 columns"),
         ("0,0,0,0\n", "", "at least two rows"),
         ("0,0,0,0\n1,0,0,nan\n", "line 2, phi_deg", "finite"),
+        # A header the file was not declared to have, a BOM-typo header: never silently dropped.
+        ("time_s,psi_deg,theta_deg,phi_deg\n0,0,0,0\n1,0,0,0\n", "line 1, time_s", "header = true"),
+        ("\ufeff0,0,0,0\n1,0,0,O\n", "line 2, phi_deg", "not a number"),
+        ("tme_s,0,0,0\n0,0,0,0\n1,0,0,0\n", "line 1, time_s", "not a number"),
     ],
 )
 def test_bad_csv_names_line_and_column(tmp_path, text, where, message):
@@ -102,3 +106,14 @@ def test_bad_csv_names_line_and_column(tmp_path, text, where, message):
         CsvTrajectory.load(p)
     assert info.value.field == where and message in info.value.message
     assert str(p) in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [("time_s,psi,theta,phi\n0,0,0,0\n1,0,0,0\n", "header must be"), ("", "empty file")],
+)
+def test_a_declared_header_must_be_exactly_the_columns(tmp_path, text, message):
+    p = write_csv(tmp_path, text)
+    with pytest.raises(ConfigError, match=message) as info:
+        CsvTrajectory.load(p, header=True)
+    assert info.value.field == "line 1"

@@ -34,16 +34,16 @@ def write(tmp_path, text):
     ("text", "field", "message"),
     [
         ("duration = 3\n", "duration", "unknown key"),
-        ("duration_s = -1\n", "duration_s", "positive"),
+        ("duration_s = -1\n", "duration_s", "outside [0.001, 3600] s"),
         ("controller = 'lqr'\n", "controller", "must be one of"),
         ("period_s = 1.5e-4\n", "period_s", "whole multiple"),
         ("[fault]\nleg = 5\n", "fault.leg", "1-4"),
         ("[reference]\nkind = 'csv'\n", "reference.path", "needs the trajectory"),
         ("[reference]\nkind = 'multisine'\n", "reference.components", "needs"),
         ("[reference]\namplitude_deg = [1, 1]\n", "reference.amplitude_deg", "3 elements"),
-        ("[vsc]\nlambda_per_s = [0, 1, 1]\n", "vsc.lambda_per_s[0]", "positive"),
-        ("[vsc.force_loop]\nforce_margin = 1.5\n", "vsc.force_loop.force_margin", "(0, 1]"),
-        ("[plant.payload]\nmass_kg = 0\n", "plant.payload.mass_kg", "positive"),
+        ("[vsc]\nlambda_per_s = [0, 1, 1]\n", "vsc.lambda_per_s[0]", "outside"),
+        ("[vsc.force_loop]\nforce_margin = 1.5\n", "vsc.force_loop.force_margin", "outside"),
+        ("[plant.payload]\nmass_kg = 0\n", "plant.payload.mass_kg", "outside [1, 100000] kg"),
         ("[nominal.cylinder]\nbore_m = 0.01\n", "nominal.cylinder.rod_m", "thinner"),
         ("[[reference.steps]]\ntime_s = 1\ntarget = [1, 1, 1]\n", "reference.steps[0].target",
          "unknown key"),
@@ -60,9 +60,9 @@ def test_bad_scenarios_name_the_field_and_file(tmp_path, text, field, message):
 
 def test_reference_outside_the_workspace_is_rejected(tmp_path):
     p = write(tmp_path, "[reference]\namplitude_deg = [4.0, 1.0, 1.0]\n")
-    sc, base = load_scenario(p)
-    with pytest.raises(ConfigError, match="psi reaches .* outside the workspace"):
-        reference_samples(sc, str(base))
+    with pytest.raises(ConfigError, match="psi reaches .* outside the workspace") as info:
+        load_scenario(p)  # at load time, before anything runs
+    assert info.value.field == "reference.amplitude_deg[0]"
 
 
 def test_csv_reference_relative_to_the_scenario(tmp_path):
