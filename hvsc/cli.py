@@ -1,4 +1,11 @@
-"""Command-line entry point `hvsc`."""
+"""Command-line entry point `hvsc`.
+
+Every error is one line on stderr that names the problem (file, field,
+flag or folder): exit status 2 for bad input, 1 for a run that failed,
+130 / 143 for a run stopped by SIGINT / SIGTERM (after its log was
+finished and the report of what was logged written). A traceback only
+with ``--debug``.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +14,8 @@ import sys
 from collections.abc import Sequence
 
 from hvsc import __version__
+from hvsc.outputs import OutputError
+from hvsc.signals import Terminated, sigterm_raises
 from plant.config import ConfigError, ParameterError
 
 
@@ -18,6 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Simulator for the redundantly actuated 4-SPS/S hydraulic platform.",
     )
     parser.add_argument("--version", action="version", version=f"hvsc {__version__}")
+    parser.add_argument(
+        "--debug", action="store_true", help="show the traceback of an unexpected error"
+    )
     sub = parser.add_subparsers(title="subcommands", metavar="COMMAND", required=True)
     indices_cmd.add_parser(sub)
     linearize_cmd.add_parser(sub)
@@ -30,13 +42,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args))
-    except (ConfigError, ParameterError) as exc:
+        with sigterm_raises():
+            return int(args.func(args))
+    except (ConfigError, ParameterError, OutputError) as exc:
         print(f"hvsc: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("hvsc: interrupted", file=sys.stderr)
+        print("hvsc: interrupted (SIGINT)", file=sys.stderr)
         return 130
+    except Terminated:
+        print("hvsc: terminated (SIGTERM)", file=sys.stderr)
+        return 143
+    except Exception as exc:
+        if args.debug:
+            raise
+        what = str(exc).strip().splitlines()
+        print(
+            f"hvsc: error: {type(exc).__name__}: {what[-1] if what else ''} "
+            "(run with --debug for the traceback)",
+            file=sys.stderr,
+        )
+        return 1
 
 
 if __name__ == "__main__":

@@ -8,11 +8,13 @@ import json
 import sys
 from pathlib import Path
 
-from hvsc.log_process import BackgroundRunLog
-from hvsc.mcap_log import read_run
+from hvsc.log_process import BackgroundRunLog, LogWriterError
+from hvsc.mcap_log import LogFormatError, read_run
+from hvsc.outputs import prepare_out, write_text_atomic
 from hvsc.report import write_report
 from hvsc.run_cmd import print_summary, run_metadata
 from hvsc.scenario import default_scenario_path, load_scenario
+from hvsc.signals import Terminated
 from plant.model import SimulationError
 
 
@@ -103,8 +105,7 @@ def run_hil(args: argparse.Namespace) -> int:
             "frames will be late or lost",
             file=sys.stderr,
         )
-    out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_out(args.out)
     from hvsc.closed_loop import make_controller
 
     controller = make_controller(scenario, args.controller)
@@ -113,6 +114,7 @@ def run_hil(args: argparse.Namespace) -> int:
     summary: dict[str, object] = {}
     channel = args.bus.partition(":")[2] or ("hvsc" if args.bus.startswith("virtual") else "can0")
     final_mode = None
+    stop: BaseException | None = None
     try:
         for name, data in run_metadata(scenario, source, controller).items():
             log.add_metadata(name, data)
@@ -147,16 +149,25 @@ def run_hil(args: argparse.Namespace) -> int:
                 summary = rt.summary()
                 records = rt.records
                 final_mode = rt.final_mode
-        except (SimulationError, StartupError) as exc:
+        except (SimulationError, StartupError, LogWriterError) as exc:
             error = str(exc)
+        except (KeyboardInterrupt, Terminated) as exc:
+            stop = exc
+            error = f"stopped by {'SIGINT' if isinstance(exc, KeyboardInterrupt) else 'SIGTERM'}"
         else:
             summary["candump_frames"] = write_candump(
                 records, out / "frames.log", channel, log.epoch_ns / 1e9
             )
     finally:
-        log.close()
-    (out / "hil.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
-    metrics = write_report([read_run(out / "run.mcap")], out)
+        try:
+            log.close()
+        except LogWriterError as exc:
+            error = error or str(exc)
+    write_text_atomic(out / "hil.json", json.dumps(summary, indent=2, default=float) + "\n")
+    try:
+        metrics = write_report([read_run(out / "run.mcap")], out)
+    except (LogFormatError, OSError) as exc:
+        return _fail(f"{error or ''} {exc}".strip(), 1)
     print_summary(metrics)
     for key in (
         "bus_load_measured_pct",
@@ -178,6 +189,9 @@ def run_hil(args: argparse.Namespace) -> int:
         f"wrote {out / 'run.mcap'}, {out / 'frames.log'}, {out / 'hil.json'}, "
         f"{out / 'report.md'} and plots in {out}/"
     )
+    if stop is not None:
+        print(f"hvsc hil: {error}: the log and report cover the run up to then", file=sys.stderr)
+        return 130 if isinstance(stop, KeyboardInterrupt) else 143
     if error:
         return _fail(error, 1)
     lost = summary.get("unrecovered_drives") or []

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hvsc.outputs import prepare_out, save_png, write_text_atomic
 from hvsc.progress import progress
 from plant.indices import performance_indices
 from plant.kinematics import jacobian
@@ -50,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         )
     cfg = load_plant_config(args.config)
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_out(out)
     t0 = time.perf_counter()
     stages = ["table rows", "grid statistics", *[f"map theta={t:g}" for t in MAP_THETAS_DEG]]
     rows: list[TableRow] = []
@@ -69,8 +70,8 @@ def run(args: argparse.Namespace) -> int:
             maps.append(write_map(cfg, theta, args.step, out))
     write_csv(rows, out / "tables.csv")
     md = markdown_table(rows)
-    (out / "tables.md").write_text(md)
-    (out / "indices.json").write_text(json.dumps(stats, indent=2) + "\n")
+    write_text_atomic(out / "tables.md", md)
+    write_text_atomic(out / "indices.json", json.dumps(stats, indent=2) + "\n")
     print(text_table(rows))
     print()
     print(md)
@@ -167,6 +168,5 @@ def write_map(cfg: PlantConfig, theta_deg: float, step_deg: float, out: Path) ->
         ax.set_title(title)
     fig.suptitle(f"4-SPS/S performance indices at pitch $\\theta$ = {theta_deg:g} deg")
     path = out / f"indices_theta_{theta_deg:g}.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_png(fig, path)
     return path

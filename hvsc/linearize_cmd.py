@@ -9,6 +9,7 @@ from pathlib import Path
 import control
 import numpy as np
 
+from hvsc.outputs import prepare_out, save_png, write_text_atomic
 from plant.linearize import (
     axis_input_directions,
     axis_transfer,
@@ -58,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     f_plat, z_plat = platform_modes(sys)
     cf = closed_form_modes(model, q)
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_out(out)
     result = {
         "pose_deg": list(args.pose),
         "dry_friction_linearised": bool(args.keep_dry_friction),
@@ -81,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         "A": sys.A.tolist(),
         "B": sys.B.tolist(),
     }
-    (out / "linearization.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_text_atomic(out / "linearization.json", json.dumps(result, indent=2) + "\n")
     pngs = write_bode(sys, axis_input_directions(model, q), out)
     print(f"operating pose {tuple(args.pose)} deg; {sys.nstates} states")
     print("platform modes (linearised):  " + ", ".join(
@@ -121,7 +122,6 @@ def write_bode(sys: control.StateSpace, directions: np.ndarray, out: Path) -> li
         pattern = ", ".join(f"{v:+.2f}" for v in directions[k])
         ax_m.set_title(f"valve command (legs 1-4: {pattern}) to {name}")
         path = out / f"bode_{name}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        save_png(fig, path)
         paths.append(path)
     return paths

@@ -11,6 +11,7 @@ import numpy as np
 
 from hvsc.mcap_log import RunLog
 from hvsc.metrics import AXES, MIN_PRESSURE_TARGET_PA, compute_metrics
+from hvsc.outputs import write_atomic, write_text_atomic
 
 PLOTS = ("tracking", "error", "forces", "pressures", "sliding_surface")
 
@@ -250,8 +251,10 @@ def plot_run(log: RunLog, out: Path, prefix: str = "") -> list[Path]:
 
     def save(fig: Any, name: str) -> None:
         p = out / f"{prefix}{name}.png"
-        fig.savefig(p, dpi=100)
-        plt.close(fig)
+        try:
+            write_atomic(p, lambda tmp: fig.savefig(tmp, dpi=100, format="png"))
+        finally:
+            plt.close(fig)
         paths.append(p)
 
     fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True, constrained_layout=True)
@@ -349,20 +352,21 @@ def write_report(logs: list[RunLog], out: Path) -> dict[str, Any]:
             body += [f"<h3>{html.escape(title)}</h3>", _html_table(table)]
         md += [f"![{p.stem}]({p.name})" for p in plots] + [""]
         body += [f'<p><img src="{html.escape(p.name)}" alt="{p.stem}"></p>' for p in plots]
-    (out / "report.md").write_text("\n".join(md))
+    write_text_atomic(out / "report.md", "\n".join(md))
     style = (
         "body{font-family:sans-serif;max-width:1000px;margin:auto}table{border-collapse:"
         "collapse;margin:8px 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}"
         "img{max-width:100%}"
     )
-    (out / "report.html").write_text(
+    write_text_atomic(
+        out / "report.html",
         f"<!doctype html><html><head><meta charset='utf-8'><title>hvsc report</title>"
-        f"<style>{style}</style></head><body>{''.join(body)}</body></html>\n"
+        f"<style>{style}</style></head><body>{''.join(body)}</body></html>\n",
     )
     metrics: dict[str, Any] = (
         ms[0] if len(ms) == 1 else {"runs": dict(zip(labels, ms, strict=True))}
     )
-    (out / "metrics.json").write_text(json.dumps(_clean(metrics), indent=2) + "\n")
+    write_text_atomic(out / "metrics.json", json.dumps(_clean(metrics), indent=2) + "\n")
     return metrics
 
 

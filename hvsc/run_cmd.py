@@ -11,11 +11,13 @@ from typing import Any
 
 from hvsc import __version__
 from hvsc.closed_loop import make_controller, run_closed_loop
-from hvsc.log_process import BackgroundRunLog
+from hvsc.log_process import BackgroundRunLog, LogWriterError
 from hvsc.mcap_log import LogFormatError, read_run
 from hvsc.metrics import AXES
+from hvsc.outputs import prepare_out
 from hvsc.report import write_report
 from hvsc.scenario import Scenario, default_scenario_path, load_scenario
+from hvsc.signals import Terminated
 from plant.model import SimulationError
 
 
@@ -70,14 +72,15 @@ def execute(
     out: Path,
     kind: str | None,
     show_progress: bool = True,
-) -> tuple[Path, str | None]:
-    """Run and log one scenario; returns the log path and an error message if
-    the run stopped early (the log then holds everything up to that point)."""
-    out.mkdir(parents=True, exist_ok=True)
+) -> tuple[Path, str | None, BaseException | None]:
+    """Run and log one scenario; returns the log path, an error message if
+    the run stopped early (the log then holds everything up to that point),
+    and the SIGINT/SIGTERM exception that stopped it, if one did."""
     controller = make_controller(scenario, kind)
     path = out / "run.mcap"
     log = BackgroundRunLog(path, scenario.log.chunk_size_bytes)
     error = None
+    stop: BaseException | None = None
     try:
         for name, data in run_metadata(scenario, source, controller).items():
             log.add_metadata(name, data)
@@ -88,28 +91,42 @@ def execute(
             base_dir=str(base_dir),
             show_progress=show_progress,
         )
-    except SimulationError as exc:
+    except (SimulationError, LogWriterError) as exc:
         error = str(exc)
+    except (KeyboardInterrupt, Terminated) as exc:
+        error = f"stopped by {'SIGINT' if isinstance(exc, KeyboardInterrupt) else 'SIGTERM'}"
+        stop = exc
     finally:
-        log.close()
-    return path, error
+        try:
+            log.close()
+        except LogWriterError as exc:
+            error = error or str(exc)
+    return path, error, stop
 
 
 def run(args: argparse.Namespace) -> int:
     scenario, base_dir = load_scenario(args.scenario)
     source = args.scenario or default_scenario_path()
-    path, error = execute(
-        scenario, source, base_dir, args.out, args.controller, not args.no_progress
+    out = prepare_out(args.out)
+    path, error, stop = execute(
+        scenario, source, base_dir, out, args.controller, not args.no_progress
     )
-    metrics = write_report([read_run(path)], args.out)
+    try:
+        metrics = write_report([read_run(path)], args.out)
+    except (LogFormatError, OSError) as exc:
+        print(f"hvsc run: error: {error or ''} {exc}".strip(), file=sys.stderr)
+        return 1
     print_summary(metrics)
     print(
         f"wrote {path}, {args.out / 'metrics.json'}, {args.out / 'report.md'}, "
         f"{args.out / 'report.html'} and plots in {args.out}/"
     )
+    if stop is not None:
+        print(f"hvsc run: {error}: the log and report cover the run up to then", file=sys.stderr)
+        return 130 if isinstance(stop, KeyboardInterrupt) else 143
     if error:
         print(
-            f"hvsc run: error: {error}\n(the log and report cover the run up to that point)",
+            f"hvsc run: error: {error} (the log and report cover the run up to that point)",
             file=sys.stderr,
         )
         return 1
@@ -148,7 +165,7 @@ def report(args: argparse.Namespace) -> int:
         for note in log.notes:
             print(f"hvsc report: {p}: {note}", file=sys.stderr)
         logs.append(log)
-    metrics = write_report(logs, args.out)
+    metrics = write_report(logs, prepare_out(args.out))
     for m in [metrics] if "runs" not in metrics else list(metrics["runs"].values()):
         print_summary(m)
     print(
