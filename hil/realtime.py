@@ -45,6 +45,7 @@ from hil.plausibility import ParityCheck, PlausibilityLimits
 from hvsc.closed_loop import initial_state, make_controller, reference_samples
 from hvsc.mcap_log import LogBlock
 from hvsc.scenario import Scenario, load_scenario
+from hvsc.signals import STOP
 from plant.model import N_INPUTS, Plant
 from plant.sensors import N_MEASUREMENTS
 
@@ -298,6 +299,9 @@ def run_realtime(
         start = time.perf_counter() + 0.05
         wire.t0 = start  # the run's time: 0 at the first SYNC
         for k in range(n):
+            if STOP.requested:
+                n = k  # log the cycles run so far, then stop
+                break
             t_sched[k] = start + k * period
             behind = time.perf_counter() - t_sched[k]
             if behind > period:
@@ -348,26 +352,27 @@ def run_realtime(
         for k in range(n):
             plant.leg_motion_into(hx[k], legs[k])
         block = LogBlock(
-            t=t_grid,
+            t=t_grid[:n],
             x=hx[:n],
-            ref=ref,
-            meas=rows_meas,
-            diag=rows_diag,
+            ref=ref[:n],
+            meas=rows_meas[:n],
+            diag=rows_diag[:n],
             u=hu[:n, 0:4],
             tau_ext=hu[:n, 4:7],
             bypass=hu[:n, 7:11],
-            health=rows_health,
+            health=rows_health[:n],
             legs=legs,
-            cycle_time_us=cycle_us,
+            cycle_time_us=cycle_us[:n],
         )
         log = FrameLog(log, wire.records)
         for a in range(0, n, scenario.log.flush_every_cycles):
             z = min(n, a + scenario.log.flush_every_cycles)
             log.write_block(LogBlock(**{f: v[a:z] for f, v in vars(block).items()}))
         log.flush_frames()
+    STOP.check()  # a requested stop ends here, with the log written
     return RealtimeResult(
-        t_sched, t_sync, latency, overrun, link, n, np.array(slips), wire.records,
-        int(rows_diag[-1, D_MODE]) if n else 0,
+        t_sched[:n], t_sync[:n], latency[:n], overrun[:n], link, n, np.array(slips),
+        wire.records, int(rows_diag[n - 1, D_MODE]) if n else 0,
     )  # fmt: skip
 
 

@@ -3,8 +3,8 @@
 Every error is one line on stderr that names the problem (file, field,
 flag or folder): exit status 2 for bad input, 1 for a run that failed,
 130 / 143 for a run stopped by SIGINT / SIGTERM (after its log was
-finished and the report of what was logged written). A traceback only
-with ``--debug``.
+finished and the report of what was logged written, see hvsc.signals).
+A traceback only with ``--debug``.
 """
 
 from __future__ import annotations
@@ -12,17 +12,25 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from hvsc import __version__
 from hvsc.outputs import OutputError
-from hvsc.signals import Terminated, sigterm_raises
+from hvsc.signals import graceful_stop
 from plant.config import ConfigError, ParameterError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but its errors are one line like every other error."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
     from hvsc import hil_cmd, indices_cmd, linearize_cmd, run_cmd
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="hvsc",
         description="Simulator for the redundantly actuated 4-SPS/S hydraulic platform.",
     )
@@ -40,9 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
-        with sigterm_raises():
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or a one-line usage error
+        return int(exc.code or 0)
+    try:
+        with graceful_stop():
             return int(args.func(args))
     except (ConfigError, ParameterError, OutputError) as exc:
         print(f"hvsc: error: {exc}", file=sys.stderr)
@@ -50,9 +61,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("hvsc: interrupted (SIGINT)", file=sys.stderr)
         return 130
-    except Terminated:
-        print("hvsc: terminated (SIGTERM)", file=sys.stderr)
-        return 143
     except Exception as exc:
         if args.debug:
             raise

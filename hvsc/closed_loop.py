@@ -32,6 +32,7 @@ from controller.vsc import VariableStructureController
 from hvsc.mcap_log import LogBlock
 from hvsc.progress import progress
 from hvsc.scenario import Scenario
+from hvsc.signals import STOP
 from plant.kinematics import jacobian_rates, rate_map, rotation_matrix
 from plant.model import N_INPUTS, Plant
 from plant.rigid_body import gravity_torque
@@ -199,6 +200,10 @@ def run_closed_loop(
     wall0 = time.perf_counter()
     last_flush = 0
     for k in progress(range(n), total=n, desc=f"run {ctl.name}") if show_progress else range(n):
+        if STOP.requested:
+            if log is not None and k > last_flush:
+                log.write_block(_slice(rows, last_flush, k))
+            STOP.check()
         tk = t[k]
         rows.x[k] = x
         plant.leg_motion_into(x, rows.legs[k])

@@ -10,11 +10,11 @@ from pathlib import Path
 
 from hvsc.log_process import BackgroundRunLog, LogWriterError
 from hvsc.mcap_log import LogFormatError, read_run
-from hvsc.outputs import prepare_out, write_text_atomic
+from hvsc.outputs import out_folder, prepare_out, write_text_atomic
 from hvsc.report import write_report
 from hvsc.run_cmd import print_summary, run_metadata
 from hvsc.scenario import default_scenario_path, load_scenario
-from hvsc.signals import Terminated
+from hvsc.signals import RunStopped
 from plant.model import SimulationError
 
 
@@ -33,7 +33,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--rate", type=float, help="control cycle in Hz (default: [hil] rate_hz)")
     h.add_argument("--duration", type=float, help="override the scenario's duration (s)")
     h.add_argument("--controller", choices=("vsc", "pid", "pd"))
-    h.add_argument("--out", type=Path, default=Path("out/hil"))
+    h.add_argument("--out", type=out_folder, default=Path("out/hil"))
     h.add_argument("--no-progress", action="store_true")
     h.add_argument(
         "--allow-overload",
@@ -114,7 +114,7 @@ def run_hil(args: argparse.Namespace) -> int:
     summary: dict[str, object] = {}
     channel = args.bus.partition(":")[2] or ("hvsc" if args.bus.startswith("virtual") else "can0")
     final_mode = None
-    stop: BaseException | None = None
+    stop: RunStopped | None = None
     try:
         for name, data in run_metadata(scenario, source, controller).items():
             log.add_metadata(name, data)
@@ -151,9 +151,9 @@ def run_hil(args: argparse.Namespace) -> int:
                 final_mode = rt.final_mode
         except (SimulationError, StartupError, LogWriterError) as exc:
             error = str(exc)
-        except (KeyboardInterrupt, Terminated) as exc:
+        except RunStopped as exc:
             stop = exc
-            error = f"stopped by {'SIGINT' if isinstance(exc, KeyboardInterrupt) else 'SIGTERM'}"
+            error = str(exc)
         else:
             summary["candump_frames"] = write_candump(
                 records, out / "frames.log", channel, log.epoch_ns / 1e9
@@ -191,7 +191,7 @@ def run_hil(args: argparse.Namespace) -> int:
     )
     if stop is not None:
         print(f"hvsc hil: {error}: the log and report cover the run up to then", file=sys.stderr)
-        return 130 if isinstance(stop, KeyboardInterrupt) else 143
+        return stop.exit_status
     if error:
         return _fail(error, 1)
     lost = summary.get("unrecovered_drives") or []

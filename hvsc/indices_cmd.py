@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hvsc.outputs import prepare_out, save_png, write_text_atomic
+from hvsc.outputs import out_folder, prepare_out, save_png, write_text_atomic
 from hvsc.progress import progress
 from plant.indices import performance_indices
 from plant.kinematics import jacobian
@@ -40,7 +40,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--config", type=Path, help="plant configuration TOML (default: embedded)")
     p.add_argument("--step", type=float, default=0.25, help="grid step in degrees (default 0.25)")
-    p.add_argument("--out", type=Path, default=Path("out/indices"), help="output folder")
+    p.add_argument("--out", type=out_folder, default=Path("out/indices"), help="output folder")
     p.set_defaults(func=run)
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import control
 import numpy as np
 
-from hvsc.outputs import prepare_out, save_png, write_text_atomic
+from hvsc.outputs import out_folder, prepare_out, save_png, write_text_atomic
 from plant.linearize import (
     axis_input_directions,
     axis_transfer,
@@ -41,7 +41,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--keep-dry-friction", action="store_true",
         help="keep the tangent of the smoothed Coulomb/Stribeck friction (default: viscous only)",
     )  # fmt: skip
-    p.add_argument("--out", type=Path, default=Path("out/linearize"), help="output folder")
+    p.add_argument("--out", type=out_folder, default=Path("out/linearize"), help="output folder")
     p.set_defaults(func=run)
 
 

@@ -23,7 +23,10 @@ from hvsc.mcap_log import LogBlock, RunLogWriter
 
 
 class LogWriterError(RuntimeError):
-    """The writer process failed; the message carries its traceback."""
+    """The writer process failed; the message says why in one line, the
+    writer's traceback is in ``traceback``."""
+
+    traceback: str = ""
 
 
 def _serve(
@@ -54,15 +57,18 @@ def _serve(
                 break
         writer.close()
         conn.send(("ok", None))
-    except Exception:  # report it to the run instead of dying silently
-        try:
-            if writer is not None:
-                writer.close()
-        finally:
+    except Exception as exc:  # report it to the run instead of dying silently
+        detail = traceback.format_exc()
+        summary = f"{type(exc).__name__}: {exc}"
+        if writer is not None:
             try:
-                conn.send(("error", traceback.format_exc()))
-            except OSError:
+                writer.close()
+            except Exception:  # the disk that failed the write fails the footer too
                 pass
+        try:
+            conn.send(("error", (summary, detail)))
+        except OSError:
+            pass
 
 
 class BackgroundRunLog:
@@ -95,8 +101,14 @@ class BackgroundRunLog:
         try:
             status, detail = self._conn.recv()
         except EOFError:
-            raise LogWriterError(f"log writer for {self.path} died without a word") from None
-        raise LogWriterError(f"log writer for {self.path} failed:\n{detail}")
+            raise LogWriterError(f"writing {self.path} failed: the writer died") from None
+        raise self._error(detail)
+
+    def _error(self, detail: Any) -> LogWriterError:
+        summary, trace = detail if isinstance(detail, tuple) else (str(detail), str(detail))
+        err = LogWriterError(f"writing {self.path} failed: {summary}")
+        err.traceback = trace
+        return err
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._send(("meta", name, data))
@@ -114,15 +126,20 @@ class BackgroundRunLog:
         if self._closed:
             return
         self._closed = True
-        self._send(("close",))
+        try:
+            self._send(("close",))
+        except LogWriterError:
+            self._proc.join(timeout=30)
+            self._conn.close()
+            raise
         try:
             status, detail = self._conn.recv()
         except EOFError:
-            status, detail = "error", "writer exited without finishing the file"
+            status, detail = "error", "the writer exited without finishing the file"
         self._proc.join(timeout=30)
         self._conn.close()
         if status != "ok":
-            raise LogWriterError(f"log writer for {self.path} failed:\n{detail}")
+            raise self._error(detail)
 
     def __enter__(self) -> BackgroundRunLog:
         return self

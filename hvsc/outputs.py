@@ -14,6 +14,15 @@ class OutputError(OSError):
     """An output folder or file cannot be written; the message says which and why."""
 
 
+def out_folder(text: str) -> Path:
+    """argparse type of ``--out``: an empty value is an error, not the current folder."""
+    import argparse
+
+    if not text.strip():
+        raise argparse.ArgumentTypeError("empty: give an output folder")
+    return Path(text)
+
+
 def prepare_out(out: Path | str, flag: str = "--out") -> Path:
     """Create the output folder (and parents) and check that files can be
     written in it; raises OutputError naming the folder and the reason."""

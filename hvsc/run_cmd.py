@@ -14,10 +14,10 @@ from hvsc.closed_loop import make_controller, run_closed_loop
 from hvsc.log_process import BackgroundRunLog, LogWriterError
 from hvsc.mcap_log import LogFormatError, read_run
 from hvsc.metrics import AXES
-from hvsc.outputs import prepare_out
+from hvsc.outputs import out_folder, prepare_out
 from hvsc.report import write_report
 from hvsc.scenario import Scenario, default_scenario_path, load_scenario
-from hvsc.signals import Terminated
+from hvsc.signals import RunStopped
 from plant.model import SimulationError
 
 
@@ -31,7 +31,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("scenario", nargs="?", type=Path, help="scenario TOML (default: embedded)")
     p.add_argument("--controller", choices=("vsc", "pid", "pd"), help="override the scenario's")
-    p.add_argument("--out", type=Path, default=Path("out/run"), help="output folder")
+    p.add_argument("--out", type=out_folder, default=Path("out/run"), help="output folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -43,7 +43,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "read up to its last complete chunk.",
     )
     r.add_argument("logs", nargs="+", type=Path, help="run.mcap files")
-    r.add_argument("--out", type=Path, default=Path("out/report"), help="output folder")
+    r.add_argument("--out", type=out_folder, default=Path("out/report"), help="output folder")
     r.set_defaults(func=report)
 
 
@@ -72,7 +72,7 @@ def execute(
     out: Path,
     kind: str | None,
     show_progress: bool = True,
-) -> tuple[Path, str | None, BaseException | None]:
+) -> tuple[Path, str | None, RunStopped | None]:
     """Run and log one scenario; returns the log path, an error message if
     the run stopped early (the log then holds everything up to that point),
     and the SIGINT/SIGTERM exception that stopped it, if one did."""
@@ -80,7 +80,7 @@ def execute(
     path = out / "run.mcap"
     log = BackgroundRunLog(path, scenario.log.chunk_size_bytes)
     error = None
-    stop: BaseException | None = None
+    stop: RunStopped | None = None
     try:
         for name, data in run_metadata(scenario, source, controller).items():
             log.add_metadata(name, data)
@@ -93,8 +93,8 @@ def execute(
         )
     except (SimulationError, LogWriterError) as exc:
         error = str(exc)
-    except (KeyboardInterrupt, Terminated) as exc:
-        error = f"stopped by {'SIGINT' if isinstance(exc, KeyboardInterrupt) else 'SIGTERM'}"
+    except RunStopped as exc:
+        error = str(exc)
         stop = exc
     finally:
         try:
@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     )
     if stop is not None:
         print(f"hvsc run: {error}: the log and report cover the run up to then", file=sys.stderr)
-        return 130 if isinstance(stop, KeyboardInterrupt) else 143
+        return stop.exit_status
     if error:
         print(
             f"hvsc run: error: {error} (the log and report cover the run up to that point)",

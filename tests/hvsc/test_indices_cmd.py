@@ -48,6 +48,5 @@ def test_indices_bad_step(tmp_path):
 
 
 def test_help_lists_subcommands(capsys):
-    with pytest.raises(SystemExit):
-        main(["--help"])
+    assert main(["--help"]) == 0
     assert "indices" in capsys.readouterr().out
