@@ -35,8 +35,10 @@ class FrameLog:
         log.add_channel(FRAMES_TOPIC, FRAMES_SCHEMA)
 
     def write_block(self, block: Any) -> None:
-        self.log.write_block(block)
-        self.flush_frames()
+        """The block's rows with the frames recorded since, in time order."""
+        recs = sorted(self.records[self.sent :], key=lambda r: r.t_end)
+        self.sent += len(recs)
+        self.log.write_block(block, [(FRAMES_TOPIC, r.t_end, frame_message(r)) for r in recs])
 
     def flush_frames(self) -> None:
         recs = self.records[self.sent :]

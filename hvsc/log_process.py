@@ -45,7 +45,7 @@ def _serve(
                 break
             kind = item[0]
             if kind == "block":
-                writer.write_block(item[1])
+                writer.write_block(item[1], item[2])
             elif kind == "meta":
                 writer.add_metadata(item[1], item[2])
             elif kind == "channel":
@@ -116,8 +116,10 @@ class BackgroundRunLog:
     def add_channel(self, topic: str, schema: dict[str, Any]) -> None:
         self._send(("channel", topic, schema))
 
-    def write_block(self, block: LogBlock) -> None:
-        self._send(("block", block))
+    def write_block(
+        self, block: LogBlock, extra: list[tuple[str, float, dict[str, Any]]] | None = None
+    ) -> None:
+        self._send(("block", block, extra))
 
     def write_messages(self, msgs: list[tuple[str, float, dict[str, Any]]]) -> None:
         self._send(("msgs", msgs))

@@ -9,6 +9,7 @@ that :func:`read_run` still reads up to its last complete chunk.
 from __future__ import annotations
 
 import json
+import os
 import struct
 import time
 from collections.abc import Iterator
@@ -177,7 +178,11 @@ class RunLogWriter:
             sequence=self._next_seq(cid),
         )
 
-    def write_block(self, b: LogBlock) -> None:
+    def write_block(
+        self, b: LogBlock, extra: list[tuple[str, float, dict[str, Any]]] | None = None
+    ) -> None:
+        """Write a block of rows; ``extra`` messages (sorted by time) are
+        interleaved so that the file stays in time order."""
         from controller.base import (
             D_E,
             D_FD,
@@ -194,8 +199,13 @@ class RunLogWriter:
 
         dumps, opt, add = orjson.dumps, orjson.OPT_SERIALIZE_NUMPY, self._writer.add_message
         ids = [self._ids[t] for t in CHANNELS]
+        pending = extra or []
+        j = 0
         for k in range(len(b.t)):
             t = float(b.t[k])
+            while j < len(pending) and pending[j][1] < t:
+                self.write(*pending[j])
+                j += 1
             ns = self.epoch_ns + int(round(t * 1e9))
             x, r, d, m = b.x[k], b.ref[k], b.diag[k], b.meas[k]
             msgs = [
@@ -246,6 +256,8 @@ class RunLogWriter:
                     data=dumps(msg, option=opt),
                     sequence=self._next_seq(cid),
                 )
+        for rest in pending[j:]:
+            self.write(*rest)
         self._fh.flush()
 
     def close(self) -> None:
@@ -354,3 +366,38 @@ def _trim_to_common_time(channels: dict[str, dict[str, np.ndarray]]) -> None:
             keep = c["t"] <= t_end + 1e-12
             for k in list(c):
                 c[k] = c[k][keep]
+
+
+def recover_run(path: str | Path) -> tuple[int, bool]:
+    """Rewrite a log cut by a crash as a complete, indexed MCAP file (every
+    record up to the last complete chunk, then summary, index and footer);
+    returns (messages kept, whether the file was cut). The new file replaces
+    the old one only once it is complete."""
+    p = Path(path)
+    tmp = p.with_name(f".{p.name}.recovering")
+    kept, cut = 0, False
+    try:
+        with p.open("rb") as src, tmp.open("wb") as dst:
+            w = Writer(dst, compression=CompressionType.LZ4)
+            w.start(profile="", library="hvsc (recovered)")
+            try:
+                for rec in _records(src):
+                    if isinstance(rec, Schema):
+                        w.register_schema(rec.name, rec.encoding, rec.data)
+                    elif isinstance(rec, Channel):
+                        w.register_channel(rec.topic, rec.message_encoding, rec.schema_id,
+                                           dict(rec.metadata))  # fmt: skip
+                    elif isinstance(rec, Message):
+                        w.add_message(rec.channel_id, rec.log_time, rec.data, rec.publish_time,
+                                      rec.sequence)  # fmt: skip
+                        kept += 1
+                    elif isinstance(rec, Metadata):
+                        w.add_metadata(rec.name, dict(rec.metadata))
+            except (McapError, EOFError, struct.error, ValueError):
+                cut = True
+            w.finish()
+        os.replace(tmp, p)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise LogFormatError(f"{p}: cannot recover: {exc.strerror or exc}") from None
+    return kept, cut

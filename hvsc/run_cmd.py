@@ -12,7 +12,7 @@ from typing import Any
 from hvsc import __version__
 from hvsc.closed_loop import make_controller, run_closed_loop
 from hvsc.log_process import BackgroundRunLog, LogWriterError
-from hvsc.mcap_log import LogFormatError, read_run
+from hvsc.mcap_log import LogFormatError, read_run, recover_run
 from hvsc.metrics import AXES
 from hvsc.outputs import out_folder, prepare_out
 from hvsc.report import write_report
@@ -43,6 +43,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "read up to its last complete chunk.",
     )
     r.add_argument("logs", nargs="+", type=Path, help="run.mcap files")
+    r.add_argument(
+        "--recover",
+        action="store_true",
+        help="first rewrite each log cut by a crash as a complete, indexed MCAP file",
+    )
     r.add_argument("--out", type=out_folder, default=Path("out/report"), help="output folder")
     r.set_defaults(func=report)
 
@@ -158,6 +163,10 @@ def report(args: argparse.Namespace) -> int:
     logs = []
     for p in args.logs:
         try:
+            if args.recover:
+                kept, cut = recover_run(p)
+                state = "was cut; rewritten" if cut else "was complete; rewritten"
+                print(f"hvsc report: {p}: {state} with {kept} messages", file=sys.stderr)
             log = read_run(p)
         except LogFormatError as exc:
             print(f"hvsc report: error: {exc}", file=sys.stderr)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -117,3 +118,57 @@ def test_killed_run_leaves_a_readable_log(tmp_path):
     )  # fmt: skip
     assert report.returncode == 0, report.stderr
     assert (tmp_path / "r" / "report.md").read_text().count("ends early") == 1
+
+
+def test_recover_rewrites_a_cut_log_as_a_complete_indexed_file(logged_run, tmp_path, capsys):
+    from mcap.reader import make_reader
+
+    from hvsc.cli import main
+
+    path, result = logged_run
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.55)])
+    before = read_run(cut)
+    with cut.open("rb") as fh:  # mcap's seeking reader needs the footer a cut file lacks
+        with pytest.raises(Exception):  # noqa: B017
+            make_reader(fh).get_summary().statistics  # type: ignore[union-attr]
+    assert main(["report", "--recover", str(cut), "--out", str(tmp_path / "r")]) == 0
+    assert "was cut; rewritten" in capsys.readouterr().err
+    with cut.open("rb") as fh:
+        reader = make_reader(fh)
+        stats = reader.get_summary().statistics  # type: ignore[union-attr]
+        assert stats.message_count == before.message_count
+        assert sum(1 for _ in reader.iter_messages()) == before.message_count
+    after = read_run(cut)
+    assert not after.truncated
+    np.testing.assert_array_equal(
+        after.field("/platform/state", "q")[: len(before.field("/platform/state", "t"))],
+        before.field("/platform/state", "q"),
+    )
+
+
+def test_hil_log_is_in_time_order_with_absolute_times_and_sequences(tmp_path):
+    """Streaming readers see time only go forward (frames interleaved with
+    the rows); log_time = start_epoch_ns + t; per-channel sequences count up."""
+    from mcap.reader import make_reader
+
+    from hvsc.cli import main
+
+    assert main(["hil", "--duration", "0.3", "--out", str(tmp_path), "--no-progress"]) == 0
+    with (tmp_path / "run.mcap").open("rb") as fh:
+        reader = make_reader(fh)
+        start = int(dict(next(r for r in reader.iter_metadata() if r.name == "clock").metadata)
+                    ["start_epoch_ns"])  # fmt: skip
+        last = 0
+        seqs: dict[int, int] = {}
+        n = 0
+        for _, channel, msg in reader.iter_messages(log_time_order=False):
+            assert msg.log_time >= last
+            last = msg.log_time
+            t = json.loads(msg.data)["t"]
+            assert abs(msg.log_time - (start + round(t * 1e9))) <= 1
+            assert msg.sequence == seqs.get(channel.id, 0) + 1
+            seqs[channel.id] = msg.sequence
+            n += 1
+    assert n > 3000
