@@ -132,7 +132,7 @@ def test_recover_rewrites_a_cut_log_as_a_complete_indexed_file(logged_run, tmp_p
     before = read_run(cut)
     with cut.open("rb") as fh:  # mcap's seeking reader needs the footer a cut file lacks
         with pytest.raises(Exception):  # noqa: B017
-            make_reader(fh).get_summary().statistics  # type: ignore[union-attr]
+            _ = make_reader(fh).get_summary().statistics  # type: ignore[union-attr]
     assert main(["report", "--recover", str(cut), "--out", str(tmp_path / "r")]) == 0
     assert "was cut; rewritten" in capsys.readouterr().err
     with cut.open("rb") as fh:
