@@ -21,6 +21,15 @@ MASTER_NODE_ID = 0x7F
 
 _Var = tuple[str, int, str, str, bool]  # name, data type, access, default, PDO-mappable
 
+
+def _record(name: str, *values: tuple[str, int, str]) -> tuple[str, object]:
+    """A CiA 408 record: sub 0 the number of entries, then PDO-mappable values."""
+    subs: dict[int, _Var] = {0: ("Number of entries", UNSIGNED8, "ro", str(len(values)), False)}
+    for k, (sub_name, dtype, access) in enumerate(values, start=1):
+        subs[k] = (sub_name, dtype, access, "0", True)
+    return name, subs
+
+
 # index -> (name, object type, {sub: var} or var)
 _OBJECTS: dict[int, tuple[str, object]] = {
     0x1000: ("Device type", ("Device type", UNSIGNED32, "ro", f"0x{p.DEVICE_TYPE:08X}", False)),
@@ -29,17 +38,15 @@ _OBJECTS: dict[int, tuple[str, object]] = {
         "Manufacturer device name",
         ("Manufacturer device name", VISIBLE_STRING, "const", "hvsc cylinder drive", False),
     ),
+    0x1005: ("COB-ID SYNC", ("COB-ID SYNC", UNSIGNED32, "rw", f"0x{p.SYNC_ID:08X}", False)),
+    0x1014: ("COB-ID EMCY", ("COB-ID EMCY", UNSIGNED32, "rw", f"$NODEID+0x{p.EMCY_BASE:X}", False)),
+    # The master sends no heartbeat (its SYNC and the setpoint watchdog 0x2000
+    # guard the drive), so the consumer entry is off, as on the bus.
     0x1016: (
         "Consumer heartbeat time",
         {
             0: ("Number of entries", UNSIGNED8, "ro", "1", False),
-            1: (
-                "Consumer heartbeat time 1",
-                UNSIGNED32,
-                "rw",
-                f"0x{MASTER_NODE_ID:02X}0032",
-                False,
-            ),
+            1: ("Consumer heartbeat time 1", UNSIGNED32, "rw", "0x00000000", False),
         },
     ),
     0x1017: (
@@ -69,7 +76,7 @@ _OBJECTS: dict[int, tuple[str, object]] = {
         {
             0: ("Number of mapped objects", UNSIGNED8, "rw", "2", False),
             1: ("Mapped object 1", UNSIGNED32, "rw", "0x60400010", False),
-            2: ("Mapped object 2", UNSIGNED32, "rw", "0x63000010", False),
+            2: ("Mapped object 2", UNSIGNED32, "rw", "0x63000110", False),
         },
     ),
     0x1800: (
@@ -93,8 +100,8 @@ _OBJECTS: dict[int, tuple[str, object]] = {
         {
             0: ("Number of mapped objects", UNSIGNED8, "rw", "3", False),
             1: ("Mapped object 1", UNSIGNED32, "rw", "0x60410010", False),
-            2: ("Mapped object 2", UNSIGNED32, "rw", "0x66010020", False),
-            3: ("Mapped object 3", UNSIGNED32, "rw", "0x63010010", False),
+            2: ("Mapped object 2", UNSIGNED32, "rw", "0x66010120", False),
+            3: ("Mapped object 3", UNSIGNED32, "rw", "0x63010110", False),
         },
     ),
     0x1A01: (
@@ -114,31 +121,20 @@ _OBJECTS: dict[int, tuple[str, object]] = {
     0x6041: ("Status word", ("Status word", UNSIGNED16, "ro", "0", True)),
     0x6042: ("Device mode", ("Device mode", INTEGER8, "rw", "1", False)),
     0x6043: ("Control mode", ("Control mode", INTEGER8, "rw", "1", False)),
-    0x6300: (
-        "Spool setpoint (16384 = 100 %)",
-        ("Spool setpoint (16384 = 100 %)", INTEGER16, "rw", "0", True),
+    # CiA 408 defines these as records: sub-index 0 the number of entries,
+    # then the value(s); a profile-aware master reads the PDO mapping so.
+    0x6300: _record("Spool position setpoint", ("Setpoint (16384 is 100 %)", INTEGER16, "rw")),
+    0x6301: _record(
+        "Spool position actual value", ("Actual value (16384 is 100 %)", INTEGER16, "ro")
     ),
-    0x6301: (
-        "Spool actual (16384 = 100 %)",
-        ("Spool actual (16384 = 100 %)", INTEGER16, "ro", "0", True),
+    0x6381: _record(
+        "Pressure actual value",
+        ("Pressure A (1 kPa)", INTEGER16, "ro"),
+        ("Pressure B (1 kPa)", INTEGER16, "ro"),
     ),
-    0x6381: (
-        "Pressure actual (1 kPa)",
-        {
-            0: ("Number of entries", UNSIGNED8, "ro", "2", False),
-            1: ("Pressure A (1 kPa)", INTEGER16, "ro", "0", True),
-            2: ("Pressure B (1 kPa)", INTEGER16, "ro", "0", True),
-        },
-    ),
-    0x6500: (
-        "Velocity setpoint (1 um/s)",
-        ("Velocity setpoint (1 um/s)", INTEGER32, "rw", "0", True),
-    ),
-    0x6501: ("Velocity actual (1 um/s)", ("Velocity actual (1 um/s)", INTEGER32, "ro", "0", True)),
-    0x6601: (
-        "Axis position actual (1 um)",
-        ("Axis position actual (1 um)", INTEGER32, "ro", "0", True),
-    ),
+    0x6500: _record("Velocity setpoint", ("Setpoint (1 um/s)", INTEGER32, "rw")),
+    0x6501: _record("Velocity actual value", ("Actual value (1 um/s)", INTEGER32, "ro")),
+    0x6601: _record("Axis position actual value", ("Actual value (1 um)", INTEGER32, "ro")),
 }
 
 
@@ -208,9 +204,8 @@ def eds_text() -> str:
         name, body = _OBJECTS[idx]
         out.append(f"[{idx:04X}]")
         if isinstance(body, dict):
-            kind = (
-                "0x9" if idx in (0x1018, 0x1400, 0x1600, 0x1800, 0x1801, 0x1A00, 0x1A01) else "0x8"
-            )
+            array = idx == 0x1016
+            kind = "0x8" if array else "0x9"
             out += [f"ParameterName={name}", f"ObjectType={kind}", f"SubNumber={len(body)}", ""]
             for sub, var in body.items():
                 out.append(f"[{idx:04X}sub{sub}]")

@@ -6,10 +6,10 @@ Cyclic frames per control cycle (node id n = 1..4):
 
     SYNC    0x080        0 bytes                       controller -> all
     RPDO1   0x200 + n    4 bytes  control word  0x6040  UNSIGNED16
-                                  spool setpoint 0x6300  INTEGER16, 16384 = 100 %
+                                  spool setpoint 0x6300.1 INTEGER16, 16384 = 100 %
     TPDO1   0x180 + n    8 bytes  status word   0x6041  UNSIGNED16
-                                  position actual 0x6601 INTEGER32, 1 um
-                                  spool actual  0x6301  INTEGER16, 16384 = 100 %
+                                  position actual 0x6601.1 INTEGER32, 1 um
+                                  spool actual  0x6301.1 INTEGER16, 16384 = 100 %
     TPDO2   0x280 + n    4 bytes  pressure A    0x6381.1 INTEGER16, 1 kPa
                                   pressure B    0x6381.2 INTEGER16, 1 kPa
 

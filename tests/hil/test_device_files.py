@@ -20,8 +20,8 @@ def test_eds_imports_with_the_cia301_and_cia408_objects():
     assert od[0x1400][1].default == p.RPDO1_BASE + 3
     assert od[0x1800][1].default == p.TPDO1_BASE + 3
     assert od[0x1801][1].default == p.TPDO2_BASE + 3
-    for idx in (0x1001, 0x1016, 0x1017, 0x1018, 0x6040, 0x6041, 0x6042, 0x6043, 0x6300, 0x6301,
-                0x6381, 0x6500, 0x6501, 0x6601):  # fmt: skip
+    for idx in (0x1001, 0x1005, 0x1014, 0x1016, 0x1017, 0x1018, 0x6040, 0x6041, 0x6042,
+                0x6043, 0x6300, 0x6301, 0x6381, 0x6500, 0x6501, 0x6601):  # fmt: skip
         assert idx in od, hex(idx)
 
 
@@ -36,10 +36,13 @@ def test_pdo_mappings_match_the_packed_frames():
             obj = od[entry >> 16]
             var = (
                 obj[(entry >> 8) & 0xFF]
-                if isinstance(obj, canopen.objectdictionary.ODArray)
+                if isinstance(
+                    obj, canopen.objectdictionary.ODArray | canopen.objectdictionary.ODRecord
+                )
                 else obj
             )
-            assert var.pdo_mappable
+            assert var.pdo_mappable and var.index == entry >> 16
+            assert var.subindex == (entry >> 8) & 0xFF
 
 
 def test_dbc_decodes_packed_frames():
@@ -67,14 +70,27 @@ def test_canopen_pdo_maps_encode_the_same_bytes_as_our_packer():
         t1, t2, r1 = node.tpdo[1], node.tpdo[2], node.rpdo[1]
         assert t1.cob_id == p.TPDO1_BASE + 2 and t2.cob_id == p.TPDO2_BASE + 2
         t1["Status word"].raw = p.STATE_ACTIVE
-        t1["Axis position actual (1 um)"].raw = -12345
-        t1["Spool actual (16384 = 100 %)"].raw = 4096
+        t1["Axis position actual value.Actual value (1 um)"].raw = -12345
+        t1["Spool position actual value.Actual value (16384 is 100 %)"].raw = 4096
         assert bytes(t1.data) == p.pack_tpdo1(p.STATE_ACTIVE, -12345e-6, 0.25)
-        t2["Pressure actual (1 kPa).Pressure A (1 kPa)"].raw = 12500
-        t2["Pressure actual (1 kPa).Pressure B (1 kPa)"].raw = 300
+        t2["Pressure actual value.Pressure A (1 kPa)"].raw = 12500
+        t2["Pressure actual value.Pressure B (1 kPa)"].raw = 300
         assert bytes(t2.data) == p.pack_tpdo2(12.5e6, 0.3e6)
         r1["Control word"].raw = 3
-        r1["Spool setpoint (16384 = 100 %)"].raw = -8192
+        r1["Spool position setpoint.Setpoint (16384 is 100 %)"].raw = -8192
         assert bytes(r1.data) == p.pack_rpdo1(3, -0.5)
     finally:
         bus.shutdown()
+
+
+def test_cia408_process_values_are_records_and_names_have_no_equals_sign():
+    od = canopen.import_od(str(DATA_DIR / EDS_NAME), node_id=1)
+    for idx in (0x6300, 0x6301, 0x6381, 0x6500, 0x6501, 0x6601):
+        assert isinstance(od[idx], canopen.objectdictionary.ODRecord), hex(idx)
+        assert od[idx][0].default == len(od[idx]) - 1
+    assert od[0x1005].default == p.SYNC_ID and od[0x1014].default == p.EMCY_BASE + 1
+    # No heartbeat consumer: the master produces no heartbeat on the bus.
+    assert od[0x1016][1].default == 0
+    for line in (DATA_DIR / EDS_NAME).read_text().splitlines():
+        if line.startswith("ParameterName="):
+            assert "=" not in line.partition("=")[2], line
