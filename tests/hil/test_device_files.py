@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import canopen
 import cantools
+import pytest
 
 from hil import protocol as p
 from hil.device_files import DATA_DIR, DBC_NAME, EDS_NAME, dbc_text, eds_text
@@ -94,3 +95,21 @@ def test_cia408_process_values_are_records_and_names_have_no_equals_sign():
     for line in (DATA_DIR / EDS_NAME).read_text().splitlines():
         if line.startswith("ParameterName="):
             assert "=" not in line.partition("=")[2], line
+
+
+def test_an_independent_eds_parser_reads_the_mapping():
+    """canopen-monitor's own CiA 306 parser (not canopen's): every mapped
+    object resolves to a PDO-mappable entry of the right size."""
+    from canopen_monitor.parse import eds as eds_mod
+
+    eds = eds_mod.load_eds_file(str(DATA_DIR / EDS_NAME))
+    for mapping, frame in ((0x1600, p.RPDO1), (0x1A00, p.TPDO1), (0x1A01, p.TPDO2)):
+        subs = eds[mapping].sub_indices
+        entries = [
+            int(str(subs[i].default_value), 16) for i in range(1, int(subs[0].default_value) + 1)
+        ]
+        assert sum(e & 0xFF for e in entries) == 8 * frame.size
+        for e in entries:
+            target = eds[e >> 16]
+            sub = target.sub_indices[(e >> 8) & 0xFF] if target.sub_indices else target
+            assert str(sub.pdo_mapping) == "1", hex(e)
