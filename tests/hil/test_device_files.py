@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import canopen
 import cantools
-import pytest
 
 from hil import protocol as p
 from hil.device_files import DATA_DIR, DBC_NAME, EDS_NAME, dbc_text, eds_text
