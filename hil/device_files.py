@@ -228,7 +228,8 @@ def dbc_text(n_nodes: int = 4) -> str:
     from cantools.database.conversion import BaseConversion
 
     def Signal(name: str, start: int, length: int, scale: float = 1.0, **kw: Any) -> Any:  # noqa: N802
-        conv = BaseConversion.factory(scale=scale, offset=0, is_float=False)
+        choices = kw.pop("choices", None)
+        conv = BaseConversion.factory(scale=scale, offset=0, choices=choices, is_float=False)
         return _Signal(name, start, length, conversion=conv, **kw)
 
     msgs = [Message(frame_id=p.SYNC_ID, name="SYNC", length=0, signals=[], senders=["Controller"])]
@@ -262,7 +263,15 @@ def dbc_text(n_nodes: int = 4) -> str:
                 length=8,
                 senders=[drive],
                 signals=[
-                    Signal("StatusWord", 0, 16, is_signed=False, receivers=["Controller"]),
+                    Signal(
+                        "DeviceState",
+                        0,
+                        3,
+                        is_signed=False,
+                        choices=dict(p.STATE_NAMES),
+                        receivers=["Controller"],
+                    ),
+                    Signal("SetpointTimeout", 4, 1, is_signed=False, receivers=["Controller"]),
                     Signal(
                         "PositionActual",
                         16,
@@ -311,11 +320,85 @@ def dbc_text(n_nodes: int = 4) -> str:
                 ],
             )
         )
+    msgs += _nmt_frames(Message, Signal, n_nodes)
     nodes = [cdb.can.Node("Controller")] + [
         cdb.can.Node(f"Drive{n}") for n in range(1, n_nodes + 1)
     ]
     db = cdb.can.Database(messages=msgs, nodes=nodes)
     return str(db.as_dbc_string()).replace("\r\n", "\n")
+
+
+EMCY_NAMES = {
+    p.EMCY_RESET: "NoError",
+    p.EMCY_SETPOINT_TIMEOUT: "SetpointTimeout",
+    p.EMCY_OVER_PRESSURE: "OverPressure",
+    p.EMCY_END_STOP: "EndStop",
+    0xFF00: "DriveFault",
+}
+NMT_COMMAND_NAMES = {
+    p.NMT_START: "Start",
+    p.NMT_STOP: "Stop",
+    p.NMT_PRE_OPERATIONAL: "EnterPreOperational",
+    p.NMT_RESET_NODE: "ResetNode",
+    p.NMT_RESET_COMMUNICATION: "ResetCommunication",
+}
+
+
+def _nmt_frames(message: Any, signal: Any, n_nodes: int) -> list[Any]:
+    """NMT (0x000), and per drive its heartbeat (0x700 + n) and EMCY (0x080 + n)."""
+    msgs = [
+        message(
+            frame_id=p.NMT_ID,
+            name="NMT",
+            length=2,
+            senders=["Controller"],
+            signals=[
+                signal("Command", 0, 8, is_signed=False, choices=NMT_COMMAND_NAMES),
+                signal("NodeId", 8, 8, is_signed=False, choices={0: "AllNodes"}),
+            ],
+        )
+    ]
+    for n in range(1, n_nodes + 1):
+        drive = f"Drive{n}"
+        msgs.append(
+            message(
+                frame_id=p.HEARTBEAT_BASE + n,
+                name=f"Heartbeat_Drive{n}",
+                length=1,
+                senders=[drive],
+                signals=[
+                    signal(
+                        "NmtState",
+                        0,
+                        7,
+                        is_signed=False,
+                        choices=dict(p.NMT_STATE_NAMES),
+                        receivers=["Controller"],
+                    ),
+                ],
+            )  # fmt: skip
+        )
+        msgs.append(
+            message(
+                frame_id=p.EMCY_BASE + n,
+                name=f"EMCY_Drive{n}",
+                length=8,
+                senders=[drive],
+                signals=[
+                    signal(
+                        "ErrorCode",
+                        0,
+                        16,
+                        is_signed=False,
+                        choices=EMCY_NAMES,
+                        receivers=["Controller"],
+                    ),
+                    signal("ErrorRegister", 16, 8, is_signed=False, receivers=["Controller"]),
+                    signal("ManufacturerData", 24, 40, is_signed=False, receivers=["Controller"]),
+                ],
+            )  # fmt: skip
+        )
+    return msgs
 
 
 def write_files(directory: Path = DATA_DIR) -> list[Path]:

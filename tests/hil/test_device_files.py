@@ -49,7 +49,7 @@ def test_dbc_decodes_packed_frames():
     db = cantools.database.load_file(str(DATA_DIR / DBC_NAME))
     msg = db.get_message_by_frame_id(p.TPDO1_BASE + 2)
     d = msg.decode(p.pack_tpdo1(p.STATE_ACTIVE, -0.0123, 0.5))
-    assert d["StatusWord"] == p.STATE_ACTIVE
+    assert d["DeviceState"] == "ACTIVE" and d["SetpointTimeout"] == 0
     assert abs(d["PositionActual"] + 0.0123) < 1e-9 and d["SpoolActual"] == 0.5
     d2 = db.get_message_by_frame_id(p.TPDO2_BASE + 4).decode(p.pack_tpdo2(12.5e6, 3e5))
     assert d2["PressureA"] == 12.5e6 and d2["PressureB"] == 3e5
@@ -112,3 +112,17 @@ def test_an_independent_eds_parser_reads_the_mapping():
             target = eds[e >> 16]
             sub = target.sub_indices[(e >> 8) & 0xFF] if target.sub_indices else target
             assert str(sub.pdo_mapping) == "1", hex(e)
+
+
+def test_dbc_names_nmt_heartbeat_and_emcy_with_their_value_tables():
+    db = cantools.database.load_file(str(DATA_DIR / DBC_NAME))
+    assert db.decode_message(p.NMT_ID, bytes([p.NMT_STOP, 2])) == {"Command": "Stop", "NodeId": 2}
+    hb = db.decode_message(p.HEARTBEAT_BASE + 3, bytes([p.NMT_OPERATIONAL]))
+    assert hb == {"NmtState": "OPERATIONAL"}
+    emcy = db.decode_message(p.EMCY_BASE + 1, p.EMCY_OVER_PRESSURE.to_bytes(2, "little") + bytes(6))
+    assert emcy["ErrorCode"] == "OverPressure"
+    sw = db.decode_message(
+        p.TPDO1_BASE + 1, p.pack_tpdo1(p.STATE_HOLD | p.SW_SETPOINT_TIMEOUT, 0, 0)
+    )
+    assert sw["DeviceState"] == "HOLD" and sw["SetpointTimeout"] == 1
+    assert db.get_message_by_name("SYNC").frame_id == p.SYNC_ID
