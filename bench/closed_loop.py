@@ -24,9 +24,9 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from hvsc.closed_loop import make_controller, run_closed_loop  # noqa: E402
-from hvsc.log_process import BackgroundRunLog  # noqa: E402
-from hvsc.scenario import load_scenario  # noqa: E402
+from engine.closed_loop import make_controller, run_closed_loop  # noqa: E402
+from engine.log_process import BackgroundRunLog  # noqa: E402
+from engine.scenario import load_scenario  # noqa: E402
 
 AXES = ("psi", "theta", "phi")
 

@@ -25,11 +25,11 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from hil.params import HilParams  # noqa: E402
+from engine.hil_params import HilParams  # noqa: E402
+from engine.log_process import BackgroundRunLog  # noqa: E402
+from engine.scenario import load_scenario  # noqa: E402
 from hil.realtime import run_realtime, sleep_until  # noqa: E402
 from hil.run import run_lockstep, with_rate  # noqa: E402
-from hvsc.log_process import BackgroundRunLog  # noqa: E402
-from hvsc.scenario import load_scenario  # noqa: E402
 
 
 def timer_baseline(period: float, seconds: float) -> np.ndarray:

@@ -13,7 +13,7 @@ overrun, so an overloaded bus keeps running at normal speed and says so.
 The arbiter counts the busy time (bus load), timestamps deliveries, records
 every frame, and applies the configured faults on the way.
 
-Faults (``hil.params.BusFault``), each for a time window and optionally one
+Faults (``engine.hil_params.BusFault``), each for a time window and optionally one
 node or one identifier: drop (probability, burst), delay (+ jitter),
 payload corruption, wrong DLC, a node falling silent, bus-off of a node,
 a babbling node flooding a high-priority identifier; and frames from a node
@@ -36,8 +36,8 @@ from typing import Any
 
 import can
 
+from engine.hil_params import BusFault
 from hil import protocol as p
-from hil.params import BusFault
 
 #: Node number of frames injected from outside the protocol's nodes.
 OUTSIDE_NODE = 255

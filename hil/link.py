@@ -1,6 +1,6 @@
 """Controller side of the CAN link: a careful CANopen master for the four drives.
 
-``CanDriveLink`` is a ``DriveLink`` (see hvsc.closed_loop): the closed loop
+``CanDriveLink`` is a ``DriveLink`` (see engine.closed_loop): the closed loop
 and the controller are the same as with the direct link. Per cycle it
 produces SYNC, collects every drive's TPDOs into the controller's
 measurement vector, judges each drive's health, and sends the setpoints.

@@ -19,13 +19,13 @@ import canopen
 import numpy as np
 from numpy.typing import NDArray
 
+from engine.hil_params import HilParams
 from hil import protocol as p
 from hil.buses import ScreenCounts, open_bus, screen
 from hil.busmodel import OUTSIDE_NODE, Arbiter, BusParams, FrameRecord, ModeledBus
 from hil.drive import DriveEmulator
 from hil.link import CanDriveLink, StartupError
 from hil.machine import Machine
-from hil.params import HilParams
 from hil.plausibility import ParityCheck, PlausibilityLimits
 from plant.params import PlantConfig
 

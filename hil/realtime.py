@@ -33,6 +33,11 @@ import canopen
 import numpy as np
 
 from controller.base import D_MODE, N_DIAG
+from engine.closed_loop import initial_state, make_controller, reference_samples
+from engine.hil_params import HilParams
+from engine.mcap_log import LogBlock
+from engine.scenario import Scenario, load_scenario
+from engine.signals import STOP
 from hil import protocol as p
 from hil.buses import ScreenCounts, open_bus, screen
 from hil.busmodel import FrameRecord
@@ -40,12 +45,7 @@ from hil.drive import DriveEmulator
 from hil.framelog import FrameLog
 from hil.link import CanDriveLink, StartupError
 from hil.machine import Machine
-from hil.params import HilParams
 from hil.plausibility import ParityCheck, PlausibilityLimits
-from hvsc.closed_loop import initial_state, make_controller, reference_samples
-from hvsc.mcap_log import LogBlock
-from hvsc.scenario import Scenario, load_scenario
-from hvsc.signals import STOP
 from plant.model import N_INPUTS, Plant
 from plant.sensors import N_MEASUREMENTS
 

@@ -14,19 +14,19 @@ from typing import Any
 
 import numpy as np
 
-from hil import protocol as p
-from hil.framelog import FrameLog
-from hil.lockstep import LockstepSegment
-from hil.machine import Machine
-from hil.params import HilParams
-from hvsc.closed_loop import (
+from engine.closed_loop import (
     RunResult,
     initial_state,
     make_controller,
     reference_samples,
     run_closed_loop,
 )
-from hvsc.scenario import Scenario
+from engine.hil_params import HilParams
+from engine.scenario import Scenario
+from hil import protocol as p
+from hil.framelog import FrameLog
+from hil.lockstep import LockstepSegment
+from hil.machine import Machine
 from plant.model import Plant
 
 LOAD_WARNING = 0.70

@@ -3,7 +3,7 @@
 Every error is one line on stderr that names the problem (file, field,
 flag or folder): exit status 2 for bad input, 1 for a run that failed,
 130 / 143 for a run stopped by SIGINT / SIGTERM (after its log was
-finished and the report of what was logged written, see hvsc.signals).
+finished and the report of what was logged written, see engine.signals).
 A traceback only with ``--debug``.
 """
 
@@ -14,9 +14,9 @@ import sys
 from collections.abc import Sequence
 from typing import NoReturn
 
+from engine.signals import graceful_stop
 from hvsc import __version__
 from hvsc.outputs import OutputError
-from hvsc.signals import graceful_stop
 from plant.config import ConfigError, ParameterError
 
 

@@ -8,13 +8,13 @@ import json
 import sys
 from pathlib import Path
 
-from hvsc.log_process import BackgroundRunLog, LogWriterError
-from hvsc.mcap_log import LogFormatError, read_run
+from engine.log_process import BackgroundRunLog, LogWriterError
+from engine.mcap_log import LogFormatError, read_run
+from engine.scenario import default_scenario_path, load_scenario
+from engine.signals import RunStopped
 from hvsc.outputs import out_folder, prepare_out, write_text_atomic
 from hvsc.report import write_report
 from hvsc.run_cmd import print_summary, run_metadata
-from hvsc.scenario import default_scenario_path, load_scenario
-from hvsc.signals import RunStopped
 from plant.model import SimulationError
 
 
@@ -62,10 +62,10 @@ def _fail(msg: str, status: int = 2) -> int:
 
 def run_hil(args: argparse.Namespace) -> int:
     from controller.base import D_MODE, MODE_HOLD
+    from engine.hil_params import HilParams
     from hil.buses import BusSpecError, check_bus_spec
     from hil.framelog import write_candump
     from hil.link import StartupError
-    from hil.params import HilParams
     from hil.protocol import bus_load
     from hil.run import LOAD_WARNING, run_lockstep, with_rate
     from plant.config import ParameterError
@@ -106,7 +106,7 @@ def run_hil(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     out = prepare_out(args.out)
-    from hvsc.closed_loop import make_controller
+    from engine.closed_loop import make_controller
 
     controller = make_controller(scenario, args.controller)
     log = BackgroundRunLog(out / "run.mcap", scenario.log.chunk_size_bytes)

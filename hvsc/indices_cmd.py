@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from engine.progress import progress
 from hvsc.outputs import out_folder, prepare_out, save_png, write_text_atomic
-from hvsc.progress import progress
 from plant.indices import performance_indices
 from plant.kinematics import jacobian
 from plant.params import PlantConfig, load_plant_config

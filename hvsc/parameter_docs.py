@@ -11,8 +11,8 @@ def all_parameter_classes() -> list[type]:
     from controller.baselines import PdGains, PidGains
     from controller.reference import ReferenceConfig, SineComponent, StepSegment
     from controller.vsc import ForceLoopGains, VscGains
-    from hil.params import BusFault, HilParams
-    from hvsc.scenario import DisturbanceConfig, FaultConfig, LogConfig, Scenario
+    from engine.hil_params import BusFault, HilParams
+    from engine.scenario import DisturbanceConfig, FaultConfig, LogConfig, Scenario
     from plant.geometry import Geometry
     from plant.hydraulics import CylinderParams
     from plant.params import SimulationParams

@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from hvsc.mcap_log import RunLog
-from hvsc.metrics import AXES, MIN_PRESSURE_TARGET_PA, compute_metrics
+from engine.mcap_log import RunLog
+from engine.metrics import AXES, MIN_PRESSURE_TARGET_PA, compute_metrics
 from hvsc.outputs import write_atomic, write_text_atomic
 
 PLOTS = ("tracking", "error", "forces", "pressures", "sliding_surface")

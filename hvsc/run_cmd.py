@@ -9,15 +9,15 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from engine.closed_loop import make_controller, run_closed_loop
+from engine.log_process import BackgroundRunLog, LogWriterError
+from engine.mcap_log import LogFormatError, read_run, recover_run
+from engine.metrics import AXES
+from engine.scenario import Scenario, default_scenario_path, load_scenario
+from engine.signals import RunStopped
 from hvsc import __version__
-from hvsc.closed_loop import make_controller, run_closed_loop
-from hvsc.log_process import BackgroundRunLog, LogWriterError
-from hvsc.mcap_log import LogFormatError, read_run, recover_run
-from hvsc.metrics import AXES
 from hvsc.outputs import out_folder, prepare_out
 from hvsc.report import write_report
-from hvsc.scenario import Scenario, default_scenario_path, load_scenario
-from hvsc.signals import RunStopped
 from plant.model import SimulationError
 
 

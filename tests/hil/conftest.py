@@ -8,7 +8,7 @@ import weakref
 import can
 import pytest
 
-from hvsc.scenario import DisturbanceConfig, Scenario, load_scenario
+from engine.scenario import DisturbanceConfig, Scenario, load_scenario
 
 _open: list[weakref.ref[can.BusABC]] = []
 _orig_init = can.BusABC.__init__

@@ -5,8 +5,8 @@ from __future__ import annotations
 import can
 import pytest
 
+from engine.hil_params import BusFault
 from hil.busmodel import Arbiter, BusParams, ModeledBus
-from hil.params import BusFault
 from hil.protocol import frame_bits
 
 

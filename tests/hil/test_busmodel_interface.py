@@ -19,9 +19,9 @@ import time
 import can
 import pytest
 
+from engine.hil_params import BusFault
 from hil import protocol as p
 from hil.busmodel import Arbiter, BusParams, ModeledBus
-from hil.params import BusFault
 
 _names = itertools.count()
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from controller.base import D_MODE, MODE_FOUR_LEGS, MODE_HOLD, MODE_THREE_LEGS
+from engine.hil_params import BusFault, HilParams
 from hil import protocol as p
-from hil.params import BusFault, HilParams
 from hil.run import run_lockstep
 
 

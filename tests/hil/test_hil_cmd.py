@@ -9,10 +9,10 @@ import cantools
 import numpy as np
 import pytest
 
+from engine.mcap_log import read_run
 from hil import protocol as p
 from hil.device_files import DATA_DIR, DBC_NAME
 from hvsc.cli import main
-from hvsc.mcap_log import read_run
 
 
 @pytest.fixture(scope="module")

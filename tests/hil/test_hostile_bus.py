@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from controller.base import D_MODE, MODE_FOUR_LEGS, MODE_HOLD, MODE_THREE_LEGS
+from engine.hil_params import BusFault, HilParams
 from hil import protocol as p
-from hil.params import BusFault, HilParams
 from hil.run import run_lockstep
 
 WORKSPACE_DEG = 5.0
@@ -188,7 +188,7 @@ def test_a_spoofed_emcy_alone_does_not_drop_a_healthy_drive(hil_scenario):
 
 
 def test_a_spoofed_reset_does_not_readmit_a_faulted_drive(hil_scenario):
-    from hvsc.scenario import FaultConfig
+    from engine.scenario import FaultConfig
 
     sc = dataclasses.replace(hil_scenario, fault=FaultConfig(leg=2, time_s=0.5, valve="block"))
     r, s, rows = run(

@@ -7,10 +7,10 @@ import dataclasses
 
 import numpy as np
 
+from engine.closed_loop import run_closed_loop
+from engine.hil_params import HilParams
 from hil import protocol as p
-from hil.params import HilParams
 from hil.run import run_lockstep
-from hvsc.closed_loop import run_closed_loop
 
 
 def errors(rows):
@@ -60,7 +60,7 @@ def test_startup_brings_every_drive_to_active(hil_scenario):
 
 def test_drive_fault_emcy_drops_the_leg(hil_scenario):
     from controller.base import D_MODE, MODE_THREE_LEGS
-    from hvsc.scenario import FaultConfig
+    from engine.scenario import FaultConfig
 
     sc = dataclasses.replace(hil_scenario, fault=FaultConfig(leg=2, time_s=0.5))
     r = run_lockstep(sc, HilParams(), show_progress=False)

@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from hil.params import HilParams
+from engine.hil_params import HilParams
+from engine.mcap_log import RunLogWriter, read_run
 from hil.realtime import run_realtime
-from hvsc.mcap_log import RunLogWriter, read_run
 
 
 @pytest.mark.slow

@@ -15,9 +15,9 @@ import cantools
 import numpy as np
 import pytest
 
+from engine.hil_params import HilParams
 from hil import protocol as p
 from hil.device_files import DATA_DIR, DBC_NAME
-from hil.params import HilParams
 from hil.run import run_lockstep
 
 pytestmark = [

@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 
-from hvsc.scenario import FaultConfig, Scenario, load_scenario
+from engine.scenario import FaultConfig, Scenario, load_scenario
 
 
 @pytest.fixture(scope="session")

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
+from engine.mcap_log import read_run
 from hvsc.cli import main
-from hvsc.mcap_log import read_run
 
 LONG = "duration_s = 120.0\n[disturbance]\ntorque_step_nm = [0, 0, 0]\n"
 

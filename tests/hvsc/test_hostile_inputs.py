@@ -14,8 +14,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from controller.reference import CsvTrajectory
+from engine.scenario import load_scenario
 from hvsc.parameter_docs import all_parameter_classes, document
-from hvsc.scenario import load_scenario
 from plant.config import ConfigError
 from plant.params import load_plant_config
 

@@ -29,10 +29,10 @@ from controller.baselines import JointPidController, TaskPdController
 from controller.nominal import M_FMAX, M_FMIN, NominalModel
 from controller.reference import build_reference, check_inside_workspace
 from controller.vsc import VariableStructureController
-from hvsc.mcap_log import LogBlock
-from hvsc.progress import progress
-from hvsc.scenario import Scenario
-from hvsc.signals import STOP
+from engine.mcap_log import LogBlock
+from engine.progress import progress
+from engine.scenario import Scenario
+from engine.signals import STOP
 from plant.kinematics import jacobian_rates, rate_map, rotation_matrix
 from plant.model import N_INPUTS, Plant
 from plant.rigid_body import gravity_torque
@@ -58,7 +58,7 @@ def make_controller(scenario: Scenario, kind: str | None = None) -> SampledContr
 
 
 class RunLog(Protocol):
-    """Where rows go: hvsc.mcap_log.RunLogWriter or hvsc.log_process.BackgroundRunLog."""
+    """Where rows go: engine.mcap_log.RunLogWriter or engine.log_process.BackgroundRunLog."""
 
     def write_block(self, block: LogBlock) -> None: ...
 
@@ -106,7 +106,7 @@ class DirectLink:
 
 @dataclass
 class RunResult:
-    """Every cycle's row; see :class:`hvsc.mcap_log.LogBlock` for the fields."""
+    """Every cycle's row; see :class:`engine.mcap_log.LogBlock` for the fields."""
 
     rows: LogBlock
     controller: str

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 from scipy.signal import welch
 
-from hvsc.mcap_log import RunLog
+from engine.mcap_log import RunLog
 
 AXES = ("psi", "theta", "phi")
 CHATTER_HZ = 20.0

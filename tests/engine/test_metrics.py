@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from hvsc.mcap_log import LogBlock, RunLogWriter, read_run
-from hvsc.metrics import compute_metrics
+from engine.mcap_log import LogBlock, RunLogWriter, read_run
+from engine.metrics import compute_metrics
 
 T = 1e-3
 

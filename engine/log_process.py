@@ -7,7 +7,7 @@ simulation goes on: the run sends each block of rows down a pipe.
 
 If the run process dies, the writer sees the pipe close and finishes the
 file properly (with everything it received); if both die, the file still
-holds every chunk written so far (see hvsc.mcap_log).
+holds every chunk written so far (see engine.mcap_log).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
-from hvsc.mcap_log import LogBlock, RunLogWriter
+from engine.mcap_log import LogBlock, RunLogWriter
 
 
 class LogWriterError(RuntimeError):

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from hvsc.closed_loop import reference_samples
-from hvsc.scenario import default_scenario_path, load_scenario
+from engine.closed_loop import reference_samples
+from engine.scenario import default_scenario_path, load_scenario
 from plant.config import ConfigError
 
 

@@ -12,9 +12,9 @@ import time
 import numpy as np
 import pytest
 
-from hvsc.closed_loop import run_closed_loop
-from hvsc.log_process import BackgroundRunLog
-from hvsc.mcap_log import CHANNELS, RunLogWriter, read_run
+from engine.closed_loop import run_closed_loop
+from engine.log_process import BackgroundRunLog
+from engine.mcap_log import CHANNELS, RunLogWriter, read_run
 
 from .conftest import shortened
 
@@ -76,7 +76,7 @@ def test_truncated_log_reads_up_to_its_last_complete_chunk(logged_run, tmp_path)
 
 
 def test_not_a_log_is_rejected(tmp_path):
-    from hvsc.mcap_log import LogFormatError
+    from engine.mcap_log import LogFormatError
 
     p = tmp_path / "x.mcap"
     p.write_bytes(b"hello")

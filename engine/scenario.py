@@ -16,7 +16,7 @@ Top-level keys and tables (all optional; defaults in brackets):
     [disturbance]                external torque step
     [fault]                      a drive fault or loss
     [log]                        logging options
-    [hil], [[hil.faults]]        CAN link for hvsc hil (hil.params)
+    [hil], [[hil.faults]]        CAN link for hvsc hil (engine.hil_params)
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from typing import ClassVar, Literal
 from controller.baselines import PdGains, PidGains
 from controller.reference import ReferenceConfig
 from controller.vsc import VscGains
-from hil.params import HilParams
+from engine.hil_params import HilParams
 from plant.config import ParameterError, build, read_toml, require_non_negative
 from plant.params import PlantConfig
 from plant.ranges import Range, check_ranges
@@ -198,7 +198,7 @@ DEFAULT_SCENARIO = "default_scenario.toml"
 
 def default_scenario_path() -> Path:
     """The embedded default scenario file (also a commented example)."""
-    return Path(str(resources.files("hvsc") / "data" / DEFAULT_SCENARIO))
+    return Path(str(resources.files("engine") / "data" / DEFAULT_SCENARIO))
 
 
 def load_scenario(path: str | Path | None) -> tuple[Scenario, Path]:

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from controller.base import D_MODE, MODE_HOLD, MODE_THREE_LEGS
-from hvsc.closed_loop import make_controller, run_closed_loop
-from hvsc.scenario import DisturbanceConfig
+from engine.closed_loop import make_controller, run_closed_loop
+from engine.scenario import DisturbanceConfig
 
 from .conftest import shortened, with_fault
 
