@@ -1,6 +1,9 @@
 # Two entry points for a fresh machine: `make run` and `make test`.
 # Each creates .venv and installs the project into it when missing.
-PYTHON ?= python3.11
+# The newest Python 3.11+ on the PATH that runs (pyenv shims of versions
+# that are not selected fail), or PYTHON=... on the command line.
+PYTHON ?= $(shell for p in python3.14 python3.13 python3.12 python3.11 python3; do \
+	$$p -c 'import sys; assert sys.version_info >= (3, 11)' 2>/dev/null && { echo $$p; break; }; done)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
@@ -9,6 +12,7 @@ OUT ?= out/default
 .PHONY: run test lint bench clean
 
 $(STAMP): pyproject.toml
+	@test -n "$(PYTHON)" || { echo "make: no Python 3.11 or newer found (set PYTHON=...)"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'

@@ -1,0 +1,193 @@
+"""Redundant force allocation (SPEC section 5, item 4).
+
+Find leg forces f (4) with (J E)^T f = tau*: f = pinv((J E)^T) tau* + lambda n
+with n spanning the one-dimensional null space. lambda is the internal
+preload; every f_i must stay in [f_min_i, f_max_i], which in one dimension
+is an intersection of intervals, in closed form. If it is empty the
+allocation saturates deterministically (lambda at the middle of the
+inverted interval, which minimises the largest bound violation, then each
+force clipped) and raises the flag. With one leg dropped (weight 0) the
+remaining 3x3 system is solved directly, without preload.
+
+Orientation of n: its components sum to a positive number, so at home
+lambda > 0 means legs 1-3 pushing together against the central joint.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from plant.kinematics import solve3_into
+
+F64 = NDArray[np.float64]
+
+#: Allocation status codes.
+ALLOC_OK, ALLOC_SATURATED, ALLOC_RANK_DEFICIENT = 0, 1, 2
+#: Smallest usable |det| / (product of row norms) of a 3-leg system (1 for
+#: orthogonal legs; legs 2-4 at home: 0.87; legs 1-3 near home: < 0.05, as
+#: they cannot yaw). Below it three legs count as rank-deficient.
+MIN_THREE_LEG_CONDITION = 0.2
+
+
+@njit(cache=True)
+def _det3(a00, a01, a02, a10, a11, a12, a20, a21, a22):  # type: ignore[no-untyped-def,unused-ignore]
+    return (
+        a00 * (a11 * a22 - a12 * a21)
+        - a01 * (a10 * a22 - a12 * a20)
+        + a02 * (a10 * a21 - a11 * a20)
+    )
+
+
+@njit(cache=True)
+def three_leg_condition(je: F64, a: int, b: int, c: int) -> float:
+    """|det| of legs a, b, c's rows of J E over the product of their norms."""
+    d = _det3(
+        je[a, 0], je[a, 1], je[a, 2], je[b, 0], je[b, 1], je[b, 2], je[c, 0], je[c, 1], je[c, 2]
+    )
+    na = math.sqrt(je[a, 0] ** 2 + je[a, 1] ** 2 + je[a, 2] ** 2)
+    nb = math.sqrt(je[b, 0] ** 2 + je[b, 1] ** 2 + je[b, 2] ** 2)
+    nc = math.sqrt(je[c, 0] ** 2 + je[c, 1] ** 2 + je[c, 2] ** 2)
+    if na * nb * nc == 0.0:
+        return 0.0
+    return abs(d) / (na * nb * nc)
+
+
+@njit(cache=True)
+def null_vector_into(je: F64, n: F64) -> float:
+    """Unit null vector of (J E)^T (3x4) by cofactors into ``n``; returns its
+    norm before normalising (0 means rank < 3)."""
+    # n_j = (-1)^j det of the 3x3 minor of A = je.T without column j.
+    for j in range(4):
+        rows = [k for k in range(4) if k != j]
+        a, b, c = rows[0], rows[1], rows[2]
+        d = _det3(
+            je[a, 0], je[b, 0], je[c, 0],
+            je[a, 1], je[b, 1], je[c, 1],
+            je[a, 2], je[b, 2], je[c, 2],
+        )  # fmt: skip
+        n[j] = d if j % 2 == 0 else -d
+    norm = math.sqrt(n[0] ** 2 + n[1] ** 2 + n[2] ** 2 + n[3] ** 2)
+    if norm == 0.0:
+        return 0.0
+    sign = 1.0 if n[0] + n[1] + n[2] + n[3] >= 0.0 else -1.0
+    for j in range(4):
+        n[j] *= sign / norm
+    return norm
+
+
+@njit(cache=True)
+def allocate_into(
+    je: F64,
+    weights: F64,
+    tau: F64,
+    f_min: F64,
+    f_max: F64,
+    preload_n: float,
+    f_out: F64,
+    n_out: F64,
+    work33: F64,
+    work3: F64,
+) -> tuple[int, float]:
+    """Allocate generalised force ``tau`` (3,) onto the legs with weight 1.
+
+    ``je`` is J E (4, 3); legs with weight 0 get zero force. Returns
+    (status, lambda). ``n_out`` receives the null vector (zeros with
+    three legs). ``work33``/``work3`` are scratch.
+    """
+    active = 0
+    for i in range(4):
+        if weights[i] > 0.0:
+            active += 1
+    scale = 0.0
+    for i in range(4):
+        for k in range(3):
+            scale = max(scale, abs(je[i, k]))
+    if active == 4:
+        # f0 = A^T (A A^T)^-1 tau with A = je^T.
+        for r in range(3):
+            for c in range(3):
+                acc = 0.0
+                for i in range(4):
+                    acc += je[i, r] * je[i, c]
+                work33[r, c] = acc
+        if not solve3_into(work33, tau, work3):
+            for i in range(4):
+                f_out[i] = 0.0
+            return ALLOC_RANK_DEFICIENT, 0.0
+        for i in range(4):
+            f_out[i] = je[i, 0] * work3[0] + je[i, 1] * work3[1] + je[i, 2] * work3[2]
+        null_vector_into(je, n_out)
+        lo, hi = -math.inf, math.inf
+        infeasible = False
+        for i in range(4):
+            if abs(n_out[i]) < 1e-12:
+                if f_out[i] < f_min[i] or f_out[i] > f_max[i]:
+                    infeasible = True
+                continue
+            a = (f_min[i] - f_out[i]) / n_out[i]
+            b = (f_max[i] - f_out[i]) / n_out[i]
+            if a > b:
+                a, b = b, a
+            lo = max(lo, a)
+            hi = min(hi, b)
+        if lo <= hi and not infeasible:
+            lam = min(hi, max(lo, preload_n))
+            for i in range(4):
+                f_out[i] += lam * n_out[i]
+            return ALLOC_OK, lam
+        lam = 0.5 * (lo + hi) if (math.isfinite(lo) and math.isfinite(hi)) else 0.0
+        for i in range(4):
+            f_out[i] = min(f_max[i], max(f_min[i], f_out[i] + lam * n_out[i]))
+        return ALLOC_SATURATED, lam
+    for i in range(4):
+        n_out[i] = 0.0
+        f_out[i] = 0.0
+    if active != 3:
+        return ALLOC_RANK_DEFICIENT, 0.0
+    # Square system A_r f_r = tau on the three active legs.
+    cols = np.empty(3, dtype=np.int64)
+    k = 0
+    for i in range(4):
+        if weights[i] > 0.0:
+            cols[k] = i
+            k += 1
+    if three_leg_condition(je, cols[0], cols[1], cols[2]) < MIN_THREE_LEG_CONDITION:
+        return ALLOC_RANK_DEFICIENT, 0.0
+    for r in range(3):
+        for c in range(3):
+            work33[r, c] = je[cols[c], r] / scale
+    solve3_into(work33, tau, work3)
+    status = ALLOC_OK
+    for c in range(3):
+        i = cols[c]
+        f = work3[c] / scale
+        if f < f_min[i] or f > f_max[i]:
+            status = ALLOC_SATURATED
+        f_out[i] = min(f_max[i], max(f_min[i], f))
+    return status, 0.0
+
+
+@njit(cache=True)
+def three_leg_rank_ok(je: F64, dropped: int) -> bool:
+    """Whether the three legs other than ``dropped`` still control all three axes."""
+    rows = [i for i in range(4) if i != dropped]
+    return three_leg_condition(je, rows[0], rows[1], rows[2]) >= MIN_THREE_LEG_CONDITION
+
+
+def allocate(
+    je: F64, tau: F64, f_min: F64, f_max: F64, preload_n: float = 0.0, weights: F64 | None = None
+) -> tuple[F64, F64, int, float]:
+    """Python convenience wrapper: returns (f, n, status, lambda)."""
+    f = np.zeros(4)
+    n = np.zeros(4)
+    w = np.ones(4) if weights is None else np.asarray(weights, dtype=np.float64)
+    status, lam = allocate_into(
+        np.ascontiguousarray(je, dtype=np.float64), w, np.asarray(tau, dtype=np.float64),
+        np.asarray(f_min, dtype=np.float64), np.asarray(f_max, dtype=np.float64),
+        float(preload_n), f, n, np.empty((3, 3)), np.empty(3),
+    )  # fmt: skip
+    return f, n, int(status), float(lam)

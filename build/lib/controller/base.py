@@ -1,0 +1,57 @@
+"""What every controller looks like to the loop that runs it.
+
+A controller is a sampled component: it declares its period, keeps its
+parameters, and holds no state of its own. The loop owns a state vector
+from ``initial_state`` and calls ``step`` once per period with the drives'
+measurements; ``step`` updates the state in place and writes four valve
+commands and a diagnostics row (layout ``DIAG_*``, the same for every
+controller so that logs and reports need not know which one ran).
+
+Measurements (12,): piston positions x_i (m), p_A,i, p_B,i (Pa).
+Reference (9,): q_d (rad), qdot_d (rad/s), qddot_d (rad/s^2).
+Health (4,): 1.0 for a drive that is up and fault-free, 0.0 otherwise.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+MEAS_X, MEAS_PA, MEAS_PB, N_MEAS = 0, 4, 8, 12
+REF_Q, REF_QD, REF_QDD, N_REF = 0, 3, 6, 9
+
+# Diagnostics row
+D_Q, D_QDOT, D_RESIDUAL, D_S, D_TAU = 0, 3, 6, 7, 10
+D_FD, D_FMEAS, D_LAMBDA, D_STATUS, D_MODE, D_U, D_E = 13, 17, 21, 22, 23, 24, 28
+N_DIAG = 31
+
+#: Structure modes reported in D_MODE.
+MODE_FOUR_LEGS, MODE_THREE_LEGS, MODE_HOLD = 0, 1, 2
+MODE_NAMES = {MODE_FOUR_LEGS: "four legs", MODE_THREE_LEGS: "three legs", MODE_HOLD: "hold"}
+
+
+class SampledController(ABC):
+    """Base of the variable-structure controller and the baselines."""
+
+    name: str = "controller"
+
+    def __init__(self, period_s: float) -> None:
+        if not period_s > 0:
+            raise ValueError(f"controller period must be positive, got {period_s}")
+        self.period_s = period_s
+
+    @abstractmethod
+    def initial_state(self, q0: F64 | None = None) -> F64:
+        """A fresh state vector, starting the estimate at pose ``q0`` (rad)."""
+
+    @abstractmethod
+    def step(self, state: F64, meas: F64, ref: F64, health: F64, u_out: F64, diag: F64) -> None:
+        """One control cycle (see module docstring)."""
+
+    def describe(self) -> dict[str, object]:
+        """Parameters for the run's metadata."""
+        return {"name": self.name, "period_s": self.period_s}

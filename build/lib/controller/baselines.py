@@ -1,0 +1,261 @@
+"""Baseline controllers for comparison (SPEC section 5).
+
+* Joint-space PID on the leg lengths: each valve closes its own position
+  loop on l_d = IK(q_d) (nominal geometry), as a conventional servo-hydraulic
+  axis controller would; no model, no allocation.
+* Task-space PD with gravity compensation: tau = -K_p e - K_d edot + g(q)
+  from the nominal model, allocated onto the legs and tracked by the same
+  inner force loops as the VSC.
+
+Both use the same estimator and report the same diagnostics row; the PD
+shares the VSC's structure switching.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import ClassVar
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from controller.base import (
+    D_E,
+    D_FD,
+    D_FMEAS,
+    D_LAMBDA,
+    D_MODE,
+    D_Q,
+    D_QDOT,
+    D_RESIDUAL,
+    D_S,
+    D_STATUS,
+    D_TAU,
+    D_U,
+    MEAS_PA,
+    MEAS_PB,
+    REF_Q,
+    REF_QD,
+    SampledController,
+)  # fmt: skip
+from controller.estimator import (
+    E_Q,
+    E_QDOT,
+    E_RESIDUAL,
+    E_SIZE,
+    derivative_filter_coefficient,
+    estimate_into,
+)
+from controller.nominal import M_AA, M_AB, M_LHOME, NominalModel
+from controller.vsc import ForceLoopGains, allocate_and_drive, nominal_dynamics_into, observe_into
+from plant.config import require_non_negative, require_positive
+from plant.kinematics import ik_into, make_scratch, rotation_into
+from plant.ranges import Range, check_ranges
+
+F64 = NDArray[np.float64]
+Vec3 = tuple[float, float, float]
+
+
+# ---------------------------------------------------------------- PID ----
+
+
+@dataclass(frozen=True)
+class PidGains:
+    """Per-leg position loop: u = K_p e + K_i int e + K_d de/dt (e in m)."""
+
+    kp_per_m: float = 60.0
+    ki_per_m_s: float = 80.0
+    kd_s_per_m: float = 0.0
+    integral_limit: float = 0.2
+    """Anti-windup: the integral term's contribution is kept within +-this."""
+    derivative_cutoff_hz: float = 60.0
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "kp_per_m": Range(0.0, 1e5, "1/m", "position gain"),
+        "ki_per_m_s": Range(0.0, 1e7, "1/(m s)", "integral gain"),
+        "kd_s_per_m": Range(0.0, 1e3, "s/m", "derivative gain"),
+        "integral_limit": Range(0.0, 1.0, "", "valve command authority"),
+        "derivative_cutoff_hz": Range(
+            0.1, 5000.0, "Hz", "below the Nyquist rate of the fastest controller"
+        ),
+    }
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        for name in ("kp_per_m", "ki_per_m_s", "kd_s_per_m", "integral_limit"):
+            require_non_negative(name, getattr(self, name))
+        require_positive("derivative_cutoff_hz", self.derivative_cutoff_hz)
+
+
+# PID state: estimator (for logging q), integrators (4), previous error (4), filtered de (4)
+P_INT, P_PREV, P_DERIV, P_INIT = E_SIZE, E_SIZE + 4, E_SIZE + 8, E_SIZE + 12
+N_PID_STATE = E_SIZE + 13
+
+
+@njit(cache=True)
+def pid_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u_out, diag):  # type: ignore[no-untyped-def,unused-ignore]
+    r, e, b, ln, un, jac, je, w33, w3, w3b = scratch
+    kp, ki, kd, ilim, a, period = gains[0], gains[1], gains[2], gains[3], gains[4], gains[5]
+    lengths = np.empty(4)
+    qn = np.empty(3)
+    estimate_into(
+        base, plat, model[M_LHOME : M_LHOME + 4], meas[0:4], health, period, a, state, lengths,
+        qn, scratch,
+    )  # fmt: skip
+    rotation_into(ref[REF_Q], ref[REF_Q + 1], ref[REF_Q + 2], r)
+    ik_into(base, plat, r, b, ln, un, jac)  # ln = desired leg lengths
+    first = state[P_INIT] == 0.0
+    for i in range(4):
+        err = (ln[i] - model[M_LHOME + i]) - meas[i]
+        if health[i] <= 0.0:
+            u_out[i] = 0.0
+            continue
+        if ki > 0.0:
+            state[P_INT + i] = min(ilim / ki, max(-ilim / ki, state[P_INT + i] + err * period))
+        de = 0.0 if first else (err - state[P_PREV + i]) / period
+        state[P_DERIV + i] = a * state[P_DERIV + i] + (1.0 - a) * de
+        state[P_PREV + i] = err
+        u = kp * err + ki * state[P_INT + i] + kd * state[P_DERIV + i]
+        u_out[i] = min(1.0, max(-1.0, u))
+        diag[D_FD + i] = 0.0
+        diag[D_FMEAS + i] = meas[MEAS_PA + i] * model[M_AA] - meas[MEAS_PB + i] * model[M_AB]
+        diag[D_U + i] = u_out[i]
+    state[P_INIT] = 1.0
+    for k in range(3):
+        diag[D_Q + k] = state[E_Q + k]
+        diag[D_QDOT + k] = state[E_QDOT + k]
+        diag[D_E + k] = state[E_Q + k] - ref[REF_Q + k]
+        diag[D_S + k] = 0.0
+        diag[D_TAU + k] = 0.0
+    diag[D_RESIDUAL] = state[E_RESIDUAL]
+    diag[D_LAMBDA] = 0.0
+    diag[D_STATUS] = 0.0
+    diag[D_MODE] = 0.0
+
+
+class JointPidController(SampledController):
+    """Independent PID position loop per cylinder on IK leg lengths."""
+
+    name = "pid"
+
+    def __init__(self, model: NominalModel, gains: PidGains | None = None, period_s: float = 1e-3):
+        super().__init__(period_s)
+        self.model = model
+        self.gains = gains or PidGains()
+        g = self.gains
+        self._gains = np.array(
+            [g.kp_per_m, g.ki_per_m_s, g.kd_s_per_m, g.integral_limit,
+             derivative_filter_coefficient(g.derivative_cutoff_hz, period_s), period_s]
+        )  # fmt: skip
+        self._scratch = make_scratch()
+
+    def initial_state(self, q0: F64 | None = None) -> F64:
+        st = np.zeros(N_PID_STATE)
+        if q0 is not None:
+            st[E_Q : E_Q + 3] = q0
+        return st
+
+    def step(self, state: F64, meas: F64, ref: F64, health: F64, u_out: F64, diag: F64) -> None:
+        pid_cycle(
+            state, meas, ref, health, self.model.constants, self.model.base, self.model.plat,
+            self._gains, self._scratch, u_out, diag,
+        )  # fmt: skip
+
+    def describe(self) -> dict[str, object]:
+        return {**super().describe(), "gains": asdict(self.gains)}
+
+
+# ----------------------------------------------------------------- PD ----
+
+
+@dataclass(frozen=True)
+class PdGains:
+    """Task-space PD with gravity compensation, per axis."""
+
+    kp_nm_per_rad: Vec3 = (3.0e5, 3.0e5, 2.0e5)
+    kd_nm_s_per_rad: Vec3 = (1.3e4, 1.3e4, 9.0e3)
+    derivative_cutoff_hz: float = 60.0
+    force_loop: ForceLoopGains = field(default_factory=ForceLoopGains)
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "kp_nm_per_rad": Range(0.0, 1e9, "N m/rad", "stiffness gain"),
+        "kd_nm_s_per_rad": Range(0.0, 1e8, "N m s/rad", "damping gain"),
+        "derivative_cutoff_hz": Range(
+            0.1, 5000.0, "Hz", "below the Nyquist rate of the fastest controller"
+        ),
+    }
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        for name in ("kp_nm_per_rad", "kd_nm_s_per_rad"):
+            for i, v in enumerate(getattr(self, name)):
+                require_non_negative(f"{name}[{i}]", v)
+        require_positive("derivative_cutoff_hz", self.derivative_cutoff_hz)
+
+
+PD_MODE, PD_HOLD = E_SIZE, E_SIZE + 1
+N_PD_STATE = E_SIZE + 4
+
+
+@njit(cache=True)
+def pd_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u_out, diag):  # type: ignore[no-untyped-def,unused-ignore]
+    r, e, b, ln, un, jac, je, w33, w3, w3b = scratch
+    mode = observe_into(
+        state, meas, health, model, base, plat, gains[9], gains[6], scratch, PD_MODE, PD_HOLD
+    )
+    q = state[E_Q : E_Q + 3]
+    qdot = state[E_QDOT : E_QDOT + 3]
+    m = np.empty((3, 3))
+    h = np.empty(3)
+    nominal_dynamics_into(q, np.zeros(3), model, r, e, m, h)  # h(q, 0): gravity only
+    tau = np.empty(3)
+    err = np.empty(3)
+    for k in range(3):
+        err[k] = q[k] - ref[REF_Q + k]
+        tau[k] = -gains[k] * err[k] - gains[3 + k] * (qdot[k] - ref[REF_QD + k]) + h[k]
+    allocate_and_drive(
+        state, PD_MODE, PD_HOLD, mode, je, health, tau, qdot, meas, model, gains[10], gains[7],
+        gains[8], w33, w3b, u_out, diag,
+    )  # fmt: skip
+    for k in range(3):
+        diag[D_Q + k] = q[k]
+        diag[D_QDOT + k] = qdot[k]
+        diag[D_E + k] = err[k]
+        diag[D_S + k] = 0.0
+        diag[D_TAU + k] = tau[k]
+    diag[D_RESIDUAL] = state[E_RESIDUAL]
+
+
+class TaskPdController(SampledController):
+    """Task-space PD + gravity compensation, with allocation and force loops."""
+
+    name = "pd"
+
+    def __init__(self, model: NominalModel, gains: PdGains | None = None, period_s: float = 1e-3):
+        super().__init__(period_s)
+        self.model = model
+        self.gains = gains or PdGains()
+        g = self.gains
+        self._gains = np.array(
+            [*g.kp_nm_per_rad, *g.kd_nm_s_per_rad,
+             derivative_filter_coefficient(g.derivative_cutoff_hz, period_s),
+             g.force_loop.gain_per_kn / 1000.0, g.force_loop.feedforward, period_s,
+             g.force_loop.preload_n]
+        )  # fmt: skip
+        self._scratch = make_scratch()
+
+    def initial_state(self, q0: F64 | None = None) -> F64:
+        st = np.zeros(N_PD_STATE)
+        if q0 is not None:
+            st[E_Q : E_Q + 3] = q0
+        return st
+
+    def step(self, state: F64, meas: F64, ref: F64, health: F64, u_out: F64, diag: F64) -> None:
+        pd_cycle(
+            state, meas, ref, health, self.model.constants, self.model.base, self.model.plat,
+            self._gains, self._scratch, u_out, diag,
+        )  # fmt: skip
+
+    def describe(self) -> dict[str, object]:
+        return {**super().describe(), "gains": asdict(self.gains)}

@@ -1,0 +1,49 @@
+"""Inner force loop per cylinder (SPEC section 5, item 5).
+
+Turns a desired leg force into a spool command from the measured chamber
+pressures: proportional force-error feedback plus the load-flow
+feed-forward that supplies the flow the piston's motion needs,
+
+    u = K_f (f_d - f) + A v / (K_v sqrt(dp_available)),
+
+with f = p_A A_A - p_B A_B, A = A_A and dp = p_S - p_A when extending
+(meter-in on the piston side), A = A_B and dp = p_S - p_B when retracting.
+With the default gain its bandwidth (about K_f * dF/dy, 40 Hz) is several
+times the outer loop's.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from controller.nominal import M_AA, M_AB, M_KV, M_PS
+
+F64 = NDArray[np.float64]
+
+#: Smallest pressure drop used in the feed-forward (keeps it finite near p_S).
+MIN_DROP_PA = 0.5e6
+
+
+@njit(cache=True)
+def force_command(
+    f_desired: float,
+    p_a: float,
+    p_b: float,
+    velocity: float,
+    gain_per_n: float,
+    feedforward_gain: float,
+    model: F64,
+) -> float:
+    """Spool command in [-1, 1] for one cylinder."""
+    aa, ab, ps, kv = model[M_AA], model[M_AB], model[M_PS], model[M_KV]
+    f = p_a * aa - p_b * ab
+    if velocity >= 0.0:
+        ff = aa * velocity / (kv * math.sqrt(max(ps - p_a, MIN_DROP_PA)))
+    else:
+        ff = ab * velocity / (kv * math.sqrt(max(ps - p_b, MIN_DROP_PA)))
+    u = gain_per_n * (f_desired - f) + feedforward_gain * ff
+    return min(1.0, max(-1.0, u))

@@ -1,0 +1,387 @@
+"""Variable-structure (sliding-mode) controller, SPEC section 5 / paper Fig. 2.
+
+Per cycle, from the drives' sensors only:
+
+1. q by forward kinematics, qdot by a filtered derivative (estimator);
+2. e = q - q_d, s = edot + Lambda e;
+3. tau* = M(q) (qddot_d - Lambda edot) + h(q, qdot) - K sat(s / Phi) - K_d s
+   with M = E^T I_B E and h = E^T (I_B Edot qdot + omega x I_B omega - tau_g)
+   from the controller's nominal model (generalised forces conjugate to q);
+4. leg forces with (J E)^T f = tau* and the internal preload (allocation);
+5. spool commands from the inner force loop;
+6. structure switching: a lost or faulted drive is dropped and the
+   allocation continues on three legs when they control all three axes
+   (any one of legs 1-3); otherwise (leg 4, or two drives) the controller
+   latches a safe hold: every healthy valve is centred, which locks the
+   cylinders on their oil columns where they are.
+
+The cycle is one compiled function; the Python class only holds gains.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from controller.allocation import ALLOC_RANK_DEFICIENT, allocate_into, three_leg_rank_ok
+from controller.base import (
+    D_E,
+    D_FD,
+    D_FMEAS,
+    D_LAMBDA,
+    D_MODE,
+    D_Q,
+    D_QDOT,
+    D_RESIDUAL,
+    D_S,
+    D_STATUS,
+    D_TAU,
+    D_U,
+    MEAS_PA,
+    MEAS_PB,
+    MODE_FOUR_LEGS,
+    MODE_HOLD,
+    MODE_THREE_LEGS,
+    REF_Q,
+    REF_QD,
+    REF_QDD,
+    SampledController,
+)  # fmt: skip
+from controller.estimator import (
+    E_Q,
+    E_QDOT,
+    E_RESIDUAL,
+    E_SIZE,
+    derivative_filter_coefficient,
+    estimate_into,
+)
+from controller.force_loop import force_command
+from controller.nominal import M_AA, M_AB, M_COM, M_FMAX, M_FMIN, M_IM, M_LHOME, M_MG, NominalModel
+from plant.config import ParameterError, require_non_negative, require_positive
+from plant.kinematics import ik_into, make_scratch, matmul43_33_into, rate_map_into, rotation_into
+from plant.ranges import Range, check_ranges
+
+F64 = NDArray[np.float64]
+Vec3 = tuple[float, float, float]
+
+# Gains vector layout
+G_LAMBDA, G_K, G_PHI, G_KD = 0, 3, 6, 9
+G_PRELOAD, G_KF, G_KFF, G_FILTER_A, G_PERIOD = 12, 13, 14, 15, 16
+N_GAINS = 17
+# Controller state layout: estimator, then mode and hold pose.
+CS_MODE = E_SIZE
+CS_HOLD = E_SIZE + 1
+N_CSTATE = E_SIZE + 4
+
+
+@dataclass(frozen=True)
+class ForceLoopGains:
+    """Inner force loop (shared by VSC and the task-space PD baseline)."""
+
+    gain_per_kn: float = 0.012
+    """Spool command per kN of force error."""
+    feedforward: float = 1.0
+    """Weight of the load-flow feed-forward A v / (K_v sqrt(dp))."""
+    preload_n: float = 5000.0
+    """Target internal preload lambda along the null vector (N)."""
+    force_margin: float = 0.9
+    """Fraction of the achievable force range the allocation may use."""
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "gain_per_kn": Range(1e-6, 10.0, "1/kN", "spool command per kN of force error"),
+        "feedforward": Range(0.0, 2.0, "", "weight of the load-flow feed-forward"),
+        "preload_n": Range(0.0, 1e6, "N", "internal preload"),
+        "force_margin": Range(0.01, 1.0, "", "fraction of the force range"),
+    }
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        require_positive("gain_per_kn", self.gain_per_kn)
+        require_non_negative("feedforward", self.feedforward)
+        if not 0.0 < self.force_margin <= 1.0:
+            raise ParameterError("force_margin", "must be in (0, 1]")
+
+
+@dataclass(frozen=True)
+class VscGains:
+    """Sliding-mode gains per axis (psi, theta, phi)."""
+
+    lambda_per_s: Vec3 = (60.0, 60.0, 60.0)
+    """Sliding-surface slope Lambda (1/s)."""
+    switching_nm: Vec3 = (600.0, 600.0, 500.0)
+    """K, sized from the model-uncertainty bound (payload, friction), N m."""
+    boundary_layer_rad_s: Vec3 = (0.05, 0.05, 0.05)
+    """Phi: width of the boundary layer against chattering, rad/s."""
+    damping_nm_s: Vec3 = (20000.0, 20000.0, 12000.0)
+    """K_d, N m s/rad."""
+    derivative_cutoff_hz: float = 60.0
+    """Cut-off of the filtered derivative that estimates qdot."""
+    force_loop: ForceLoopGains = field(default_factory=ForceLoopGains)
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "lambda_per_s": Range(0.01, 1e4, "1/s", "sliding-surface slope below the sampling rate"),
+        "switching_nm": Range(0.0, 1e7, "N m", "switching gain"),
+        "boundary_layer_rad_s": Range(1e-6, 100.0, "rad/s", "boundary layer width"),
+        "damping_nm_s": Range(0.0, 1e8, "N m s/rad", "linear damping"),
+        "derivative_cutoff_hz": Range(
+            0.1, 5000.0, "Hz", "below the Nyquist rate of the fastest controller"
+        ),
+    }
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        for name in ("lambda_per_s", "boundary_layer_rad_s"):
+            for i, v in enumerate(getattr(self, name)):
+                require_positive(f"{name}[{i}]", v)
+        for name in ("switching_nm", "damping_nm_s"):
+            for i, v in enumerate(getattr(self, name)):
+                require_non_negative(f"{name}[{i}]", v)
+        require_positive("derivative_cutoff_hz", self.derivative_cutoff_hz)
+
+
+def pack_gains(g: VscGains, period_s: float) -> F64:
+    v = np.zeros(N_GAINS)
+    v[G_LAMBDA : G_LAMBDA + 3] = g.lambda_per_s
+    v[G_K : G_K + 3] = g.switching_nm
+    v[G_PHI : G_PHI + 3] = g.boundary_layer_rad_s
+    v[G_KD : G_KD + 3] = g.damping_nm_s
+    v[G_PRELOAD] = g.force_loop.preload_n
+    v[G_KF] = g.force_loop.gain_per_kn / 1000.0
+    v[G_KFF] = g.force_loop.feedforward
+    v[G_FILTER_A] = derivative_filter_coefficient(g.derivative_cutoff_hz, period_s)
+    v[G_PERIOD] = period_s
+    return v
+
+
+@njit(cache=True)
+def update_mode(state: F64, health: F64, je: F64, mode_index: int, hold_index: int) -> int:
+    """Structure switching shared by the task-space controllers; returns the mode."""
+    mode = int(state[mode_index])
+    if mode == MODE_HOLD:
+        return mode
+    lost = -1
+    n_lost = 0
+    for i in range(4):
+        if health[i] <= 0.0:
+            lost = i
+            n_lost += 1
+    if n_lost == 0:
+        mode = MODE_FOUR_LEGS
+    elif n_lost == 1 and three_leg_rank_ok(je, lost):
+        mode = MODE_THREE_LEGS
+    else:
+        mode = MODE_HOLD
+        for k in range(3):
+            state[hold_index + k] = state[E_Q + k]
+    state[mode_index] = mode
+    return mode
+
+
+@njit(cache=True)
+def observe_into(
+    state: F64, meas: F64, health: F64, model: F64, base: F64, plat: F64, period_s: float,
+    filter_a: float, scratch: tuple[F64, F64, F64, F64, F64, F64, F64, F64, F64, F64],
+    mode_index: int, hold_index: int,
+) -> int:  # fmt: skip
+    """The task-space controllers' common front: update the estimate from the
+    measured piston positions, leave R(q), E(q), J(q) and J E(q) in
+    ``scratch`` (slots 0, 1, 5, 6) and switch the structure. Returns the mode."""
+    r, e, b, ln, un, jac, je = (
+        scratch[0],
+        scratch[1],
+        scratch[2],
+        scratch[3],
+        scratch[4],
+        scratch[5],
+        scratch[6],
+    )
+    lengths = np.empty(4)
+    qn = np.empty(3)
+    estimate_into(
+        base, plat, model[M_LHOME : M_LHOME + 4], meas[0:4], health, period_s, filter_a, state,
+        lengths, qn, scratch,
+    )  # fmt: skip
+    rotation_into(state[E_Q], state[E_Q + 1], state[E_Q + 2], r)
+    rate_map_into(state[E_Q + 1], state[E_Q + 2], e)
+    ik_into(base, plat, r, b, ln, un, jac)
+    matmul43_33_into(jac, e, je)
+    return update_mode(state, health, je, mode_index, hold_index)
+
+
+@njit(cache=True)
+def nominal_dynamics_into(
+    q: F64, qdot: F64, model: F64, r: F64, e: F64, m_out: F64, h_out: F64
+) -> None:
+    """M(q) = E^T I_B E (3, 3) and h(q, qdot) (3,) of the nominal model.
+
+    ``r`` and ``e`` must hold R(q) and E(q) (the caller has them already).
+    """
+    th, ph = q[1], q[2]
+    thd, phd = qdot[1], qdot[2]
+    cth, sth, cph, sph = math.cos(th), math.sin(th), math.cos(ph), math.sin(ph)
+    # Edot qdot (only the first column of E varies with theta, phi; the second with phi)
+    ed0 = (-sph * cth * phd - cph * sth * thd) * qdot[0] - cph * phd * qdot[1]
+    ed1 = (cph * cth * phd - sph * sth * thd) * qdot[0] - sph * phd * qdot[1]
+    ed2 = -cth * thd * qdot[0]
+    # I_B = R I^m R^T
+    ib = np.empty((3, 3))
+    tmp = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += r[i, k] * model[M_IM + 3 * k + j]
+            tmp[i, j] = acc
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += tmp[i, k] * r[j, k]
+            ib[i, j] = acc
+    w = np.empty(3)
+    for i in range(3):
+        w[i] = e[i, 0] * qdot[0] + e[i, 1] * qdot[1] + e[i, 2] * qdot[2]
+    iw = ib @ w
+    # gravity tau_g = (R c) x (0, 0, -m g)
+    cx = r[0, 0] * model[M_COM] + r[0, 1] * model[M_COM + 1] + r[0, 2] * model[M_COM + 2]
+    cy = r[1, 0] * model[M_COM] + r[1, 1] * model[M_COM + 1] + r[1, 2] * model[M_COM + 2]
+    mg = model[M_MG]
+    tg0, tg1 = -cy * mg, cx * mg
+    v0 = ib[0, 0] * ed0 + ib[0, 1] * ed1 + ib[0, 2] * ed2 + (w[1] * iw[2] - w[2] * iw[1]) - tg0
+    v1 = ib[1, 0] * ed0 + ib[1, 1] * ed1 + ib[1, 2] * ed2 + (w[2] * iw[0] - w[0] * iw[2]) - tg1
+    v2 = ib[2, 0] * ed0 + ib[2, 1] * ed1 + ib[2, 2] * ed2 + (w[0] * iw[1] - w[1] * iw[0])
+    for i in range(3):
+        h_out[i] = e[0, i] * v0 + e[1, i] * v1 + e[2, i] * v2
+    ibe = ib @ e
+    for i in range(3):
+        for j in range(3):
+            m_out[i, j] = e[0, i] * ibe[0, j] + e[1, i] * ibe[1, j] + e[2, i] * ibe[2, j]
+
+
+@njit(cache=True)
+def allocate_and_drive(
+    state: F64, mode_index: int, hold_index: int, mode: int, je: F64, health: F64, tau: F64,
+    qdot: F64, meas: F64, model: F64, preload_n: float, force_gain: float, feedforward: float,
+    w33: F64, w3: F64, u_out: F64, diag: F64,
+) -> int:  # fmt: skip
+    """The task-space controllers' common tail: allocate tau onto the healthy
+    legs (falling back to the safe hold when that is impossible), run the
+    inner force loops, and fill the force/command/mode part of ``diag``.
+    Returns the (possibly changed) structure mode."""
+    f_d = np.zeros(4)
+    n = np.zeros(4)
+    status, lam = ALLOC_RANK_DEFICIENT, 0.0
+    if mode != MODE_HOLD:
+        status, lam = allocate_into(
+            je, health, tau, model[M_FMIN : M_FMIN + 4], model[M_FMAX : M_FMAX + 4], preload_n,
+            f_d, n, w33, w3,
+        )  # fmt: skip
+        if status == ALLOC_RANK_DEFICIENT:
+            mode = MODE_HOLD
+            state[mode_index] = MODE_HOLD
+            for k in range(3):
+                state[hold_index + k] = state[E_Q + k]
+    for i in range(4):
+        pa, pb = meas[MEAS_PA + i], meas[MEAS_PB + i]
+        diag[D_FMEAS + i] = pa * model[M_AA] - pb * model[M_AB]
+        if mode == MODE_HOLD or health[i] <= 0.0:
+            u_out[i] = 0.0
+        else:
+            v = je[i, 0] * qdot[0] + je[i, 1] * qdot[1] + je[i, 2] * qdot[2]
+            u_out[i] = force_command(f_d[i], pa, pb, v, force_gain, feedforward, model)
+        diag[D_FD + i] = f_d[i]
+        diag[D_U + i] = u_out[i]
+    diag[D_LAMBDA] = lam
+    diag[D_STATUS] = status
+    diag[D_MODE] = mode
+    return mode
+
+
+@njit(cache=True)
+def vsc_cycle(
+    state: F64,
+    meas: F64,
+    ref: F64,
+    health: F64,
+    model: F64,
+    base: F64,
+    plat: F64,
+    gains: F64,
+    scratch: tuple[F64, F64, F64, F64, F64, F64, F64, F64, F64, F64],
+    u_out: F64,
+    diag: F64,
+) -> None:
+    """One VSC cycle; see the module docstring. Writes ``u_out`` (4) and ``diag``."""
+    r, e, b, ln, un, jac, je, w33, w3, w3b = scratch
+    mode = observe_into(
+        state, meas, health, model, base, plat, gains[G_PERIOD], gains[G_FILTER_A], scratch,
+        CS_MODE, CS_HOLD,
+    )  # fmt: skip
+    q = state[E_Q : E_Q + 3]
+    qdot = state[E_QDOT : E_QDOT + 3]
+
+    err = np.empty(3)
+    s = np.empty(3)
+    tau = np.zeros(3)
+    m = np.empty((3, 3))
+    h = np.empty(3)
+    nominal_dynamics_into(q, qdot, model, r, e, m, h)
+    for k in range(3):
+        err[k] = q[k] - ref[REF_Q + k]
+        edot = qdot[k] - ref[REF_QD + k]
+        s[k] = edot + gains[G_LAMBDA + k] * err[k]
+        w3[k] = ref[REF_QDD + k] - gains[G_LAMBDA + k] * edot
+    for k in range(3):
+        sat = s[k] / gains[G_PHI + k]
+        sat = min(1.0, max(-1.0, sat))
+        tau[k] = (
+            m[k, 0] * w3[0] + m[k, 1] * w3[1] + m[k, 2] * w3[2] + h[k]
+            - gains[G_K + k] * sat - gains[G_KD + k] * s[k]
+        )  # fmt: skip
+
+    mode = allocate_and_drive(
+        state, CS_MODE, CS_HOLD, mode, je, health, tau, qdot, meas, model, gains[G_PRELOAD],
+        gains[G_KF], gains[G_KFF], w33, w3b, u_out, diag,
+    )  # fmt: skip
+    for k in range(3):
+        diag[D_Q + k] = q[k]
+        diag[D_QDOT + k] = qdot[k]
+        diag[D_S + k] = s[k]
+        diag[D_TAU + k] = tau[k]
+        diag[D_E + k] = err[k]
+    diag[D_RESIDUAL] = state[E_RESIDUAL]
+
+
+class VariableStructureController(SampledController):
+    """The paper's VSC with redundant force allocation and inner force loops."""
+
+    name = "vsc"
+
+    def __init__(self, model: NominalModel, gains: VscGains | None = None, period_s: float = 1e-3):
+        super().__init__(period_s)
+        self.model = model
+        self.gains = gains or VscGains()
+        self._gains = pack_gains(self.gains, period_s)
+        self._scratch = make_scratch()
+
+    def initial_state(self, q0: F64 | None = None) -> F64:
+        st = np.zeros(N_CSTATE)
+        if q0 is not None:
+            st[E_Q : E_Q + 3] = q0
+        return st
+
+    def step(self, state: F64, meas: F64, ref: F64, health: F64, u_out: F64, diag: F64) -> None:
+        vsc_cycle(
+            state, meas, ref, health, self.model.constants, self.model.base, self.model.plat,
+            self._gains, self._scratch, u_out, diag,
+        )  # fmt: skip
+
+    def describe(self) -> dict[str, object]:
+        from dataclasses import asdict
+
+        return {**super().describe(), "gains": asdict(self.gains)}

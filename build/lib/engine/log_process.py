@@ -1,0 +1,150 @@
+"""Run-log writing in a second process.
+
+Encoding a message (JSON) and adding it to the MCAP writer costs a few
+microseconds in Python; at ten channels per 1 ms cycle that is most of a
+run's time. A forked writer process does it on the other core while the
+simulation goes on: the run sends each block of rows down a pipe.
+
+If the run process dies, the writer sees the pipe close and finishes the
+file properly (with everything it received); if both die, the file still
+holds every chunk written so far (see engine.mcap_log).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+import traceback
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from engine.mcap_log import LogBlock, RunLogWriter
+
+
+class LogWriterError(RuntimeError):
+    """The writer process failed; the message says why in one line, the
+    writer's traceback is in ``traceback``."""
+
+    traceback: str = ""
+
+
+def _serve(
+    conn: Connection, parent_end: Connection, path: str, chunk_size: int, epoch_ns: int
+) -> None:
+    # The fork copied the run's end of the pipe too: close it here, or the
+    # pipe would never report EOF when the run dies.
+    parent_end.close()
+    writer = None
+    try:
+        writer = RunLogWriter(path, chunk_size, epoch_ns)
+        while True:
+            try:
+                item = conn.recv()
+            except EOFError:  # the run died: finish what we have
+                break
+            kind = item[0]
+            if kind == "block":
+                writer.write_block(item[1], item[2])
+            elif kind == "meta":
+                writer.add_metadata(item[1], item[2])
+            elif kind == "channel":
+                writer.add_channel(item[1], item[2])
+            elif kind == "msgs":
+                for topic, t, msg in item[1]:
+                    writer.write(topic, t, msg)
+            elif kind == "close":
+                break
+        writer.close()
+        conn.send(("ok", None))
+    except Exception as exc:  # report it to the run instead of dying silently
+        detail = traceback.format_exc()
+        summary = f"{type(exc).__name__}: {exc}"
+        if writer is not None:
+            try:
+                writer.close()
+            except Exception:  # the disk that failed the write fails the footer too
+                pass
+        try:
+            conn.send(("error", (summary, detail)))
+        except OSError:
+            pass
+
+
+class BackgroundRunLog:
+    """Same interface as RunLogWriter (add_metadata, add_channel, write_block,
+    write_messages, close); the work happens in a forked process."""
+
+    def __init__(self, path: str | Path, chunk_size: int = 32768) -> None:
+        self.path = Path(path)
+        self.epoch_ns = time.time_ns()
+        """Wall-clock start of the run: log_time = epoch_ns + t * 1e9."""
+        ctx = mp.get_context("fork")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_serve, args=(child, self._conn, str(self.path), chunk_size, self.epoch_ns),
+            daemon=True, name="hvsc-log-writer",
+        )  # fmt: skip
+        self._proc.start()
+        child.close()
+        self._closed = False
+
+    def _send(self, item: Any) -> None:
+        if self._conn.poll():
+            self._raise_reply()
+        try:
+            self._conn.send(item)
+        except (BrokenPipeError, OSError):
+            self._raise_reply()
+
+    def _raise_reply(self) -> None:
+        try:
+            status, detail = self._conn.recv()
+        except EOFError:
+            raise LogWriterError(f"writing {self.path} failed: the writer died") from None
+        raise self._error(detail)
+
+    def _error(self, detail: Any) -> LogWriterError:
+        summary, trace = detail if isinstance(detail, tuple) else (str(detail), str(detail))
+        err = LogWriterError(f"writing {self.path} failed: {summary}")
+        err.traceback = trace
+        return err
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._send(("meta", name, data))
+
+    def add_channel(self, topic: str, schema: dict[str, Any]) -> None:
+        self._send(("channel", topic, schema))
+
+    def write_block(
+        self, block: LogBlock, extra: list[tuple[str, float, dict[str, Any]]] | None = None
+    ) -> None:
+        self._send(("block", block, extra))
+
+    def write_messages(self, msgs: list[tuple[str, float, dict[str, Any]]]) -> None:
+        self._send(("msgs", msgs))
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._send(("close",))
+        except LogWriterError:
+            self._proc.join(timeout=30)
+            self._conn.close()
+            raise
+        try:
+            status, detail = self._conn.recv()
+        except EOFError:
+            status, detail = "error", "the writer exited without finishing the file"
+        self._proc.join(timeout=30)
+        self._conn.close()
+        if status != "ok":
+            raise self._error(detail)
+
+    def __enter__(self) -> BackgroundRunLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,403 @@
+"""Run logs in MCAP with JSON-encoded channels (readable in Foxglove).
+
+Every channel has a JSON schema. Messages are stamped with simulation time
+(ns). Rows are written in blocks as the run goes and the file is flushed
+after each block, with small chunks, so a run killed part-way leaves a file
+that :func:`read_run` still reads up to its last complete chunk.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+import orjson
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+#: Channel topics and their fields: name -> (size or 0 for a scalar, unit, kind).
+CHANNELS: dict[str, dict[str, tuple[int, str, str]]] = {
+    "/platform/state": {
+        "t": (0, "s", "number"),
+        "q": (3, "rad", "number"),
+        "omega": (3, "rad/s", "number"),
+    },
+    "/platform/reference": {
+        "t": (0, "s", "number"),
+        "q_d": (3, "rad", "number"),
+        "qdot_d": (3, "rad/s", "number"),
+        "qddot_d": (3, "rad/s^2", "number"),
+    },
+    "/controller/sliding_surface": {
+        "t": (0, "s", "number"),
+        "s": (3, "rad/s", "number"),
+        "e": (3, "rad", "number"),
+        "q_est": (3, "rad", "number"),
+        "qdot_est": (3, "rad/s", "number"),
+        "fk_residual": (0, "m", "number"),
+        "mode": (0, "0 four legs, 1 three legs, 2 hold", "integer"),
+        "health": (4, "1 up, 0 lost or faulted", "number"),
+        "cycle_time_us": (0, "us (wall clock)", "number"),
+    },
+    "/controller/torque": {
+        "t": (0, "s", "number"),
+        "tau": (3, "N m (generalised, conjugate to q)", "number"),
+        "tau_ext": (3, "N m (fixed frame)", "number"),
+    },
+    "/allocation/forces": {
+        "t": (0, "s", "number"),
+        "f_desired": (4, "N", "number"),
+        "f_measured": (4, "N", "number"),
+        "lambda": (0, "N", "number"),
+        "saturated": (0, "", "boolean"),
+        "status": (0, "0 ok, 1 saturated, 2 rank", "integer"),
+    },
+    **{
+        f"/cylinder/{i}": {
+            "t": (0, "s", "number"),
+            "position": (0, "m", "number"),
+            "velocity": (0, "m/s", "number"),
+            "p_A": (0, "Pa", "number"),
+            "p_B": (0, "Pa", "number"),
+            "spool": (0, "1", "number"),
+            "command": (0, "1", "number"),
+            "bypass": (0, "1", "number"),
+            "position_measured": (0, "m", "number"),
+            "p_A_measured": (0, "Pa", "number"),
+            "p_B_measured": (0, "Pa", "number"),
+        }
+        for i in range(1, 5)
+    },
+}
+
+
+def json_schema(topic: str) -> dict[str, Any]:
+    props: dict[str, Any] = {}
+    for name, (size, unit, kind) in CHANNELS[topic].items():
+        item = {"type": kind, "description": unit}
+        props[name] = (
+            {"type": "array", "items": item, "minItems": size, "maxItems": size} if size else item
+        )
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": topic.strip("/").replace("/", "."),
+        "type": "object",
+        "properties": props,
+        "required": list(props),
+    }
+
+
+@dataclass
+class LogBlock:
+    """Rows of one block of control cycles, each array (n, ...) (see closed_loop)."""
+
+    t: F64
+    x: F64
+    ref: F64
+    meas: F64
+    diag: F64
+    u: F64
+    tau_ext: F64
+    bypass: F64
+    health: F64
+    legs: F64
+    """True piston positions (4) and velocities (4)."""
+    cycle_time_us: F64
+
+
+class RunLogWriter:
+    """Writes one run's channels, metadata and (optionally) extra channels."""
+
+    def __init__(
+        self, path: str | Path, chunk_size: int = 32768, epoch_ns: int | None = None
+    ) -> None:
+        self.path = Path(path)
+        self._fh: IO[bytes] = self.path.open("wb")
+        self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.LZ4)
+        self._writer.start(profile="", library="hvsc")
+        self._ids: dict[str, int] = {}
+        self._seq: dict[int, int] = {}
+        # log_time is absolute (ns since the epoch): the wall-clock start of the
+        # run plus the simulation time each message also carries in "t".
+        self.epoch_ns = time.time_ns() if epoch_ns is None else epoch_ns
+        self._writer.add_metadata(
+            "clock",
+            {
+                "start_epoch_ns": str(self.epoch_ns),
+                "log_time": "start_epoch_ns + simulation time t (s) * 1e9",
+            },
+        )
+        for topic in CHANNELS:
+            self.add_channel(topic, json_schema(topic))
+        self._closed = False
+
+    def add_channel(self, topic: str, schema: dict[str, Any]) -> int:
+        sid = self._writer.register_schema(
+            name=topic.strip("/").replace("/", "."),
+            encoding="jsonschema",
+            data=json.dumps(schema).encode(),
+        )
+        cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        self._ids[topic] = cid
+        return cid
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._writer.add_metadata(name, data)
+        self._fh.flush()
+
+    def write_messages(self, msgs: list[tuple[str, float, dict[str, Any]]]) -> None:
+        for topic, t, msg in msgs:
+            self.write(topic, t, msg)
+        self._fh.flush()
+
+    def _next_seq(self, cid: int) -> int:
+        n = self._seq.get(cid, 0) + 1
+        self._seq[cid] = n
+        return n
+
+    def write(self, topic: str, t_s: float, message: dict[str, Any]) -> None:
+        ns = self.epoch_ns + int(round(t_s * 1e9))
+        cid = self._ids[topic]
+        self._writer.add_message(
+            cid,
+            log_time=ns,
+            publish_time=ns,
+            data=orjson.dumps(message, option=orjson.OPT_SERIALIZE_NUMPY),
+            sequence=self._next_seq(cid),
+        )
+
+    def write_block(
+        self, b: LogBlock, extra: list[tuple[str, float, dict[str, Any]]] | None = None
+    ) -> None:
+        """Write a block of rows; ``extra`` messages (sorted by time) are
+        interleaved so that the file stays in time order."""
+        from controller.base import (
+            D_E,
+            D_FD,
+            D_FMEAS,
+            D_LAMBDA,
+            D_MODE,
+            D_Q,
+            D_QDOT,
+            D_RESIDUAL,
+            D_S,
+            D_STATUS,
+            D_TAU,
+        )
+
+        dumps, opt, add = orjson.dumps, orjson.OPT_SERIALIZE_NUMPY, self._writer.add_message
+        ids = [self._ids[t] for t in CHANNELS]
+        pending = extra or []
+        j = 0
+        for k in range(len(b.t)):
+            t = float(b.t[k])
+            while j < len(pending) and pending[j][1] < t:
+                self.write(*pending[j])
+                j += 1
+            ns = self.epoch_ns + int(round(t * 1e9))
+            x, r, d, m = b.x[k], b.ref[k], b.diag[k], b.meas[k]
+            msgs = [
+                {"t": t, "q": x[0:3], "omega": x[3:6]},
+                {"t": t, "q_d": r[0:3], "qdot_d": r[3:6], "qddot_d": r[6:9]},
+                {
+                    "t": t,
+                    "s": d[D_S : D_S + 3],
+                    "e": d[D_E : D_E + 3],
+                    "q_est": d[D_Q : D_Q + 3],
+                    "qdot_est": d[D_QDOT : D_QDOT + 3],
+                    "fk_residual": float(d[D_RESIDUAL]),
+                    "mode": int(d[D_MODE]),
+                    "health": b.health[k],
+                    "cycle_time_us": float(b.cycle_time_us[k]),
+                },
+                {"t": t, "tau": d[D_TAU : D_TAU + 3], "tau_ext": b.tau_ext[k]},
+                {
+                    "t": t,
+                    "f_desired": d[D_FD : D_FD + 4],
+                    "f_measured": d[D_FMEAS : D_FMEAS + 4],
+                    "lambda": float(d[D_LAMBDA]),
+                    "saturated": bool(d[D_STATUS] == 1),
+                    "status": int(d[D_STATUS]),
+                },
+            ]
+            for i in range(4):
+                msgs.append(
+                    {
+                        "t": t,
+                        "position": float(b.legs[k, i]),
+                        "velocity": float(b.legs[k, 4 + i]),
+                        "p_A": float(x[14 + i]),
+                        "p_B": float(x[18 + i]),
+                        "spool": float(x[6 + i]),
+                        "command": float(b.u[k, i]),
+                        "bypass": float(b.bypass[k, i]),
+                        "position_measured": float(m[i]),
+                        "p_A_measured": float(m[4 + i]),
+                        "p_B_measured": float(m[8 + i]),
+                    }
+                )
+            for cid, msg in zip(ids, msgs, strict=True):
+                add(
+                    cid,
+                    log_time=ns,
+                    publish_time=ns,
+                    data=dumps(msg, option=opt),
+                    sequence=self._next_seq(cid),
+                )
+        for rest in pending[j:]:
+            self.write(*rest)
+        self._fh.flush()
+
+    def close(self) -> None:
+        if not self._closed:
+            self._writer.finish()
+            self._fh.close()
+            self._closed = True
+
+    def __enter__(self) -> RunLogWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# ------------------------------------------------------------------ reading
+
+
+@dataclass
+class RunLog:
+    """A log read back: per topic, per field, stacked arrays."""
+
+    path: Path
+    channels: dict[str, dict[str, np.ndarray]]
+    metadata: dict[str, dict[str, str]]
+    schemas: dict[str, dict[str, Any]]
+    truncated: bool = False
+    message_count: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    def field(self, topic: str, name: str) -> np.ndarray:
+        try:
+            return self.channels[topic][name]
+        except KeyError:
+            raise LogFormatError(f"{self.path}: no field {name!r} on channel {topic}") from None
+
+
+class LogFormatError(ValueError):
+    """The file is not a run log this tool can read."""
+
+
+def _records(fh: IO[bytes]) -> Iterator[Any]:
+    # The stream reader yields a chunk's records only once the whole chunk has
+    # been read (and its CRC checked), so a cut-off chunk yields nothing.
+    yield from StreamReader(fh, skip_magic=False, validate_crcs=True).records
+
+
+def read_run(path: str | Path) -> RunLog:
+    """Read a run log; a truncated file is read up to its last complete chunk."""
+    p = Path(path)
+    try:
+        fh = p.open("rb")
+    except OSError as exc:
+        raise LogFormatError(f"{p}: cannot open: {exc.strerror}") from None
+    topics: dict[int, str] = {}
+    schemas: dict[int, dict[str, Any]] = {}
+    rows: dict[str, list[dict[str, Any]]] = {}
+    metadata: dict[str, dict[str, str]] = {}
+    channel_schema: dict[str, dict[str, Any]] = {}
+    truncated = False
+    count = 0
+    notes: list[str] = []
+    with fh:
+        try:
+            for rec in _records(fh):
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = json.loads(rec.data) if rec.data else {}
+                elif isinstance(rec, Channel):
+                    topics[rec.id] = rec.topic
+                    channel_schema[rec.topic] = schemas.get(rec.schema_id, {})
+                    rows.setdefault(rec.topic, [])
+                elif isinstance(rec, Message):
+                    topic = topics.get(rec.channel_id)
+                    if topic is None:
+                        continue
+                    rows[topic].append(orjson.loads(rec.data))
+                    count += 1
+                elif isinstance(rec, Metadata):
+                    metadata[rec.name] = dict(rec.metadata)
+        except (McapError, EOFError, struct.error, ValueError, orjson.JSONDecodeError) as exc:
+            truncated = True
+            notes.append(
+                f"log ends early ({type(exc).__name__}); read up to the last complete chunk"
+            )
+    if not topics:
+        raise LogFormatError(f"{p}: not an MCAP run log (no channels found)")
+    channels: dict[str, dict[str, np.ndarray]] = {}
+    for topic, msgs in rows.items():
+        if not msgs:
+            channels[topic] = {}
+            continue
+        channels[topic] = {k: np.array([m[k] for m in msgs]) for k in msgs[0]}
+    if truncated:
+        _trim_to_common_time(channels)
+    return RunLog(p, channels, metadata, channel_schema, truncated, count, notes)
+
+
+def _trim_to_common_time(channels: dict[str, dict[str, np.ndarray]]) -> None:
+    """After truncation keep only the cycles every core channel has."""
+    ends = [c["t"][-1] for t, c in channels.items() if t in CHANNELS and c and "t" in c]
+    if not ends:
+        return
+    t_end = min(ends)
+    for c in channels.values():
+        if c and "t" in c:
+            keep = c["t"] <= t_end + 1e-12
+            for k in list(c):
+                c[k] = c[k][keep]
+
+
+def recover_run(path: str | Path) -> tuple[int, bool]:
+    """Rewrite a log cut by a crash as a complete, indexed MCAP file (every
+    record up to the last complete chunk, then summary, index and footer);
+    returns (messages kept, whether the file was cut). The new file replaces
+    the old one only once it is complete."""
+    p = Path(path)
+    tmp = p.with_name(f".{p.name}.recovering")
+    kept, cut = 0, False
+    try:
+        with p.open("rb") as src, tmp.open("wb") as dst:
+            w = Writer(dst, compression=CompressionType.LZ4)
+            w.start(profile="", library="hvsc (recovered)")
+            try:
+                for rec in _records(src):
+                    if isinstance(rec, Schema):
+                        w.register_schema(rec.name, rec.encoding, rec.data)
+                    elif isinstance(rec, Channel):
+                        w.register_channel(rec.topic, rec.message_encoding, rec.schema_id,
+                                           dict(rec.metadata))  # fmt: skip
+                    elif isinstance(rec, Message):
+                        w.add_message(rec.channel_id, rec.log_time, rec.data, rec.publish_time,
+                                      rec.sequence)  # fmt: skip
+                        kept += 1
+                    elif isinstance(rec, Metadata):
+                        w.add_metadata(rec.name, dict(rec.metadata))
+            except (McapError, EOFError, struct.error, ValueError):
+                cut = True
+            w.finish()
+        os.replace(tmp, p)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise LogFormatError(f"{p}: cannot recover: {exc.strerror or exc}") from None
+    return kept, cut

@@ -1,0 +1,257 @@
+"""Tracking-error and effort metrics, recomputed from a run log alone.
+
+Definitions (per axis unless stated):
+
+* RMS, max |e|, IAE = int |e| dt, ITAE = int t |e| dt of e = q - q_d (true q);
+* steps (reference kind "steps"): overshoot beyond the target in % of the
+  step, settling time into a 2 % band (from the step's start), and the
+  steady-state error as the mean error over the last 20 % of the hold;
+* disturbance rejection (torque step at t_d): peak |e| after t_d, and the
+  recovery time after which |e| stays below e_pre + 10 % (peak - e_pre),
+  with e_pre the largest |e| in the second before t_d;
+* control effort: valve command RMS; hydraulic supply power p_S Q_S from
+  the logged spool and pressures through the nominal valve law;
+* chattering index: mean power of the valve command above 20 Hz
+  (integral of its Welch PSD above 20 Hz), per leg;
+* chamber pressures min/max, internal preload lambda, allocation
+  saturation count, structure-mode changes, controller cycle times.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+from scipy.signal import welch
+
+from engine.mcap_log import RunLog
+
+AXES = ("psi", "theta", "phi")
+CHATTER_HZ = 20.0
+MIN_PRESSURE_TARGET_PA = 0.5e6
+
+
+def scenario_of(log: RunLog) -> dict[str, Any]:
+    meta = log.metadata.get("scenario", {})
+    try:
+        return dict(json.loads(meta["json"]))
+    except (KeyError, ValueError):
+        return {}
+
+
+def _trapz(y: np.ndarray, t: np.ndarray) -> float:
+    return float(np.trapezoid(y, t)) if len(t) > 1 else 0.0
+
+
+def compute_metrics(log: RunLog) -> dict[str, Any]:
+    sc = scenario_of(log)
+    t = log.field("/platform/state", "t")
+    q = log.field("/platform/state", "q")
+    qd = log.field("/platform/reference", "q_d")
+    n = min(len(t), len(qd))
+    t, q, qd = t[:n], q[:n], qd[:n]
+    e = q - qd
+    out: dict[str, Any] = {
+        "controller": log.metadata.get("run", {}).get("controller", "?"),
+        "log": {
+            "path": str(log.path), "truncated": log.truncated, "cycles": int(n),
+            "duration_s": float(t[-1] - t[0]) if n else 0.0,
+            "messages": log.message_count, "notes": log.notes,
+        },
+    }  # fmt: skip
+    if n == 0:
+        return out
+    ref = sc.get("reference", {})
+    amp = _amplitudes_deg(ref, qd)
+    for i, axis in enumerate(AXES):
+        ea = np.abs(e[:, i])
+        rms = float(np.sqrt(np.mean(e[:, i] ** 2)))
+        out[axis] = {
+            "rms_error_deg": float(np.degrees(rms)),
+            "max_error_deg": float(np.degrees(ea.max())),
+            "iae_deg_s": float(np.degrees(_trapz(ea, t))),
+            "itae_deg_s2": float(np.degrees(_trapz((t - t[0]) * ea, t))),
+            "amplitude_deg": amp[i],
+            "rms_error_pct_of_amplitude": (
+                float(100 * np.degrees(rms) / amp[i]) if amp[i] > 0 else None
+            ),
+        }
+    if ref.get("kind") == "steps":
+        out["steps"] = _step_metrics(t, q, ref)
+    dist = sc.get("disturbance", {})
+    if any(abs(v) > 0 for v in dist.get("torque_step_nm", [])):
+        out["disturbance"] = _disturbance_metrics(t, e, float(dist["torque_step_time_s"]))
+    out["effort"] = _effort(log, sc, t)
+    out["pressures"] = _pressures(log)
+    out["allocation"] = _allocation(log)
+    out["timing"] = _timing(log)
+    return out
+
+
+def _amplitudes_deg(ref: dict[str, Any], qd: np.ndarray) -> list[float]:
+    if ref.get("kind") == "sine":
+        return [float(a) for a in ref.get("amplitude_deg", [0, 0, 0])]
+    if ref.get("kind") == "multisine":
+        return [float(sum(c["amplitude_deg"][i] for c in ref["components"])) for i in range(3)]
+    return [float(np.degrees(0.5 * np.ptp(qd[:, i]))) for i in range(3)]
+
+
+def _step_metrics(t: np.ndarray, q: np.ndarray, ref: dict[str, Any]) -> list[dict[str, Any]]:
+    steps = sorted(ref.get("steps", []), key=lambda s: s["time_s"])
+    prev = np.radians(ref.get("offset_deg", [0.0, 0.0, 0.0]))
+    out = []
+    for j, st in enumerate(steps):
+        target = np.radians(st["target_deg"])
+        t0 = float(st["time_s"])
+        t1 = float(steps[j + 1]["time_s"]) if j + 1 < len(steps) else float(t[-1])
+        win = (t >= t0) & (t <= t1)
+        if win.sum() < 2:
+            break
+        tw, qw = t[win], q[win]
+        row: dict[str, Any] = {"time_s": t0, "axes": {}}
+        for i, axis in enumerate(AXES):
+            delta = target[i] - prev[i]
+            if abs(delta) < 1e-9:
+                continue
+            dev = qw[:, i] - target[i]
+            over = float(max(0.0, np.max(dev * np.sign(delta))) / abs(delta) * 100)
+            outside = np.flatnonzero(np.abs(dev) > 0.02 * abs(delta))
+            settled = outside.size == 0 or outside[-1] < len(tw) - 1
+            settle = float(tw[outside[-1] + 1] - t0) if outside.size and settled else 0.0
+            tail = tw >= tw[0] + 0.8 * (tw[-1] - tw[0])
+            row["axes"][axis] = {
+                "step_deg": float(np.degrees(delta)),
+                "overshoot_pct": over,
+                "settling_time_s": settle if settled else None,
+                "steady_state_error_deg": float(np.degrees(dev[tail].mean())),
+            }
+        prev = target
+        out.append(row)
+    return out
+
+
+def _disturbance_metrics(t: np.ndarray, e: np.ndarray, t_d: float) -> dict[str, Any]:
+    res: dict[str, Any] = {"time_s": t_d}
+    pre = (t >= t_d - 1.0) & (t < t_d)
+    post = t >= t_d
+    for i, axis in enumerate(AXES):
+        if not post.any():
+            break
+        ea = np.abs(e[:, i])
+        e_pre = float(ea[pre].max()) if pre.any() else 0.0
+        tp, ep = t[post], ea[post]
+        k = int(np.argmax(ep))
+        peak = float(ep[k])
+        band = e_pre + 0.1 * (peak - e_pre)
+        above = np.flatnonzero(ep[k:] > band)
+        rec = float(tp[k + above[-1]] - t_d) if above.size else float(tp[k] - t_d)
+        recovered = not above.size or k + above[-1] < len(tp) - 1
+        res[axis] = {
+            "peak_error_deg": float(np.degrees(peak)),
+            "pre_error_deg": float(np.degrees(e_pre)),
+            "recovery_time_s": rec if recovered else None,
+        }
+    return res
+
+
+def _sq(dp: np.ndarray, p_cr: float) -> np.ndarray:
+    return dp / (dp * dp + p_cr * p_cr) ** 0.25
+
+
+def _effort(log: RunLog, sc: dict[str, Any], t: np.ndarray) -> dict[str, Any]:
+    cyl = sc.get("nominal", {}).get("cylinder", {})
+    ps = float(cyl.get("supply_pressure_pa", 21e6))
+
+    kv = (
+        float(cyl.get("rated_flow_l_per_min", 40.0))
+        / 60e3
+        / np.sqrt(float(cyl.get("rated_drop_pa", 7e6)) / 2)
+    )
+    p_cr = float(cyl.get("laminar_drop_pa", 2e5))
+    period = float(sc.get("period_s", np.median(np.diff(t)) if len(t) > 1 else 1e-3))
+    res: dict[str, Any] = {"legs": {}}
+    power = np.zeros(len(t))
+    chatter = []
+    for i in range(1, 5):
+        c = log.channels.get(f"/cylinder/{i}", {})
+        if not c:
+            continue
+        u = c["command"][: len(t)]
+        y = c["spool"][: len(t)]
+        pa, pb = c["p_A"][: len(t)], c["p_B"][: len(t)]
+        q_supply = np.where(y >= 0, kv * y * _sq(ps - pa, p_cr), -kv * y * _sq(ps - pb, p_cr))
+        power[: len(u)] += ps * np.maximum(q_supply, 0.0)
+        if len(u) >= 256:
+            f, pxx = welch(u, fs=1.0 / period, nperseg=min(1024, len(u)))
+            hf = float(np.trapezoid(pxx[f >= CHATTER_HZ], f[f >= CHATTER_HZ]))
+        else:
+            hf = float("nan")
+        chatter.append(hf)
+        res["legs"][str(i)] = {
+            "command_rms": float(np.sqrt(np.mean(u**2))),
+            "chattering_index": hf,
+        }
+    res["hydraulic_power_mean_kw"] = float(power.mean() / 1e3)
+    res["hydraulic_power_peak_kw"] = float(power.max() / 1e3)
+    finite = [c for c in chatter if np.isfinite(c)]
+    res["chattering_index_mean"] = float(np.mean(finite)) if finite else float("nan")
+    res["command_rms_mean"] = float(
+        np.mean([v["command_rms"] for v in res["legs"].values()]) if res["legs"] else 0.0
+    )
+    return res
+
+
+def _pressures(log: RunLog) -> dict[str, Any]:
+    res: dict[str, Any] = {"legs": {}}
+    lo, hi = np.inf, -np.inf
+    below = 0
+    for i in range(1, 5):
+        c = log.channels.get(f"/cylinder/{i}", {})
+        if not c:
+            continue
+        pa, pb = c["p_A"], c["p_B"]
+        lo = min(lo, pa.min(), pb.min())
+        hi = max(hi, pa.max(), pb.max())
+        below += int(np.sum((pa < MIN_PRESSURE_TARGET_PA) | (pb < MIN_PRESSURE_TARGET_PA)))
+        res["legs"][str(i)] = {
+            "p_A_min_mpa": float(pa.min() / 1e6), "p_A_max_mpa": float(pa.max() / 1e6),
+            "p_B_min_mpa": float(pb.min() / 1e6), "p_B_max_mpa": float(pb.max() / 1e6),
+        }  # fmt: skip
+    res["min_mpa"] = float(lo / 1e6)
+    res["max_mpa"] = float(hi / 1e6)
+    res["cycles_below_0.5_mpa"] = below
+    return res
+
+
+def _allocation(log: RunLog) -> dict[str, Any]:
+    a = log.channels.get("/allocation/forces", {})
+    s = log.channels.get("/controller/sliding_surface", {})
+    if not a:
+        return {}
+    lam = a["lambda"]
+    mode = s.get("mode", np.zeros(len(lam)))
+    changes = np.flatnonzero(np.diff(mode) != 0)
+    t = a["t"]
+    return {
+        "saturation_count": int(np.sum(a["saturated"])),
+        "preload_mean_n": float(lam.mean()),
+        "preload_min_n": float(lam.min()),
+        "preload_max_n": float(lam.max()),
+        "mode_changes": [
+            {"time_s": float(t[k + 1]), "mode": int(mode[k + 1])} for k in changes[:20]
+        ],
+        "fk_residual_max_m": float(s["fk_residual"].max()) if "fk_residual" in s else None,
+    }
+
+
+def _timing(log: RunLog) -> dict[str, Any]:
+    s = log.channels.get("/controller/sliding_surface", {})
+    if "cycle_time_us" not in s:
+        return {}
+    c = s["cycle_time_us"]
+    return {
+        "cycle_time_median_us": float(np.median(c)),
+        "cycle_time_p99_us": float(np.percentile(c, 99)),
+        "cycle_time_max_us": float(c.max()),
+    }

@@ -1,0 +1,208 @@
+"""Scenario files: what one closed-loop run does (strict TOML, like all parameters).
+
+Top-level keys and tables (all optional; defaults in brackets):
+
+    duration_s = 10.0            run length
+    seed = 0                     sensor-noise seed of the run
+    controller = "vsc"           "vsc" | "pid" | "pd" (``hvsc run --controller`` overrides)
+    period_s = 1e-3              controller period (a multiple of the plant step)
+    computation_delay = false    apply each command one cycle late
+    [reference]                  controller.reference.ReferenceConfig
+    [plant.*]                    the true machine (plant.params.PlantConfig tables)
+    [nominal.*]                  the controller's model of it (same tables)
+    [vsc], [vsc.force_loop]      controller.vsc.VscGains
+    [pid]                        controller.baselines.PidGains
+    [pd], [pd.force_loop]        controller.baselines.PdGains
+    [disturbance]                external torque step
+    [fault]                      a drive fault or loss
+    [log]                        logging options
+    [hil], [[hil.faults]]        CAN link for hvsc hil (engine.hil_params)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import ClassVar, Literal
+
+from controller.baselines import PdGains, PidGains
+from controller.reference import ReferenceConfig
+from controller.vsc import VscGains
+from engine.hil_params import HilParams
+from plant.config import ParameterError, build, read_toml, require_non_negative
+from plant.params import PlantConfig
+from plant.ranges import Range, check_ranges
+
+Vec3 = tuple[float, float, float]
+ControllerKind = Literal["vsc", "pid", "pd"]
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """External torque about O (fixed frame) switched on at ``torque_step_time_s``."""
+
+    torque_step_time_s: float = 6.0
+    torque_step_nm: Vec3 = (0.0, 0.0, 0.0)
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "torque_step_time_s": Range(0.0, 3600.0, "s", "within the longest run"),
+        "torque_step_nm": Range(-1e6, 1e6, "N m", "disturbance torques on such platforms"),
+    }
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        require_non_negative("torque_step_time_s", self.torque_step_time_s)
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """A drive that faults (or falls silent) at ``time_s``.
+
+    ``leg`` 0 means no fault. The faulted drive stops following commands;
+    ``valve`` is its fail-safe: "float" opens its bypass (the cylinder goes
+    passive), "block" centres its spool (the cylinder locks).
+    """
+
+    leg: int = 0
+    time_s: float = 5.0
+    valve: Literal["float", "block"] = "float"
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "time_s": Range(0.0, 3600.0, "s", "within the longest run"),
+    }
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        if self.leg not in (0, 1, 2, 3, 4):
+            raise ParameterError("leg", f"must be 1-4 (or 0 for none), got {self.leg}")
+        require_non_negative("time_s", self.time_s)
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    chunk_size_bytes: int = 32768
+    """MCAP chunk size: a killed run loses at most the chunk being written."""
+    flush_every_cycles: int = 100
+    """Write buffered log rows to the file every this many control cycles."""
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "chunk_size_bytes": Range(1024, 64 * 2**20, "B", "MCAP chunks"),
+        "flush_every_cycles": Range(1, 10**6, "", "rows buffered before writing"),
+    }
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        if self.chunk_size_bytes < 1024:
+            raise ParameterError("chunk_size_bytes", "must be at least 1024")
+        if self.flush_every_cycles < 1:
+            raise ParameterError("flush_every_cycles", "must be at least 1")
+
+
+MAX_CYCLES = 1_200_000
+"""Control cycles one run may have: its rows are held in memory (ROW_BYTES each)."""
+ROW_BYTES = 103 * 8
+MAX_PLANT_STEPS = 2e8
+
+
+@dataclass(frozen=True)
+class Scenario:
+    duration_s: float = 10.0
+    seed: int = 0
+    controller: ControllerKind = "vsc"
+    period_s: float = 1e-3
+    computation_delay: bool = False
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    nominal: PlantConfig = field(default_factory=PlantConfig)
+    vsc: VscGains = field(default_factory=VscGains)
+    pid: PidGains = field(default_factory=PidGains)
+    pd: PdGains = field(default_factory=PdGains)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    fault: FaultConfig = field(default_factory=FaultConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+    hil: HilParams = field(default_factory=HilParams)
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "duration_s": Range(1e-3, 3600.0, "s", "one run: up to an hour"),
+        "seed": Range(0, 2**63 - 1, "", "a non-negative 64-bit seed"),
+        "period_s": Range(1e-4, 0.02, "s", "servo-hydraulic controllers run at 50 Hz to 10 kHz"),
+    }
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        step = self.plant.simulation.step_s
+        ratio = self.period_s / step
+        if ratio < 1 - 1e-9 or not math.isclose(ratio, round(ratio), rel_tol=0, abs_tol=1e-6):
+            raise ParameterError(
+                "period_s",
+                f"{self.period_s} s must be a whole multiple of the plant step {step} s",
+            )
+
+        n = self.n_cycles
+        if n < 10:
+            raise ParameterError(
+                "duration_s",
+                f"{self.duration_s:g} s is {n} control cycles of {self.period_s:g} s; "
+                "a run needs at least 10",
+            )
+        if n > MAX_CYCLES:
+            raise ParameterError(
+                "duration_s",
+                f"{self.duration_s:g} s at {self.period_s:g} s is {n} cycles, more than the "
+                f"{MAX_CYCLES} a run holds in memory "
+                f"(about {MAX_CYCLES * ROW_BYTES / 2**30:.0f} GiB of rows): "
+                "split it or use a longer period",
+            )
+        plant_steps = n * self.steps_per_cycle
+        if plant_steps > MAX_PLANT_STEPS:
+            raise ParameterError(
+                "plant.simulation.step_s",
+                f"{plant_steps:.3g} plant steps in one run exceed {MAX_PLANT_STEPS:.0g} "
+                "(hours of computing): use a longer step or a shorter run",
+            )
+        self._check_workspace_reference()
+
+    def _check_workspace_reference(self) -> None:
+        """A reference outside the workspace cannot be tracked: say so at load time."""
+        ws, ref = self.plant.workspace, self.reference
+        if ref.kind in ("sine", "multisine"):
+            amps = (
+                [ref.amplitude_deg]
+                if ref.kind == "sine"
+                else [c.amplitude_deg for c in ref.components]
+            )
+            for k, axis in enumerate(("psi", "theta", "phi")):
+                lo, hi = ws.bounds_deg(axis)
+                reach = sum(a[k] for a in amps)
+                if ref.offset_deg[k] + reach > hi + 1e-9 or ref.offset_deg[k] - reach < lo - 1e-9:
+                    raise ParameterError(
+                        f"reference.amplitude_deg[{k}]",
+                        f"{axis} reaches {ref.offset_deg[k] - reach:g}.."
+                        f"{ref.offset_deg[k] + reach:g} deg, outside the workspace "
+                        f"[{lo:g}, {hi:g}] deg (plant.workspace.{axis}_deg)",
+                    )
+
+    @property
+    def n_cycles(self) -> int:
+        return int(round(self.duration_s / self.period_s))
+
+    @property
+    def steps_per_cycle(self) -> int:
+        return int(round(self.period_s / self.plant.simulation.step_s))
+
+
+DEFAULT_SCENARIO = "default_scenario.toml"
+
+
+def default_scenario_path() -> Path:
+    """The embedded default scenario file (also a commented example)."""
+    return Path(str(resources.files("engine") / "data" / DEFAULT_SCENARIO))
+
+
+def load_scenario(path: str | Path | None) -> tuple[Scenario, Path]:
+    """Load a scenario file (None: the embedded default); returns it and its folder
+    (CSV trajectory paths are relative to it)."""
+    p = default_scenario_path() if path is None else Path(path)
+    return build(Scenario, read_toml(p), str(p)), p.resolve().parent

@@ -1,0 +1,90 @@
+"""Opening python-can buses from a ``--bus`` spec, and the drive side's
+screen in front of canopen.
+
+canopen's ``Network.notify`` knows only identifiers: it would hand a 29-bit,
+remote or CAN FD frame on a drive's identifier to the drive as if it were
+the protocol's frame. Every frame for the emulated drives passes
+:func:`screen` first.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import canopen
+
+from hil import protocol as p
+
+
+class BusSpecError(ValueError):
+    """A ``--bus`` value that names no usable bus."""
+
+
+def open_bus(spec: str, **kwargs: Any) -> can.BusABC:
+    """``virtual`` / ``virtual:NAME`` or ``socketcan:CHANNEL``."""
+    kind, _, channel = spec.partition(":")
+    if kind == "virtual":
+        return can.Bus(
+            interface="virtual", channel=channel or "hvsc", preserve_timestamps=True, **kwargs
+        )
+    if kind == "socketcan":
+        if not channel:
+            raise BusSpecError("socketcan needs a channel, e.g. --bus socketcan:vcan0")
+        if not os.path.exists(f"/sys/class/net/{channel}"):
+            raise BusSpecError(f"no CAN interface {channel!r} on this machine (see hvsc vcan)")
+        try:
+            return can.Bus(interface="socketcan", channel=channel, **kwargs)
+        except (OSError, can.CanError) as exc:
+            raise BusSpecError(f"cannot open socketcan:{channel}: {exc}") from None
+    raise BusSpecError(f"unknown bus {spec!r}: use virtual[:NAME] or socketcan:CHANNEL")
+
+
+def check_bus_spec(spec: str) -> None:
+    """Raise BusSpecError for a spec that cannot work, without opening it."""
+    kind, _, channel = spec.partition(":")
+    if kind == "virtual":
+        return
+    if kind == "socketcan":
+        if not channel:
+            raise BusSpecError("socketcan needs a channel, e.g. --bus socketcan:vcan0")
+        if not os.path.exists(f"/sys/class/net/{channel}"):
+            raise BusSpecError(f"no CAN interface {channel!r} on this machine (see hvsc vcan)")
+        return
+    raise BusSpecError(f"unknown bus {spec!r}: use virtual[:NAME] or socketcan:CHANNEL")
+
+
+@dataclass
+class ScreenCounts:
+    """Frames the drive side did not hand to canopen, by reason."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def add(self, what: str) -> None:
+        self.counts[what] = self.counts.get(what, 0) + 1
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+def screen(net: canopen.Network, msg: can.Message, counts: ScreenCounts) -> bool:
+    """Hand one frame to the drives' canopen network if it is a classic
+    11-bit data frame of a length the protocol allows for its identifier;
+    count it otherwise. A handler that fails on odd content is counted too.
+    Never raises; returns whether the frame was handed on."""
+    if not p.is_classic_data_frame(msg):
+        counts.add("foreign")
+        return False
+    want = p.expected_dlc(msg.arbitration_id)
+    if want is not None and msg.dlc != want:
+        counts.add("malformed")
+        return False
+    try:
+        net.notify(msg.arbitration_id, bytearray(msg.data), msg.timestamp)
+    except Exception:  # a malformed payload must never stop the drives
+        counts.add("malformed")
+        return False
+    return True

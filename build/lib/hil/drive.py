@@ -1,0 +1,254 @@
+"""Emulated cylinder drive: a CANopen node (canopen.LocalNode from the EDS)
+with a CiA 408 style device state machine in front of one cylinder.
+
+* NMT: boot-up on start, heartbeat every 0x1017 ms *of simulation or bus
+  time* (ticked by the owner, so lockstep runs stay deterministic).
+* Device states INIT, DISABLED, HOLD, ACTIVE, FAULT from the control word,
+  reported in the status word. Only ACTIVE follows the spool setpoint;
+  HOLD and DISABLED centre the spool; FAULT goes to the fail-safe (bypass
+  open, "float", or spool centred, "block").
+* On SYNC (NMT operational): check the setpoint watchdog (no RPDO for
+  0x2000 ms -> HOLD and EMCY 0x8250), apply the last setpoint, sample the
+  sensors and send TPDO1 and TPDO2. Over-pressure and end-stop contact
+  fault the drive with an EMCY.
+* Frames it cannot use (wrong length) are counted in 0x2001, never fatal.
+
+Cyclic PDOs are packed with struct straight from hil.protocol's mapping
+rather than through canopen's PDO objects (see the closing note of the HIL
+issue for the measured cost); SDO, NMT and the object dictionary are
+canopen's.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import canopen
+from canopen.nmt import NmtSlave
+
+from hil import protocol as p
+from hil.device_files import DATA_DIR, EDS_NAME
+from hil.machine import Machine
+
+OVER_PRESSURE_PA = 22.5e6
+
+
+class _SimTimeNmtSlave(NmtSlave):
+    """canopen's NMT slave, but with the heartbeat ticked by the emulator
+    instead of a wall-clock periodic task, and resets that boot the node."""
+
+    def start_heartbeat(self, heartbeat_time_ms: int) -> None:
+        self._heartbeat_time_ms = heartbeat_time_ms
+
+    def stop_heartbeat(self) -> None:
+        self._heartbeat_time_ms = 0
+
+    def update_heartbeat(self) -> None:
+        pass
+
+    def on_command(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        cmd, node = data[0], data[1]
+        if node not in (0, self.id):
+            return
+        before = self._state
+        if cmd in (p.NMT_RESET_NODE, p.NMT_RESET_COMMUNICATION):
+            if self.on_reset is not None:
+                self.on_reset(cmd)
+            self.send_command(0x81)  # INITIALISING: sends the boot-up message
+            self.send_command(0x80)  # then PRE-OPERATIONAL
+            self.start_heartbeat(int(self._local_node.sdo[0x1017].raw))  # type: ignore[union-attr,unused-ignore]
+        elif cmd in (p.NMT_START, p.NMT_STOP, p.NMT_PRE_OPERATIONAL):
+            super().on_command(can_id, data, timestamp)
+        if self.on_state is not None and self._state != before:
+            self.on_state(before, self._state)
+
+    on_reset = None
+    on_state = None
+
+
+class DriveEmulator:
+    """One drive on a canopen Network, acting on leg ``node_id - 1`` of a Machine."""
+
+    def __init__(
+        self,
+        node_id: int,
+        network: canopen.Network,
+        machine: Machine,
+        half_stroke_m: float,
+        fail_safe: Literal["float", "block"] = "float",
+    ) -> None:
+        self.id = node_id
+        self.leg = node_id - 1
+        self.machine = machine
+        self.half_stroke_m = half_stroke_m
+        self.fail_safe = fail_safe
+        node = canopen.LocalNode(node_id, str(DATA_DIR / EDS_NAME))
+        nmt = _SimTimeNmtSlave(node_id, node)
+        node._write_callbacks = [cb for cb in node._write_callbacks if cb != node.nmt.on_write]
+        node.nmt = nmt
+        node.add_write_callback(nmt.on_write)
+        nmt.on_reset = self._on_reset  # type: ignore[assignment]
+        nmt.on_state = self._on_nmt_state  # type: ignore[assignment]
+        self.node = node
+        network.add_node(node)
+        # In STOPPED a CiA 301 node serves no SDO: screen the server's requests.
+        network.unsubscribe(node.sdo.rx_cobid, node.sdo.on_request)
+        network.subscribe(node.sdo.rx_cobid, self._on_sdo_request)
+        nmt.network = network
+        self.network = network
+        network.subscribe(p.SYNC_ID, self.on_sync)
+        network.subscribe(p.RPDO1_BASE + node_id, self.on_rpdo)
+        self.state = p.STATE_INIT
+        self.control_word = 0
+        self.setpoint = 0.0
+        self.last_setpoint_t = -1.0
+        self.timed_out = False
+        self.malformed = 0
+        self.now = 0.0
+        self._next_heartbeat = 0.0
+        self.emcy_sent: list[tuple[float, int]] = []
+        self.timeout_s = float(self.node.sdo[0x2000].raw) / 1000.0  # type: ignore[union-attr,unused-ignore]
+        node.add_write_callback(self._on_write)
+
+    def _on_write(
+        self, index: int, subindex: int = 0, od: object = None, data: bytes = b"", **_: object
+    ) -> None:
+        if index == 0x2000:
+            self.timeout_s = int.from_bytes(bytes(data[:2]), "little") / 1000.0
+
+    # -- NMT --------------------------------------------------------------
+    def boot(self, t: float) -> None:
+        """Power on: INIT -> PRE-OPERATIONAL with the boot-up message."""
+        self.now = t
+        self.node.nmt.send_command(0x81)  # INITIALISING: sends the boot-up message
+        self.node.nmt.send_command(0x80)  # then PRE-OPERATIONAL, heartbeat from 0x1017
+        self.state = p.STATE_DISABLED
+        self.machine.set_valve(self.leg, 0.0, 0.0)
+        self._next_heartbeat = t
+
+    def _on_reset(self, cmd: int) -> None:
+        """Reset node restores every object to its EDS default, reset
+        communication the communication profile (0x1000-0x1FFF)."""
+        store = self.node.data_store
+        for index in list(store):
+            if cmd == p.NMT_RESET_NODE or 0x1000 <= index <= 0x1FFF:
+                del store[index]
+        self.timeout_s = float(self.node.sdo[0x2000].raw) / 1000.0  # type: ignore[union-attr,unused-ignore]
+        self._go_safe()
+        self.control_word = 0
+        self.setpoint = 0.0
+        self.timed_out = False
+        self._next_heartbeat = self.now
+
+    def _on_nmt_state(self, before: int, after: int) -> None:
+        """Leaving OPERATIONAL: stop following setpoints and centre the spool at
+        once (the valve's own fail-safe), not at the next SYNC, which a
+        non-operational node ignores; the heartbeat shows the new state."""
+        if before == p.NMT_OPERATIONAL and after != p.NMT_OPERATIONAL:
+            self._go_safe()
+        self._next_heartbeat = self.now  # report the change with the next tick
+
+    def _go_safe(self) -> None:
+        if self.state != p.STATE_FAULT:
+            self.state = p.STATE_DISABLED
+            self.machine.set_valve(self.leg, 0.0, 0.0)
+        else:
+            self.machine.set_valve(self.leg, 0.0, 1.0 if self.fail_safe == "float" else 0.0)
+
+    def _on_sdo_request(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.node.nmt._state == p.NMT_STOPPED:
+            return
+        self.node.sdo.on_request(can_id, data, timestamp)
+
+    def inject_fault(self, code: int = 0xFF00) -> None:
+        """An internal drive fault (e.g. valve electronics): FAULT with its EMCY."""
+        self._fault(code)
+
+    @property
+    def nmt_state(self) -> int:
+        return int(self.node.nmt._state)
+
+    @property
+    def operational(self) -> bool:
+        return self.nmt_state == p.NMT_OPERATIONAL
+
+    def tick(self, t: float) -> None:
+        """Advance the drive's clock: heartbeats are due by ``t``."""
+        self.now = t
+        period = float(self.node.nmt._heartbeat_time_ms) / 1000.0
+        if period > 0 and t + 1e-12 >= self._next_heartbeat:
+            self.network.send_message(p.HEARTBEAT_BASE + self.id, bytes([self.node.nmt._state]))
+            self._next_heartbeat = t + period
+
+    # -- device state machine ---------------------------------------------
+    def _apply_control_word(self, cw: int) -> None:
+        prev = self.control_word
+        self.control_word = cw
+        if self.state == p.STATE_FAULT:
+            if cw & p.CW_RESET_FAULT and not prev & p.CW_RESET_FAULT:
+                self.state = p.STATE_DISABLED
+                self.node.emcy.reset()
+            return
+        if not cw & p.CW_ENABLE:
+            self.state = p.STATE_DISABLED
+        elif cw & p.CW_ACTIVE:
+            self.state = p.STATE_ACTIVE
+        else:
+            self.state = p.STATE_HOLD
+
+    def _fault(self, code: int) -> None:
+        if self.state != p.STATE_FAULT:
+            self.state = p.STATE_FAULT
+            self.node.sdo[0x1001].raw = 0x01  # type: ignore[union-attr,unused-ignore]
+            self.node.emcy.send(code, 0x01)
+            self.emcy_sent.append((self.now, code))
+
+    def status_word(self) -> int:
+        sw = self.state & p.SW_STATE_MASK
+        if self.timed_out:
+            sw |= p.SW_SETPOINT_TIMEOUT
+        return sw
+
+    # -- frames -----------------------------------------------------------
+    def on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if len(data) != p.RPDO1.size:
+            self.malformed += 1
+            self.node.data_store.setdefault(0x2001, {})[0] = self.malformed.to_bytes(4, "little")
+            return
+        if not self.operational:
+            return
+        cw, sp = p.unpack_rpdo1(bytes(data))
+        self.setpoint = max(-1.0, min(1.0, sp))
+        self.last_setpoint_t = self.now
+        if self.timed_out:
+            self.timed_out = False
+        self._apply_control_word(cw)
+
+    def on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if not self.operational:
+            return
+        timeout_s = self.timeout_s
+        if (
+            self.state == p.STATE_ACTIVE
+            and timeout_s > 0
+            and self.now - self.last_setpoint_t > timeout_s + 1e-9
+        ):
+            self.state = p.STATE_HOLD
+            self.timed_out = True
+            self.node.emcy.send(p.EMCY_SETPOINT_TIMEOUT, 0x10)
+            self.emcy_sent.append((self.now, p.EMCY_SETPOINT_TIMEOUT))
+        pos, pa, pb, spool = self.machine.reading(self.leg)
+        if max(pa, pb) > OVER_PRESSURE_PA:
+            self._fault(p.EMCY_OVER_PRESSURE)
+        if abs(pos) > self.half_stroke_m:
+            self._fault(p.EMCY_END_STOP)
+        if self.state == p.STATE_ACTIVE:
+            self.machine.set_valve(self.leg, self.setpoint, 0.0)
+        elif self.state == p.STATE_FAULT:
+            self.machine.set_valve(self.leg, 0.0, 1.0 if self.fail_safe == "float" else 0.0)
+        else:
+            self.machine.set_valve(self.leg, 0.0, 0.0)
+        self.network.send_message(
+            p.TPDO1_BASE + self.id, p.pack_tpdo1(self.status_word(), pos, spool)
+        )
+        self.network.send_message(p.TPDO2_BASE + self.id, p.pack_tpdo2(pa, pb))

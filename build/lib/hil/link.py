@@ -1,0 +1,601 @@
+"""Controller side of the CAN link: a careful CANopen master for the four drives.
+
+``CanDriveLink`` is a ``DriveLink`` (see engine.closed_loop): the closed loop
+and the controller are the same as with the direct link. Per cycle it
+produces SYNC, collects every drive's TPDOs into the controller's
+measurement vector, judges each drive's health, and sends the setpoints.
+
+It shares the bus with nodes it does not know, so it trusts nothing by
+identifier alone. Every received frame is counted in exactly one class of
+``protocol.FRAME_CLASSES``; only valid frames reach the measurement vector.
+
+* A drive is lost when its TPDOs are missing (or untrusted) for
+  ``miss_limit`` cycles in a row, its heartbeat is stale or reports a state
+  other than OPERATIONAL, it is not ACTIVE, its fault is confirmed, or its
+  position sensor disagrees with the other three.
+* A fault report is confirmed by a second, independent indication (EMCY and
+  a FAULT status word, or FAULT in two cycles); one that the drive's next
+  TPDOs contradict is counted and the drive kept. A confirmed fault stays
+  until the drive boots again and is re-configured.
+* A drive that boots (reset by any node), or is stopped or put into
+  pre-operational by another node, is re-configured over SDO, checked and
+  started again (recovery, with its time in ``stats.events``).
+* SDO writes by other nodes to the objects the master depends on (0x1017,
+  0x2000) are seen on the bus and undone at once; an audit reads one of
+  them per node and heartbeat period.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+from numpy.typing import NDArray
+
+from hil import protocol as p
+from hil.plausibility import ParityCheck, PlausibilityLimits
+from hil.sdo import SdoClient, SdoJob, is_download_request
+
+F64 = NDArray[np.float64]
+WATCHED_OBJECTS = (0x1017, 0x2000)
+MAX_RECOVERIES = 5
+
+
+class StartupError(RuntimeError):
+    """The drives did not come up (no boot-up, wrong device, SDO failure)."""
+
+
+@dataclass
+class LinkStats:
+    frames: dict[str, int] = field(default_factory=lambda: dict.fromkeys(p.FRAME_CLASSES, 0))
+    """Received frames by class (protocol.FRAME_CLASSES)."""
+    emcy: list[tuple[float, int, int]] = field(default_factory=list)
+    """(time, node, code) of every EMCY received."""
+    lost_at: dict[int, float] = field(default_factory=dict)
+    recovered_at: dict[int, float] = field(default_factory=dict)
+    sync_to_tpdo_s: list[float] = field(default_factory=list)
+    events: list[tuple[float, int, str]] = field(default_factory=list)
+    """(time, node, what) of everything the master noticed and did."""
+    counters: dict[str, int] = field(default_factory=dict)
+    safe_hold_at: float | None = None
+    """When the master asked for a safe hold (sensors inconsistent)."""
+
+    def count(self, what: str) -> None:
+        self.counters[what] = self.counters.get(what, 0) + 1
+
+    @property
+    def malformed_frames(self) -> int:
+        return self.frames["malformed"]
+
+    @property
+    def implausible_frames(self) -> int:
+        return self.frames["implausible"]
+
+    @property
+    def unknown_frames(self) -> int:
+        return self.frames["unknown"]
+
+
+@dataclass
+class NodeWatch:
+    """What the master knows of one drive."""
+
+    phase: str = "starting"  # starting, configuring, up, down, failed
+    booted: bool = False
+    nmt_state: int = -1
+    last_heartbeat: float = -1.0
+    status: int = 0
+    fault: str = "none"  # none, suspect, confirmed
+    fault_cycles: int = 0
+    misses: int = 0
+    tpdo1: p.Tpdo1 | None = None
+    tpdo2: p.Tpdo2 | None = None
+    got1: int = 0
+    got2: int = 0
+    rejected: bool = False
+    x_accepted: float | None = None
+    t_accepted: float = 0.0
+    setpoints: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    spool_bad: int = 0
+    step_bad_at: float = -1.0
+    step_rejects: int = 0
+    sensor_fault: bool = False
+    recoveries: int = 0
+    config: dict[str, Any] = field(default_factory=dict)
+    audit_next: float = 0.0
+    audit_k: int = 0
+
+
+class CanDriveLink:
+    """Controller-side CANopen master for the four drives."""
+
+    def __init__(
+        self,
+        send: Callable[[int, bytes], None],
+        limits: PlausibilityLimits,
+        parity: ParityCheck,
+        node_ids: tuple[int, ...] = (1, 2, 3, 4),
+        heartbeat_ms: int = p.HEARTBEAT_MS,
+        setpoint_timeout_ms: int = p.SETPOINT_TIMEOUT_MS,
+        miss_limit: int = 3,
+    ) -> None:
+        self._send = send
+        self.limits = limits
+        self.parity = parity
+        self.node_ids = node_ids
+        self.heartbeat_ms = heartbeat_ms
+        self.setpoint_timeout_ms = setpoint_timeout_ms
+        self.miss_limit = miss_limit
+        self.sdo = SdoClient(send, timeout_s=0.05)
+        self.stats = LinkStats()
+        self.nodes = {n: NodeWatch() for n in node_ids}
+        self.meas = np.zeros(16)
+        self.health = np.ones(len(node_ids))
+        self.now = 0.0
+        self.cw = p.CW_ENABLE | p.CW_ACTIVE
+        self.hold_requested = False
+        self.period_s = 2e-3
+        """The cycle, as the times passed to begin_cycle show it."""
+        self._parity_bad = 0
+        self.residual_m = 0.0
+        self._handlers: dict[int, Callable[[int, bytes], str]] = {}
+        for nid in node_ids:
+            self._handlers[p.TPDO1_BASE + nid] = self._on_tpdo1
+            self._handlers[p.TPDO2_BASE + nid] = self._on_tpdo2
+            self._handlers[p.EMCY_BASE + nid] = self._on_emcy
+            self._handlers[p.HEARTBEAT_BASE + nid] = self._on_heartbeat
+            self._handlers[p.SDO_TX_BASE + nid] = self._on_sdo_response
+            self._handlers[p.SDO_RX_BASE + nid] = self._on_sdo_request
+            self._handlers[p.RPDO1_BASE + nid] = self._on_master_frame
+        self._handlers[p.SYNC_ID] = self._on_master_frame
+        self._handlers[p.NMT_ID] = self._on_nmt
+
+    def event(self, node: int, what: str) -> None:
+        self.stats.events.append((float(self.now), node, what))
+
+    # -- receiving ----------------------------------------------------------
+    def receive(self, msg: can.Message) -> str:
+        """Classify and handle one received frame; returns its class. Never raises."""
+        if not p.is_classic_data_frame(msg):
+            cls = "foreign"
+        else:
+            handler = self._handlers.get(msg.arbitration_id)
+            if handler is None:
+                cls = "unknown"
+            else:
+                want = p.expected_dlc(msg.arbitration_id)
+                if want is not None and msg.dlc != want:
+                    cls = "malformed"
+                else:
+                    try:
+                        cls = handler(msg.arbitration_id, bytes(msg.data))
+                    except Exception:  # an odd payload must never stop the run
+                        cls = "malformed"
+        self.stats.frames[cls] += 1
+        return cls
+
+    def _on_master_frame(self, cob_id: int, data: bytes) -> str:
+        # Only this master sends SYNC and RPDOs, and a socket does not receive
+        # its own frames: another producer is on the bus.
+        self.stats.count(f"foreign_{'sync' if cob_id == p.SYNC_ID else 'rpdo'}")
+        return "intruding"
+
+    def _on_nmt(self, cob_id: int, data: bytes) -> str:
+        cmd, target = data[0], data[1]
+        self.stats.count("foreign_nmt")
+        for nid in self.node_ids if target == 0 else [target] if target in self.nodes else []:
+            self.event(nid, f"NMT 0x{cmd:02X} from another node")
+            if cmd != p.NMT_START:
+                self._node_down(nid, f"NMT 0x{cmd:02X} from another node")
+        return "intruding"
+
+    def _on_sdo_request(self, cob_id: int, data: bytes) -> str:
+        nid = cob_id - p.SDO_RX_BASE
+        self.stats.count("foreign_sdo")
+        mux = is_download_request(data)
+        if mux is not None and mux[0] in WATCHED_OBJECTS and self.nodes[nid].phase == "up":
+            self.event(nid, f"SDO write to 0x{mux[0]:04X} by another node: restoring")
+            self.stats.count("config_tampered")
+            self._write_config(nid, then_start=False)
+        return "intruding"
+
+    def _on_sdo_response(self, cob_id: int, data: bytes) -> str:
+        nid = cob_id - p.SDO_TX_BASE
+        if self.sdo.on_response(nid, data, self.now):
+            return "valid"
+        return "intruding"
+
+    def _on_tpdo1(self, cob_id: int, data: bytes) -> str:
+        nid = cob_id - p.TPDO1_BASE
+        w = self.nodes[nid]
+        w.got1 += 1
+        if w.got1 > 1:
+            # A second producer, or the last cycle's frame late on a full bus:
+            # the master cannot tell which, so it trusts neither this cycle.
+            return "implausible"
+        t1 = p.unpack_tpdo1(data)
+        lim = self.limits
+        if not lim.position_ok(t1.position_m) or abs(t1.spool) > 1.05:
+            w.rejected = True
+            return "implausible"
+        w.tpdo1 = t1
+        return "valid"
+
+    def _on_tpdo2(self, cob_id: int, data: bytes) -> str:
+        nid = cob_id - p.TPDO2_BASE
+        w = self.nodes[nid]
+        w.got2 += 1
+        if w.got2 > 1:
+            return "implausible"
+        t2 = p.unpack_tpdo2(data)
+        if not self.limits.pressures_ok(t2.p_a_pa, t2.p_b_pa):
+            w.rejected = True
+            return "implausible"
+        w.tpdo2 = t2
+        return "valid"
+
+    def _on_emcy(self, cob_id: int, data: bytes) -> str:
+        nid = cob_id - p.EMCY_BASE
+        code = int.from_bytes(data[0:2], "little")
+        self.stats.emcy.append((self.now, nid, code))
+        w = self.nodes[nid]
+        # A setpoint timeout is a warning (the drive holds and resumes on new
+        # setpoints); a reset is no proof of health; anything else is a fault
+        # report that the drive's own status word must confirm.
+        if code not in (p.EMCY_RESET, p.EMCY_SETPOINT_TIMEOUT) and w.fault == "none":
+            w.fault, w.fault_cycles = "suspect", 0
+        return "valid"
+
+    def _on_heartbeat(self, cob_id: int, data: bytes) -> str:
+        nid = cob_id - p.HEARTBEAT_BASE
+        state = data[0] & 0x7F
+        if state not in p.NMT_STATE_NAMES:
+            return "implausible"
+        w = self.nodes[nid]
+        w.last_heartbeat = self.now
+        prev, w.nmt_state = w.nmt_state, state
+        if state == p.NMT_BOOTUP:
+            w.booted = True
+            if w.phase not in ("starting",):
+                self.event(nid, "boot-up")
+                self._node_down(nid, "boot-up", booted=True)
+        elif state != p.NMT_OPERATIONAL and w.phase == "up":
+            name = p.NMT_STATE_NAMES[state]
+            self._node_down(nid, f"heartbeat reports {name}")
+        elif prev != state and state == p.NMT_OPERATIONAL and w.phase == "down":
+            pass
+        return "valid"
+
+    # -- configuration and recovery ------------------------------------------
+    def _node_down(self, nid: int, why: str, booted: bool = False) -> None:
+        w = self.nodes[nid]
+        if booted:
+            w.fault = "none"  # a boot clears the drive's fault; the master checks it anew
+            w.sensor_fault = False
+            self.sdo.cancel(nid)
+        if w.phase in ("configuring",) and not booted:
+            return
+        if w.phase == "up":
+            self.stats.lost_at.setdefault(nid, self.now)
+        w.phase = "down"
+        self.event(nid, f"down: {why}")
+        if w.recoveries >= MAX_RECOVERIES:
+            self.event(nid, "not recovered: too many restarts")
+            return
+        w.recoveries += 1
+        self.configure_node(nid)
+
+    def configure_node(self, nid: int) -> None:
+        """Check the device, write and read back the configuration, start it."""
+        w = self.nodes[nid]
+        w.phase = "configuring"
+        w.config = {}
+        # A stopped node serves no SDO: bring it to pre-operational first.
+        self._send(p.NMT_ID, bytes([p.NMT_PRE_OPERATIONAL, nid]))
+
+        def check(job: SdoJob) -> None:
+            if job.error:
+                self._config_failed(nid, job.error)
+                return
+            w.config[f"0x{job.index:04X}.{job.subindex}"] = job.result
+            if job.index == 0x1000 and job.value != p.DEVICE_TYPE:
+                self._config_failed(
+                    nid, f"device type 0x{job.value:08X}, expected 0x{p.DEVICE_TYPE:08X}"
+                )
+
+        self.sdo.upload(nid, 0x1000, 0, check)
+        self.sdo.upload(nid, 0x1008, 0, check)
+        self.sdo.upload(nid, 0x1800, 1, check)
+        self._write_config(nid, then_start=True)
+
+    def _write_config(self, nid: int, then_start: bool) -> None:
+        w = self.nodes[nid]
+
+        def verify(job: SdoJob) -> None:
+            if job.error:
+                self._config_failed(nid, job.error)
+                return
+            want = self.heartbeat_ms if job.index == 0x1017 else self.setpoint_timeout_ms
+            w.config[f"0x{job.index:04X}"] = job.value
+            if job.value != want:
+                self._config_failed(nid, f"0x{job.index:04X} reads {job.value}, wrote {want}")
+            elif job.index == 0x2000 and then_start and w.phase == "configuring":
+                self._started(nid)
+
+        def written(job: SdoJob) -> None:
+            if job.error:
+                self._config_failed(nid, job.error)
+
+        self.sdo.download(nid, 0x1017, 0, self.heartbeat_ms.to_bytes(2, "little"), written)
+        self.sdo.download(nid, 0x2000, 0, self.setpoint_timeout_ms.to_bytes(2, "little"), written)
+        self.sdo.upload(nid, 0x1017, 0, verify)
+        self.sdo.upload(nid, 0x2000, 0, verify)
+
+    def _config_failed(self, nid: int, why: str) -> None:
+        w = self.nodes[nid]
+        if w.phase == "failed":
+            return
+        self.sdo.cancel(nid)
+        w.phase = "failed"
+        self.event(nid, f"configuration failed: {why}")
+
+    def _started(self, nid: int) -> None:
+        w = self.nodes[nid]
+        tpdo = w.config.get("0x1800.1")
+        if tpdo is not None and int.from_bytes(tpdo, "little") & 0x7FF != p.TPDO1_BASE + nid:
+            self._config_failed(nid, f"TPDO1 identifier 0x{int.from_bytes(tpdo, 'little'):X}")
+            return
+        self._send(p.NMT_ID, bytes([p.NMT_START, nid]))
+        w.phase = "up"
+        w.misses = 0
+        w.audit_next = self.now + self.heartbeat_ms / 1000.0
+        self.event(nid, "configured and started")
+
+    def start_up(self, poll: Callable[[], float], max_polls: int) -> dict[int, dict[str, Any]]:
+        """NMT reset of every node, boot-up, SDO check and configuration, NMT
+        start. ``poll`` moves the bus on by one step and returns the time."""
+        self._send(p.NMT_ID, bytes([p.NMT_RESET_COMMUNICATION, 0]))
+        for w in self.nodes.values():
+            w.phase, w.booted = "starting", False
+        booted: set[int] = set()
+        for _ in range(max_polls):
+            self.now = poll()
+            booted = {n for n, w in self.nodes.items() if w.booted}
+            if len(booted) == len(self.node_ids):
+                break
+        missing = sorted(set(self.node_ids) - booted)
+        if missing:
+            raise StartupError(f"drive(s) {missing}: no boot-up message within {max_polls} polls")
+        for nid in self.node_ids:
+            self.configure_node(nid)
+        for _ in range(max_polls):
+            self.sdo.poll(self.now)
+            self.now = poll()
+            if all(w.phase in ("up", "failed") for w in self.nodes.values()):
+                break
+        bad = {n: w for n, w in self.nodes.items() if w.phase != "up"}
+        if bad:
+            why = [e for _, n, e in self.stats.events if n in bad and "failed" in e]
+            raise StartupError(
+                f"drive(s) {sorted(bad)}: {why[-1] if why else 'configuration did not finish'}"
+            )
+        for w in self.nodes.values():
+            w.recoveries = 0
+        return {
+            n: {
+                "device_type": int.from_bytes(w.config["0x1000.0"], "little"),
+                "name": w.config["0x1008.0"].decode(errors="replace"),
+                "heartbeat_ms": w.config["0x1017"],
+                "setpoint_timeout_ms": w.config["0x2000"],
+            }
+            for n, w in self.nodes.items()
+        }
+
+    # -- per cycle ---------------------------------------------------------
+    def begin_cycle(self, t: float) -> None:
+        if t > self.now:
+            self.period_s = t - self.now
+        self.now = t
+        for w in self.nodes.values():
+            w.got1 = w.got2 = 0
+            w.rejected = False
+
+    def sync(self) -> None:
+        self._send(p.SYNC_ID, b"")
+
+    def collect(self, meas_out: F64, health_out: F64) -> None:
+        """Fold this cycle's TPDOs into the measurement vector and judge health."""
+        hb_limit = 1.5 * self.heartbeat_ms / 1000.0 + 1e-9
+        fresh = np.zeros(len(self.node_ids), dtype=bool)
+        for k, nid in enumerate(self.node_ids):
+            w = self.nodes[nid]
+            fresh[k] = self._accept(k, nid, w)
+            hb_old = w.last_heartbeat >= 0 and self.now - w.last_heartbeat > hb_limit
+            state = w.status & p.SW_STATE_MASK
+            healthy = (
+                w.phase == "up"
+                and w.misses < self.miss_limit
+                and not hb_old
+                and w.fault != "confirmed"
+                and not w.sensor_fault
+                and state == p.STATE_ACTIVE
+            )
+            self._set_health(k, nid, healthy)
+        self._check_parity(fresh)
+        if self.hold_requested:
+            self.health[:] = 0.0
+        meas_out[:] = self.meas
+        health_out[:] = self.health
+        self._audit()
+
+    def _accept(self, k: int, nid: int, w: NodeWatch) -> bool:
+        """Take this cycle's TPDOs of a drive when they are unique and plausible."""
+        ok = w.got1 == 1 and w.got2 == 1 and not w.rejected
+        ok = ok and w.tpdo1 is not None and w.tpdo2 is not None
+        if w.got1 > 1 or w.got2 > 1:
+            self.stats.count("second_tpdo_in_cycle")
+            if self.stats.counters["second_tpdo_in_cycle"] <= 10:
+                self.event(nid, "two TPDOs on one identifier in a cycle (second producer or late)")
+        if ok:
+            assert w.tpdo1 is not None and w.tpdo2 is not None
+            t1 = w.tpdo1
+            # Checked against one cycle of full-flow motion whatever the gap
+            # since the last accepted reading (short, or the reference is reset):
+            # a reading that stays off for miss_limit cycles is a sensor fault.
+            dt = self.period_s
+            if w.x_accepted is not None and not self.limits.step_ok(
+                t1.position_m, w.x_accepted, dt
+            ):
+                self.stats.count("position_step")
+                self.stats.frames["valid"] -= 1
+                self.stats.frames["implausible"] += 1
+                w.step_bad_at = self.now
+                w.step_rejects += 1
+                if w.step_rejects >= self.miss_limit and not w.sensor_fault:
+                    w.sensor_fault = True
+                    self.event(
+                        nid, "position jumped beyond what the valve can move: sensor fault, dropped"
+                    )
+                ok = False
+            elif not self.limits.spool_ok(t1.spool, w.setpoints):
+                w.spool_bad += 1
+                if w.spool_bad >= self.miss_limit:
+                    self.stats.count("spool_inconsistent")
+                    ok = False
+            else:
+                w.spool_bad = 0
+        if ok:
+            assert w.tpdo1 is not None and w.tpdo2 is not None
+            w.misses = w.step_rejects = 0
+            w.x_accepted, w.t_accepted = w.tpdo1.position_m, self.now
+            self._judge_status(nid, w, w.tpdo1.status_word)
+            self.meas[k], self.meas[12 + k] = w.tpdo1.position_m, w.tpdo1.spool
+            self.meas[4 + k], self.meas[8 + k] = w.tpdo2.p_a_pa, w.tpdo2.p_b_pa
+        else:
+            w.misses += 1
+            if w.misses > self.miss_limit and w.step_rejects == 0:
+                w.x_accepted = None  # silent for long: the next reading is the new reference
+        w.tpdo1 = w.tpdo2 = None
+        return ok
+
+    def _judge_status(self, nid: int, w: NodeWatch, status_word: int) -> None:
+        state = status_word & p.SW_STATE_MASK
+        w.status = status_word
+        if w.fault == "confirmed":
+            return
+        if state == p.STATE_FAULT:
+            w.fault_cycles += 1
+            if w.fault == "suspect" or w.fault_cycles >= 2:
+                w.fault = "confirmed"
+                self.event(nid, "fault confirmed")
+            else:
+                w.fault = "suspect"
+                # One FAULT status alone: not followed this cycle, like a miss.
+                w.status = p.STATE_ACTIVE
+                w.misses += 1
+        elif w.fault == "suspect":
+            w.fault_cycles += 1
+            if w.fault_cycles >= 2:
+                self.stats.count("fault_report_contradicted")
+                self.event(nid, "fault report contradicted by the drive's status")
+                w.fault, w.fault_cycles = "none", 0
+        else:
+            w.fault_cycles = 0
+
+    def _set_health(self, k: int, nid: int, healthy: bool) -> None:
+        was = self.health[k] > 0
+        if was and not healthy:
+            self.stats.lost_at.setdefault(nid, self.now)
+            self.event(nid, "lost")
+        elif healthy and not was:
+            self.stats.recovered_at[nid] = self.now
+            self.event(nid, "recovered")
+        self.health[k] = 1.0 if healthy else 0.0
+
+    def _check_parity(self, fresh: NDArray[np.bool_]) -> None:
+        """All four positions fresh and trusted: they must agree with one pose."""
+        if not fresh.all() or not (self.health > 0).all():
+            self._parity_bad = 0
+            return
+        self.residual_m = self.parity.residual(self.meas[0:4])
+        if self.residual_m <= self.parity.threshold_m:
+            self._parity_bad = 0
+            return
+        self._parity_bad += 1
+        if self._parity_bad < 2:
+            return
+        recent = [
+            (k, nid)
+            for k, nid in enumerate(self.node_ids)
+            if self.now - self.nodes[nid].step_bad_at < 0.2 and self.nodes[nid].step_bad_at >= 0
+        ]
+        self.stats.count("sensors_inconsistent")
+        if len(recent) == 1:
+            k, nid = recent[0]
+            self.nodes[nid].sensor_fault = True
+            self.event(
+                nid, f"position sensor disagrees (residual {self.residual_m * 1e3:.2f} mm): dropped"
+            )
+            self._set_health(k, nid, False)
+        elif not self.hold_requested:
+            self.hold_requested = True
+            self.stats.safe_hold_at = self.now
+            self.event(
+                0,
+                f"position sensors disagree (residual {self.residual_m * 1e3:.2f} mm), "
+                "leg unknown: safe hold",
+            )
+
+    def _audit(self) -> None:
+        """One read of a watched object per node every AUDIT_HEARTBEATS heartbeat periods."""
+        for nid, w in self.nodes.items():
+            if w.phase != "up" or self.now < w.audit_next or self.sdo.busy(nid):
+                continue
+            w.audit_next = self.now + p.AUDIT_HEARTBEATS * self.heartbeat_ms / 1000.0
+            index = WATCHED_OBJECTS[w.audit_k % len(WATCHED_OBJECTS)]
+            w.audit_k += 1
+
+            def audited(job: SdoJob, nid: int = nid) -> None:
+                want = self.heartbeat_ms if job.index == 0x1017 else self.setpoint_timeout_ms
+                if job.error is None and job.value != want:
+                    self.stats.count("config_tampered")
+                    self.event(nid, f"0x{job.index:04X} found at {job.value}: restoring")
+                    self._write_config(nid, then_start=False)
+
+            self.sdo.upload(nid, index, 0, audited)
+            return  # one audit per cycle: SDO bursts would crowd the cycle's frames
+
+    def send_setpoints(self, u_cmd: F64) -> None:
+        for k, nid in enumerate(self.node_ids):
+            w = self.nodes[nid]
+            u = float(u_cmd[k])
+            w.setpoints = [w.setpoints[1], w.setpoints[2], u]
+            self._send(p.RPDO1_BASE + nid, p.pack_rpdo1(self.cw, u))
+        self.sdo.poll(self.now)
+
+    def send_control_word(self, cw: int) -> None:
+        for nid in self.node_ids:
+            self._send(p.RPDO1_BASE + nid, p.pack_rpdo1(cw, 0.0))
+
+    # -- outcome -------------------------------------------------------------
+    def unrecovered(self) -> list[int]:
+        """Drives lost and not back at the end."""
+        return [nid for k, nid in enumerate(self.node_ids) if self.health[k] <= 0]
+
+    def summary(self) -> dict[str, Any]:
+        st = self.stats
+        return {
+            "frames_by_class": dict(st.frames),
+            "master_counters": dict(st.counters),
+            "emcy": [{"t": t, "node": n, "code": f"0x{c:04X}"} for t, n, c in st.emcy],
+            "lost_at_s": {str(k): v for k, v in st.lost_at.items()},
+            "recovered_at_s": {str(k): v for k, v in st.recovered_at.items()},
+            "events": [{"t": t, "node": n, "what": w} for t, n, w in st.events],
+            "safe_hold_requested_at_s": st.safe_hold_at,
+            "unrecovered_drives": self.unrecovered(),
+            "sdo_timeouts": self.sdo.timeouts,
+            "sdo_aborts": self.sdo.aborts,
+        }

@@ -1,0 +1,53 @@
+"""The simulated machine behind the drives: the plant, its sensors, and the
+valve inputs the drives set. One per bus segment; the drive emulators of
+hil.drive read its sensors and set its valves.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from plant.model import N_INPUTS, Plant
+from plant.sensors import N_MEASUREMENTS
+
+F64 = NDArray[np.float64]
+
+
+class Machine:
+    """Plant state, per-cycle sensor sampling and valve inputs.
+
+    ``sample(k)`` samples every drive's sensors at the current state (the
+    noise of cycle k is drawn up front from the seeded generator, exactly
+    as the direct link does); ``advance(n_steps)`` integrates with the
+    valve inputs the drives last applied and the external torque held.
+    """
+
+    def __init__(self, plant: Plant, x0: F64, seed: int, n_cycles: int) -> None:
+        self.plant = plant
+        self.x = np.array(x0, dtype=np.float64)
+        self.noise = plant.sensor_noise(seed, n_cycles + 1)
+        self.inputs = np.zeros(N_INPUTS)
+        self.meas = np.zeros(N_MEASUREMENTS)
+        self.cycle = 0
+        self.t = 0.0
+
+    def sample(self, k: int) -> None:
+        self.cycle = k
+        self.plant.measure_into(self.x, self.noise[min(k, len(self.noise) - 1)], self.meas)
+
+    def reading(self, leg: int) -> tuple[float, float, float, float]:
+        """(piston position m, p_A Pa, p_B Pa, spool) of leg 0..3 at the last sample."""
+        m = self.meas
+        return float(m[leg]), float(m[4 + leg]), float(m[8 + leg]), float(m[12 + leg])
+
+    def set_valve(self, leg: int, command: float, bypass: float) -> None:
+        self.inputs[leg] = command
+        self.inputs[7 + leg] = bypass
+
+    def set_torque(self, tau: F64) -> None:
+        self.inputs[4:7] = tau
+
+    def advance(self, n_steps: int) -> None:
+        self.plant.advance_in_place(self.x, self.inputs, n_steps, self.t)
+        self.t += n_steps * self.plant.step_s

@@ -1,0 +1,452 @@
+"""Real-time HIL: controller and drive emulators on the wall clock.
+
+The drive side (the machine and its four drives) reacts to SYNC: it
+advances the plant by one period with the valve inputs applied at the
+previous SYNC, samples the sensors, and the drives answer with their
+TPDOs. The controller side produces SYNC on an absolute wall-clock
+schedule, waits for the TPDOs, runs the controller and sends the
+setpoints. Both sides run either as two threads on the python-can
+``virtual`` bus, or as two processes over SocketCAN
+(``python -m hil.realtime drives ...`` is the drive process).
+
+Measured: cycle jitter (SYNC send time against its schedule), SYNC-to-TPDO
+latency (until the last TPDO of the cycle arrived) and overruns (a cycle
+whose TPDOs did not all arrive in time, or whose work ended after the next
+SYNC was due).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import gc
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import can
+import canopen
+import numpy as np
+
+from controller.base import D_MODE, N_DIAG
+from engine.closed_loop import initial_state, make_controller, reference_samples
+from engine.hil_params import HilParams
+from engine.mcap_log import LogBlock
+from engine.scenario import Scenario, load_scenario
+from engine.signals import STOP
+from hil import protocol as p
+from hil.buses import ScreenCounts, open_bus, screen
+from hil.busmodel import FrameRecord
+from hil.drive import DriveEmulator
+from hil.framelog import FrameLog
+from hil.link import CanDriveLink, StartupError
+from hil.machine import Machine
+from hil.plausibility import ParityCheck, PlausibilityLimits
+from plant.model import N_INPUTS, Plant
+from plant.sensors import N_MEASUREMENTS
+
+
+class DriveSide:
+    """Machine and drives on one bus, driven by SYNC frames (notifier thread)."""
+
+    def __init__(self, bus_spec: str, scenario: Scenario, base_dir: str | None = None) -> None:
+        self.scenario = scenario
+        self.plant = Plant(scenario.plant)
+        controller = make_controller(scenario)
+        _, ref = reference_samples(scenario, base_dir)
+        x0 = initial_state(self.plant, controller, ref[0, 0:3])
+        n = scenario.n_cycles
+        self.machine = Machine(self.plant, x0, scenario.seed, n + 1)
+        self.raw = open_bus(bus_spec)
+        self.net = canopen.Network(self.raw)
+        self.screen = ScreenCounts()
+        self._notifier: can.Notifier | None = None
+        self.net.subscribe(p.SYNC_ID, self._on_sync)  # before the drives: sample first
+        half = scenario.plant.cylinder.stroke_m / 2
+        self.drives = [
+            DriveEmulator(i, self.net, self.machine, half, scenario.fault.valve)
+            for i in (1, 2, 3, 4)
+        ]
+        self.history_x = np.zeros((n + 1, 22))
+        self.history_u = np.zeros((n + 1, N_INPUTS))
+        self.k = 0
+        self.n = n
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+        # Load the compiled kernels now, not inside the first SYNC.
+        self.machine.sample(0)
+        self.plant.advance(self.machine.x, self.machine.inputs, self.plant.step_s)
+
+    def start(self) -> None:
+        """Listen (every frame through the screen) and power the drives on."""
+        listener = _ScreenListener(self.net, self.screen)
+        self._notifier = can.Notifier(self.raw, [listener], timeout=0.02)
+        for d in self.drives:
+            d.boot(0.0)
+
+    def _on_sync(self, can_id: int, data: bytearray, ts: float) -> None:
+        try:
+            sc = self.scenario
+            k = self.k
+            if k > self.n:
+                self.done.set()
+                return
+            if k > 0:
+                self.machine.advance(sc.steps_per_cycle)
+            t = k * sc.period_s
+            dist = sc.disturbance
+            on = t >= dist.torque_step_time_s - 1e-12
+            self.machine.set_torque(np.asarray(dist.torque_step_nm) if on else np.zeros(3))
+            if sc.fault.leg and t >= sc.fault.time_s - 1e-12:
+                self.drives[sc.fault.leg - 1].inject_fault()
+            self.machine.sample(k)
+            self.history_x[k] = self.machine.x
+            for d in self.drives:
+                d.tick(t)
+            self.k = k + 1
+        except BaseException as exc:  # a broken drive side must not hang the run
+            self.error = exc
+            self.done.set()
+
+    def record_inputs(self) -> None:
+        if self.k > 0:
+            self.history_u[self.k - 1] = self.machine.inputs
+
+    def stop(self) -> None:
+        if self._notifier is not None:
+            self._notifier.stop()
+        self.raw.shutdown()
+
+
+class _ScreenListener(can.Listener):
+    def __init__(self, net: canopen.Network, counts: ScreenCounts) -> None:
+        self.net = net
+        self.counts = counts
+
+    def on_message_received(self, msg: can.Message) -> None:
+        screen(self.net, msg, self.counts)
+
+
+@dataclass
+class RealtimeResult:
+    t_sched: np.ndarray
+    t_sync: np.ndarray
+    latency_s: np.ndarray
+    overrun: np.ndarray
+    link: CanDriveLink
+    cycles: int
+    slips_s: np.ndarray
+    """Stalls longer than a cycle after which the schedule was re-based."""
+    records: list[FrameRecord]
+    """Every frame the master sent or received, stamped with the run's time."""
+    final_mode: int
+    """The controller's structure mode in the last cycle (controller.base MODE_*)."""
+
+    def summary(self) -> dict[str, Any]:
+        jitter = np.abs(self.t_sync - self.t_sched) * 1e6
+        lat = self.latency_s[np.isfinite(self.latency_s)] * 1e6
+        lat = lat if lat.size else np.zeros(1)
+        period = np.diff(self.t_sync) * 1e6
+        st = self.link.stats
+        return {
+            "cycles": self.cycles,
+            "jitter_median_us": float(np.median(jitter)),
+            "jitter_p99_us": float(np.percentile(jitter, 99)),
+            "jitter_max_us": float(jitter.max()),
+            "period_min_us": float(period.min()) if period.size else 0.0,
+            "period_max_us": float(period.max()) if period.size else 0.0,
+            "sync_to_tpdo_median_us": float(np.median(lat)),
+            "sync_to_tpdo_p99_us": float(np.percentile(lat, 99)),
+            "sync_to_tpdo_max_us": float(lat.max()),
+            "overruns": int(self.overrun.sum()),
+            "schedule_slips": int(self.slips_s.size),
+            "schedule_slip_max_ms": float(self.slips_s.max() * 1e3) if self.slips_s.size else 0.0,
+            "malformed_at_controller": st.malformed_frames,
+            "implausible_at_controller": st.implausible_frames,
+            "unknown_at_controller": st.unknown_frames,
+            "frames": len(self.records),
+            **self.link.summary(),
+        }
+
+
+def sleep_until(t: float) -> None:
+    """Sleep to 0.5 ms before ``t`` (perf_counter time), then spin to it."""
+    while True:
+        left = t - time.perf_counter()
+        if left <= 0:
+            return
+        if left > 0.0006:
+            time.sleep(left - 0.0005)
+
+
+def run_realtime(
+    scenario: Scenario,
+    hil: HilParams,
+    bus_spec: str = "virtual",
+    *,
+    kind: str | None = None,
+    log: Any = None,
+    base_dir: str | None = None,
+    out_dir: Path | None = None,
+    scenario_file: Path | None = None,
+) -> RealtimeResult:
+    """Run on the wall clock; on a virtual bus the drive side is a thread of
+    this process, on SocketCAN it is a separate process."""
+    controller = make_controller(scenario, kind)
+    n = scenario.n_cycles
+    period = scenario.period_s
+    t_grid, ref = reference_samples(scenario, base_dir)
+    separate = bus_spec.startswith("socketcan")
+    drive_side: DriveSide | None = None
+    proc = None
+    if separate:
+        if scenario_file is None:
+            raise ValueError("a separate drive process needs the scenario file")
+        hist = (out_dir or Path(".")) / "drive_history.npz"
+        ready = hist.with_suffix(".ready")
+        ready.unlink(missing_ok=True)
+        args = ["--bus", bus_spec, "--scenario", str(scenario_file), "--rate", str(1 / period),
+                "--duration", str(scenario.duration_s), "--history", str(hist),
+                "--ready", str(ready)]  # fmt: skip
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "hil.realtime", "drives", *args],
+            stdout=hist.with_suffix(".log").open("w"),
+            stderr=subprocess.STDOUT,
+        )
+        deadline = time.monotonic() + 600  # imports and kernels can be slow under emulation
+        while not ready.exists():
+            if proc.poll() is not None:
+                raise StartupError(f"the drive process exited with status {proc.returncode}")
+            if time.monotonic() > deadline:
+                proc.kill()
+                raise StartupError("the drive process did not get ready within 600 s")
+            time.sleep(0.05)
+    else:
+        drive_side = DriveSide(bus_spec, scenario, base_dir)
+        drive_side.start()
+    old_switch = sys.getswitchinterval()
+    sys.setswitchinterval(2e-4)  # let the other thread in quickly
+    raw = open_bus(bus_spec)
+    wire = _MasterWire(raw)
+    link = CanDriveLink(
+        wire.send,
+        PlausibilityLimits.for_cylinder(scenario.plant.cylinder, scenario.plant.sensors),
+        ParityCheck(scenario.plant.geometry, hil.consistency_threshold_m),
+    )
+    wire.link = link
+    tpdo_ids = {p.TPDO1_BASE + nid for nid in link.node_ids} | {
+        p.TPDO2_BASE + nid for nid in link.node_ids
+    }
+    expected = len(tpdo_ids)
+
+    def receive(deadline: float | None) -> tuple[int, float]:
+        """Dispatch frames in this thread: until all TPDOs of the cycle are in
+        (or the deadline passes), or, with no deadline, whatever is queued."""
+        n_tpdo, t_last = 0, 0.0
+        while True:
+            if deadline is None:
+                timeout = 0.0
+            else:
+                timeout = deadline - time.perf_counter()
+                if timeout <= 0 or n_tpdo >= expected:
+                    return n_tpdo, t_last
+            msg = raw.recv(timeout)
+            if msg is None:
+                return n_tpdo, t_last
+            if wire.receive(msg) == "valid" and msg.arbitration_id in tpdo_ids:
+                n_tpdo += 1
+                t_last = time.perf_counter()
+
+    t_sched = np.zeros(n)
+    t_sync = np.zeros(n)
+    latency = np.full(n, np.nan)
+    overrun = np.zeros(n, dtype=bool)
+    meas = np.zeros(N_MEASUREMENTS)
+    health = np.ones(4)
+    u = np.zeros(4)
+    diag = np.zeros(N_DIAG)
+    rows_meas = np.zeros((n, N_MEASUREMENTS))
+    rows_diag = np.zeros((n, N_DIAG))
+    rows_health = np.zeros((n, 4))
+    cycle_us = np.zeros(n)
+    slips: list[float] = []
+    try:
+        wire.t0 = time.perf_counter()
+
+        def poll() -> float:
+            receive(time.perf_counter() + 1e-3)
+            link.sdo.poll(wire.now())
+            return wire.now()
+
+        link.now = wire.now()
+        link.start_up(poll, max_polls=2000)
+        for cw in (p.CW_ENABLE, p.CW_ENABLE | p.CW_ACTIVE):
+            link.send_control_word(cw)
+            for _ in range(10):
+                poll()
+        state = controller.initial_state(ref[0, 0:3])
+        controller.step(state.copy(), meas[:12], ref[0], health.copy(), u, diag)  # warm-up
+        u[:] = 0.0
+        # A full garbage collection stops every thread for tens of ms: collect
+        # now, move what exists out of the collector's sight, and pause it.
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        start = time.perf_counter() + 0.05
+        wire.t0 = start  # the run's time: 0 at the first SYNC
+        for k in range(n):
+            if STOP.requested:
+                n = k  # log the cycles run so far, then stop
+                break
+            t_sched[k] = start + k * period
+            behind = time.perf_counter() - t_sched[k]
+            if behind > period:
+                # The machine stalled us by more than a cycle: count the slip and
+                # re-base the schedule instead of firing missed cycles back to back.
+                slips.append(behind)
+                start += behind
+                t_sched[k] += behind
+            receive(None)  # heartbeats, EMCY and stragglers since the last cycle
+            sleep_until(t_sched[k])
+            link.begin_cycle(t_grid[k])
+            t_sync[k] = time.perf_counter()
+            link.sync()
+            n_tpdo, t_last = receive(t_sync[k] + 0.6 * period)
+            got = n_tpdo >= expected
+            if got:
+                latency[k] = t_last - t_sync[k]
+            link.collect(meas, health)
+            c0 = time.perf_counter()
+            controller.step(state, meas[:12], ref[k], health, u, diag)
+            cycle_us[k] = (time.perf_counter() - c0) * 1e6
+            link.send_setpoints(u)
+            if drive_side is not None:
+                drive_side.record_inputs()
+            rows_meas[k], rows_diag[k], rows_health[k] = meas, diag, health
+            overrun[k] = (not got) or time.perf_counter() > t_sched[k] + period
+            if drive_side is not None and drive_side.error is not None:
+                raise RuntimeError(f"drive side failed: {drive_side.error!r}")
+        link.sync()  # the drives advance the plant over the last cycle
+        time.sleep(5 * period)
+    finally:
+        gc.enable()
+        gc.unfreeze()
+        sys.setswitchinterval(old_switch)
+        raw.shutdown()
+        if drive_side is not None:
+            drive_side.stop()
+    if proc is not None:
+        proc.wait(timeout=60)
+        data = np.load(hist)
+        hx, hu = data["x"], data["u"]
+    else:
+        assert drive_side is not None
+        hx, hu = drive_side.history_x, drive_side.history_u
+    if log is not None:
+        plant = Plant(scenario.plant)
+        legs = np.zeros((n, 8))
+        for k in range(n):
+            plant.leg_motion_into(hx[k], legs[k])
+        block = LogBlock(
+            t=t_grid[:n],
+            x=hx[:n],
+            ref=ref[:n],
+            meas=rows_meas[:n],
+            diag=rows_diag[:n],
+            u=hu[:n, 0:4],
+            tau_ext=hu[:n, 4:7],
+            bypass=hu[:n, 7:11],
+            health=rows_health[:n],
+            legs=legs,
+            cycle_time_us=cycle_us[:n],
+        )
+        log = FrameLog(log, wire.records)
+        for a in range(0, n, scenario.log.flush_every_cycles):
+            z = min(n, a + scenario.log.flush_every_cycles)
+            log.write_block(LogBlock(**{f: v[a:z] for f, v in vars(block).items()}))
+        log.flush_frames()
+    STOP.check()  # a requested stop ends here, with the log written
+    return RealtimeResult(
+        t_sched[:n], t_sync[:n], latency[:n], overrun[:n], link, n, np.array(slips),
+        wire.records, int(rows_diag[n - 1, D_MODE]) if n else 0,
+    )  # fmt: skip
+
+
+class _MasterWire:
+    """The master's socket: sends and receives, and records both with the
+    run's time (the wall clock from the first SYNC)."""
+
+    def __init__(self, raw: can.BusABC) -> None:
+        self.raw = raw
+        self.t0 = time.perf_counter()
+        self.records: list[FrameRecord] = []
+        self.link: CanDriveLink | None = None
+
+    def now(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def send(self, cob_id: int, data: bytes) -> None:
+        t = self.now()
+        self.raw.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+        self.records.append(FrameRecord(t, t, t, cob_id, bytes(data), 0, "ok"))
+
+    def receive(self, msg: can.Message) -> str:
+        assert self.link is not None
+        t = self.now()
+        cls = self.link.receive(msg)
+        self.records.append(
+            FrameRecord(t, t, t, msg.arbitration_id, bytes(msg.data), msg.arbitration_id & 0x7F,
+                        "ok" if cls == "valid" else cls, msg.is_extended_id, msg.is_remote_frame,
+                        msg.is_fd)
+        )  # fmt: skip
+        return cls
+
+
+# ------------------------------------------------------- drive process ----
+
+
+def _drives_main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="python -m hil.realtime drives")
+    ap.add_argument("--bus", required=True)
+    ap.add_argument("--scenario", type=Path)
+    ap.add_argument("--rate", type=float, required=True)
+    ap.add_argument("--duration", type=float, required=True)
+    ap.add_argument("--history", type=Path, required=True)
+    ap.add_argument("--ready", type=Path, help="file to create once the drives listen")
+    args = ap.parse_args(argv)
+    sc, base = load_scenario(args.scenario)
+    sc = dataclasses.replace(sc, period_s=1 / args.rate, duration_s=args.duration)
+    side = DriveSide(args.bus, sc, str(base))
+
+    def record(can_id: int, data: bytearray, ts: float) -> None:
+        side.record_inputs()
+
+    for nid in (1, 2, 3, 4):
+        side.net.subscribe(p.RPDO1_BASE + nid, record)
+    side.start()
+    if args.ready:
+        args.ready.touch()
+    last = time.monotonic()
+    seen = 0
+    while not side.done.is_set():
+        time.sleep(0.05)
+        if side.k != seen:
+            seen, last = side.k, time.monotonic()
+        elif time.monotonic() - last > 5.0 and seen > 0:
+            break
+        elif time.monotonic() - last > 30.0:
+            print("drive process: no SYNC within 30 s", file=sys.stderr)
+            break
+    side.stop()
+    np.savez(args.history, x=side.history_x, u=side.history_u)
+    return 0 if side.error is None else 1
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "drives":
+        sys.exit(_drives_main(sys.argv[2:]))
+    raise SystemExit("usage: python -m hil.realtime drives --bus ... (the drive process)")

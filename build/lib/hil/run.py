@@ -1,0 +1,119 @@
+"""HIL runs: the scenario's closed loop with the controller behind CAN.
+
+* lockstep: simulation time drives everything in one process (python-can
+  ``virtual`` bus, or a real SocketCAN channel); deterministic; the bus
+  model arbitrates, times and faults every frame.
+* realtime: see hil.realtime.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from engine.closed_loop import (
+    RunResult,
+    initial_state,
+    make_controller,
+    reference_samples,
+    run_closed_loop,
+)
+from engine.hil_params import HilParams
+from engine.scenario import Scenario
+from hil import protocol as p
+from hil.framelog import FrameLog
+from hil.lockstep import LockstepSegment
+from hil.machine import Machine
+from plant.model import Plant
+
+LOAD_WARNING = 0.70
+
+
+@dataclass
+class HilResult:
+    run: RunResult
+    segment: LockstepSegment
+    bus_load_config: float
+    bus_load_measured: float
+    info: dict[int, dict[str, Any]]
+
+    def summary(self) -> dict[str, Any]:
+        seg = self.segment
+        lat = (
+            np.array(seg.link.stats.sync_to_tpdo_s)
+            if seg.link.stats.sync_to_tpdo_s
+            else np.zeros(1)
+        )
+        out: dict[str, Any] = {
+            "bus_load_configured_pct": 100 * self.bus_load_config,
+            "bus_load_measured_pct": 100 * self.bus_load_measured,
+            "overloaded": self.bus_load_config > 1.0 or "overrun" in seg.arbiter.counts,
+            "sync_to_tpdo_median_us": float(np.median(lat) * 1e6),
+            "sync_to_tpdo_p99_us": float(np.percentile(lat, 99) * 1e6),
+            "sync_to_tpdo_max_us": float(lat.max() * 1e6),
+            "frames": len(seg.arbiter.records),
+            "fault_counts": dict(seg.arbiter.counts),
+            "malformed_at_controller": seg.link.stats.malformed_frames,
+            "implausible_at_controller": seg.link.stats.implausible_frames,
+            "unknown_at_controller": seg.link.stats.unknown_frames,
+            "screened_at_drives": dict(seg.drive_screen.counts),
+            "malformed_at_drives": seg.drive_screen.counts.get("malformed", 0)
+            + sum(d.malformed for d in seg.drives),
+        }
+        out.update(seg.link.summary())
+        return out
+
+
+def with_rate(scenario: Scenario, rate_hz: float) -> Scenario:
+    period = 1.0 / rate_hz
+    return dataclasses.replace(scenario, period_s=period)
+
+
+def run_lockstep(
+    scenario: Scenario,
+    hil: HilParams,
+    bus_spec: str = "virtual",
+    *,
+    kind: str | None = None,
+    log: Any = None,
+    base_dir: str | None = None,
+    show_progress: bool = True,
+) -> HilResult:
+    """The scenario's closed loop with every exchange over CAN in simulation time."""
+    controller = make_controller(scenario, kind)
+    plant = Plant(scenario.plant)
+    _, ref = reference_samples(scenario, base_dir)
+    x0 = initial_state(plant, controller, ref[0, 0:3])
+    machine = Machine(plant, x0, scenario.seed, scenario.n_cycles)
+    fault = (scenario.fault.leg, scenario.fault.time_s) if scenario.fault.leg else None
+    seg = LockstepSegment(
+        bus_spec,
+        machine,
+        scenario.plant,
+        hil,
+        seed=scenario.seed,
+        fail_safe=scenario.fault.valve,
+        drive_fault=fault,
+        period_s=scenario.period_s,
+    )
+    try:
+        info = seg.start()
+        if log is not None:
+            log = FrameLog(log, seg.arbiter.records)
+        result = run_closed_loop(
+            scenario,
+            controller,
+            log=log,
+            link=seg,
+            base_dir=base_dir,
+            show_progress=show_progress,
+        )
+        if log is not None:
+            log.flush_frames()
+    finally:
+        seg.shutdown()
+    load_cfg = p.bus_load(1.0 / scenario.period_s, hil.bitrate)
+    return HilResult(result, seg, load_cfg, seg.arbiter.load(scenario.duration_s), info)

@@ -1,0 +1,77 @@
+"""Command-line entry point `hvsc`.
+
+Every error is one line on stderr that names the problem (file, field,
+flag or folder): exit status 2 for bad input, 1 for a run that failed,
+130 / 143 for a run stopped by SIGINT / SIGTERM (after its log was
+finished and the report of what was logged written, see engine.signals).
+A traceback only with ``--debug``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from typing import NoReturn
+
+from engine.signals import graceful_stop
+from hvsc import __version__
+from hvsc.outputs import OutputError
+from plant.config import ConfigError, ParameterError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but its errors are one line like every other error."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from hvsc import hil_cmd, indices_cmd, linearize_cmd, run_cmd
+
+    parser = _Parser(
+        prog="hvsc",
+        description="Simulator for the redundantly actuated 4-SPS/S hydraulic platform.",
+    )
+    parser.add_argument("--version", action="version", version=f"hvsc {__version__}")
+    parser.add_argument(
+        "--debug", action="store_true", help="show the traceback of an unexpected error"
+    )
+    sub = parser.add_subparsers(title="subcommands", metavar="COMMAND", required=True)
+    indices_cmd.add_parser(sub)
+    linearize_cmd.add_parser(sub)
+    run_cmd.add_parsers(sub)
+    hil_cmd.add_parsers(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, or a one-line usage error
+        return int(exc.code or 0)
+    try:
+        with graceful_stop():
+            return int(args.func(args))
+    except (ConfigError, ParameterError, OutputError) as exc:
+        print(f"hvsc: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("hvsc: interrupted (SIGINT)", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        if args.debug:
+            raise
+        what = str(exc).strip().splitlines()
+        print(
+            f"hvsc: error: {type(exc).__name__}: {what[-1] if what else ''} "
+            "(run with --debug for the traceback)",
+            file=sys.stderr,
+        )
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,127 @@
+"""`hvsc linearize`: small-signal model of the plant at an operating point."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import control
+import numpy as np
+
+from hvsc.outputs import out_folder, prepare_out, save_png, write_text_atomic
+from plant.linearize import (
+    axis_input_directions,
+    axis_transfer,
+    closed_form_modes,
+    linearize,
+    modes,
+    platform_modes,
+    without_dry_friction,
+)
+from plant.model import Plant
+from plant.params import load_plant_config
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "linearize",
+        help="linearise the plant at a pose; modes, leg frequencies, Bode plots",
+        description="Linearise the plant (valves centred, chambers at the pressures that "
+        "hold the payload) into a control.StateSpace; write its modal frequencies and "
+        "damping, the closed-form hydraulic frequency of each leg and Bode plots from "
+        "axis valve command to platform angle.",
+    )
+    p.add_argument("--config", type=Path, help="plant configuration TOML (default: embedded)")
+    p.add_argument(
+        "--pose", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("PSI", "THETA", "PHI"),
+        help="operating pose in degrees (default: home)",
+    )  # fmt: skip
+    p.add_argument(
+        "--keep-dry-friction", action="store_true",
+        help="keep the tangent of the smoothed Coulomb/Stribeck friction (default: viscous only)",
+    )  # fmt: skip
+    p.add_argument("--out", type=out_folder, default=Path("out/linearize"), help="output folder")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_plant_config(args.config)
+    q = np.radians(np.asarray(args.pose, dtype=float))
+    if not np.all(np.isfinite(q)):
+        raise SystemExit("hvsc linearize: error: --pose must be three finite angles in degrees")
+    plant = Plant(cfg)
+    model = plant if args.keep_dry_friction else without_dry_friction(plant)
+    x0 = model.equilibrium(q)
+    u0 = model.holding_command(x0)
+    sys = linearize(model, x0, u0)
+    f_all, z_all = modes(sys)
+    f_plat, z_plat = platform_modes(sys)
+    cf = closed_form_modes(model, q)
+    out: Path = args.out
+    out = prepare_out(out)
+    result = {
+        "pose_deg": list(args.pose),
+        "dry_friction_linearised": bool(args.keep_dry_friction),
+        "modes_hz": f_all.tolist(),
+        "damping": z_all.tolist(),
+        "platform_modes_hz": f_plat.tolist(),
+        "platform_damping": z_plat.tolist(),
+        "closed_form": {
+            "leg_stiffness_n_per_m": cf.leg_stiffness_n_per_m.tolist(),
+            "leg_equivalent_mass_kg": cf.leg_equivalent_mass_kg.tolist(),
+            "leg_frequency_hz": cf.leg_frequency_hz.tolist(),
+            "platform_frequency_hz": cf.platform_frequency_hz.tolist(),
+        },
+        "operating_point": {
+            "p_A_pa": x0[14:18].tolist(),
+            "p_B_pa": x0[18:22].tolist(),
+            "spool": x0[6:10].tolist(),
+        },
+        "state_names": list(sys.state_labels),
+        "A": sys.A.tolist(),
+        "B": sys.B.tolist(),
+    }
+    write_text_atomic(out / "linearization.json", json.dumps(result, indent=2) + "\n")
+    pngs = write_bode(sys, axis_input_directions(model, q), out)
+    print(f"operating pose {tuple(args.pose)} deg; {sys.nstates} states")
+    print("platform modes (linearised):  " + ", ".join(
+        f"{f:.2f} Hz (zeta {z:.3f})" for f, z in zip(f_plat, z_plat, strict=True)))  # fmt: skip
+    print("platform modes (closed form): " + ", ".join(
+        f"{f:.2f} Hz" for f in cf.platform_frequency_hz))  # fmt: skip
+    for i, (k, m, f) in enumerate(
+        zip(cf.leg_stiffness_n_per_m, cf.leg_equivalent_mass_kg, cf.leg_frequency_hz, strict=True)
+    ):
+        print(f"leg {i + 1}: k = {k / 1e6:.2f} N/um, m_eq = {m:.0f} kg, w_h = {f:.2f} Hz")
+    print(f"wrote {out / 'linearization.json'}")
+    for p in pngs:
+        print(f"wrote {p}")
+    return 0
+
+
+def write_bode(sys: control.StateSpace, directions: np.ndarray, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    axes_sys = axis_transfer(sys, directions)
+    freq_hz = np.logspace(-1, np.log10(300.0), 600)
+    resp = axes_sys.frequency_response(2 * np.pi * freq_hz)
+    paths = []
+    for k, name in enumerate(("psi", "theta", "phi")):
+        h = np.asarray(resp.complex)[k, k]
+        fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(7, 6), sharex=True, constrained_layout=True)
+        ax_m.semilogx(freq_hz, 20 * np.log10(np.abs(h)))
+        ax_m.set_ylabel("|angle / command| [dB re 1 rad]")
+        ax_m.grid(True, which="both", alpha=0.3)
+        ax_p.semilogx(freq_hz, np.degrees(np.unwrap(np.angle(h))))
+        ax_p.set_ylabel("phase [deg]")
+        ax_p.set_xlabel("frequency [Hz]")
+        ax_p.grid(True, which="both", alpha=0.3)
+        pattern = ", ".join(f"{v:+.2f}" for v in directions[k])
+        ax_m.set_title(f"valve command (legs 1-4: {pattern}) to {name}")
+        path = out / f"bode_{name}.png"
+        save_png(fig, path)
+        paths.append(path)
+    return paths

@@ -1,0 +1,73 @@
+"""Output folders and files: checked before a run starts, written so that a
+crash or a full disk never leaves a half-written file under the final name."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+
+class OutputError(OSError):
+    """An output folder or file cannot be written; the message says which and why."""
+
+
+def out_folder(text: str) -> Path:
+    """argparse type of ``--out``: an empty value is an error, not the current folder."""
+    import argparse
+
+    if not text.strip():
+        raise argparse.ArgumentTypeError("empty: give an output folder")
+    return Path(text)
+
+
+def prepare_out(out: Path | str, flag: str = "--out") -> Path:
+    """Create the output folder (and parents) and check that files can be
+    written in it; raises OutputError naming the folder and the reason."""
+    text = str(out)
+    if not text.strip():
+        raise OutputError(f"{flag} is empty: give an output folder")
+    if "\0" in text:
+        raise OutputError(f"{flag} {text!r} contains a NUL byte")
+    p = Path(text)
+    if p.exists() and not p.is_dir():
+        raise OutputError(f"{flag} {p} is a file, not a folder")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".hvsc-write-test-", dir=p)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputError(f"{flag} {p}: cannot write there ({exc.strerror or exc})") from None
+    return p
+
+
+def write_atomic(path: Path, write: Callable[[Path], object]) -> None:
+    """Call ``write(tmp)`` for a temporary name beside ``path``, then rename it
+    over ``path``: readers see the old file or the complete new one."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def save_png(fig: Any, path: Path, dpi: int = 110) -> None:
+    """Save a matplotlib figure atomically and close it."""
+    import matplotlib.pyplot as plt
+
+    try:
+        write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
+    finally:
+        plt.close(fig)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    def write(tmp: Path) -> None:
+        tmp.write_text(text)
+
+    write_atomic(path, write)

@@ -1,0 +1,381 @@
+"""Tracking-error reports (Markdown, HTML, PNG plots) from run logs."""
+
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from engine.mcap_log import RunLog
+from engine.metrics import AXES, MIN_PRESSURE_TARGET_PA, compute_metrics
+from hvsc.outputs import write_atomic, write_text_atomic
+
+PLOTS = ("tracking", "error", "forces", "pressures", "sliding_surface")
+
+
+def _fmt(v: Any, digits: int = 4) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        if not np.isfinite(v):
+            return "-"
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> list[list[str]]:
+    return [header] + [[_fmt(c) for c in r] for r in rows]
+
+
+def _md(table: list[list[str]]) -> str:
+    head, *body = table
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r) + " |" for r in body]
+    return "\n".join(lines)
+
+
+def _html_table(table: list[list[str]]) -> str:
+    head, *body = table
+    h = "".join(f"<th>{html.escape(c)}</th>" for c in head)
+    b = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in body)
+    return f"<table><thead><tr>{h}</tr></thead><tbody>{b}</tbody></table>"
+
+
+def run_label(log: RunLog, m: dict[str, Any]) -> str:
+    return f"{m.get('controller', '?')} ({log.path.stem})"
+
+
+def sections(m: dict[str, Any]) -> list[tuple[str, list[list[str]]]]:
+    """(title, table) pairs describing one run."""
+    out = []
+    rows = []
+    for axis in AXES:
+        a = m.get(axis)
+        if a:
+            rows.append(
+                [
+                    axis,
+                    a["rms_error_deg"],
+                    a["rms_error_pct_of_amplitude"],
+                    a["max_error_deg"],
+                    a["iae_deg_s"],
+                    a["itae_deg_s2"],
+                ]
+            )
+    out.append(
+        (
+            "Tracking error",
+            _table(
+                [
+                    "axis",
+                    "RMS [deg]",
+                    "RMS [% of amplitude]",
+                    "max [deg]",
+                    "IAE [deg s]",
+                    "ITAE [deg s^2]",
+                ],
+                rows,
+            ),
+        )
+    )
+    if "steps" in m:
+        rows = [
+            [
+                f"{s['time_s']:g}",
+                ax,
+                v["step_deg"],
+                v["overshoot_pct"],
+                v["settling_time_s"],
+                v["steady_state_error_deg"],
+            ]
+            for s in m["steps"]
+            for ax, v in s["axes"].items()
+        ]
+        out.append(
+            (
+                "Steps",
+                _table(
+                    [
+                        "start [s]",
+                        "axis",
+                        "step [deg]",
+                        "overshoot [%]",
+                        "settling 2 % [s]",
+                        "steady-state error [deg]",
+                    ],
+                    rows,
+                ),
+            )
+        )
+    if "disturbance" in m:
+        d = m["disturbance"]
+        rows = [
+            [ax, d[ax]["pre_error_deg"], d[ax]["peak_error_deg"], d[ax]["recovery_time_s"]]
+            for ax in AXES
+            if ax in d
+        ]
+        out.append(
+            (
+                f"Disturbance rejection (torque step at {d['time_s']:g} s)",
+                _table(
+                    ["axis", "error before [deg]", "peak error after [deg]", "recovery [s]"], rows
+                ),
+            )
+        )
+    eff, pr = m.get("effort", {}), m.get("pressures", {})
+    rows = []
+    for leg in ("1", "2", "3", "4"):
+        if leg in eff.get("legs", {}):
+            e, p = eff["legs"][leg], pr["legs"][leg]
+            rows.append(
+                [
+                    leg,
+                    e["command_rms"],
+                    e["chattering_index"],
+                    p["p_A_min_mpa"],
+                    p["p_A_max_mpa"],
+                    p["p_B_min_mpa"],
+                    p["p_B_max_mpa"],
+                ]
+            )
+    out.append(
+        (
+            "Cylinders",
+            _table(
+                [
+                    "leg",
+                    "valve command RMS",
+                    "chattering index (>20 Hz power)",
+                    "p_A min [MPa]",
+                    "p_A max [MPa]",
+                    "p_B min [MPa]",
+                    "p_B max [MPa]",
+                ],
+                rows,
+            ),
+        )
+    )
+    al, tm = m.get("allocation", {}), m.get("timing", {})
+    rows = [
+        [
+            "hydraulic supply power, mean / peak [kW]",
+            f"{_fmt(eff.get('hydraulic_power_mean_kw'))} / "
+            f"{_fmt(eff.get('hydraulic_power_peak_kw'))}",
+        ],
+        [
+            "chamber pressure min / max [MPa]",
+            f"{_fmt(pr.get('min_mpa'))} / {_fmt(pr.get('max_mpa'))}",
+        ],
+        ["cycles with a chamber below 0.5 MPa", pr.get("cycles_below_0.5_mpa")],
+        [
+            "internal preload lambda mean [min, max] [N]",
+            f"{_fmt(al.get('preload_mean_n'))} [{_fmt(al.get('preload_min_n'))}, "
+            f"{_fmt(al.get('preload_max_n'))}]",
+        ],
+        ["allocation saturation count", al.get("saturation_count")],
+        [
+            "structure changes",
+            ", ".join(f"{c['time_s']:g} s -> mode {c['mode']}" for c in al.get("mode_changes", []))
+            or "none",
+        ],
+        ["FK consistency residual max [m]", al.get("fk_residual_max_m")],
+        [
+            "controller cycle median / p99 / max [us]",
+            f"{_fmt(tm.get('cycle_time_median_us'))} / {_fmt(tm.get('cycle_time_p99_us'))} / "
+            f"{_fmt(tm.get('cycle_time_max_us'))}",
+        ],
+    ]
+    out.append(("Effort, pressures, allocation", _table(["quantity", "value"], rows)))
+    return out
+
+
+def targets(m: dict[str, Any]) -> list[list[str]]:
+    """The product targets of the default scenario, checked on this run."""
+    rows = []
+    for axis in AXES:
+        pct = m.get(axis, {}).get("rms_error_pct_of_amplitude")
+        if pct is not None:
+            rows.append(
+                [f"RMS error {axis} <= 1 % of amplitude", _fmt(pct), "yes" if pct <= 1 else "no"]
+            )
+    sat = m.get("allocation", {}).get("saturation_count")
+    if sat is not None:
+        rows.append(["no allocation saturation", str(sat), "yes" if sat == 0 else "no"])
+    pmin = m.get("pressures", {}).get("min_mpa")
+    if pmin is not None:
+        ok = pmin >= MIN_PRESSURE_TARGET_PA / 1e6
+        rows.append(["no chamber below 0.5 MPa", f"{pmin:.3f} MPa", "yes" if ok else "no"])
+    return [["target", "value", "met"], *rows]
+
+
+def comparison(labels: list[str], ms: list[dict[str, Any]]) -> list[list[str]]:
+    header = (
+        ["run"]
+        + [f"{a} RMS [deg]" for a in AXES]
+        + [f"{a} max [deg]" for a in AXES]
+        + ["saturations", "p min [MPa]", "chattering"]
+    )
+    rows = []
+    for lab, m in zip(labels, ms, strict=True):
+        rows.append(
+            [lab]
+            + [m.get(a, {}).get("rms_error_deg") for a in AXES]
+            + [m.get(a, {}).get("max_error_deg") for a in AXES]
+            + [
+                m.get("allocation", {}).get("saturation_count"),
+                m.get("pressures", {}).get("min_mpa"),
+                m.get("effort", {}).get("chattering_index_mean"),
+            ]
+        )
+    return _table(header, rows)
+
+
+def plot_run(log: RunLog, out: Path, prefix: str = "") -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths: list[Path] = []
+    st, rf = log.channels["/platform/state"], log.channels["/platform/reference"]
+    n = min(len(st.get("t", [])), len(rf.get("t", [])))
+    if n == 0:
+        return paths
+    t = st["t"][:n]
+    q, qd = np.degrees(st["q"][:n]), np.degrees(rf["q_d"][:n])
+
+    def save(fig: Any, name: str) -> None:
+        p = out / f"{prefix}{name}.png"
+        try:
+            write_atomic(p, lambda tmp: fig.savefig(tmp, dpi=100, format="png"))
+        finally:
+            plt.close(fig)
+        paths.append(p)
+
+    fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True, constrained_layout=True)
+    for i, ax in enumerate(axs):
+        ax.plot(t, qd[:, i], "k--", lw=1, label="reference")
+        ax.plot(t, q[:, i], lw=1, label="platform")
+        ax.set_ylabel(f"{AXES[i]} [deg]")
+        ax.grid(alpha=0.3)
+    axs[0].legend(loc="upper right")
+    axs[-1].set_xlabel("time [s]")
+    axs[0].set_title("Tracking")
+    save(fig, "tracking")
+
+    fig, ax = plt.subplots(figsize=(9, 4), constrained_layout=True)
+    for i in range(3):
+        ax.plot(t, q[:, i] - qd[:, i], lw=1, label=AXES[i])
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("error q - q_d [deg]")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    ax.set_title("Tracking error")
+    save(fig, "error")
+
+    a = log.channels.get("/allocation/forces", {})
+    if a:
+        fig, axs = plt.subplots(4, 1, figsize=(9, 8), sharex=True, constrained_layout=True)
+        for i, ax in enumerate(axs):
+            ax.plot(a["t"], a["f_desired"][:, i] / 1e3, "k--", lw=1, label="desired")
+            ax.plot(a["t"], a["f_measured"][:, i] / 1e3, lw=1, label="measured")
+            ax.set_ylabel(f"leg {i + 1} [kN]")
+            ax.grid(alpha=0.3)
+        axs[0].legend(loc="upper right")
+        axs[0].set_title("Leg forces (allocation)")
+        axs[-1].set_xlabel("time [s]")
+        save(fig, "forces")
+
+    fig, axs = plt.subplots(4, 1, figsize=(9, 8), sharex=True, constrained_layout=True)
+    for i, ax in enumerate(axs):
+        c = log.channels.get(f"/cylinder/{i + 1}", {})
+        if c:
+            ax.plot(c["t"], c["p_A"] / 1e6, lw=1, label="p_A")
+            ax.plot(c["t"], c["p_B"] / 1e6, lw=1, label="p_B")
+        ax.set_ylabel(f"leg {i + 1} [MPa]")
+        ax.grid(alpha=0.3)
+    axs[0].legend(loc="upper right")
+    axs[0].set_title("Chamber pressures")
+    axs[-1].set_xlabel("time [s]")
+    save(fig, "pressures")
+
+    s = log.channels.get("/controller/sliding_surface", {})
+    if s:
+        fig, ax = plt.subplots(figsize=(9, 4), constrained_layout=True)
+        for i in range(3):
+            ax.plot(s["t"], s["s"][:, i], lw=1, label=AXES[i])
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("s = edot + Lambda e [rad/s]")
+        ax.grid(alpha=0.3)
+        ax.legend()
+        ax.set_title("Sliding surface")
+        save(fig, "sliding_surface")
+    return paths
+
+
+def write_report(logs: list[RunLog], out: Path) -> dict[str, Any]:
+    """Write metrics.json, report.md, report.html and plots; returns the metrics."""
+    out.mkdir(parents=True, exist_ok=True)
+    ms = [compute_metrics(log) for log in logs]
+    labels = [run_label(log, m) for log, m in zip(logs, ms, strict=True)]
+    md = ["# Tracking-error report", ""]
+    body = ["<h1>Tracking-error report</h1>"]
+    if len(logs) > 1:
+        cmp = comparison(labels, ms)
+        md += ["## Comparison", "", _md(cmp), ""]
+        body += ["<h2>Comparison</h2>", _html_table(cmp)]
+    for k, (log, m, lab) in enumerate(zip(logs, ms, labels, strict=True)):
+        prefix = f"run{k + 1}_" if len(logs) > 1 else ""
+        plots = plot_run(log, out, prefix)
+        run = log.metadata.get("run", {})
+        head = f"## Run: {lab}"
+        info = (
+            f"log `{log.path}`, {m['log']['cycles']} cycles, "
+            f"{m['log']['duration_s']:.3f} s, software {run.get('software_version', '?')}"
+        )
+        md += [head, "", info, ""]
+        body += [f"<h2>{html.escape(head[3:])}</h2>", f"<p>{html.escape(info)}</p>"]
+        if log.truncated:
+            note = "The log ends early (run interrupted): metrics cover the part that was written."
+            md += [f"> {note}", ""]
+            body.append(f"<p><b>{note}</b></p>")
+        tg = targets(m)
+        md += ["### Targets", "", _md(tg), ""]
+        body += ["<h3>Targets</h3>", _html_table(tg)]
+        for title, table in sections(m):
+            md += [f"### {title}", "", _md(table), ""]
+            body += [f"<h3>{html.escape(title)}</h3>", _html_table(table)]
+        md += [f"![{p.stem}]({p.name})" for p in plots] + [""]
+        body += [f'<p><img src="{html.escape(p.name)}" alt="{p.stem}"></p>' for p in plots]
+    write_text_atomic(out / "report.md", "\n".join(md))
+    style = (
+        "body{font-family:sans-serif;max-width:1000px;margin:auto}table{border-collapse:"
+        "collapse;margin:8px 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}"
+        "img{max-width:100%}"
+    )
+    write_text_atomic(
+        out / "report.html",
+        f"<!doctype html><html><head><meta charset='utf-8'><title>hvsc report</title>"
+        f"<style>{style}</style></head><body>{''.join(body)}</body></html>\n",
+    )
+    metrics: dict[str, Any] = (
+        ms[0] if len(ms) == 1 else {"runs": dict(zip(labels, ms, strict=True))}
+    )
+    write_text_atomic(out / "metrics.json", json.dumps(_clean(metrics), indent=2) + "\n")
+    return metrics
+
+
+def _clean(v: Any) -> Any:
+    """JSON has no NaN: write null for non-finite numbers."""
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    if isinstance(v, float) and not np.isfinite(v):
+        return None
+    return v

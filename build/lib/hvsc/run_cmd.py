@@ -1,0 +1,184 @@
+"""`hvsc run` and `hvsc report`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from engine.closed_loop import make_controller, run_closed_loop
+from engine.log_process import BackgroundRunLog, LogWriterError
+from engine.mcap_log import LogFormatError, read_run, recover_run
+from engine.metrics import AXES
+from engine.scenario import Scenario, default_scenario_path, load_scenario
+from engine.signals import RunStopped
+from hvsc import __version__
+from hvsc.outputs import out_folder, prepare_out
+from hvsc.report import write_report
+from plant.model import SimulationError
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run a closed-loop scenario; write the MCAP log and its report",
+        description="Run a scenario (default: the embedded one: sines on all axes, payload "
+        "30 %% heavier than nominal, 500 N m torque step at 6 s) and write DIR/run.mcap, "
+        "DIR/metrics.json, DIR/report.md, DIR/report.html and PNG plots.",
+    )
+    p.add_argument("scenario", nargs="?", type=Path, help="scenario TOML (default: embedded)")
+    p.add_argument("--controller", choices=("vsc", "pid", "pd"), help="override the scenario's")
+    p.add_argument("--out", type=out_folder, default=Path("out/run"), help="output folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+    r = sub.add_parser(
+        "report",
+        help="recompute metrics and plots from one or more run logs",
+        description="Read run logs (MCAP) and write metrics.json, report.md, report.html and "
+        "plots; with several logs, one comparison table. A log cut short by a killed run is "
+        "read up to its last complete chunk.",
+    )
+    r.add_argument("logs", nargs="+", type=Path, help="run.mcap files")
+    r.add_argument(
+        "--recover",
+        action="store_true",
+        help="first rewrite each log cut by a crash as a complete, indexed MCAP file",
+    )
+    r.add_argument("--out", type=out_folder, default=Path("out/report"), help="output folder")
+    r.set_defaults(func=report)
+
+
+def run_metadata(scenario: Scenario, source: Path, controller: Any) -> dict[str, dict[str, str]]:
+    try:
+        toml_text = source.read_text()
+    except OSError:
+        toml_text = ""
+    return {
+        "run": {
+            "software": "hvsc",
+            "software_version": __version__,
+            "controller": controller.name,
+            "scenario_file": str(source),
+            "python": sys.version.split()[0],
+        },
+        "scenario": {"json": json.dumps(asdict(scenario)), "toml": toml_text},
+        "controller": {"json": json.dumps(controller.describe())},
+    }
+
+
+def execute(
+    scenario: Scenario,
+    source: Path,
+    base_dir: Path,
+    out: Path,
+    kind: str | None,
+    show_progress: bool = True,
+) -> tuple[Path, str | None, RunStopped | None]:
+    """Run and log one scenario; returns the log path, an error message if
+    the run stopped early (the log then holds everything up to that point),
+    and the SIGINT/SIGTERM exception that stopped it, if one did."""
+    controller = make_controller(scenario, kind)
+    path = out / "run.mcap"
+    log = BackgroundRunLog(path, scenario.log.chunk_size_bytes)
+    error = None
+    stop: RunStopped | None = None
+    try:
+        for name, data in run_metadata(scenario, source, controller).items():
+            log.add_metadata(name, data)
+        run_closed_loop(
+            scenario,
+            controller,
+            log=log,
+            base_dir=str(base_dir),
+            show_progress=show_progress,
+        )
+    except (SimulationError, LogWriterError) as exc:
+        error = str(exc)
+    except RunStopped as exc:
+        error = str(exc)
+        stop = exc
+    finally:
+        try:
+            log.close()
+        except LogWriterError as exc:
+            error = error or str(exc)
+    return path, error, stop
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario, base_dir = load_scenario(args.scenario)
+    source = args.scenario or default_scenario_path()
+    out = prepare_out(args.out)
+    path, error, stop = execute(
+        scenario, source, base_dir, out, args.controller, not args.no_progress
+    )
+    try:
+        metrics = write_report([read_run(path)], args.out)
+    except (LogFormatError, OSError) as exc:
+        print(f"hvsc run: error: {error or ''} {exc}".strip(), file=sys.stderr)
+        return 1
+    print_summary(metrics)
+    print(
+        f"wrote {path}, {args.out / 'metrics.json'}, {args.out / 'report.md'}, "
+        f"{args.out / 'report.html'} and plots in {args.out}/"
+    )
+    if stop is not None:
+        print(f"hvsc run: {error}: the log and report cover the run up to then", file=sys.stderr)
+        return stop.exit_status
+    if error:
+        print(
+            f"hvsc run: error: {error} (the log and report cover the run up to that point)",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
+def print_summary(m: dict[str, Any]) -> None:
+    print(
+        f"controller {m.get('controller')}: {m['log']['cycles']} cycles, "
+        f"{m['log']['duration_s']:.2f} s simulated"
+    )
+    for axis in AXES:
+        a = m.get(axis)
+        if a:
+            pct = a["rms_error_pct_of_amplitude"]
+            pct_s = f" ({pct:.2f} % of amplitude)" if pct is not None else ""
+            print(
+                f"  {axis:5s} RMS error {a['rms_error_deg']:.4f} deg{pct_s}, "
+                f"max {a['max_error_deg']:.4f} deg"
+            )
+    al, pr = m.get("allocation", {}), m.get("pressures", {})
+    print(
+        f"  allocation saturations {al.get('saturation_count')}, chamber pressures "
+        f"{pr.get('min_mpa', float('nan')):.2f}..{pr.get('max_mpa', float('nan')):.2f} MPa"
+    )
+
+
+def report(args: argparse.Namespace) -> int:
+    logs = []
+    for p in args.logs:
+        try:
+            if args.recover:
+                kept, cut = recover_run(p)
+                state = "was cut; rewritten" if cut else "was complete; rewritten"
+                print(f"hvsc report: {p}: {state} with {kept} messages", file=sys.stderr)
+            log = read_run(p)
+        except LogFormatError as exc:
+            print(f"hvsc report: error: {exc}", file=sys.stderr)
+            return 2
+        for note in log.notes:
+            print(f"hvsc report: {p}: {note}", file=sys.stderr)
+        logs.append(log)
+    metrics = write_report(logs, prepare_out(args.out))
+    for m in [metrics] if "runs" not in metrics else list(metrics["runs"].values()):
+        print_summary(m)
+    print(
+        f"wrote {args.out / 'report.md'}, {args.out / 'report.html'}, "
+        f"{args.out / 'metrics.json'} and plots in {args.out}/"
+    )
+    return 0

@@ -1,0 +1,236 @@
+"""Valve-controlled asymmetric cylinder (SPEC section 4).
+
+Parameters are a frozen dataclass; the formulas are small numba kernels the
+assembled plant calls per leg. Pressures are absolute, in Pa; flows in
+m^3/s; positions in m (piston position x = l - l_home, zero at mid-stroke).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import ClassVar
+
+from numba import njit
+
+from plant.config import ParameterError, require_non_negative, require_positive
+from plant.ranges import Range, check_ranges
+
+_L_PER_MIN = 1e-3 / 60.0
+
+
+@dataclass(frozen=True)
+class CylinderParams:
+    """One servo-valve-controlled cylinder; defaults from SPEC section 4."""
+
+    bore_m: float = 0.063
+    rod_m: float = 0.036
+    stroke_m: float = 0.100
+    """Full stroke; the piston moves +-stroke/2 about home (mid-stroke)."""
+    dead_volume_m3: float = 0.25e-3
+    """Per chamber, including hose, at the chamber's end of stroke."""
+    bulk_modulus_pa: float = 1.2e9
+    """Effective bulk modulus of the oil (without entrained air)."""
+    air_fraction: float = 0.0
+    """Entrained air volume fraction at atmospheric pressure; 0 = constant bulk modulus."""
+    supply_pressure_pa: float = 21e6
+    tank_pressure_pa: float = 0.3e6
+    relief_pressure_pa: float = 23e6
+    vapour_pressure_pa: float = 1e4
+    """Absolute pressure below which the oil cavitates; chambers never go below it."""
+    rated_flow_l_per_min: float = 40.0
+    rated_drop_pa: float = 7e6
+    """Total valve pressure drop at rated flow (half per land)."""
+    laminar_drop_pa: float = 2e5
+    """Width p_cr of the smooth laminar region of the orifice law near dp = 0."""
+    spool_frequency_hz: float = 120.0
+    spool_damping: float = 0.7
+    leakage_m3_per_s_pa: float = 1e-12
+    """Internal (cross-piston) leakage coefficient C_in."""
+    viscous_n_s_per_m: float = 3000.0
+    coulomb_n: float = 300.0
+    stribeck_peak_n: float = 500.0
+    """Extra breakaway force above Coulomb at zero velocity (static = Coulomb + this)."""
+    stribeck_velocity_m_per_s: float = 5e-3
+    friction_smoothing_m_per_s: float = 1e-3
+    """Velocity scale of the tanh that smooths the sign of the Coulomb term."""
+    end_stop_stiffness_n_per_m: float = 1e9
+    end_stop_damping_n_s_per_m: float = 2e6
+
+    RANGES: ClassVar[dict[str, Range]] = {
+        "bore_m": Range(0.005, 1.0, "m", "industrial cylinder bores"),
+        "rod_m": Range(0.002, 0.9, "m", "industrial rod diameters"),
+        "stroke_m": Range(0.005, 5.0, "m", "industrial strokes"),
+        "dead_volume_m3": Range(1e-8, 1.0, "m^3", "hoses and ports"),
+        "bulk_modulus_pa": Range(1e8, 3e9, "Pa", "mineral oil with air to water-glycol"),
+        "air_fraction": Range(0.0, 0.49, "", "entrained air volume fraction"),
+        "supply_pressure_pa": Range(1e6, 70e6, "Pa", "servo hydraulics runs at 1-70 MPa"),
+        "tank_pressure_pa": Range(1e4, 2e6, "Pa", "return line pressure"),
+        "relief_pressure_pa": Range(1.1e6, 80e6, "Pa", "relief above supply"),
+        "vapour_pressure_pa": Range(0.0, 1e5, "Pa", "absolute vapour pressure of oil"),
+        "rated_flow_l_per_min": Range(
+            0.1, 5000.0, "L/min", "servo valves from micro to main stage"
+        ),
+        "rated_drop_pa": Range(1e5, 35e6, "Pa", "catalogue rating drops"),
+        "laminar_drop_pa": Range(1e2, 5e6, "Pa", "smoothing width of the orifice law"),
+        "spool_frequency_hz": Range(1.0, 1000.0, "Hz", "servo and proportional valve bandwidths"),
+        "spool_damping": Range(0.05, 5.0, "", "valve spool damping ratios"),
+        "leakage_m3_per_s_pa": Range(0.0, 1e-9, "m^3/(s Pa)", "cross-piston leakage"),
+        "viscous_n_s_per_m": Range(0.0, 1e7, "N s/m", "seal and load damping"),
+        "coulomb_n": Range(0.0, 1e5, "N", "seal friction"),
+        "stribeck_peak_n": Range(0.0, 1e5, "N", "breakaway above Coulomb"),
+        "stribeck_velocity_m_per_s": Range(1e-5, 1.0, "m/s", "Stribeck velocities"),
+        "friction_smoothing_m_per_s": Range(1e-6, 0.1, "m/s", "smoothing of the Coulomb sign"),
+        "end_stop_stiffness_n_per_m": Range(
+            1e5, 1e12, "N/m", "end stops; the plant step must resolve them"
+        ),
+        "end_stop_damping_n_s_per_m": Range(0.0, 1e9, "N s/m", "end-stop damping"),
+    }
+
+    def __post_init__(self) -> None:
+        check_ranges(self)
+        for name in (
+            "bore_m", "rod_m", "stroke_m", "dead_volume_m3", "bulk_modulus_pa",
+            "supply_pressure_pa", "tank_pressure_pa", "relief_pressure_pa",
+            "vapour_pressure_pa", "rated_flow_l_per_min", "rated_drop_pa", "laminar_drop_pa",
+            "spool_frequency_hz", "spool_damping", "stribeck_velocity_m_per_s",
+            "friction_smoothing_m_per_s", "end_stop_stiffness_n_per_m",
+        ):  # fmt: skip
+            require_positive(name, getattr(self, name))
+        for name in (
+            "air_fraction", "leakage_m3_per_s_pa", "viscous_n_s_per_m", "coulomb_n",
+            "stribeck_peak_n", "end_stop_damping_n_s_per_m",
+        ):  # fmt: skip
+            require_non_negative(name, getattr(self, name))
+        if self.rod_m >= self.bore_m:
+            raise ParameterError("rod_m", f"rod ({self.rod_m} m) must be thinner than the bore")
+        if not self.vapour_pressure_pa < self.tank_pressure_pa:
+            raise ParameterError("tank_pressure_pa", "must exceed the vapour pressure")
+        if not self.tank_pressure_pa < self.supply_pressure_pa:
+            raise ParameterError("supply_pressure_pa", "must exceed the tank pressure")
+        if not self.supply_pressure_pa < self.relief_pressure_pa:
+            raise ParameterError("relief_pressure_pa", "must exceed the supply pressure")
+        if self.air_fraction >= 0.5:
+            raise ParameterError("air_fraction", "must be a small fraction (< 0.5)")
+
+    @property
+    def area_a_m2(self) -> float:
+        """Piston-side area A_A."""
+        return math.pi / 4.0 * self.bore_m**2
+
+    @property
+    def area_b_m2(self) -> float:
+        """Rod-side (annulus) area A_B."""
+        return math.pi / 4.0 * (self.bore_m**2 - self.rod_m**2)
+
+    @property
+    def volume_a0_m3(self) -> float:
+        """V_A at home (mid-stroke): dead volume plus half a stroke."""
+        return self.dead_volume_m3 + self.area_a_m2 * self.stroke_m / 2.0
+
+    @property
+    def volume_b0_m3(self) -> float:
+        return self.dead_volume_m3 + self.area_b_m2 * self.stroke_m / 2.0
+
+    @property
+    def valve_coefficient(self) -> float:
+        """K_v = Q_N / sqrt(dp_N / 2), m^3/(s sqrt(Pa))."""
+        return self.rated_flow_l_per_min * _L_PER_MIN / math.sqrt(self.rated_drop_pa / 2.0)
+
+    def stiffness_n_per_m(self, x_m: float = 0.0) -> float:
+        """Hydraulic stiffness k = beta (A_A^2/V_A + A_B^2/V_B) at piston position x."""
+        va = self.volume_a0_m3 + self.area_a_m2 * x_m
+        vb = self.volume_b0_m3 - self.area_b_m2 * x_m
+        return self.bulk_modulus_pa * (self.area_a_m2**2 / va + self.area_b_m2**2 / vb)
+
+    def force_limits_n(self) -> tuple[float, float]:
+        """Achievable static force range [f_min, f_max] from p_S, p_T and the areas."""
+        ps, pt = self.supply_pressure_pa, self.tank_pressure_pa
+        return pt * self.area_a_m2 - ps * self.area_b_m2, ps * self.area_a_m2 - pt * self.area_b_m2
+
+    def holding_pressures_pa(self, force_n: float) -> tuple[float, float]:
+        """Chamber pressures of a cylinder at rest producing ``force_n``.
+
+        At rest the valve's lands pass only the internal leakage; a
+        critically lapped valve passes equal flows through both lands only
+        with equal drops across them, p_S - p_A = p_B - p_T (y > 0) or
+        p_A - p_T = p_S - p_B (y < 0), i.e. p_A + p_B = p_S + p_T in both
+        cases. With p_A A_A - p_B A_B = f this fixes both pressures (and it
+        is the limit of the leaking case as C_in -> 0).
+        """
+        aa, ab = self.area_a_m2, self.area_b_m2
+        total = self.supply_pressure_pa + self.tank_pressure_pa
+        pa = (force_n + total * ab) / (aa + ab)
+        return pa, total - pa
+
+    def holding_spool(self, pa: float, pb: float) -> float:
+        """Spool opening (normalised) whose land flows replace the leakage at rest."""
+        ql = self.leakage_m3_per_s_pa * (pa - pb)
+        if ql == 0.0:
+            return 0.0
+        kv, p_cr = self.valve_coefficient, self.laminar_drop_pa
+        if ql > 0.0:
+            return ql / (kv * signed_sqrt(self.supply_pressure_pa - pa, p_cr))
+        return ql / (kv * signed_sqrt(pa - self.tank_pressure_pa, p_cr))
+
+
+# --------------------------------------------------------------------------
+# Kernels (scalar, compiled)
+# --------------------------------------------------------------------------
+
+
+@njit(cache=True, fastmath=True)
+def signed_sqrt(dp: float, p_cr: float) -> float:
+    """sq(dp) = dp / (dp^2 + p_cr^2)^(1/4): sign(dp) sqrt|dp| with a laminar core."""
+    return dp / math.sqrt(math.sqrt(dp * dp + p_cr * p_cr))
+
+
+@njit(cache=True, fastmath=True)
+def valve_flows(
+    y: float, pa: float, pb: float, ps: float, pt: float, kv: float, p_cr: float
+) -> tuple[float, float]:
+    """Critically lapped 4/3 valve: (Q_A into A, Q_B out of B), m^3/s, spool y in [-1, 1]."""
+    if y >= 0.0:
+        return kv * y * signed_sqrt(ps - pa, p_cr), kv * y * signed_sqrt(pb - pt, p_cr)
+    return kv * y * signed_sqrt(pa - pt, p_cr), kv * y * signed_sqrt(ps - pb, p_cr)
+
+
+@njit(cache=True, fastmath=True)
+def friction_force(
+    v: float, viscous: float, coulomb: float, stribeck: float, v_s: float, v_eps: float
+) -> float:
+    """Viscous + smoothed Coulomb + Stribeck friction, N, opposing velocity v (m/s)."""
+    r = v / v_s
+    return viscous * v + (coulomb + stribeck * math.exp(-r * r)) * math.tanh(v / v_eps)
+
+
+@njit(cache=True, fastmath=True)
+def end_stop_force(x: float, v: float, half_stroke: float, k: float, c: float) -> float:
+    """Spring-damper force (N, positive = extending) beyond +-half_stroke; never pulls."""
+    if x > half_stroke:
+        f = -k * (x - half_stroke) - c * v
+        return f if f < 0.0 else 0.0
+    if x < -half_stroke:
+        f = -k * (x + half_stroke) - c * v
+        return f if f > 0.0 else 0.0
+    return 0.0
+
+
+@njit(cache=True, fastmath=True)
+def effective_bulk_modulus(p: float, beta: float, air: float) -> float:
+    """Oil with entrained air (isentropic, n = 1.4), p absolute in Pa.
+
+    beta_e = beta (1 + a (p0/p)^(1/n)) / (1 + a (p0/p)^(1/n) beta / (n p)),
+    a = air volume fraction at p0 = 101325 Pa; a = 0 gives beta.
+    """
+    if air <= 0.0:
+        return beta
+    g = air * (101325.0 / p) ** (1.0 / 1.4)
+    return beta * (1.0 + g) / (1.0 + g * beta / (1.4 * p))
+
+
+def hydraulic_frequency_hz(
+    cyl: CylinderParams, equivalent_mass_kg: float, x_m: float = 0.0
+) -> float:
+    """Closed-form w_h = sqrt(k / m_eq) of one leg (SPEC section 4), in Hz."""
+    return math.sqrt(cyl.stiffness_n_per_m(x_m) / equivalent_mass_kg) / (2.0 * math.pi)

@@ -1,0 +1,542 @@
+"""The assembled plant: rigid platform + four valve-controlled cylinders.
+
+State vector x (22,), SI, in this order (``STATE_NAMES``):
+
+    0:3    q = (psi, theta, phi)     platform angles, rad
+    3:6    omega                     angular velocity in the fixed frame, rad/s
+    6:10   y_i                       normalised spool positions, 1
+    10:14  ydot_i                    spool velocities, 1/s
+    14:18  p_A,i                     piston-side pressures (absolute), Pa
+    18:22  p_B,i                     rod-side pressures (absolute), Pa
+
+Input vector u (11,): four valve commands in [-1, 1] (clipped), the
+external torque about O in the fixed frame, N m, and four bypass openings
+in [0, 1] (``INPUT_NAMES``). A bypass connects both chambers of its
+cylinder to tank through an orifice the size of a servo-valve land: it is
+the fail-safe "float" of a faulted drive, which leaves that cylinder
+passive so that the other three can move the platform.
+
+The legs are massless (piston and rod mass can be lumped into the payload);
+piston position and velocity follow from the leg kinematics:
+x_i = l_i(q) - l_i(home), xdot_i = (J omega)_i.
+
+Integration is classical fourth-order Runge-Kutta at a fixed step with the
+input held (zero-order hold) over each call. After every step the state is
+projected onto its physical bounds: spools onto [-1, 1] (mechanical stop,
+velocity zeroed when pushing outward) and pressures onto [p_vap, p_relief];
+inside the derivative a pressure at a bound does not move beyond it (ideal
+relief valve to tank, ideal cavitation). Same inputs and seed give the
+same trajectory bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from plant.hydraulics import (
+    effective_bulk_modulus,
+    end_stop_force,
+    friction_force,
+    signed_sqrt,
+    valve_flows,
+)
+from plant.kinematics import (
+    ik_into,
+    leg_lengths,
+    make_scratch,
+    rotation_from_trig_into,
+    rotation_into,
+)
+from plant.params import PlantConfig
+from plant.rigid_body import GRAVITY_M_PER_S2
+from plant.sensors import N_MEASUREMENTS, N_NOISE, measure_into, pack_sensor_params
+
+F64 = NDArray[np.float64]
+Scratch = tuple[F64, F64, F64, F64, F64, F64, F64, F64, F64, F64]
+
+N_STATES = 22
+N_INPUTS = 11
+STATE_NAMES: tuple[str, ...] = (
+    "psi", "theta", "phi", "omega_x", "omega_y", "omega_z",
+    *(f"spool_{i}" for i in range(1, 5)),
+    *(f"spool_rate_{i}" for i in range(1, 5)),
+    *(f"p_A_{i}" for i in range(1, 5)),
+    *(f"p_B_{i}" for i in range(1, 5)),
+)  # fmt: skip
+INPUT_NAMES: tuple[str, ...] = (
+    *(f"valve_command_{i}" for i in range(1, 5)), "tau_ext_x", "tau_ext_y", "tau_ext_z",
+    *(f"bypass_{i}" for i in range(1, 5)),
+)  # fmt: skip
+S_Q, S_W, S_Y, S_YD, S_PA, S_PB = 0, 3, 6, 10, 14, 18
+
+# Layout of the packed constant vector the kernels read (see pack_constants).
+C_AA, C_AB, C_VA0, C_VB0, C_BETA, C_AIR = 0, 1, 2, 3, 4, 5
+C_PS, C_PT, C_PREL, C_PVAP, C_KV, C_PCR = 6, 7, 8, 9, 10, 11
+C_WV, C_ZV, C_CIN, C_VISC, C_COUL, C_STRIB = 12, 13, 14, 15, 16, 17
+C_VS, C_VEPS, C_HALF, C_KES, C_CES, C_MG = 18, 19, 20, 21, 22, 23
+C_COM = 24  # 3
+C_IM = 27  # 9, inertia about O in the moving frame
+C_IMINV = 36  # 9
+C_BASE = 45  # 12
+C_PLAT = 57  # 12
+C_LHOME = 69  # 4
+N_CONSTANTS = 73
+
+#: Limits beyond which a run counts as blown up (with RK4 at a too-large step).
+MAX_ANGLE_RAD = 1.2
+MAX_RATE_RAD_S = 200.0
+MAX_SPOOL_RATE = 1e5
+
+
+class SimulationError(RuntimeError):
+    """The integration produced NaN or left the physical range."""
+
+
+def pack_constants(cfg: PlantConfig) -> F64:
+    """Flatten a PlantConfig into the constant vector the compiled kernels read."""
+    c = cfg.cylinder
+    p = np.zeros(N_CONSTANTS)
+    p[C_AA], p[C_AB] = c.area_a_m2, c.area_b_m2
+    p[C_VA0], p[C_VB0] = c.volume_a0_m3, c.volume_b0_m3
+    p[C_BETA], p[C_AIR] = c.bulk_modulus_pa, c.air_fraction
+    p[C_PS], p[C_PT] = c.supply_pressure_pa, c.tank_pressure_pa
+    p[C_PREL], p[C_PVAP] = c.relief_pressure_pa, c.vapour_pressure_pa
+    p[C_KV], p[C_PCR] = c.valve_coefficient, c.laminar_drop_pa
+    p[C_WV], p[C_ZV] = 2.0 * math.pi * c.spool_frequency_hz, c.spool_damping
+    p[C_CIN], p[C_VISC] = c.leakage_m3_per_s_pa, c.viscous_n_s_per_m
+    p[C_COUL], p[C_STRIB] = c.coulomb_n, c.stribeck_peak_n
+    p[C_VS], p[C_VEPS] = c.stribeck_velocity_m_per_s, c.friction_smoothing_m_per_s
+    p[C_HALF] = c.stroke_m / 2.0
+    p[C_KES], p[C_CES] = c.end_stop_stiffness_n_per_m, c.end_stop_damping_n_s_per_m
+    p[C_MG] = cfg.payload.mass_kg * GRAVITY_M_PER_S2
+    p[C_COM : C_COM + 3] = cfg.payload.com_m
+    im = cfg.payload.inertia_matrix
+    p[C_IM : C_IM + 9] = im.ravel()
+    p[C_IMINV : C_IMINV + 9] = np.linalg.inv(im).ravel()
+    p[C_BASE : C_BASE + 12] = cfg.geometry.base_points.ravel()
+    p[C_PLAT : C_PLAT + 12] = cfg.geometry.platform_points.ravel()
+    p[C_LHOME : C_LHOME + 4] = leg_lengths(cfg.geometry, np.zeros(3))
+    return p
+
+
+# --------------------------------------------------------------------------
+# Compiled derivative and integrator
+# --------------------------------------------------------------------------
+
+
+@njit(cache=True, fastmath=True)
+def plant_derivatives_into(
+    x: F64, u: F64, p: F64, base: F64, plat: F64, scratch: Scratch, dx: F64
+) -> None:
+    """dx = f(x, u) for the state and input layout of this module.
+
+    ``p`` from :func:`pack_constants`; ``base``/``plat`` the hinge points
+    (4, 3); ``scratch`` from :func:`plant.kinematics.make_scratch`.
+    Nothing is allocated (this runs ~10^5 times per simulated second).
+    """
+    r, _, b, ln, un, jac = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], scratch[5]
+    wx, wy, wz = x[3], x[4], x[5]
+    cps, sps = math.cos(x[0]), math.sin(x[0])
+    cth, sth = math.cos(x[1]), math.sin(x[1])
+    cph, sph = math.cos(x[2]), math.sin(x[2])
+    rotation_from_trig_into(cps, sps, cth, sth, cph, sph, r)
+    ik_into(base, plat, r, b, ln, un, jac)
+
+    aa, ab = p[C_AA], p[C_AB]
+    ps, pt, prel, pvap = p[C_PS], p[C_PT], p[C_PREL], p[C_PVAP]
+    wv, zv = p[C_WV], p[C_ZV]
+    tx, ty, tz = u[4], u[5], u[6]
+    for i in range(4):
+        xi = ln[i] - p[C_LHOME + i]
+        vi = jac[i, 0] * wx + jac[i, 1] * wy + jac[i, 2] * wz
+        y = min(1.0, max(-1.0, x[S_Y + i]))
+        yd = x[S_YD + i]
+        pa, pb = x[S_PA + i], x[S_PB + i]
+        qa, qb = valve_flows(y, pa, pb, ps, pt, p[C_KV], p[C_PCR])
+        va = p[C_VA0] + aa * xi
+        vb = p[C_VB0] - ab * xi
+        ql = p[C_CIN] * (pa - pb)
+        byp = min(1.0, max(0.0, u[7 + i]))
+        if byp > 0.0:
+            qa -= p[C_KV] * byp * signed_sqrt(pa - pt, p[C_PCR])
+            qb += p[C_KV] * byp * signed_sqrt(pb - pt, p[C_PCR])
+        dpa = effective_bulk_modulus(pa, p[C_BETA], p[C_AIR]) / va * (qa - aa * vi - ql)
+        dpb = effective_bulk_modulus(pb, p[C_BETA], p[C_AIR]) / vb * (-qb + ab * vi + ql)
+        if (pa >= prel and dpa > 0.0) or (pa <= pvap and dpa < 0.0):
+            dpa = 0.0
+        if (pb >= prel and dpb > 0.0) or (pb <= pvap and dpb < 0.0):
+            dpb = 0.0
+        cmd = min(1.0, max(-1.0, u[i]))
+        dx[S_Y + i] = yd
+        dx[S_YD + i] = wv * wv * (cmd - y) - 2.0 * zv * wv * yd
+        dx[S_PA + i] = dpa
+        dx[S_PB + i] = dpb
+        f = (
+            pa * aa
+            - pb * ab
+            - friction_force(vi, p[C_VISC], p[C_COUL], p[C_STRIB], p[C_VS], p[C_VEPS])
+            + end_stop_force(xi, vi, p[C_HALF], p[C_KES], p[C_CES])
+        )
+        tx += jac[i, 0] * f
+        ty += jac[i, 1] * f
+        tz += jac[i, 2] * f
+
+    # Gravity: (R c) x (0, 0, -m g)
+    cx = r[0, 0] * p[C_COM] + r[0, 1] * p[C_COM + 1] + r[0, 2] * p[C_COM + 2]
+    cy = r[1, 0] * p[C_COM] + r[1, 1] * p[C_COM + 1] + r[1, 2] * p[C_COM + 2]
+    mg = p[C_MG]
+    tx += -cy * mg
+    ty += cx * mg
+
+    # omega in the moving frame, I^m omega_m, back to the fixed frame.
+    wmx = r[0, 0] * wx + r[1, 0] * wy + r[2, 0] * wz
+    wmy = r[0, 1] * wx + r[1, 1] * wy + r[2, 1] * wz
+    wmz = r[0, 2] * wx + r[1, 2] * wy + r[2, 2] * wz
+    hmx = p[C_IM + 0] * wmx + p[C_IM + 1] * wmy + p[C_IM + 2] * wmz
+    hmy = p[C_IM + 3] * wmx + p[C_IM + 4] * wmy + p[C_IM + 5] * wmz
+    hmz = p[C_IM + 6] * wmx + p[C_IM + 7] * wmy + p[C_IM + 8] * wmz
+    hx = r[0, 0] * hmx + r[0, 1] * hmy + r[0, 2] * hmz
+    hy = r[1, 0] * hmx + r[1, 1] * hmy + r[1, 2] * hmz
+    hz = r[2, 0] * hmx + r[2, 1] * hmy + r[2, 2] * hmz
+    # Net torque minus gyroscopic term omega x (I_B omega).
+    nx = tx - (wy * hz - wz * hy)
+    ny = ty - (wz * hx - wx * hz)
+    nz = tz - (wx * hy - wy * hx)
+    # omegadot = R I^-1 R^T n
+    nmx = r[0, 0] * nx + r[1, 0] * ny + r[2, 0] * nz
+    nmy = r[0, 1] * nx + r[1, 1] * ny + r[2, 1] * nz
+    nmz = r[0, 2] * nx + r[1, 2] * ny + r[2, 2] * nz
+    amx = p[C_IMINV + 0] * nmx + p[C_IMINV + 1] * nmy + p[C_IMINV + 2] * nmz
+    amy = p[C_IMINV + 3] * nmx + p[C_IMINV + 4] * nmy + p[C_IMINV + 5] * nmz
+    amz = p[C_IMINV + 6] * nmx + p[C_IMINV + 7] * nmy + p[C_IMINV + 8] * nmz
+    dx[3] = r[0, 0] * amx + r[0, 1] * amy + r[0, 2] * amz
+    dx[4] = r[1, 0] * amx + r[1, 1] * amy + r[1, 2] * amz
+    dx[5] = r[2, 0] * amx + r[2, 1] * amy + r[2, 2] * amz
+
+    # qdot = E(q)^-1 omega
+    psid = (cph * wx + sph * wy) / cth
+    dx[0] = psid
+    dx[1] = -sph * wx + cph * wy
+    dx[2] = wz + sth * psid
+
+
+@njit(cache=True)
+def _project(x: F64, p: F64) -> None:
+    for i in range(4):
+        y = x[S_Y + i]
+        if y > 1.0:
+            x[S_Y + i] = 1.0
+            if x[S_YD + i] > 0.0:
+                x[S_YD + i] = 0.0
+        elif y < -1.0:
+            x[S_Y + i] = -1.0
+            if x[S_YD + i] < 0.0:
+                x[S_YD + i] = 0.0
+        for k in (S_PA + i, S_PB + i):
+            x[k] = min(p[C_PREL], max(p[C_PVAP], x[k]))
+
+
+@njit(cache=True)
+def _check(x: F64) -> int:
+    """Index of the first state that is NaN or out of range, or -1."""
+    for k in range(N_STATES):
+        v = x[k]
+        if not math.isfinite(v):
+            return k
+        if k < 3 and abs(v) > MAX_ANGLE_RAD:
+            return k
+        if 3 <= k < 6 and abs(v) > MAX_RATE_RAD_S:
+            return k
+        if S_YD <= k < S_PA and abs(v) > MAX_SPOOL_RATE:
+            return k
+    return -1
+
+
+@njit(cache=True)
+def rk4_advance(
+    x: F64, u: F64, p: F64, base: F64, plat: F64, h: float, n_steps: int, work: F64,
+    scratch: Scratch,
+) -> tuple[int, int]:  # fmt: skip
+    """Advance ``x`` in place by ``n_steps`` RK4 steps of ``h`` with input ``u`` held.
+
+    ``work`` is (5, N_STATES); ``scratch`` from make_scratch(). Returns
+    (-1, 0) on success, else (index of the bad state, step number); a
+    non-finite input k is reported as index N_STATES + k at step 0.
+    """
+    for k in range(N_INPUTS):
+        if not math.isfinite(u[k]):
+            return N_STATES + k, 0
+    k1, k2, k3, k4, xt = work[0], work[1], work[2], work[3], work[4]
+    for step in range(n_steps):
+        plant_derivatives_into(x, u, p, base, plat, scratch, k1)
+        for k in range(N_STATES):
+            xt[k] = x[k] + 0.5 * h * k1[k]
+        plant_derivatives_into(xt, u, p, base, plat, scratch, k2)
+        for k in range(N_STATES):
+            xt[k] = x[k] + 0.5 * h * k2[k]
+        plant_derivatives_into(xt, u, p, base, plat, scratch, k3)
+        for k in range(N_STATES):
+            xt[k] = x[k] + h * k3[k]
+        plant_derivatives_into(xt, u, p, base, plat, scratch, k4)
+        for k in range(N_STATES):
+            x[k] += h / 6.0 * (k1[k] + 2.0 * k2[k] + 2.0 * k3[k] + k4[k])
+        _project(x, p)
+        bad = _check(x)
+        if bad >= 0:
+            return bad, step + 1
+    return -1, 0
+
+
+@njit(cache=True)
+def rk4_simulate(
+    x0: F64, inputs: F64, p: F64, base: F64, plat: F64, h: float, steps_per_sample: int,
+    states: F64, work: F64, scratch: Scratch,
+) -> tuple[int, int]:  # fmt: skip
+    """Run a whole input sequence (M, 11), each row held for ``steps_per_sample``
+    steps; writes the state at every sample boundary into ``states`` (M + 1, 22)."""
+    x = states[0]
+    x[:] = x0
+    for m in range(inputs.shape[0]):
+        states[m + 1] = states[m]
+        bad, step = rk4_advance(
+            states[m + 1], inputs[m], p, base, plat, h, steps_per_sample, work, scratch
+        )
+        if bad >= 0:
+            return bad, m * steps_per_sample + step
+    return -1, 0
+
+
+@njit(cache=True)
+def _leg_motion_into(x: F64, base: F64, plat: F64, home: F64, scratch: Scratch, out: F64) -> None:
+    r, b, ln, un, jac = scratch[0], scratch[2], scratch[3], scratch[4], scratch[5]
+    rotation_into(x[0], x[1], x[2], r)
+    ik_into(base, plat, r, b, ln, un, jac)
+    for i in range(4):
+        out[i] = ln[i] - home[i]
+        out[4 + i] = jac[i, 0] * x[3] + jac[i, 1] * x[4] + jac[i, 2] * x[5]
+
+
+# --------------------------------------------------------------------------
+# Python-facing plant
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PlantOutputs:
+    """True plant quantities derived from a state (for reference and logging)."""
+
+    q: F64
+    """Platform angles (3,), rad."""
+    omega: F64
+    """Angular velocity in the fixed frame (3,), rad/s."""
+    piston_position: F64
+    """x_i = l_i - l_i(home), (4,), m."""
+    piston_velocity: F64
+    """xdot_i, (4,), m/s."""
+    p_a: F64
+    p_b: F64
+    spool: F64
+    force: F64
+    """Hydraulic force p_A A_A - p_B A_B of each cylinder (4,), N (before friction)."""
+
+
+@dataclass(frozen=True)
+class SensorReadings:
+    """What the drives measure (SPEC section 4)."""
+
+    piston_position: F64
+    """(4,), m, quantised to the transducer resolution."""
+    p_a: F64
+    """(4,), Pa."""
+    p_b: F64
+    spool: F64
+    """(4,), normalised."""
+
+
+class Plant:
+    """The 4-SPS/S platform with four servo-hydraulic cylinders.
+
+    Holds parameters only; the state is a plain (22,) array the caller owns.
+    """
+
+    state_names = STATE_NAMES
+    input_names = INPUT_NAMES
+
+    def __init__(self, config: PlantConfig | None = None) -> None:
+        self.config = config or PlantConfig()
+        self.constants = pack_constants(self.config)
+        self.step_s = self.config.simulation.step_s
+        self._base = np.ascontiguousarray(self.config.geometry.base_points)
+        self._plat = np.ascontiguousarray(self.config.geometry.platform_points)
+        self._work = np.zeros((5, N_STATES))
+        self._scratch = make_scratch()
+        self._home_lengths = self.constants[C_LHOME : C_LHOME + 4].copy()
+        self._sensor_params = pack_sensor_params(self.config.sensors)
+
+    # -- dynamics ---------------------------------------------------------
+    def derivatives(self, t: float, x: F64, u: F64) -> F64:
+        """f(t, x, u): state derivative (22,) for state (22,) and input (11,)."""
+        del t  # autonomous
+        dx = np.empty(N_STATES)
+        plant_derivatives_into(
+            np.ascontiguousarray(x, dtype=np.float64),
+            np.ascontiguousarray(u, dtype=np.float64),
+            self.constants,
+            self._base,
+            self._plat,
+            self._scratch,
+            dx,
+        )
+        return dx
+
+    def advance(self, x: F64, u: F64, duration_s: float, t0_s: float = 0.0) -> F64:
+        """State after ``duration_s`` with input ``u`` held (a new array).
+
+        ``duration_s`` is rounded to a whole number of steps; ``t0_s`` only
+        serves the error message.
+        """
+        n = int(round(duration_s / self.step_s))
+        out = np.array(x, dtype=np.float64)
+        bad, step = rk4_advance(
+            out, np.asarray(u, dtype=np.float64), self.constants, self._base, self._plat,
+            self.step_s, n, self._work, self._scratch,
+        )  # fmt: skip
+        if bad >= 0:
+            self._raise(bad, t0_s + step * self.step_s, out)
+        return out
+
+    def advance_in_place(self, x: F64, u: F64, n_steps: int, t0_s: float = 0.0) -> None:
+        """Advance ``x`` in place by ``n_steps`` fixed steps (the closed loop's hot path)."""
+        bad, step = rk4_advance(
+            x, u, self.constants, self._base, self._plat, self.step_s, n_steps, self._work,
+            self._scratch,
+        )  # fmt: skip
+        if bad >= 0:
+            self._raise(bad, t0_s + step * self.step_s, x)
+
+    def simulate(self, x0: F64, inputs: F64, sample_s: float) -> tuple[F64, F64]:
+        """Open-loop run with inputs (M, 11) held for ``sample_s`` each.
+
+        Returns times (M + 1,) and states (M + 1, 22) at the sample boundaries.
+        """
+        u = np.ascontiguousarray(inputs, dtype=np.float64)
+        if u.ndim != 2 or u.shape[1] != N_INPUTS:
+            raise ValueError(f"inputs must have shape (M, {N_INPUTS}), got {u.shape}")
+        steps = int(round(sample_s / self.step_s))
+        if steps < 1 or abs(steps * self.step_s - sample_s) > 1e-9 * sample_s:
+            raise ValueError(
+                f"sample period {sample_s} s must be a whole multiple of the step {self.step_s} s"
+            )
+        states = np.empty((u.shape[0] + 1, N_STATES))
+        bad, step = rk4_simulate(
+            np.asarray(x0, dtype=np.float64), u, self.constants, self._base, self._plat,
+            self.step_s, steps, states, self._work, self._scratch,
+        )  # fmt: skip
+        if bad >= N_STATES:  # input row at the start of the failing sample
+            bad_row = int(np.flatnonzero(~np.isfinite(u).all(axis=1))[0])
+            self._raise(bad, bad_row * sample_s, states[0])
+        if bad >= 0:
+            m = (step - 1) // steps
+            self._raise(bad, step * self.step_s, states[m + 1])
+        times = sample_s * np.arange(u.shape[0] + 1)
+        return times, states
+
+    def _raise(self, index: int, t: float, x: F64) -> None:
+        if index >= N_STATES:
+            raise SimulationError(
+                f"input {INPUT_NAMES[index - N_STATES]} is not finite at t = {t:.6f} s "
+                "(check the controller output or the input samples)"
+            )
+        name = STATE_NAMES[index]
+        raise SimulationError(
+            f"simulation diverged at t = {t:.6f} s: state {name} = {float(x[index]):.6g} "
+            f"(NaN or beyond its physical range). Likely cause: the integration step "
+            f"{self.step_s:g} s is too large for the stiffest dynamics (spool "
+            f"{self.config.cylinder.spool_frequency_hz:g} Hz, end stops, pressure dynamics); "
+            "reduce [simulation] step_s."
+        )
+
+    # -- states and outputs ----------------------------------------------
+    def equilibrium(self, q: F64 | None = None, leg_forces_n: F64 | None = None) -> F64:
+        """State at rest at pose ``q`` with the valves (nearly) centred and chamber
+        pressures that hold the payload.
+
+        The leg forces default to the minimum-norm solution of J^T f =
+        -tau_gravity (no internal preload); pressures follow
+        :meth:`CylinderParams.holding_pressures_pa`. With internal leakage
+        the spool sits at the small opening (a few 1e-3) whose land flows
+        replace the leak (:meth:`CylinderParams.holding_spool`); hold the
+        state with :meth:`holding_command`.
+        """
+        from plant.kinematics import jacobian, rotation_matrix
+        from plant.rigid_body import gravity_torque
+
+        cyl = self.config.cylinder
+        q = np.zeros(3) if q is None else np.asarray(q, dtype=np.float64)
+        if leg_forces_n is None:
+            jac = jacobian(self.config.geometry, q)
+            tau_g = gravity_torque(self.config.payload, rotation_matrix(q))
+            leg_forces_n = np.linalg.pinv(jac.T) @ (-tau_g)
+        x = np.zeros(N_STATES)
+        x[S_Q : S_Q + 3] = q
+        for i, f in enumerate(np.asarray(leg_forces_n, dtype=np.float64)):
+            pa, pb = cyl.holding_pressures_pa(float(f))
+            x[S_PA + i], x[S_PB + i] = pa, pb
+            x[S_Y + i] = cyl.holding_spool(pa, pb)
+        return x
+
+    @staticmethod
+    def holding_command(x: F64) -> F64:
+        """Input (11,) that holds an equilibrium state: valve commands = spool positions."""
+        u = np.zeros(N_INPUTS)
+        u[:4] = x[S_Y : S_Y + 4]
+        return u
+
+    def outputs(self, x: F64) -> PlantOutputs:
+        from plant.kinematics import inverse_kinematics
+
+        legs = inverse_kinematics(self.config.geometry, x[S_Q : S_Q + 3])
+        c = self.config.cylinder
+        return PlantOutputs(
+            q=x[S_Q : S_Q + 3].copy(),
+            omega=x[S_W : S_W + 3].copy(),
+            piston_position=legs.lengths - self._home_lengths,
+            piston_velocity=legs.jacobian @ x[S_W : S_W + 3],
+            p_a=x[S_PA : S_PA + 4].copy(),
+            p_b=x[S_PB : S_PB + 4].copy(),
+            spool=x[S_Y : S_Y + 4].copy(),
+            force=x[S_PA : S_PA + 4] * c.area_a_m2 - x[S_PB : S_PB + 4] * c.area_b_m2,
+        )
+
+    def leg_motion_into(self, x: F64, out: F64) -> None:
+        """True piston positions (4, m) and velocities (4, m/s) into ``out`` (8,)."""
+        _leg_motion_into(x, self._base, self._plat, self._home_lengths, self._scratch, out)
+
+    def sensor_rng(self, seed: int | None = None) -> np.random.Generator:
+        """The seeded noise source of the sensors (seed from [simulation] by default)."""
+        return np.random.default_rng(self.config.simulation.seed if seed is None else seed)
+
+    def sensor_noise(self, seed: int, n_samples: int) -> F64:
+        """Standard-normal variates for ``n_samples`` measurements (n, N_NOISE),
+        drawn up front from the seeded generator so that a run's noise does not
+        depend on what else consumes random numbers."""
+        return self.sensor_rng(seed).standard_normal((n_samples, N_NOISE))
+
+    def measure(self, x: F64, rng: np.random.Generator) -> SensorReadings:
+        """Sensor readings at state ``x``; draws N_NOISE normal variates from ``rng``."""
+        out = np.empty(N_MEASUREMENTS)
+        self.measure_into(x, rng.standard_normal(N_NOISE), out)
+        return SensorReadings(out[0:4], out[4:8], out[8:12], out[12:16])
+
+    def measure_into(self, x: F64, noise: F64, out: F64) -> None:
+        """Readings (16,) = positions, p_A, p_B, spool into ``out`` from given
+        standard-normal ``noise`` (N_NOISE,) (the closed loop's hot path)."""
+        measure_into(
+            x, self._base, self._plat, self._home_lengths, self._sensor_params, noise,
+            self._scratch, out,
+        )  # fmt: skip

@@ -1,0 +1,102 @@
+"""The plant derivative written the way a user of python-control or
+``scipy.integrate`` would write it: plain numpy, no compilation.
+
+It is an independent second implementation of the equations of
+:mod:`plant.model` (SPEC sections 3 and 4), used to cross-check the
+compiled kernel and as the side-by-side reference of ``bench/plant.py``.
+It has no state projection (spool stop, pressure bounds); away from the
+bounds the two agree to rounding.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from plant.kinematics import leg_lengths
+from plant.params import PlantConfig
+from plant.rigid_body import GRAVITY_M_PER_S2
+
+
+def reference_params(cfg: PlantConfig) -> dict[str, Any]:
+    """Parameter dict for :func:`derivatives` (python-control's ``params``)."""
+    c = cfg.cylinder
+    return {
+        "base": np.array(cfg.geometry.base_points),
+        "plat": np.array(cfg.geometry.platform_points),
+        "l_home": leg_lengths(cfg.geometry, np.zeros(3)),
+        "A_A": c.area_a_m2, "A_B": c.area_b_m2,
+        "V_A0": c.volume_a0_m3, "V_B0": c.volume_b0_m3,
+        "beta": c.bulk_modulus_pa, "p_S": c.supply_pressure_pa, "p_T": c.tank_pressure_pa,
+        "K_v": c.valve_coefficient, "p_cr": c.laminar_drop_pa,
+        "w_v": 2 * np.pi * c.spool_frequency_hz, "zeta_v": c.spool_damping,
+        "C_in": c.leakage_m3_per_s_pa,
+        "b_v": c.viscous_n_s_per_m, "F_c": c.coulomb_n, "F_s": c.stribeck_peak_n,
+        "v_s": c.stribeck_velocity_m_per_s, "v_eps": c.friction_smoothing_m_per_s,
+        "half_stroke": c.stroke_m / 2, "k_es": c.end_stop_stiffness_n_per_m,
+        "c_es": c.end_stop_damping_n_s_per_m,
+        "m": cfg.payload.mass_kg, "c_m": np.array(cfg.payload.com_m),
+        "I_m": cfg.payload.inertia_matrix,
+    }  # fmt: skip
+
+
+def _rot(q: np.ndarray) -> np.ndarray:
+    ps, th, ph = q
+    rx = np.array([[1, 0, 0], [0, np.cos(ps), -np.sin(ps)], [0, np.sin(ps), np.cos(ps)]])
+    ry = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+    rz = np.array([[np.cos(ph), -np.sin(ph), 0], [np.sin(ph), np.cos(ph), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def derivatives(t: float, x: np.ndarray, u: np.ndarray, params: dict[str, Any]) -> np.ndarray:
+    """dx/dt for state (22,) and input (11,), layout as in :mod:`plant.model`."""
+    P = params
+    q, w = x[0:3], x[3:6]
+    y, yd = np.clip(x[6:10], -1, 1), x[10:14]
+    pa, pb = x[14:18], x[18:22]
+    R = _rot(q)
+    b = P["plat"] @ R.T
+    legs = b - P["base"]
+    lengths = np.linalg.norm(legs, axis=1)
+    units = legs / lengths[:, None]
+    J = np.cross(b, units)
+    xp = lengths - P["l_home"]
+    v = J @ w
+
+    def sq(dp: np.ndarray) -> np.ndarray:
+        return dp / (dp**2 + P["p_cr"] ** 2) ** 0.25
+
+    pos = y >= 0
+    qa = P["K_v"] * y * np.where(pos, sq(P["p_S"] - pa), sq(pa - P["p_T"]))
+    qb = P["K_v"] * y * np.where(pos, sq(pb - P["p_T"]), sq(P["p_S"] - pb))
+    va = P["V_A0"] + P["A_A"] * xp
+    vb = P["V_B0"] - P["A_B"] * xp
+    ql = P["C_in"] * (pa - pb)
+    byp = np.clip(u[7:11], 0, 1)
+    qa = qa - P["K_v"] * byp * sq(pa - P["p_T"])
+    qb = qb + P["K_v"] * byp * sq(pb - P["p_T"])
+    dpa = P["beta"] / va * (qa - P["A_A"] * v - ql)
+    dpb = P["beta"] / vb * (-qb + P["A_B"] * v + ql)
+
+    fric = P["b_v"] * v + (P["F_c"] + P["F_s"] * np.exp(-((v / P["v_s"]) ** 2))) * np.tanh(
+        v / P["v_eps"]
+    )
+    over = np.maximum(np.abs(xp) - P["half_stroke"], 0.0) * np.sign(xp)
+    stop = -P["k_es"] * over - P["c_es"] * v * (over != 0)
+    stop = np.where(over > 0, np.minimum(stop, 0), np.where(over < 0, np.maximum(stop, 0), 0))
+    f = pa * P["A_A"] - pb * P["A_B"] - fric + stop
+
+    tau = J.T @ f + np.cross(R @ P["c_m"], [0, 0, -P["m"] * GRAVITY_M_PER_S2]) + u[4:7]
+    I_B = R @ P["I_m"] @ R.T
+    wdot = np.linalg.solve(I_B, tau - np.cross(w, I_B @ w))
+
+    th, ph = q[1], q[2]
+    E = np.array(
+        [[np.cos(ph) * np.cos(th), -np.sin(ph), 0], [np.sin(ph) * np.cos(th), np.cos(ph), 0],
+         [-np.sin(th), 0, 1]]
+    )  # fmt: skip
+    qdot = np.linalg.solve(E, w)
+    cmd = np.clip(u[0:4], -1, 1)
+    ydd = P["w_v"] ** 2 * (cmd - y) - 2 * P["zeta_v"] * P["w_v"] * yd
+    return np.concatenate([qdot, wdot, yd, ydd, dpa, dpb])
