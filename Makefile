@@ -27,7 +27,7 @@ lint: $(STAMP)
 	$(BIN)/mypy
 
 test: lint
-	$(BIN)/python -m pytest -m "not socketcan"
+	$(BIN)/python -m pytest -n auto -m "not socketcan"
 	$(BIN)/python -m hil.vm socketcan-tests -q
 
 bench: $(STAMP)
