@@ -24,6 +24,7 @@ def pytest_sessionfinish(session, exitstatus):  # noqa: ARG001
     if _FRESH_CACHE and not hasattr(session.config, "workerinput"):
         shutil.rmtree(_FRESH_CACHE, ignore_errors=True)
 
+
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
