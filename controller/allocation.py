@@ -1,4 +1,4 @@
-"""Redundant force allocation (SPEC section 5, item 4).
+"""Redundant force allocation (docs/model.md §5).
 
 Find leg forces f (4) with (J E)^T f = tau*: f = pinv((J E)^T) tau* + lambda n
 with n spanning the one-dimensional null space. lambda is the internal

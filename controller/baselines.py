@@ -1,4 +1,4 @@
-"""Baseline controllers for comparison (SPEC section 5).
+"""Baseline controllers for comparison (docs/model.md §5).
 
 * Joint-space PID on the leg lengths: each valve closes its own position
   loop on l_d = IK(q_d) (nominal geometry), as a conventional servo-hydraulic

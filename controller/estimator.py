@@ -1,4 +1,4 @@
-"""State estimate from the drives' sensors only (SPEC section 5, item 2).
+"""State estimate from the drives' sensors only (docs/model.md §5).
 
 q by forward kinematics of the measured piston positions (Gauss-Newton
 from the last solution, with the four-sensor consistency residual), qdot

@@ -1,4 +1,4 @@
-"""Inner force loop per cylinder (SPEC section 5, item 5).
+"""Inner force loop per cylinder (docs/model.md §5).
 
 Turns a desired leg force into a spool command from the measured chamber
 pressures: proportional force-error feedback plus the load-flow

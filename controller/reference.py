@@ -1,4 +1,4 @@
-"""Reference generators: q_d, qdot_d, qddot_d (SPEC section 5, item 1).
+"""Reference generators: q_d, qdot_d, qddot_d (docs/model.md §5).
 
 Every generator evaluates a whole time vector at once, ``evaluate(t)`` with
 t of shape (N,) in s, and returns three (N, 3) arrays in rad, rad/s and

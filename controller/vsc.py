@@ -1,4 +1,4 @@
-"""Variable-structure (sliding-mode) controller, SPEC section 5 / paper Fig. 2.
+"""Variable-structure (sliding-mode) controller, docs/model.md §5 / paper Fig. 2.
 
 Per cycle, from the drives' sensors only:
 

@@ -1,5 +1,5 @@
 """The CANopen interface of a cylinder drive: identifiers, objects, PDO
-mapping and scaling (SPEC section 6). The one source of truth from which the
+mapping and scaling (docs/model.md §6). The one source of truth from which the
 EDS and the DBC are generated and the cyclic frames are packed.
 
 Cyclic frames per control cycle (node id n = 1..4):

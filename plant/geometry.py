@@ -1,4 +1,4 @@
-"""Hinge-point geometry of the 4-SPS/S platform (SPEC section 1).
+"""Hinge-point geometry of the 4-SPS/S platform (docs/model.md §1).
 
 All lengths in metres; angular positions in degrees (they are edge values
 read from TOML), converted once to radians here.
@@ -31,7 +31,7 @@ _MIN_INVERSE_CONDITION = 1e-6
 class Geometry:
     """Hinge points of the base (B_i) and of the moving platform (b_i^m).
 
-    Defaults are the source paper's geometry (SPEC section 1 table). Leg 4
+    Defaults are the source paper's geometry (docs/model.md §1 table). Leg 4
     is the horizontal yaw cylinder: its base joint sits at the platform
     height and the leg lies in the platform plane, perpendicular to O->b4,
     at home (the project's documented assumption).

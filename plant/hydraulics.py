@@ -1,4 +1,4 @@
-"""Valve-controlled asymmetric cylinder (SPEC section 4).
+"""Valve-controlled asymmetric cylinder (docs/model.md §4).
 
 Parameters are a frozen dataclass; the formulas are small numba kernels the
 assembled plant calls per leg. Pressures are absolute, in Pa; flows in
@@ -21,7 +21,7 @@ _L_PER_MIN = 1e-3 / 60.0
 
 @dataclass(frozen=True)
 class CylinderParams:
-    """One servo-valve-controlled cylinder; defaults from SPEC section 4."""
+    """One servo-valve-controlled cylinder; defaults from docs/model.md §4."""
 
     bore_m: float = 0.063
     rod_m: float = 0.036
@@ -232,5 +232,5 @@ def effective_bulk_modulus(p: float, beta: float, air: float) -> float:
 def hydraulic_frequency_hz(
     cyl: CylinderParams, equivalent_mass_kg: float, x_m: float = 0.0
 ) -> float:
-    """Closed-form w_h = sqrt(k / m_eq) of one leg (SPEC section 4), in Hz."""
+    """Closed-form w_h = sqrt(k / m_eq) of one leg (docs/model.md §4), in Hz."""
     return math.sqrt(cyl.stiffness_n_per_m(x_m) / equivalent_mass_kg) / (2.0 * math.pi)

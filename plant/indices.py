@@ -1,4 +1,4 @@
-"""Performance indices of the mechanism over its task workspace (SPEC section 2).
+"""Performance indices of the mechanism over its task workspace (docs/model.md §2).
 
 * load capacity: sigma_max(G), sigma_min(G) with G = J^T (force Jacobian);
 * driving performance: Q = sqrt(det(J^T J)) = product of J's singular values;

@@ -1,4 +1,4 @@
-"""Kinematics of the 4-SPS/S platform: IK, Jacobians, statics, FK (SPEC section 1).
+"""Kinematics of the 4-SPS/S platform: IK, Jacobians, statics, FK (docs/model.md §1).
 
 Every public function takes one pose ``q`` of shape (3,) or a batch of
 shape (N, 3) (rad; q = (psi, theta, phi), R = Rz(phi) Ry(theta) Rx(psi))
@@ -252,7 +252,7 @@ def rotation_matrix(q: ArrayLike) -> F64:
 
 
 def rate_map(q: ArrayLike) -> F64:
-    """E(q), shape (..., 3, 3), with omega = E(q) qdot (SPEC section 1)."""
+    """E(q), shape (..., 3, 3), with omega = E(q) qdot (docs/model.md §1)."""
     poses, lead = _as_poses(q)
     out = np.empty((poses.shape[0], 3, 3))
     _rate_map_batch(poses, out)

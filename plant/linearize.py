@@ -3,7 +3,7 @@
 The nonlinear plant is differentiated numerically (central differences
 with a perturbation scaled to each state's magnitude) at an operating
 point and returned as a ``control.StateSpace`` with named signals. The
-closed-form estimates of SPEC section 4 are here too, so that the two can
+closed-form estimates of docs/model.md §4 are here too, so that the two can
 be compared.
 """
 
@@ -94,7 +94,7 @@ def axis_transfer(sys: control.StateSpace, directions: F64) -> control.StateSpac
 
 @dataclass(frozen=True)
 class ClosedFormModes:
-    """SPEC section 4 estimates at a pose."""
+    """docs/model.md §4 estimates at a pose."""
 
     leg_stiffness_n_per_m: F64
     """k_i = beta (A_A^2/V_A + A_B^2/V_B), (4,)."""

@@ -347,7 +347,7 @@ class PlantOutputs:
 
 @dataclass(frozen=True)
 class SensorReadings:
-    """What the drives measure (SPEC section 4)."""
+    """What the drives measure (docs/model.md §4)."""
 
     piston_position: F64
     """(4,), m, quantised to the transducer resolution."""

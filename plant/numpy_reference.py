@@ -2,7 +2,7 @@
 ``scipy.integrate`` would write it: plain numpy, no compilation.
 
 It is an independent second implementation of the equations of
-:mod:`plant.model` (SPEC sections 3 and 4), used to cross-check the
+:mod:`plant.model` (docs/model.md §3 and §4), used to cross-check the
 compiled kernel and as the side-by-side reference of ``bench/plant.py``.
 It has no state projection (spool stop, pressure bounds); away from the
 bounds the two agree to rounding.

@@ -7,7 +7,7 @@
     [sensors]     drive sensors              (plant.sensors.SensorParams)
     [simulation]  integration step, seed     (SimulationParams)
 
-Omitted tables and keys keep the SPEC defaults; anything unknown is an
+Omitted tables and keys keep the documented defaults (docs/model.md); anything unknown is an
 error naming the key and the file (see plant.config).
 """
 

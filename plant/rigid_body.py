@@ -1,4 +1,4 @@
-"""Platform-plus-payload rigid body rotating about O (SPEC section 3)."""
+"""Platform-plus-payload rigid body rotating about O (docs/model.md §3)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The paper's task workspace and the index tables over it (SPEC section 2)."""
+"""The paper's task workspace and the index tables over it (docs/model.md §2)."""
 
 from __future__ import annotations
 

@@ -38,7 +38,7 @@ def test_bus_load_of_the_default_cycle():
     # Heartbeats (1 byte) and the SDO audit (request + response, 8 bytes each).
     extra = 4 * 20 * (p.frame_bits(1) + 2 * p.frame_bits(8) / p.AUDIT_HEARTBEATS)
     assert p.bus_load(500) == pytest.approx((per_cycle * 500 + extra) / 1e6)
-    assert p.bus_load(500) < 0.70 < 1.0 < p.bus_load(1000)  # 1 kHz is infeasible (SPEC 6)
+    assert p.bus_load(500) < 0.70 < 1.0 < p.bus_load(1000)  # 1 kHz is infeasible (docs/model.md §6)
 
 
 def test_quantise_measurements_matches_pack_unpack():

@@ -14,7 +14,7 @@ def test_linearize_writes_modes_and_bode(tmp_path, capsys):
     assert main(["linearize", "--out", str(out)]) == 0
     data = json.loads((out / "linearization.json").read_text())
     assert len(data["modes_hz"]) == len(data["damping"]) > 3
-    # The spool modes: 120 Hz, damping 0.7 (SPEC defaults), four of them.
+    # The spool modes: 120 Hz, damping 0.7 (documented defaults (docs/model.md)), four of them.
     spool = [
         (f, z) for f, z in zip(data["modes_hz"], data["damping"], strict=True) if abs(f - 120) < 1
     ]

@@ -1,5 +1,5 @@
 """Kinematics against independent evidence: finite differences, closed forms,
-round trips, the SPEC's sanity values and virtual work."""
+round trips, the documented sanity values (docs/model.md §2) and virtual work."""
 
 from __future__ import annotations
 
@@ -142,7 +142,7 @@ def test_statics_equals_sum_of_moments(rng, geometry):
 
 
 def test_mobility_counts():
-    assert kin.platform_mobility(4, "S") == 3  # 4-SPS/S of SPEC section 1
+    assert kin.platform_mobility(4, "S") == 3  # 4-SPS/S of docs/model.md §1
     assert kin.platform_mobility(3, "S") == 3  # 3-SPS/S
     assert kin.platform_mobility(6, None) == 6  # Stewart-Gough 6-SPS
     assert kin.mobility(4, ["R"] * 4, passive=0, order=3) == 1  # planar four-bar
