@@ -31,7 +31,6 @@ N_DIAG = 31
 
 #: Structure modes reported in D_MODE.
 MODE_FOUR_LEGS, MODE_THREE_LEGS, MODE_HOLD = 0, 1, 2
-MODE_NAMES = {MODE_FOUR_LEGS: "four legs", MODE_THREE_LEGS: "three legs", MODE_HOLD: "hold"}
 
 
 class SampledController(ABC):

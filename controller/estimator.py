@@ -70,10 +70,3 @@ def estimate_into(
 def derivative_filter_coefficient(cutoff_hz: float, period_s: float) -> float:
     """a = exp(-2 pi f_c T) of the filtered derivative."""
     return math.exp(-2.0 * math.pi * cutoff_hz * period_s)
-
-
-def new_estimator_state(q0: F64 | None = None) -> F64:
-    est = np.zeros(E_SIZE)
-    if q0 is not None:
-        est[E_Q : E_Q + 3] = q0
-    return est

@@ -110,7 +110,6 @@ class RunResult:
 
     rows: LogBlock
     controller: str
-    wall_time_s: float
 
     @property
     def cycle_time_us(self) -> F64:
@@ -197,7 +196,6 @@ def run_closed_loop(
     flush = scenario.log.flush_every_cycles
     step_ctl = ctl.step
     perf = time.perf_counter_ns
-    wall0 = time.perf_counter()
     last_flush = 0
     for k in progress(range(n), total=n, desc=f"run {ctl.name}") if show_progress else range(n):
         if STOP.requested:
@@ -227,7 +225,7 @@ def run_closed_loop(
         if log is not None and (k + 1 - last_flush >= flush or k == n - 1):
             log.write_block(_slice(rows, last_flush, k + 1))
             last_flush = k + 1
-    return RunResult(rows, ctl.name, time.perf_counter() - wall0)
+    return RunResult(rows, ctl.name)
 
 
 def _slice(b: LogBlock, a: int, z: int) -> LogBlock:

@@ -29,11 +29,9 @@ class Machine:
         self.noise = plant.sensor_noise(seed, n_cycles + 1)
         self.inputs = np.zeros(N_INPUTS)
         self.meas = np.zeros(N_MEASUREMENTS)
-        self.cycle = 0
         self.t = 0.0
 
     def sample(self, k: int) -> None:
-        self.cycle = k
         self.plant.measure_into(self.x, self.noise[min(k, len(self.noise) - 1)], self.meas)
 
     def reading(self, leg: int) -> tuple[float, float, float, float]:

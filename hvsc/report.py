@@ -13,8 +13,6 @@ from engine.mcap_log import RunLog
 from engine.metrics import AXES, MIN_PRESSURE_TARGET_PA, compute_metrics
 from hvsc.outputs import write_atomic, write_text_atomic
 
-PLOTS = ("tracking", "error", "forces", "pressures", "sliding_surface")
-
 
 def _fmt(v: Any, digits: int = 4) -> str:
     if v is None:

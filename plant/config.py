@@ -124,18 +124,6 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(str(path), "", "invalid TOML: nested too deeply") from None
 
 
-def load_toml(cls: type[T], path: str | Path, table: str | None = None) -> T:
-    """Load dataclass ``cls`` from a TOML file (optionally from one ``table``)."""
-    data: Any = read_toml(path)
-    prefix = ""
-    if table is not None:
-        if table not in data:
-            return build(cls, {}, str(path))
-        data = data[table]
-        prefix = table
-    return build(cls, data, str(path), prefix)
-
-
 def build(cls: type[T], data: Any, source: str, prefix: str = "") -> T:
     """Build dataclass ``cls`` from a parsed mapping, strictly.
 

@@ -53,14 +53,6 @@ class Payload:
         ixx, iyy, izz, ixy, ixz, iyz = self.inertia_kg_m2
         return np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
 
-    def scaled(self, factor: float) -> Payload:
-        """The same body with mass and inertia scaled by ``factor`` (mismatch studies)."""
-        return Payload(
-            mass_kg=self.mass_kg * factor,
-            com_m=self.com_m,
-            inertia_kg_m2=tuple(factor * v for v in self.inertia_kg_m2),  # type: ignore[arg-type]
-        )
-
 
 def gravity_torque(payload: Payload, r: np.ndarray) -> np.ndarray:
     """(R c) x (m g) about O in the fixed frame, for rotation matrix r (..., 3, 3)."""

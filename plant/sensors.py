@@ -52,11 +52,6 @@ class SensorParams:
             for i, v in enumerate(getattr(self, name)):
                 require_finite(f"{name}[{i}]", v)
 
-    @classmethod
-    def ideal(cls) -> SensorParams:
-        """Noise-free, unquantised sensors (for checks against the true state)."""
-        return cls(position_resolution_m=0.0, pressure_noise_pa=0.0, spool_noise=0.0)
-
 
 # Packed sensor parameters for the compiled measurement kernel.
 SP_RES, SP_POS_NOISE, SP_P_NOISE, SP_SPOOL_NOISE, SP_OFFSET_A, SP_OFFSET_B = 0, 1, 2, 3, 4, 8
