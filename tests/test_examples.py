@@ -1,0 +1,50 @@
+"""Every example in examples/ runs and does what its comment says."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from hvsc.cli import main
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def test_every_example_is_listed_in_the_examples_readme():
+    listed = (EXAMPLES / "README.md").read_text()
+    assert all(f"`{p.name}`" in listed for p in EXAMPLES.glob("*.toml"))
+
+
+@pytest.mark.parametrize(
+    "name", ["steps", "multisine", "csv_trajectory", "fault_float", "fault_block"]
+)
+def test_run_examples(tmp_path, name):
+    assert (
+        main(["run", str(EXAMPLES / f"{name}.toml"), "--out", str(tmp_path), "--no-progress"]) == 0
+    )
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    assert m["log"]["cycles"] > 1000
+    if name == "steps":
+        assert [st["time_s"] for st in m["steps"]] == [0.5, 2.0, 3.5]
+    if name.startswith("fault"):
+        assert m["allocation"]["mode_changes"]  # the structure switched at the fault
+
+
+def test_hil_bus_faults_example_reallocates_and_recovers(tmp_path):
+    assert main(["hil", str(EXAMPLES / "hil_bus_faults.toml"), "--out", str(tmp_path),
+                 "--no-progress"]) == 0  # fmt: skip
+    s = json.loads((tmp_path / "hil.json").read_text())
+    assert set(s["lost_at_s"]) == {"2"} and "2" in s["recovered_at_s"]
+    assert s["fault_counts"]["dropped"] > 50
+
+
+def test_hil_hostile_bus_example_counts_undoes_and_rejects(tmp_path):
+    assert main(["hil", str(EXAMPLES / "hil_hostile_bus.toml"), "--out", str(tmp_path),
+                 "--no-progress"]) == 0  # fmt: skip
+    s = json.loads((tmp_path / "hil.json").read_text())
+    assert s["frames_by_class"]["unknown"] == 1000  # 0x123 every 2 ms for 2 s
+    assert s["master_counters"]["foreign_nmt"] == 1 and s["recovered_at_s"]["2"] > 0.5
+    assert s["master_counters"]["config_tampered"] >= 1
+    assert s["master_counters"]["position_step"] == 2
