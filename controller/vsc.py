@@ -65,6 +65,7 @@ from controller.nominal import M_AA, M_AB, M_COM, M_FMAX, M_FMIN, M_IM, M_LHOME,
 from plant.config import ParameterError, require_non_negative, require_positive
 from plant.kinematics import ik_into, make_scratch, matmul43_33_into, rate_map_into, rotation_into
 from plant.ranges import Range, check_ranges
+from plant.rigid_body import gravity_torque_into, rotated_inertia_into
 
 F64 = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
@@ -228,30 +229,15 @@ def nominal_dynamics_into(
     ed0 = (-sph * cth * phd - cph * sth * thd) * qdot[0] - cph * phd * qdot[1]
     ed1 = (cph * cth * phd - sph * sth * thd) * qdot[0] - sph * phd * qdot[1]
     ed2 = -cth * thd * qdot[0]
-    # I_B = R I^m R^T
     ib = np.empty((3, 3))
-    tmp = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            acc = 0.0
-            for k in range(3):
-                acc += r[i, k] * model[M_IM + 3 * k + j]
-            tmp[i, j] = acc
-    for i in range(3):
-        for j in range(3):
-            acc = 0.0
-            for k in range(3):
-                acc += tmp[i, k] * r[j, k]
-            ib[i, j] = acc
+    rotated_inertia_into(r, model[M_IM : M_IM + 9], ib)
     w = np.empty(3)
     for i in range(3):
         w[i] = e[i, 0] * qdot[0] + e[i, 1] * qdot[1] + e[i, 2] * qdot[2]
     iw = ib @ w
-    # gravity tau_g = (R c) x (0, 0, -m g)
-    cx = r[0, 0] * model[M_COM] + r[0, 1] * model[M_COM + 1] + r[0, 2] * model[M_COM + 2]
-    cy = r[1, 0] * model[M_COM] + r[1, 1] * model[M_COM + 1] + r[1, 2] * model[M_COM + 2]
-    mg = model[M_MG]
-    tg0, tg1 = -cy * mg, cx * mg
+    tg = np.empty(3)
+    gravity_torque_into(r, model[M_COM : M_COM + 3], model[M_MG], tg)
+    tg0, tg1 = tg[0], tg[1]
     v0 = ib[0, 0] * ed0 + ib[0, 1] * ed1 + ib[0, 2] * ed2 + (w[1] * iw[2] - w[2] * iw[1]) - tg0
     v1 = ib[1, 0] * ed0 + ib[1, 1] * ed1 + ib[1, 2] * ed2 + (w[2] * iw[0] - w[0] * iw[2]) - tg1
     v2 = ib[2, 0] * ed0 + ib[2, 1] * ed1 + ib[2, 2] * ed2 + (w[0] * iw[1] - w[1] * iw[0])

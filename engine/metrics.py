@@ -26,6 +26,8 @@ import numpy as np
 from scipy.signal import welch
 
 from engine.mcap_log import RunLog
+from plant.config import ConfigError, build
+from plant.hydraulics import CylinderParams, signed_sqrt
 
 AXES = ("psi", "theta", "phi")
 CHATTER_HZ = 20.0
@@ -155,20 +157,21 @@ def _disturbance_metrics(t: np.ndarray, e: np.ndarray, t_d: float) -> dict[str, 
     return res
 
 
-def _sq(dp: np.ndarray, p_cr: float) -> np.ndarray:
-    return dp / (dp * dp + p_cr * p_cr) ** 0.25
+_signed_sqrt = np.vectorize(signed_sqrt, otypes=[np.float64])
+
+
+def _logged_cylinder(sc: dict[str, Any]) -> CylinderParams:
+    """The machine's cylinder as the log's scenario metadata records it
+    (defaults for a log that does not say)."""
+    try:
+        return build(CylinderParams, sc.get("plant", {}).get("cylinder", {}), "log metadata")
+    except ConfigError:
+        return CylinderParams()
 
 
 def _effort(log: RunLog, sc: dict[str, Any], t: np.ndarray) -> dict[str, Any]:
-    cyl = sc.get("nominal", {}).get("cylinder", {})
-    ps = float(cyl.get("supply_pressure_pa", 21e6))
-
-    kv = (
-        float(cyl.get("rated_flow_l_per_min", 40.0))
-        / 60e3
-        / np.sqrt(float(cyl.get("rated_drop_pa", 7e6)) / 2)
-    )
-    p_cr = float(cyl.get("laminar_drop_pa", 2e5))
+    cyl = _logged_cylinder(sc)
+    ps, kv, p_cr = cyl.supply_pressure_pa, cyl.valve_coefficient, cyl.laminar_drop_pa
     period = float(sc.get("period_s", np.median(np.diff(t)) if len(t) > 1 else 1e-3))
     res: dict[str, Any] = {"legs": {}}
     power = np.zeros(len(t))
@@ -180,7 +183,10 @@ def _effort(log: RunLog, sc: dict[str, Any], t: np.ndarray) -> dict[str, Any]:
         u = c["command"][: len(t)]
         y = c["spool"][: len(t)]
         pa, pb = c["p_A"][: len(t)], c["p_B"][: len(t)]
-        q_supply = np.where(y >= 0, kv * y * _sq(ps - pa, p_cr), -kv * y * _sq(ps - pb, p_cr))
+        # The supply land's flow (valve_flows: Q_A for y >= 0, -Q_B for y < 0).
+        q_supply = np.where(
+            y >= 0, kv * y * _signed_sqrt(ps - pa, p_cr), -kv * y * _signed_sqrt(ps - pb, p_cr)
+        )
         power[: len(u)] += ps * np.maximum(q_supply, 0.0)
         if len(u) >= 256:
             f, pxx = welch(u, fs=1.0 / period, nperseg=min(1024, len(u)))

@@ -129,10 +129,17 @@ class Geometry:
                 )
 
     def _check_rank_at_home(self) -> None:
-        base, plat = self.base_points, self.platform_points
-        legs = plat - base
-        units = legs / np.linalg.norm(legs, axis=1, keepdims=True)
-        jac = np.cross(plat, units)
+        # kinematics builds on this module, so it is imported here, at use.
+        from plant.kinematics import ik_into
+
+        r, b, ln, units, jac = (
+            np.eye(3),
+            np.empty((4, 3)),
+            np.empty(4),
+            np.empty((4, 3)),
+            np.empty((4, 3)),
+        )
+        ik_into(self.base_points, self.platform_points, r, b, ln, units, jac)
         sv = np.linalg.svd(jac, compute_uv=False)
         if sv[-1] < _MIN_INVERSE_CONDITION * sv[0]:
             raise ParameterError(

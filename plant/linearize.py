@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 
 from plant.kinematics import jacobian, jacobian_rates, leg_lengths
 from plant.model import INPUT_NAMES, N_INPUTS, N_STATES, S_Q, STATE_NAMES, Plant
+from plant.rigid_body import rotated_inertia_into
 
 F64 = NDArray[np.float64]
 
@@ -114,8 +115,8 @@ def closed_form_modes(plant: Plant, q: F64 | None = None) -> ClosedFormModes:
     cfg = plant.config
     x = leg_lengths(cfg.geometry, q) - leg_lengths(cfg.geometry, np.zeros(3))
     k = np.array([cfg.cylinder.stiffness_n_per_m(float(xi)) for xi in x])
-    r = rotation_matrix(q)
-    m = r @ cfg.payload.inertia_matrix @ r.T
+    m = np.empty((3, 3))
+    rotated_inertia_into(rotation_matrix(q), cfg.payload.inertia_matrix.ravel(), m)
     jac = jacobian(cfg.geometry, q)
     mobility = jac @ np.linalg.solve(m, jac.T)
     m_eq = 1.0 / np.diag(mobility)

@@ -53,7 +53,7 @@ from plant.kinematics import (
     rotation_into,
 )
 from plant.params import PlantConfig
-from plant.rigid_body import GRAVITY_M_PER_S2
+from plant.rigid_body import GRAVITY_M_PER_S2, gravity_torque_into
 from plant.sensors import N_MEASUREMENTS, N_NOISE, measure_into, pack_sensor_params
 
 F64 = NDArray[np.float64]
@@ -186,12 +186,10 @@ def plant_derivatives_into(
         ty += jac[i, 1] * f
         tz += jac[i, 2] * f
 
-    # Gravity: (R c) x (0, 0, -m g)
-    cx = r[0, 0] * p[C_COM] + r[0, 1] * p[C_COM + 1] + r[0, 2] * p[C_COM + 2]
-    cy = r[1, 0] * p[C_COM] + r[1, 1] * p[C_COM + 1] + r[1, 2] * p[C_COM + 2]
-    mg = p[C_MG]
-    tx += -cy * mg
-    ty += cx * mg
+    tg = scratch[8]  # a free 3-vector of the scratch set
+    gravity_torque_into(r, p[C_COM : C_COM + 3], p[C_MG], tg)
+    tx += tg[0]
+    ty += tg[1]
 
     # omega in the moving frame, I^m omega_m, back to the fixed frame.
     wmx = r[0, 0] * wx + r[1, 0] * wy + r[2, 0] * wz
@@ -498,15 +496,14 @@ class Plant:
         return u
 
     def outputs(self, x: F64) -> PlantOutputs:
-        from plant.kinematics import inverse_kinematics
-
-        legs = inverse_kinematics(self.config.geometry, x[S_Q : S_Q + 3])
+        legs = np.empty(8)
+        self.leg_motion_into(x, legs)
         c = self.config.cylinder
         return PlantOutputs(
             q=x[S_Q : S_Q + 3].copy(),
             omega=x[S_W : S_W + 3].copy(),
-            piston_position=legs.lengths - self._home_lengths,
-            piston_velocity=legs.jacobian @ x[S_W : S_W + 3],
+            piston_position=legs[0:4],
+            piston_velocity=legs[4:8],
             p_a=x[S_PA : S_PA + 4].copy(),
             p_b=x[S_PB : S_PB + 4].copy(),
             spool=x[S_Y : S_Y + 4].copy(),

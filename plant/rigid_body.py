@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
+from numba import njit
 
 from plant.config import ParameterError, require_finite, require_positive
 from plant.ranges import Range, check_ranges
@@ -54,8 +55,40 @@ class Payload:
         return np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
 
 
+@njit(cache=True)
+def gravity_torque_into(r: np.ndarray, com_m: np.ndarray, mg: float, out: np.ndarray) -> None:
+    """(R c) x (0, 0, -m g), the gravity torque about O in the fixed frame, N m.
+
+    ``r`` (3, 3) the rotation, ``com_m`` (3,) the centre of mass in the moving
+    frame (m), ``mg`` the weight (N); writes ``out`` (3,).
+    """
+    cx = r[0, 0] * com_m[0] + r[0, 1] * com_m[1] + r[0, 2] * com_m[2]
+    cy = r[1, 0] * com_m[0] + r[1, 1] * com_m[1] + r[1, 2] * com_m[2]
+    out[0] = -cy * mg
+    out[1] = cx * mg
+    out[2] = 0.0
+
+
+@njit(cache=True)
+def rotated_inertia_into(r: np.ndarray, inertia_m: np.ndarray, out: np.ndarray) -> None:
+    """I_B = R I^m R^T (3, 3), kg m^2; ``inertia_m`` is I^m flattened row-major (9,)."""
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                rik = r[i, k]
+                for m in range(3):
+                    acc += rik * inertia_m[3 * k + m] * r[j, m]
+            out[i, j] = acc
+
+
 def gravity_torque(payload: Payload, r: np.ndarray) -> np.ndarray:
-    """(R c) x (m g) about O in the fixed frame, for rotation matrix r (..., 3, 3)."""
-    c = np.einsum("...ij,j->...i", r, np.asarray(payload.com_m))
-    g = np.array([0.0, 0.0, -payload.mass_kg * GRAVITY_M_PER_S2])
-    return np.cross(c, g)
+    """(R c) x (m g) about O in the fixed frame for rotation matrices r (..., 3, 3)."""
+    rr = np.asarray(r, dtype=np.float64)
+    flat = rr.reshape(-1, 3, 3)
+    out = np.empty((flat.shape[0], 3))
+    com = np.asarray(payload.com_m, dtype=np.float64)
+    mg = payload.mass_kg * GRAVITY_M_PER_S2
+    for k in range(flat.shape[0]):
+        gravity_torque_into(np.ascontiguousarray(flat[k]), com, mg, out[k])
+    return out.reshape(rr.shape[:-1])

@@ -135,6 +135,10 @@ def test_a_full_disk_during_the_run_is_one_line_and_exit_1(tmp_path):
     scen = tmp_path / "long.toml"
     scen.write_text("duration_s = 20.0\n")
     out = tmp_path / "out"
+    # Compile the kernels first: under the limit numba could not write its cache.
+    warm = tmp_path / "warm.toml"
+    warm.write_text("duration_s = 0.05\n")
+    assert main(["run", str(warm), "--out", str(tmp_path / "warm"), "--no-progress"]) == 0
     code = (
         "import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
         "resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, 300_000)); "
