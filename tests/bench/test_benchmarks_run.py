@@ -22,7 +22,8 @@ LINE = re.compile(r"^[a-z0-9_.]+: [-+0-9.eE]+( \S+)?$")
     ("script", "args"),
     [("indices.py", ["--loop-poses", "200", "--repeats", "1"]),
      ("plant.py", ["--duration", "0.02", "--repeats", "1"]),
-     ("can_fuzz.py", [])],
+     ("can_fuzz.py", []),
+     ("hostile_inputs.py", ["--cases", "40"])],
 )  # fmt: skip
 def test_benchmark_prints_figures(script, args):
     proc = subprocess.run(

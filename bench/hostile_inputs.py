@@ -1,0 +1,216 @@
+"""Hostile inputs against the loaders and the command line, counted by outcome.
+
+Generates (seeded) scenario files, CSV trajectories, special files and CLI
+flag values, feeds each to the loader or to ``hvsc`` and classifies what
+happened: a clean error naming the problem, a traceback (any other
+exception, or more than one line on stderr), a hang (no answer within the
+time limit), a wrong acceptance (accepted although a value lies outside the
+physical ranges of docs/parameters.md, the oracle here), or accepted and
+sane. Prints ``category.outcome: count`` lines, the total of bad outcomes
+last. Runs against older checkouts too (it finds the loader where it was).
+
+Run: python bench/hostile_inputs.py [--cases N]
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
+
+import argparse  # noqa: E402
+import random  # noqa: E402
+import resource  # noqa: E402
+import signal  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
+from collections import Counter  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+try:
+    from engine.scenario import load_scenario
+except ImportError:  # an older checkout
+    from hvsc.scenario import load_scenario  # type: ignore[no-redef]
+from controller.reference import CsvTrajectory  # noqa: E402
+from plant.config import ConfigError, ParameterError  # noqa: E402
+
+KEYS = {
+    "": ["duration_s", "seed", "period_s", "controller"],
+    "reference": ["kind", "amplitude_deg", "frequency_hz", "offset_deg", "ramp_s"],
+    "plant.payload": ["mass_kg", "com_m"],
+    "plant.cylinder": ["bore_m", "rod_m", "stroke_m", "bulk_modulus_pa", "supply_pressure_pa",
+                       "relief_pressure_pa", "spool_frequency_hz", "rated_flow_l_per_min"],
+    "plant.sensors": ["position_resolution_m", "pressure_noise_pa", "spool_noise"],
+    "plant.simulation": ["step_s"],
+    "vsc": ["lambda_per_s", "boundary_layer_rad_s", "derivative_cutoff_hz"],
+    "disturbance": ["torque_step_nm", "torque_step_time_s"],
+    "fault": ["leg", "time_s", "valve"],
+    "hil": ["rate_hz", "bitrate"],
+}  # fmt: skip
+VECTOR_KEYS = {"amplitude_deg", "frequency_hz", "offset_deg", "com_m", "lambda_per_s",
+               "boundary_layer_rad_s", "torque_step_nm"}  # fmt: skip
+# The physical ranges (docs/parameters.md) as the oracle for "absurd".
+ABSURD = {
+    "duration_s": (1e-3, 3600), "period_s": (1e-4, 0.02), "mass_kg": (1, 1e5),
+    "com_m": (-5, 5), "bore_m": (0.005, 1), "rod_m": (0.002, 0.9), "stroke_m": (0.005, 5),
+    "bulk_modulus_pa": (1e8, 3e9), "supply_pressure_pa": (1e6, 70e6),
+    "relief_pressure_pa": (1.1e6, 80e6), "spool_frequency_hz": (1, 1000),
+    "rated_flow_l_per_min": (0.1, 5000), "position_resolution_m": (0, 1e-3),
+    "pressure_noise_pa": (0, 1e6), "spool_noise": (0, 0.1), "step_s": (1e-6, 2e-3),
+    "amplitude_deg": (0, 90), "frequency_hz": (0, 20), "offset_deg": (-90, 90),
+    "ramp_s": (0, 600), "lambda_per_s": (0.01, 1e4), "boundary_layer_rad_s": (1e-6, 100),
+    "derivative_cutoff_hz": (0.1, 5000), "torque_step_nm": (-1e6, 1e6),
+    "torque_step_time_s": (0, 3600), "time_s": (0, 3600), "rate_hz": (1, 5000),
+    "bitrate": (1e4, 1e6),
+}  # fmt: skip
+NUMBERS = [0, -1, 1e-300, 1e308, -1e308, 1e-9, 1e9, 0.5, 2.5, 100, 1e-4, 3, 1e6, 150.0]
+TIME_LIMIT_S = 5
+
+
+class Hang(Exception):
+    pass
+
+
+def _alarm(signum, frame):  # noqa: ANN001
+    raise Hang()
+
+
+def value(rng: random.Random, key: str) -> object:
+    r = rng.random()
+    if key in VECTOR_KEYS and r < 0.7:
+        return [rng.choice(NUMBERS) for _ in range(rng.choice([3, 3, 3, 2]))]
+    if r < 0.8:
+        return rng.choice(NUMBERS)
+    return rng.choice(["x", True, "sine", "float", [1, 2]])
+
+
+def literal(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, list):
+        return "[" + ", ".join(literal(x) for x in v) + "]"
+    return repr(v)
+
+
+def scenario_text(rng: random.Random) -> tuple[str, bool]:
+    """A scenario and whether it holds a value outside the physical ranges."""
+    lines, absurd = [], False
+    for table in rng.sample(sorted(KEYS), rng.randint(1, 3)):
+        if table:
+            lines.append(f"[{table}]")
+        for key in rng.sample(KEYS[table], rng.randint(1, min(2, len(KEYS[table])))):
+            v = value(rng, key)
+            lines.append(f"{key} = {literal(v)}")
+            lo, hi = ABSURD.get(key, (-1e300, 1e300))
+            items = v if isinstance(v, list) else [v]
+            if any(isinstance(x, int | float) and not isinstance(x, bool) and not lo <= x <= hi
+                   for x in items):  # fmt: skip
+                absurd = True
+    return "\n".join(lines) + "\n", absurd
+
+
+def classify(call, absurd: bool = False) -> str:  # noqa: ANN001
+    signal.signal(signal.SIGALRM, _alarm)
+    try:
+        try:
+            signal.alarm(TIME_LIMIT_S)
+            call()
+        finally:
+            signal.alarm(0)
+    except Hang:
+        return "hang"
+    except (ConfigError, ParameterError) as exc:
+        return "clean_error" if "\n" not in str(exc) else "traceback"
+    except BaseException:  # MemoryError, RecursionError, ... all count
+        return "traceback"
+    return "wrong_acceptance" if absurd else "accepted_sane"
+
+
+def cli(args: list[str], timeout: float = 120) -> str:
+    code = "import sys; from hvsc.cli import main; sys.exit(main())"
+    try:
+        proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
+                              timeout=timeout)  # fmt: skip
+    except subprocess.TimeoutExpired:
+        return "hang"
+    err = [x for x in proc.stderr.splitlines() if x.strip() and "warning" not in x]
+    if "Traceback" in proc.stderr or len(err) > 1:
+        return "traceback"
+    if proc.returncode == 0:
+        return "accepted"
+    return "clean_error"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cases", type=int, default=1000)
+    ap.add_argument("--cli", action="store_true", help="also the (slow) command-line cases")
+    args = ap.parse_args()
+    resource.setrlimit(resource.RLIMIT_AS, (6 * 2**30, 6 * 2**30))  # /dev/zero must not eat RAM
+    rng = random.Random(20261214)
+    counts: Counter[str] = Counter()
+    tmp = Path(tempfile.mkdtemp(prefix="hvsc-hostile-"))
+    for k in range(args.cases):
+        text, absurd = scenario_text(rng)
+        p = tmp / f"s{k}.toml"
+        p.write_text(text)
+        counts["scenario." + classify(lambda p=p: load_scenario(p), absurd)] += 1
+    for k in range(args.cases // 2):
+        rows = [
+            ",".join(
+                rng.choice(["0", "1", "2.5", "x", "nan", "-1", "4", "1e308", ""])
+                for _ in range(rng.choice([3, 4, 4, 5]))
+            )
+            for _ in range(rng.randint(0, 6))
+        ]
+        typo = rng.random() < 0.3
+        if typo:  # a typo or BOM header before good rows: taking it silently drops a line
+            header = rng.choice(["\ufefftime,psi,theta,phi", "tme_s,psi_deg,theta_deg,phi_deg"])
+            rows = [header, "0,0,0,0", "1,0.5,0,0", "2,0,0,1"]
+        p = tmp / f"t{k}.csv"
+        p.write_text("\n".join(rows))
+        counts["csv." + classify(lambda p=p: CsvTrajectory.load(p), typo)] += 1
+    fifo = tmp / "fifo.toml"
+    os.mkfifo(fifo)
+    deep = tmp / "deep.toml"
+    deep.write_text("x = " + "[" * 100_000 + "]" * 100_000 + "\n")
+    utf = tmp / "utf.toml"
+    utf.write_bytes(b"duration_s = 2.0\n# caf\xe9\n")
+    special = {"fifo": fifo, "dev_zero": Path("/dev/zero"), "folder": tmp, "deep": deep,
+               "bad_utf8": utf, "nul": str(tmp / "a\0b.toml")}  # fmt: skip
+    for _name, path in special.items():
+        counts["special_files." + classify(lambda path=path: load_scenario(path))] += 1
+    if args.cli:
+        short = tmp / "short.toml"
+        short.write_text("duration_s = 0.2\n")
+        f = tmp / "afile"
+        f.write_text("x")
+        flag_cases = [
+            ["hil", "--rate", "0"], ["hil", "--rate", "10000"], ["hil", "--duration", "0"],
+            ["hil", "--bus", "nonsense"], ["hil", "--bus", "socketcan:"],
+            ["hil", "--bus", "socketcan:doesnotexist"], ["run", str(short), "--out", ""],
+            ["run", str(short), "--out", str(f)], ["run", str(short), "--out", "/proc/x"],
+            ["run", "--controller", "lqr"], ["report", str(f)],
+        ]  # fmt: skip
+        for case in flag_cases:
+            if case[0] == "hil" and "--duration" not in case:
+                case = [*case, "--duration", "0.1"]
+            if "--out" not in case:
+                case = [*case, "--out", str(tmp / "o")]
+            outcome = cli([*case, "--no-progress"] if case[0] in ("run", "hil") else case)
+            # Each of these is bad input: running and exiting 0 is a wrong acceptance.
+            counts[
+                "cli_flags_outputs." + ("wrong_acceptance" if outcome == "accepted" else outcome)
+            ] += 1
+    for key in sorted(counts):
+        print(f"{key}: {counts[key]} inputs")
+    bad = sum(v for k, v in counts.items() if k.endswith(("traceback", "hang", "wrong_acceptance")))
+    print(f"bad_outcomes: {bad} of {sum(counts.values())} inputs")
+
+
+if __name__ == "__main__":
+    main()
