@@ -209,7 +209,8 @@ def main() -> None:
     for key in sorted(counts):
         print(f"{key}: {counts[key]} inputs")
     bad = sum(v for k, v in counts.items() if k.endswith(("traceback", "hang", "wrong_acceptance")))
-    print(f"bad_outcomes: {bad} of {sum(counts.values())} inputs")
+    print(f"inputs_total: {sum(counts.values())} inputs")
+    print(f"bad_outcomes: {bad} inputs")
 
 
 if __name__ == "__main__":
