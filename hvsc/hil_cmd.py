@@ -158,6 +158,8 @@ def run_hil(args: argparse.Namespace) -> int:
             summary["candump_frames"] = write_candump(
                 records, out / "frames.log", channel, log.epoch_ns / 1e9
             )
+        if summary:
+            log.add_metadata("hil_summary", {"json": json.dumps(summary, default=float)})
     finally:
         try:
             log.close()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import html
 import json
 from pathlib import Path
@@ -11,7 +12,8 @@ import numpy as np
 
 from engine.mcap_log import RunLog
 from engine.metrics import AXES, MIN_PRESSURE_TARGET_PA, compute_metrics
-from hvsc.outputs import write_atomic, write_text_atomic
+from hvsc.outputs import write_text_atomic
+from hvsc.run_plots import overlay, plot_run
 
 
 def _fmt(v: Any, digits: int = 4) -> str:
@@ -45,7 +47,17 @@ def _html_table(table: list[list[str]]) -> str:
 
 
 def run_label(log: RunLog, m: dict[str, Any]) -> str:
-    return f"{m.get('controller', '?')} ({log.path.stem})"
+    """Controller, scenario file and log: what a legend needs to tell runs apart."""
+    scenario = Path(log.metadata.get("run", {}).get("scenario_file", "") or "?").stem
+    return f"{m.get('controller', '?')} / {scenario} ({log.path.parent.name}/{log.path.name})"
+
+
+def _img(path: Path) -> str:
+    """An <img> with the PNG embedded, so that report.html is one self-contained file."""
+    data = base64.b64encode(path.read_bytes()).decode()
+    alt = html.escape(path.stem.replace("_", " "))
+    img = f'<img src="data:image/png;base64,{data}" alt="{alt}">'
+    return f"<figure>{img}<figcaption>{alt}</figcaption></figure>"
 
 
 def sections(m: dict[str, Any]) -> list[tuple[str, list[list[str]]]]:
@@ -199,7 +211,11 @@ def targets(m: dict[str, Any]) -> list[list[str]]:
         pct = m.get(axis, {}).get("rms_error_pct_of_amplitude")
         if pct is not None:
             rows.append(
-                [f"RMS error {axis} <= 1 % of amplitude", _fmt(pct), "yes" if pct <= 1 else "no"]
+                [
+                    f"RMS error {axis} <= 1 % of amplitude",
+                    f"{_fmt(pct)} %",
+                    "yes" if pct <= 1 else "no",
+                ]
             )
     sat = m.get("allocation", {}).get("saturation_count")
     if sat is not None:
@@ -233,89 +249,6 @@ def comparison(labels: list[str], ms: list[dict[str, Any]]) -> list[list[str]]:
     return _table(header, rows)
 
 
-def plot_run(log: RunLog, out: Path, prefix: str = "") -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    paths: list[Path] = []
-    st, rf = log.channels["/platform/state"], log.channels["/platform/reference"]
-    n = min(len(st.get("t", [])), len(rf.get("t", [])))
-    if n == 0:
-        return paths
-    t = st["t"][:n]
-    q, qd = np.degrees(st["q"][:n]), np.degrees(rf["q_d"][:n])
-
-    def save(fig: Any, name: str) -> None:
-        p = out / f"{prefix}{name}.png"
-        try:
-            write_atomic(p, lambda tmp: fig.savefig(tmp, dpi=100, format="png"))
-        finally:
-            plt.close(fig)
-        paths.append(p)
-
-    fig, axs = plt.subplots(3, 1, figsize=(9, 7), sharex=True, constrained_layout=True)
-    for i, ax in enumerate(axs):
-        ax.plot(t, qd[:, i], "k--", lw=1, label="reference")
-        ax.plot(t, q[:, i], lw=1, label="platform")
-        ax.set_ylabel(f"{AXES[i]} [deg]")
-        ax.grid(alpha=0.3)
-    axs[0].legend(loc="upper right")
-    axs[-1].set_xlabel("time [s]")
-    axs[0].set_title("Tracking")
-    save(fig, "tracking")
-
-    fig, ax = plt.subplots(figsize=(9, 4), constrained_layout=True)
-    for i in range(3):
-        ax.plot(t, q[:, i] - qd[:, i], lw=1, label=AXES[i])
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("error q - q_d [deg]")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    ax.set_title("Tracking error")
-    save(fig, "error")
-
-    a = log.channels.get("/allocation/forces", {})
-    if a:
-        fig, axs = plt.subplots(4, 1, figsize=(9, 8), sharex=True, constrained_layout=True)
-        for i, ax in enumerate(axs):
-            ax.plot(a["t"], a["f_desired"][:, i] / 1e3, "k--", lw=1, label="desired")
-            ax.plot(a["t"], a["f_measured"][:, i] / 1e3, lw=1, label="measured")
-            ax.set_ylabel(f"leg {i + 1} [kN]")
-            ax.grid(alpha=0.3)
-        axs[0].legend(loc="upper right")
-        axs[0].set_title("Leg forces (allocation)")
-        axs[-1].set_xlabel("time [s]")
-        save(fig, "forces")
-
-    fig, axs = plt.subplots(4, 1, figsize=(9, 8), sharex=True, constrained_layout=True)
-    for i, ax in enumerate(axs):
-        c = log.channels.get(f"/cylinder/{i + 1}", {})
-        if c:
-            ax.plot(c["t"], c["p_A"] / 1e6, lw=1, label="p_A")
-            ax.plot(c["t"], c["p_B"] / 1e6, lw=1, label="p_B")
-        ax.set_ylabel(f"leg {i + 1} [MPa]")
-        ax.grid(alpha=0.3)
-    axs[0].legend(loc="upper right")
-    axs[0].set_title("Chamber pressures")
-    axs[-1].set_xlabel("time [s]")
-    save(fig, "pressures")
-
-    s = log.channels.get("/controller/sliding_surface", {})
-    if s:
-        fig, ax = plt.subplots(figsize=(9, 4), constrained_layout=True)
-        for i in range(3):
-            ax.plot(s["t"], s["s"][:, i], lw=1, label=AXES[i])
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel("s = edot + Lambda e [rad/s]")
-        ax.grid(alpha=0.3)
-        ax.legend()
-        ax.set_title("Sliding surface")
-        save(fig, "sliding_surface")
-    return paths
-
-
 def write_report(logs: list[RunLog], out: Path) -> dict[str, Any]:
     """Write metrics.json, report.md, report.html and plots; returns the metrics."""
     out.mkdir(parents=True, exist_ok=True)
@@ -325,19 +258,24 @@ def write_report(logs: list[RunLog], out: Path) -> dict[str, Any]:
     body = ["<h1>Tracking-error report</h1>"]
     if len(logs) > 1:
         cmp = comparison(labels, ms)
-        md += ["## Comparison", "", _md(cmp), ""]
-        body += ["<h2>Comparison</h2>", _html_table(cmp)]
+        overlays = overlay(logs, labels, out)
+        md += ["## Comparison", "", _md(cmp), ""] + [f"![{p.stem}]({p.name})" for p in overlays]
+        md += [""]
+        body += ["<h2>Comparison</h2>", _html_table(cmp)] + [_img(p) for p in overlays]
     for k, (log, m, lab) in enumerate(zip(logs, ms, labels, strict=True)):
         prefix = f"run{k + 1}_" if len(logs) > 1 else ""
-        plots = plot_run(log, out, prefix)
+        plots = plot_run(log, out, m, prefix)
         run = log.metadata.get("run", {})
         head = f"## Run: {lab}"
-        info = (
-            f"log `{log.path}`, {m['log']['cycles']} cycles, "
-            f"{m['log']['duration_s']:.3f} s, software {run.get('software_version', '?')}"
+        facts = (
+            f"{m['log']['cycles']} cycles, {m['log']['duration_s']:.3f} s, "
+            f"software {run.get('software_version', '?')}"
         )
-        md += [head, "", info, ""]
-        body += [f"<h2>{html.escape(head[3:])}</h2>", f"<p>{html.escape(info)}</p>"]
+        md += [head, "", f"log `{log.path}`, {facts}", ""]
+        body += [
+            f"<h2>{html.escape(head[3:])}</h2>",
+            f"<p>log <code>{html.escape(str(log.path))}</code>, {html.escape(facts)}</p>",
+        ]
         if log.truncated:
             note = "The log ends early (run interrupted): metrics cover the part that was written."
             md += [f"> {note}", ""]
@@ -349,12 +287,13 @@ def write_report(logs: list[RunLog], out: Path) -> dict[str, Any]:
             md += [f"### {title}", "", _md(table), ""]
             body += [f"<h3>{html.escape(title)}</h3>", _html_table(table)]
         md += [f"![{p.stem}]({p.name})" for p in plots] + [""]
-        body += [f'<p><img src="{html.escape(p.name)}" alt="{p.stem}"></p>' for p in plots]
+        body += [_img(p) for p in plots]
     write_text_atomic(out / "report.md", "\n".join(md))
     style = (
         "body{font-family:sans-serif;max-width:1000px;margin:auto}table{border-collapse:"
         "collapse;margin:8px 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}"
-        "img{max-width:100%}"
+        "img{max-width:100%}figure{margin:12px 0}figcaption{font-size:80%;color:#555}"
+        "code{background:#f3f3f3;padding:1px 4px}"
     )
     write_text_atomic(
         out / "report.html",

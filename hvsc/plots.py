@@ -1,0 +1,135 @@
+"""Plot helpers every report uses: the run's events as labelled vertical
+lines, target bands, limit lines, per-run colours for overlays, and saving.
+
+Events come from the log alone: the disturbance and the drive fault of the
+scenario (metadata), structure changes and drive losses and recoveries
+(from the /controller/sliding_surface channel's ``mode`` and ``health``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from engine.mcap_log import RunLog  # noqa: E402
+from engine.metrics import scenario_of  # noqa: E402
+from hvsc.outputs import save_png  # noqa: E402
+
+MODE_LABELS = {0: "four legs", 1: "three legs", 2: "safe hold"}
+EVENT_COLOURS = {
+    "disturbance": "tab:purple",
+    "fault": "tab:red",
+    "mode": "tab:orange",
+    "lost": "tab:red",
+    "recovered": "tab:green",
+}
+RUN_COLOURS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+
+
+@dataclass(frozen=True)
+class Event:
+    t: float
+    kind: str  # disturbance, fault, mode, lost, recovered
+    label: str
+
+
+def run_events(log: RunLog) -> list[Event]:
+    """Every event of a run worth a vertical line, in time order."""
+    sc = scenario_of(log)
+    ev: list[Event] = []
+    dist = sc.get("disturbance", {})
+    if any(abs(v) > 0 for v in dist.get("torque_step_nm", [])):
+        tau = ", ".join(f"{v:g}" for v in dist["torque_step_nm"])
+        ev.append(
+            Event(float(dist["torque_step_time_s"]), "disturbance", f"torque step [{tau}] N m")
+        )
+    fault = sc.get("fault", {})
+    if fault.get("leg"):
+        ev.append(
+            Event(float(fault["time_s"]), "fault", f"leg {fault['leg']} fails ({fault['valve']})")
+        )
+    s = log.channels.get("/controller/sliding_surface", {})
+    if s and "mode" in s:
+        t, mode = s["t"], s["mode"].astype(int)
+        for k in np.flatnonzero(np.diff(mode)) + 1:
+            ev.append(Event(float(t[k]), "mode", MODE_LABELS.get(int(mode[k]), f"mode {mode[k]}")))
+        if "health" in s:
+            h = s["health"] > 0
+            for leg in range(h.shape[1]):
+                d = np.diff(h[:, leg].astype(int))
+                for k in np.flatnonzero(d < 0) + 1:
+                    ev.append(Event(float(t[k]), "lost", f"drive {leg + 1} lost"))
+                for k in np.flatnonzero(d > 0) + 1:
+                    ev.append(Event(float(t[k]), "recovered", f"drive {leg + 1} back"))
+    t_run = log.channels.get("/platform/state", {}).get("t")
+    if t_run is not None and len(t_run):
+        ev = [e for e in ev if t_run[0] <= e.t <= t_run[-1]]
+    return sorted(ev, key=lambda e: e.t)
+
+
+def _merged(events: list[Event], within_s: float = 0.01) -> list[Event]:
+    """Events at (nearly) the same time under one label, so that labels do not overlap."""
+    out: list[Event] = []
+    for e in events:
+        if out and e.t - out[-1].t <= within_s:
+            out[-1] = Event(out[-1].t, out[-1].kind, f"{out[-1].label}; {e.label}")
+        else:
+            out.append(e)
+    return out
+
+
+def mark_events(axes: Any, events: list[Event], label_top: bool = True) -> None:
+    """Vertical lines at the events on every axis; labels on the first."""
+    axs = list(np.atleast_1d(axes).ravel())
+    for e in _merged(events)[:40]:  # a flapping drive would bury the plot
+        for ax in axs:
+            ax.axvline(e.t, color=EVENT_COLOURS.get(e.kind, "grey"), lw=0.9, ls=":", zorder=0)
+        if label_top and axs:
+            ax0 = axs[0]
+            ax0.annotate(
+                e.label,
+                (e.t, 1.0),
+                xycoords=("data", "axes fraction"),
+                rotation=90,
+                va="top",
+                ha="right",
+                fontsize=7,
+                color=EVENT_COLOURS.get(e.kind, "grey"),
+            )
+
+
+def band(ax: Any, half_width: float, label: str) -> None:
+    """A shaded target band +-half_width about zero."""
+    ax.axhspan(-half_width, half_width, color="tab:green", alpha=0.12, lw=0, label=label)
+
+
+def limit(ax: Any, y: float, label: str, colour: str = "grey") -> None:
+    ax.axhline(y, color=colour, lw=0.8, ls="--", label=label)
+
+
+def figure(rows: int, height: float = 2.2, width: float = 9.0) -> tuple[Any, Any]:
+    return plt.subplots(
+        rows,
+        1,
+        figsize=(width, 0.6 + height * rows),
+        sharex=True,
+        constrained_layout=True,
+        squeeze=False,
+    )
+
+
+def finish(fig: Any, axs: Any, title: str, path: Path) -> Path:
+    axs = np.atleast_1d(axs).ravel()
+    axs[0].set_title(title)
+    axs[-1].set_xlabel("time [s]")
+    for ax in axs:
+        ax.grid(alpha=0.3)
+    save_png(fig, path, dpi=100)
+    return path
