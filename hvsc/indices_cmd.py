@@ -7,6 +7,7 @@ import csv
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -56,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     stages = ["table rows", "grid statistics", *[f"map theta={t:g}" for t in MAP_THETAS_DEG]]
     rows: list[TableRow] = []
     stats: dict[str, object] = {}
-    maps: list[Path] = []
+    slices = []
     for stage in progress(stages, desc="indices"):
         if stage == "table rows":
             rows = [
@@ -67,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
             stats = grid_statistics(cfg, args.step)
         else:
             theta = float(stage.split("=")[1])
-            maps.append(write_map(cfg, theta, args.step, out))
+            slices.append(evaluate_slice(cfg.geometry, cfg.workspace, "theta", theta, args.step))
+    maps = write_maps(slices, out)
     write_csv(rows, out / "tables.csv")
     md = markdown_table(rows)
     write_text_atomic(out / "tables.md", md)
@@ -147,26 +149,49 @@ def grid_statistics(cfg: PlantConfig, step_deg: float) -> dict[str, object]:
     return stats
 
 
-def write_map(cfg: PlantConfig, theta_deg: float, step_deg: float, out: Path) -> Path:
+def write_maps(slices: list[Any], out: Path) -> list[Path]:
+    """One map per pitch slice, all on the same colour scale per index (so that
+    the slices compare), with contour lines and the spread about the mean in
+    each panel's title (so that a 1 % variation does not look dramatic)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    s = evaluate_slice(cfg.geometry, cfg.workspace, "theta", theta_deg, step_deg)
-    psi, phi = s.values_deg
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.3), constrained_layout=True)
     panels = (
-        (s.indices.load_max, "load capacity $\\sigma_{max}(G)$ [m]", "viridis"),
-        (s.indices.drive, "driving performance $Q=\\sqrt{\\det J^TJ}$ [m$^3$]", "plasma"),
+        ("load_max", "load capacity $\\sigma_{max}(G)$ [m]", "viridis"),
+        ("drive", "driving performance $Q=\\sqrt{\\det J^TJ}$ [m$^3$]", "plasma"),
     )
-    for ax, (val, title, cmap) in zip(axes, panels, strict=True):
-        mesh = ax.pcolormesh(psi, phi, val.T, shading="auto", cmap=cmap)
-        fig.colorbar(mesh, ax=ax)
-        ax.set_xlabel("roll $\\psi$ [deg]")
-        ax.set_ylabel("yaw $\\phi$ [deg]")
-        ax.set_title(title)
-    fig.suptitle(f"4-SPS/S performance indices at pitch $\\theta$ = {theta_deg:g} deg")
-    path = out / f"indices_theta_{theta_deg:g}.png"
-    save_png(fig, path)
-    return path
+    limits = {
+        name: (
+            min(float(getattr(s.indices, name).min()) for s in slices),
+            max(float(getattr(s.indices, name).max()) for s in slices),
+        )
+        for name, _, _ in panels
+    }
+    paths = []
+    for s in slices:
+        psi, phi = s.values_deg
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4.3), constrained_layout=True)
+        for ax, (name, title, cmap) in zip(axes, panels, strict=True):
+            val = getattr(s.indices, name)
+            lo, hi = limits[name]
+            mesh = ax.pcolormesh(psi, phi, val.T, shading="auto", cmap=cmap, vmin=lo, vmax=hi)
+            levels = np.linspace(lo, hi, 9)[1:-1]
+            cs = ax.contour(psi, phi, val.T, levels=levels, colors="k", linewidths=0.6)
+            ax.clabel(cs, fontsize=7, fmt="%.4g")
+            fig.colorbar(mesh, ax=ax)
+            spread = 100 * (val.max() - val.min()) / val.mean()
+            ax.set_xlabel("roll $\\psi$ [deg]")
+            ax.set_ylabel("yaw $\\phi$ [deg]")
+            ax.set_title(
+                f"{title}\nrange {val.min():.5g}..{val.max():.5g} ({spread:.2g} % of mean)"
+            )
+        fig.suptitle(
+            f"4-SPS/S performance indices at pitch $\\theta$ = {s.fixed_deg:g} deg "
+            "(colour scale shared by the three pitch slices)"
+        )
+        path = out / f"indices_theta_{s.fixed_deg:g}.png"
+        save_png(fig, path)
+        paths.append(path)
+    return paths
