@@ -248,6 +248,19 @@ def _allocation(log: RunLog) -> dict[str, Any]:
             {"time_s": float(t[k + 1]), "mode": int(mode[k + 1])} for k in changes[:20]
         ],
         "fk_residual_max_m": float(s["fk_residual"].max()) if "fk_residual" in s else None,
+        "force_loop": _force_loop(a),
+    }
+
+
+def _force_loop(a: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """Measured minus desired leg force per leg, mean and RMS, kN (the inner loop's offset)."""
+    err = (a["f_measured"] - a["f_desired"]) / 1e3
+    return {
+        str(i + 1): {
+            "mean_error_kn": float(err[:, i].mean()),
+            "rms_error_kn": float(np.sqrt(np.mean(err[:, i] ** 2))),
+        }
+        for i in range(err.shape[1])
     }
 
 

@@ -139,6 +139,7 @@ def sections(m: dict[str, Any]) -> list[tuple[str, list[list[str]]]]:
         )
     eff, pr = m.get("effort", {}), m.get("pressures", {})
     rows = []
+    fl = m.get("allocation", {}).get("force_loop", {})
     for leg in ("1", "2", "3", "4"):
         if leg in eff.get("legs", {}):
             e, p = eff["legs"][leg], pr["legs"][leg]
@@ -147,6 +148,8 @@ def sections(m: dict[str, Any]) -> list[tuple[str, list[list[str]]]]:
                     leg,
                     e["command_rms"],
                     e["chattering_index"],
+                    fl.get(leg, {}).get("mean_error_kn"),
+                    fl.get(leg, {}).get("rms_error_kn"),
                     p["p_A_min_mpa"],
                     p["p_A_max_mpa"],
                     p["p_B_min_mpa"],
@@ -161,6 +164,8 @@ def sections(m: dict[str, Any]) -> list[tuple[str, list[list[str]]]]:
                     "leg",
                     "valve command RMS",
                     "chattering index (>20 Hz power)",
+                    "force-loop error mean [kN]",
+                    "force-loop error RMS [kN]",
                     "p_A min [MPa]",
                     "p_A max [MPa]",
                     "p_B min [MPa]",

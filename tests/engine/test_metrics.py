@@ -100,3 +100,19 @@ def test_chattering_index_sees_only_high_frequency(tmp_path):
     assert legs["1"]["chattering_index"] < 1e-5
     assert legs["2"]["chattering_index"] == pytest.approx(0.005, rel=0.05)
     assert legs["2"]["command_rms"] == pytest.approx(0.1 / np.sqrt(2), rel=1e-3)
+
+
+def test_force_loop_error_is_measured_minus_desired_per_leg():
+    """An offset plus a ripple over whole periods: mean = offset and
+    RMS = sqrt(offset^2 + A^2 / 2) in closed form."""
+    from engine.metrics import _force_loop
+
+    t = np.arange(1000) / 1000
+    desired = np.column_stack([1e4 * np.sin(2 * np.pi * t)] * 4)
+    offset = np.array([300.0, -500.0, 0.0, 1000.0])
+    ripple = 100.0 * np.cos(2 * np.pi * 5 * t)[:, None]
+    got = _force_loop({"f_desired": desired, "f_measured": desired + offset + ripple})
+    for i in range(4):
+        assert got[str(i + 1)]["mean_error_kn"] == pytest.approx(offset[i] / 1e3, abs=1e-12)
+        rms = np.sqrt(offset[i] ** 2 + 100.0**2 / 2) / 1e3
+        assert got[str(i + 1)]["rms_error_kn"] == pytest.approx(rms, rel=1e-12)
