@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import control
 import numpy as np
@@ -14,6 +15,7 @@ from plant.linearize import (
     axis_input_directions,
     axis_transfer,
     closed_form_modes,
+    explain_poles,
     linearize,
     modes,
     platform_modes,
@@ -65,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         "dry_friction_linearised": bool(args.keep_dry_friction),
         "modes_hz": f_all.tolist(),
         "damping": z_all.tolist(),
+        "poles": explain_poles(sys),
         "platform_modes_hz": f_plat.tolist(),
         "platform_damping": z_plat.tolist(),
         "closed_form": {
@@ -83,7 +86,12 @@ def run(args: argparse.Namespace) -> int:
         "B": sys.B.tolist(),
     }
     write_text_atomic(out / "linearization.json", json.dumps(result, indent=2) + "\n")
-    pngs = write_bode(sys, axis_input_directions(model, q), out)
+    span = f"{f_plat.min():.1f}-{f_plat.max():.1f}" if len(f_plat) else ""
+    marks = {f"platform modes {span} Hz ({k + 1})": float(f) for k, f in enumerate(f_plat)}
+    spool = [p for p in result["poles"] if p["dominant_states"] == "spool"]
+    if spool:
+        marks[f"spool {spool[0]['frequency_hz']:.0f} Hz"] = float(spool[0]["frequency_hz"])
+    pngs = write_bode(sys, axis_input_directions(model, q), out, marks)
     print(f"operating pose {tuple(args.pose)} deg; {sys.nstates} states")
     print("platform modes (linearised):  " + ", ".join(
         f"{f:.2f} Hz (zeta {z:.3f})" for f, z in zip(f_plat, z_plat, strict=True)))  # fmt: skip
@@ -99,18 +107,48 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def write_bode(sys: control.StateSpace, directions: np.ndarray, out: Path) -> list[Path]:
+def write_bode(
+    sys: control.StateSpace,
+    directions: np.ndarray,
+    out: Path,
+    marks: dict[str, float] | None = None,
+) -> list[Path]:
+    """bode_<axis>.png: magnitude and phase from an axis valve command to its
+    own angle; bode_map.png: the full 3 x 3 magnitude map (axis command j to
+    angle i), the off-diagonal panels showing the coupling. ``marks`` are
+    mode frequencies drawn as labelled lines."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    names = ("psi", "theta", "phi")
     axes_sys = axis_transfer(sys, directions)
     freq_hz = np.logspace(-1, np.log10(300.0), 600)
-    resp = axes_sys.frequency_response(2 * np.pi * freq_hz)
+    h_all = np.asarray(axes_sys.frequency_response(2 * np.pi * freq_hz).complex)
+    marks = marks or {}
+
+    def mark(ax: Any, label: bool) -> None:
+        last = -1.0
+        for text, f in sorted(marks.items(), key=lambda kv: kv[1]):
+            ax.axvline(f, color="tab:orange", ls=":", lw=0.9)
+            crowded = last > 0 and f < 1.15 * last  # close modes: label the first only
+            last = f
+            if label and not crowded:
+                ax.annotate(
+                    text.rsplit(" (", 1)[0],
+                    (f, 1.0),
+                    xycoords=("data", "axes fraction"),
+                    rotation=90,
+                    va="top",
+                    ha="right",
+                    fontsize=7,
+                    color="tab:orange",
+                )
+
     paths = []
-    for k, name in enumerate(("psi", "theta", "phi")):
-        h = np.asarray(resp.complex)[k, k]
+    for k, name in enumerate(names):
+        h = h_all[k, k]
         fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(7, 6), sharex=True, constrained_layout=True)
         ax_m.semilogx(freq_hz, 20 * np.log10(np.abs(h)))
         ax_m.set_ylabel("|angle / command| [dB re 1 rad]")
@@ -119,9 +157,35 @@ def write_bode(sys: control.StateSpace, directions: np.ndarray, out: Path) -> li
         ax_p.set_ylabel("phase [deg]")
         ax_p.set_xlabel("frequency [Hz]")
         ax_p.grid(True, which="both", alpha=0.3)
+        mark(ax_m, True)
+        mark(ax_p, False)
         pattern = ", ".join(f"{v:+.2f}" for v in directions[k])
         ax_m.set_title(f"valve command (legs 1-4: {pattern}) to {name}")
         path = out / f"bode_{name}.png"
         save_png(fig, path)
         paths.append(path)
+    fig, axs = plt.subplots(3, 3, figsize=(12, 9), sharex=True, constrained_layout=True)
+    db = 20 * np.log10(np.abs(h_all) + 1e-300)
+    for i in range(3):
+        top = float(db[i, i].max()) + 10
+        floor = float(db[i, i].min()) - 60  # coupling further down than this is noise
+        for j in range(3):
+            ax = axs[i, j]
+            ax.semilogx(freq_hz, np.maximum(db[i, j], floor))
+            ax.set_ylim(floor, top)
+            if db[i, j].max() < floor:
+                ax.text(0.5, 0.5, "decoupled at this pose\n(below the plot floor)",
+                        ha="center", va="center", transform=ax.transAxes, color="grey")  # fmt: skip
+            ax.grid(True, which="both", alpha=0.3)
+            mark(ax, i == 0)
+            if i == 2:
+                ax.set_xlabel(f"{names[j]} command: frequency [Hz]")
+            if j == 0:
+                ax.set_ylabel(f"to {names[i]} [dB re 1 rad]")
+    fig.suptitle(
+        "Axis command to angle, all pairs (diagonal: the axis itself; off-diagonal: coupling)"
+    )
+    path = out / "bode_map.png"
+    save_png(fig, path)
+    paths.append(path)
     return paths

@@ -131,14 +131,64 @@ def closed_form_modes(plant: Plant, q: F64 | None = None) -> ClosedFormModes:
 
 
 def modes(sys: control.StateSpace) -> tuple[F64, F64]:
-    """Natural frequencies (Hz) and damping ratios of all poles, ascending in
-    frequency, each complex pair once."""
-    poles = np.linalg.eigvals(sys.A)
-    poles = poles[poles.imag >= 0.0]
-    wn = np.abs(poles)
-    zeta = np.where(wn > 0, -poles.real / np.where(wn > 0, wn, 1.0), 1.0)
-    order = np.argsort(wn)
+    """Natural frequencies (Hz) and damping ratios of all poles (python-control's
+    ``damp``), ascending in frequency, each complex pair once. A real pole s
+    has damping -sign(s): -1 is an unstable (positive) real pole."""
+    wn, zeta, poles = control.damp(sys, doprint=False)
+    keep = poles.imag >= 0.0
+    wn, zeta = np.asarray(wn)[keep], np.asarray(zeta)[keep]
+    order = np.argsort(wn, kind="stable")
     return wn[order] / (2 * np.pi), zeta[order]
+
+
+STATE_GROUPS = {"rigid body": slice(0, 6), "spool": slice(6, 14), "pressure": slice(14, 22)}
+
+
+def explain_poles(sys: control.StateSpace, tiny_hz: float = 0.01) -> list[dict[str, object]]:
+    """Every pole (each complex pair once) with what it is: the state group
+    that participates most (participation factors |l_i r_i| of the left and
+    right eigenvectors, which do not depend on the states' units) and a
+    one-line reason."""
+    vals, right = np.linalg.eig(sys.A)
+    left = np.linalg.inv(right).T
+    out = []
+    for k in np.argsort(np.abs(vals), kind="stable"):
+        s = vals[k]
+        if s.imag < 0:
+            continue
+        part = np.abs(left[:, k] * right[:, k])
+        share = {g: float(part[sl].sum() / part.sum()) for g, sl in STATE_GROUPS.items()}
+        group = max(share, key=lambda g: share[g])
+        hz = float(abs(s) / (2 * np.pi))
+        zeta = float(-s.real / abs(s)) if abs(s) > 0 else 1.0
+        if s.imag == 0 and s.real > 0:
+            why = (
+                "unstable gravity mode: with the valves centred the cylinders leak down "
+                "slowly and the centre of mass above O pulls the platform away (an inverted "
+                "pendulum); the controller stabilises it"
+            )
+        elif hz < tiny_hz:
+            why = "integrator: a state the centred, critically lapped valves do not restore"
+        elif group == "spool":
+            why = "spool dynamics (the valve's natural frequency and damping)"
+        elif s.imag != 0 and share["rigid body"] >= 0.15:
+            why = "platform mode: the platform on the stiffness of its oil columns"
+        elif s.imag != 0:
+            why = "hydraulic mode of the chambers"
+        else:
+            why = "pressure decay through the valve's laminar flow gain and the leakage"
+        out.append(
+            {
+                "real": float(s.real),
+                "imag": float(s.imag),
+                "frequency_hz": hz,
+                "damping": zeta,
+                "dominant_states": group,
+                "participation": share,
+                "what": why,
+            }
+        )
+    return out
 
 
 def platform_modes(sys: control.StateSpace, limit_hz: float = 80.0) -> tuple[F64, F64]:

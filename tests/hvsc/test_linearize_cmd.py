@@ -26,3 +26,24 @@ def test_linearize_writes_modes_and_bode(tmp_path, capsys):
     for axis in ("psi", "theta", "phi"):
         assert (out / f"bode_{axis}.png").read_bytes()[:4] == b"\x89PNG"
     assert "platform modes" in capsys.readouterr().out
+
+
+def test_every_pole_is_explained_and_the_map_is_three_by_three(tmp_path):
+    import json
+
+    from hvsc.cli import main
+
+    assert main(["linearize", "--pose", "2", "1", "3", "--out", str(tmp_path)]) == 0
+    r = json.loads((tmp_path / "linearization.json").read_text())
+    poles = r["poles"]
+    # 22 states: each complex pair once, every real pole.
+    n_pairs = sum(1 for p in poles if p["imag"] > 0)
+    assert 2 * n_pairs + sum(1 for p in poles if p["imag"] == 0) == 22
+    assert all(p["what"] for p in poles)
+    spool = [p for p in poles if p["dominant_states"] == "spool"]
+    assert len(spool) == 4 and all(abs(p["frequency_hz"] - 120.0) < 1.0 for p in spool)
+    platform = sorted(p["frequency_hz"] for p in poles if p["what"].startswith("platform mode"))
+    assert np.allclose(platform, sorted(r["closed_form"]["platform_frequency_hz"]), rtol=0.02)
+    for p in poles:  # a pole in the right half plane is the gravity mode, and only that
+        assert (p["real"] > 0) == p["what"].startswith("unstable gravity mode")
+    assert (tmp_path / "bode_map.png").exists()
