@@ -310,12 +310,14 @@ class Arbiter:
         self.records.append(FrameRecord(now, now, t, f.babble_id, bytes(8), f.node, f"babble x{n}"))
 
     # -- the wire -----------------------------------------------------------
-    def flush(self, until: float | None = None, max_frames: int | None = None) -> list[FrameRecord]:
+    def flush(self, until: float | None = None, stop_after: Any = None) -> list[FrameRecord]:
         """Put pending frames on the wire in arbitration order; deliver those
-        whose transmission ends by ``until`` (all if None), at most ``max_frames``."""
+        whose transmission ends by ``until`` (all if None). With ``stop_after``
+        (a predicate on a record) return right after delivering a frame it
+        accepts, so that the frames sent in reaction can compete."""
         delivered: list[FrameRecord] = []
         params = self.params
-        while self._pending and (max_frames is None or len(delivered) < max_frames):
+        while self._pending and not (delivered and stop_after and stop_after(delivered[-1])):
             # Among frames ready when the bus is free, the lowest identifier wins.
             free = self.bus_free_s
             ready = [e for e in self._pending if e.ready <= free]
@@ -333,7 +335,11 @@ class Arbiter:
             self.busy_s += end - start
             if self.t0 is None:
                 self.t0 = start
-            wire = copy_message(entry.msg, _WireMessage, timestamp=end)
+            # The pending message is the arbiter's own copy (taken in submit):
+            # stamp it and send it, no second copy.
+            wire = entry.msg
+            wire.timestamp = end
+            wire.__class__ = _WireMessage
             self._send_out(entry.target, wire)
             if entry.node != OUTSIDE_NODE:
                 self._last_payload[entry.cob_id] = bytes(entry.msg.data)

@@ -35,6 +35,13 @@ STARTUP_S = 1.0
 STARTUP_POLL_S = 1e-3
 
 
+def _provokes_reply(rec: FrameRecord) -> bool:
+    """Frames another node answers at once: SYNC (the drives' TPDOs), NMT
+    (boot-up), SDO requests and responses (the next segment, the next job)."""
+    cob = rec.cob_id
+    return cob in (p.SYNC_ID, p.NMT_ID) or cob & 0x780 in (p.SDO_RX_BASE, p.SDO_TX_BASE)
+
+
 def _key(msg: can.Message) -> tuple[int, bytes, bool]:
     return msg.arbitration_id, bytes(msg.data), msg.is_extended_id
 
@@ -146,7 +153,7 @@ class LockstepSegment:
         sent in reaction compete for the bus from the moment they are sent."""
         out: list[FrameRecord] = []
         while True:
-            recs = self.arbiter.flush(until, max_frames=1)
+            recs = self.arbiter.flush(until, stop_after=_provokes_reply)
             if not recs:
                 return out
             out += recs
