@@ -121,6 +121,7 @@ class CanDriveLink:
         heartbeat_ms: int = p.HEARTBEAT_MS,
         setpoint_timeout_ms: int = p.SETPOINT_TIMEOUT_MS,
         miss_limit: int = 3,
+        sdo_timeout_s: float = 0.05,
     ) -> None:
         self._send = send
         self.limits = limits
@@ -129,7 +130,7 @@ class CanDriveLink:
         self.heartbeat_ms = heartbeat_ms
         self.setpoint_timeout_ms = setpoint_timeout_ms
         self.miss_limit = miss_limit
-        self.sdo = SdoClient(send, timeout_s=0.05)
+        self.sdo = SdoClient(send, timeout_s=sdo_timeout_s)
         self.stats = LinkStats()
         self.nodes = {n: NodeWatch() for n in node_ids}
         self.meas = np.zeros(16)

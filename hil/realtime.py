@@ -236,6 +236,9 @@ def run_realtime(
         wire.send,
         PlausibilityLimits.for_cylinder(scenario.plant.cylinder, scenario.plant.sensors),
         ParityCheck(scenario.plant.geometry, hil.consistency_threshold_m),
+        # On the wall clock a drive process on a loaded (or emulated) machine
+        # may answer late; lockstep runs keep 50 ms of simulation time.
+        sdo_timeout_s=1.0,
     )
     wire.link = link
     tpdo_ids = {p.TPDO1_BASE + nid for nid in link.node_ids} | {
