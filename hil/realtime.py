@@ -286,7 +286,7 @@ def run_realtime(
             return wire.now()
 
         link.now = wire.now()
-        link.start_up(poll, max_polls=2000)
+        link.start_up(poll, max_polls=10_000)
         for cw in (p.CW_ENABLE, p.CW_ENABLE | p.CW_ACTIVE):
             link.send_control_word(cw)
             for _ in range(10):
