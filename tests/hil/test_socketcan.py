@@ -151,6 +151,16 @@ def test_candump_of_vcan0_equals_frames_log_and_log2asc_reads_it(tmp_path):
     subprocess.run(["log2asc", "-I", str(tmp_path / "run" / "frames.log"), "-O", str(asc),
                     "vcan0"], check=True, timeout=60)  # fmt: skip
     assert sum(1 for x in asc.read_text().splitlines() if " Rx " in x or " Tx " in x) >= len(ours)
+    # canplayer reads it too: replayed onto vcan0, candump sees the same frames.
+    replay = tmp_path / "replay.log"
+    rec = Background("candump", "-L", "vcan0", out=replay)
+    try:
+        subprocess.run(["canplayer", "-t", "-I", str(tmp_path / "run" / "frames.log"),
+                        "vcan0=vcan0"], check=True, timeout=120)  # fmt: skip
+        time.sleep(0.5)
+    finally:
+        rec.stop()
+    assert protocol_frames(replay) == ours
 
 
 @needs_can_utils
