@@ -155,7 +155,7 @@ def test_candump_of_vcan0_equals_frames_log_and_log2asc_reads_it(tmp_path):
     replay = tmp_path / "replay.log"
     rec = Background("candump", "-L", "vcan0", out=replay)
     try:
-        subprocess.run(["canplayer", "-t", "-I", str(tmp_path / "run" / "frames.log"),
+        subprocess.run(["canplayer", "-I", str(tmp_path / "run" / "frames.log"),
                         "vcan0=vcan0"], check=True, timeout=120)  # fmt: skip
         time.sleep(0.5)
     finally:
