@@ -4,10 +4,10 @@ Find leg forces f (4) with (J E)^T f = tau*: f = pinv((J E)^T) tau* + lambda n
 with n spanning the one-dimensional null space. lambda is the internal
 preload; every f_i must stay in [f_min_i, f_max_i], which in one dimension
 is an intersection of intervals, in closed form. If it is empty the
-allocation saturates deterministically (lambda at the middle of the
-inverted interval, which minimises the largest bound violation, then each
-force clipped) and raises the flag. With one leg dropped (weight 0) the
-remaining 3x3 system is solved directly, without preload.
+allocation saturates deterministically (lambda where the largest bound
+violation is smallest, then each force clipped) and raises the flag. With
+one leg dropped (weight 0) the remaining 3x3 system is solved directly,
+without preload.
 
 Orientation of n: its components sum to a positive number, so at home
 lambda > 0 means legs 1-3 pushing together against the central joint.
@@ -139,7 +139,7 @@ def allocate_into(
             for i in range(4):
                 f_out[i] += lam * n_out[i]
             return ALLOC_OK, lam
-        lam = 0.5 * (lo + hi) if (math.isfinite(lo) and math.isfinite(hi)) else 0.0
+        lam = minimax_preload(f_out, n_out, f_min, f_max)
         for i in range(4):
             f_out[i] = min(f_max[i], max(f_min[i], f_out[i] + lam * n_out[i]))
         return ALLOC_SATURATED, lam
@@ -169,6 +169,40 @@ def allocate_into(
             status = ALLOC_SATURATED
         f_out[i] = min(f_max[i], max(f_min[i], f))
     return status, 0.0
+
+
+@njit(cache=True)
+def _worst_violation(f0: F64, n: F64, f_min: F64, f_max: F64, lam: float) -> float:
+    worst = -math.inf
+    for i in range(4):
+        g = f0[i] + lam * n[i]
+        worst = max(worst, g - f_max[i], f_min[i] - g)
+    return worst
+
+
+@njit(cache=True)
+def minimax_preload(f0: F64, n: F64, f_min: F64, f_max: F64) -> float:
+    """The preload lambda that minimises the largest bound violation (N) of
+    f0 + lambda n when no lambda keeps every leg in range. Each leg's
+    violation is the larger of two lines in lambda, so the worst one is a
+    convex broken line; its minimum lies where a rising line meets a falling
+    one, and there are at most 4 x 4 such crossings to try."""
+    best_lam, best = 0.0, math.inf
+    for i in range(4):  # lines rising in lambda: +n_i (upper bound) or -n_i (lower)
+        for j in range(4):
+            for si in (1.0, -1.0):
+                for sj in (1.0, -1.0):
+                    ri, rj = si * n[i], sj * n[j]
+                    if ri <= 1e-12 or rj >= -1e-12:
+                        continue
+                    # rising:  si*(f0_i - bound_i) + ri*lam ; falling likewise
+                    ci = f0[i] - f_max[i] if si > 0 else f_min[i] - f0[i]
+                    cj = f0[j] - f_max[j] if sj > 0 else f_min[j] - f0[j]
+                    lam = (cj - ci) / (ri - rj)
+                    v = _worst_violation(f0, n, f_min, f_max, lam)
+                    if v < best:
+                        best, best_lam = v, lam
+    return best_lam
 
 
 @njit(cache=True)

@@ -1,0 +1,87 @@
+"""The controller's parts on their own, each against evidence that does not
+come from its own code: the estimator's derivative filter against its
+frequency response, the force loop's feed-forward against the plant's valve
+flows, the saturated allocation against a brute-force minimax."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controller.allocation import ALLOC_SATURATED, allocate
+from controller.estimator import E_QDOT, E_SIZE, derivative_filter_coefficient, estimate_into
+from controller.force_loop import force_command
+from controller.nominal import NominalModel
+from plant.hydraulics import valve_flows
+from plant.kinematics import jacobian_rates, leg_lengths, make_scratch
+from plant.params import PlantConfig
+
+CFG = PlantConfig()
+
+
+def estimated_rate_amplitude(f_hz: float, cutoff_hz: float, period_s: float) -> float:
+    """Steady-state amplitude of the estimated roll rate for a 1 mrad roll sine."""
+    g = CFG.geometry
+    home = leg_lengths(g, np.zeros(3))
+    a = derivative_filter_coefficient(cutoff_hz, period_s)
+    est, ln, qn, scratch = np.zeros(E_SIZE), np.zeros(4), np.zeros(3), make_scratch()
+    n = int(round(20 / (f_hz * period_s)))  # 20 periods, the last 10 measured
+    rates = np.empty(n)
+    for k in range(n):
+        q = np.array([1e-3 * np.sin(2 * np.pi * f_hz * k * period_s), 0.0, 0.0])
+        x = leg_lengths(g, q) - home
+        estimate_into(g.base_points, g.platform_points, home, x, np.ones(4), period_s, a, est,
+                      ln, qn, scratch)  # fmt: skip
+        rates[k] = est[E_QDOT]
+    return float(np.abs(rates[n // 2 :]).max())
+
+
+@pytest.mark.parametrize("cutoff_hz", [20.0, 60.0])
+def test_derivative_filter_has_its_cut_off_where_it_says(cutoff_hz):
+    """A first-order low-pass: -3 dB (1/sqrt 2) at the cut-off, flat well below it."""
+    period = 2e-4  # fine sampling: the discrete filter is close to the continuous one
+    true = 2 * np.pi * 1e-3
+    at_cutoff = estimated_rate_amplitude(cutoff_hz, cutoff_hz, period) / (true * cutoff_hz)
+    below = estimated_rate_amplitude(cutoff_hz / 20, cutoff_hz, period) / (true * cutoff_hz / 20)
+    assert at_cutoff == pytest.approx(1 / np.sqrt(2), abs=0.02)
+    assert below == pytest.approx(1.0, abs=0.01)
+
+
+@pytest.mark.parametrize("velocity", [0.05, -0.05])
+def test_feed_forward_meters_the_flow_the_moving_piston_needs(velocity):
+    """With no force error the command's valve flow (the plant's orifice law)
+    equals A v of the chamber the motion fills: A_A extending, A_B retracting."""
+    model = NominalModel.from_config(CFG).constants
+    c = CFG.cylinder
+    pa, pb = 8e6, 12e6
+    f = pa * c.area_a_m2 - pb * c.area_b_m2
+    u = force_command(f, pa, pb, velocity, 0.0, 1.0, model)
+    q_a, q_b = valve_flows(u, pa, pb, c.supply_pressure_pa, c.tank_pressure_pa,
+                           c.valve_coefficient, c.laminar_drop_pa)  # fmt: skip
+    if velocity > 0:
+        assert q_a == pytest.approx(c.area_a_m2 * velocity, rel=0.01)
+    else:
+        assert -q_b == pytest.approx(c.area_b_m2 * -velocity, rel=0.01)
+
+
+def test_saturated_allocation_takes_the_minimax_preload():
+    """When no preload keeps every leg in range, lambda minimises the largest
+    bound violation: checked against a brute-force search over lambda."""
+    je = jacobian_rates(CFG.geometry, np.array([0.01, -0.02, 0.03]))
+    fmin, fmax = np.full(4, -20e3), np.full(4, 20e3)
+    tau = np.array([9e3, -4e3, 6e3])  # too much for these narrow limits
+    f, n, status, lam = allocate(je, tau, fmin, fmax, preload_n=5e3)
+    assert status == ALLOC_SATURATED
+    f0 = np.linalg.pinv(je.T) @ tau
+
+    def worst(lmb: float) -> float:
+        g = f0 + lmb * n
+        return float(np.max(np.maximum(g - fmax, fmin - g)))
+
+    grid = np.linspace(-2e5, 2e5, 400_001)
+    best = grid[np.argmin([worst(x) for x in grid[::100]]) * 100]
+    fine = grid[max(0, np.searchsorted(grid, best) - 200) : np.searchsorted(grid, best) + 200]
+    best = fine[np.argmin([worst(x) for x in fine])]
+    assert worst(lam) <= worst(best) + 1e-6  # as good as the finest grid point, or better
+    assert worst(lam) <= min(worst(lam - 1.0), worst(lam + 1.0))  # and a minimum
+    assert np.all((fmin - 1e-9 <= f) & (f <= fmax + 1e-9))  # then clipped into range
