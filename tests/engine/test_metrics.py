@@ -116,3 +116,28 @@ def test_force_loop_error_is_measured_minus_desired_per_leg():
         assert got[str(i + 1)]["mean_error_kn"] == pytest.approx(offset[i] / 1e3, abs=1e-12)
         rms = np.sqrt(offset[i] ** 2 + 100.0**2 / 2) / 1e3
         assert got[str(i + 1)]["rms_error_kn"] == pytest.approx(rms, rel=1e-12)
+
+
+def test_rms_error_counts_a_steady_offset():
+    """RMS of e = c + A sin(2 pi f t) over whole periods is sqrt(c^2 + A^2 / 2);
+    a standard deviation would miss the offset c."""
+    from pathlib import Path
+
+    from engine.mcap_log import RunLog
+    from engine.metrics import compute_metrics
+
+    t = np.arange(2000) * 1e-3
+    qd = np.column_stack([0.02 * np.sin(2 * np.pi * 0.5 * t)] * 3)
+    c, a = np.radians(0.01), np.radians(0.004)
+    e = c + a * np.sin(2 * np.pi * 5 * t)
+    q = qd + np.column_stack([e, 0 * e, -e])
+    log = RunLog(
+        Path("synthetic.mcap"),
+        {"/platform/state": {"t": t, "q": q}, "/platform/reference": {"t": t, "q_d": qd}},
+        {}, {},
+    )  # fmt: skip
+    m = compute_metrics(log)
+    want = np.degrees(np.sqrt(c**2 + a**2 / 2))
+    assert m["psi"]["rms_error_deg"] == pytest.approx(want, rel=1e-9)
+    assert m["phi"]["rms_error_deg"] == pytest.approx(want, rel=1e-9)
+    assert m["theta"]["rms_error_deg"] == 0.0

@@ -1,0 +1,86 @@
+"""The master's judgement on its own, frame by frame, without a bus: the
+stale-heartbeat limit, the pressure and position bounds, the fault-report
+confirmation."""
+
+from __future__ import annotations
+
+import can
+import numpy as np
+import pytest
+
+from hil import protocol as p
+from hil.link import CanDriveLink
+from hil.plausibility import ParityCheck, PlausibilityLimits
+from plant.params import PlantConfig
+
+CFG = PlantConfig()
+LIMITS = PlausibilityLimits.for_cylinder(CFG.cylinder, CFG.sensors)
+
+
+def master() -> CanDriveLink:
+    link = CanDriveLink(lambda cob, data: None, LIMITS, ParityCheck(CFG.geometry, 5e-4))
+    for w in link.nodes.values():
+        w.phase = "up"
+    return link
+
+
+def frame(cob: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=cob, data=data, is_extended_id=False)
+
+
+def cycle(link: CanDriveLink, t: float, status=p.STATE_ACTIVE, pa=8e6, pb=9e6, hb: bool = False):
+    link.begin_cycle(t)
+    for nid in (1, 2, 3, 4):
+        link.receive(frame(p.TPDO1_BASE + nid, p.pack_tpdo1(status, 0.0, 0.0)))
+        link.receive(frame(p.TPDO2_BASE + nid, p.pack_tpdo2(pa, pb)))
+        if hb:
+            link.receive(frame(p.HEARTBEAT_BASE + nid, bytes([p.NMT_OPERATIONAL])))
+    meas, health = np.zeros(16), np.zeros(4)
+    link.collect(meas, health)
+    return meas, health
+
+
+def test_a_heartbeat_older_than_one_and_a_half_periods_loses_the_drive():
+    link = master()
+    cycle(link, 0.0, hb=True)
+    limit = 1.5 * p.HEARTBEAT_MS / 1000
+    _, h = cycle(link, limit - 1e-4)
+    assert np.all(h == 1.0)  # TPDOs fine, heartbeat just in time
+    _, h = cycle(link, limit + 1e-4)
+    assert np.all(h == 0.0)
+
+
+@pytest.mark.parametrize(
+    ("pa", "ok"),
+    [(0.0, True), (LIMITS.pressure_min_pa + 1e3, True), (LIMITS.pressure_min_pa - 1e3, False),
+     (CFG.cylinder.relief_pressure_pa + 0.5e6, True), (LIMITS.pressure_max_pa + 1e3, False)],
+)  # fmt: skip
+def test_absolute_pressures_must_lie_in_zero_to_relief_plus_margin(pa, ok):
+    link = master()
+    cycle(link, 0.0, hb=True)
+    meas, _ = cycle(link, 0.002, pa=pa)
+    got = link.stats.frames
+    assert (got["implausible"] == 0) == ok
+    assert (meas[4] == pytest.approx(round(pa / 1e3) * 1e3)) == ok
+
+
+def test_a_fault_needs_two_indications_and_then_latches():
+    link = master()
+    cycle(link, 0.0, hb=True)
+    _, h = cycle(link, 0.002, status=p.STATE_FAULT)  # one FAULT status: held over
+    assert np.all(h == 1.0)
+    _, h = cycle(link, 0.004)  # contradicted next cycle... and once more
+    _, h = cycle(link, 0.006)
+    assert link.stats.counters["fault_report_contradicted"] == 4 and np.all(h == 1.0)
+    # EMCY plus FAULT status: confirmed at once, and ACTIVE frames do not undo it.
+    link.receive(frame(p.EMCY_BASE + 2, (0xFF00).to_bytes(2, "little") + bytes(6)))
+    link.begin_cycle(0.008)
+    for nid in (1, 2, 3, 4):
+        s = p.STATE_FAULT if nid == 2 else p.STATE_ACTIVE
+        link.receive(frame(p.TPDO1_BASE + nid, p.pack_tpdo1(s, 0.0, 0.0)))
+        link.receive(frame(p.TPDO2_BASE + nid, p.pack_tpdo2(8e6, 9e6)))
+    h = np.zeros(4)
+    link.collect(np.zeros(16), h)
+    assert h[1] == 0.0
+    _, h = cycle(link, 0.010)
+    assert h[1] == 0.0 and link.nodes[2].fault == "confirmed"
