@@ -122,14 +122,27 @@ def test_fk_unreachable_lengths_raise(geometry):
 
 
 def test_statics_against_virtual_work(rng, geometry):
-    # tau . omega = f . ldot for any omega (power balance), with ldot = J omega.
-    q = random_poses(rng, 30)
-    f = rng.normal(scale=1e4, size=(30, 4))
-    omega = rng.normal(size=(30, 3))
-    jac = kin.jacobian(geometry, q)
-    tau = kin.torque_from_forces(jac, f)
-    ldot = np.einsum("nij,nj->ni", jac, omega)
-    np.testing.assert_allclose(np.sum(tau * omega, -1), np.sum(f * ldot, -1), rtol=1e-12)
+    """Virtual work with lengths from IK, not from J: rotating the platform by a
+    small angle delta about axis w (fixed frame) changes the leg lengths by dl,
+    and the work f . dl equals tau . (delta w)."""
+    from scipy.spatial.transform import Rotation
+
+    q = random_poses(rng, 20)
+    f = rng.normal(scale=1e4, size=(20, 4))
+    tau = kin.torque_from_forces(kin.jacobian(geometry, q), f)
+    delta = 1e-6
+    for k in range(20):
+        w = rng.normal(size=3)
+        w /= np.linalg.norm(w)
+        r0 = kin.rotation_matrix(q[k])
+
+        def lengths_after(angle: float, r0=r0, w=w) -> np.ndarray:
+            r1 = Rotation.from_rotvec(angle * w).as_matrix() @ r0
+            phi, theta, psi = Rotation.from_matrix(r1).as_euler("ZYX")  # R = Rz Ry Rx
+            return kin.leg_lengths(geometry, np.array([psi, theta, phi]))
+
+        dl = (lengths_after(delta) - lengths_after(-delta)) / 2  # central: no 2nd-order term
+        assert f[k] @ dl == pytest.approx(tau[k] @ (delta * w), rel=1e-5, abs=1e-9)
 
 
 def test_statics_equals_sum_of_moments(rng, geometry):
