@@ -15,6 +15,7 @@ Health (4,): 1.0 for a drive that is up and fault-free, 0.0 otherwise.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -54,3 +55,52 @@ class SampledController(ABC):
     def describe(self) -> dict[str, object]:
         """Parameters for the run's metadata."""
         return {"name": self.name, "period_s": self.period_s}
+
+
+class CompiledController(SampledController):
+    """A controller whose whole cycle is one compiled kernel on a nominal model.
+
+    Subclasses set ``name``, ``state_size``, ``default_gains`` (the gains
+    dataclass) and ``cycle`` (``staticmethod`` of a kernel with the signature
+    ``cycle(state, meas, ref, health, constants, base, plat, packed_gains,
+    scratch, u_out, diag)``) and implement ``pack_gains``. The state starts
+    with the estimator's (controller.estimator), so ``initial_state`` seeds
+    its pose.
+    """
+
+    state_size: int = 0
+    default_gains: Any = None
+    cycle: Any = None
+
+    def __init__(self, model: Any, gains: Any = None, period_s: float = 1e-3) -> None:
+        from plant.kinematics import make_scratch
+
+        super().__init__(period_s)
+        self.model = model
+        self.gains = gains if gains is not None else self.default_gains()
+        self._gains = self.pack_gains()
+        self._scratch = make_scratch()
+
+    @abstractmethod
+    def pack_gains(self) -> F64:
+        """The gains as the kernel's flat array."""
+
+    def initial_state(self, q0: F64 | None = None) -> F64:
+        from controller.estimator import E_Q
+
+        st = np.zeros(self.state_size)
+        if q0 is not None:
+            st[E_Q : E_Q + 3] = q0
+        return st
+
+    def step(self, state: F64, meas: F64, ref: F64, health: F64, u_out: F64, diag: F64) -> None:
+        m = self.model
+        self.cycle(
+            state, meas, ref, health, m.constants, m.base, m.plat, self._gains, self._scratch,
+            u_out, diag,
+        )  # fmt: skip
+
+    def describe(self) -> dict[str, object]:
+        from dataclasses import asdict
+
+        return {**super().describe(), "gains": asdict(self.gains)}

@@ -13,7 +13,7 @@ shares the VSC's structure switching.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
@@ -37,7 +37,7 @@ from controller.base import (
     MEAS_PB,
     REF_Q,
     REF_QD,
-    SampledController,
+    CompiledController,
 )  # fmt: skip
 from controller.estimator import (
     E_Q,
@@ -47,10 +47,10 @@ from controller.estimator import (
     derivative_filter_coefficient,
     estimate_into,
 )
-from controller.nominal import M_AA, M_AB, M_LHOME, NominalModel
+from controller.nominal import M_AA, M_AB, M_LHOME
 from controller.vsc import ForceLoopGains, allocate_and_drive, nominal_dynamics_into, observe_into
 from plant.config import require_non_negative, require_positive
-from plant.kinematics import ik_into, make_scratch, rotation_into
+from plant.kinematics import ik_into, rotation_into
 from plant.ranges import Range, check_ranges
 
 F64 = NDArray[np.float64]
@@ -134,36 +134,21 @@ def pid_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u_out
     diag[D_MODE] = 0.0
 
 
-class JointPidController(SampledController):
+class JointPidController(CompiledController):
     """Independent PID position loop per cylinder on IK leg lengths."""
 
     name = "pid"
+    state_size = N_PID_STATE
+    default_gains = PidGains
+    cycle = staticmethod(pid_cycle)
+    gains: PidGains
 
-    def __init__(self, model: NominalModel, gains: PidGains | None = None, period_s: float = 1e-3):
-        super().__init__(period_s)
-        self.model = model
-        self.gains = gains or PidGains()
+    def pack_gains(self) -> F64:
         g = self.gains
-        self._gains = np.array(
+        return np.array(
             [g.kp_per_m, g.ki_per_m_s, g.kd_s_per_m, g.integral_limit,
-             derivative_filter_coefficient(g.derivative_cutoff_hz, period_s), period_s]
+             derivative_filter_coefficient(g.derivative_cutoff_hz, self.period_s), self.period_s]
         )  # fmt: skip
-        self._scratch = make_scratch()
-
-    def initial_state(self, q0: F64 | None = None) -> F64:
-        st = np.zeros(N_PID_STATE)
-        if q0 is not None:
-            st[E_Q : E_Q + 3] = q0
-        return st
-
-    def step(self, state: F64, meas: F64, ref: F64, health: F64, u_out: F64, diag: F64) -> None:
-        pid_cycle(
-            state, meas, ref, health, self.model.constants, self.model.base, self.model.plat,
-            self._gains, self._scratch, u_out, diag,
-        )  # fmt: skip
-
-    def describe(self) -> dict[str, object]:
-        return {**super().describe(), "gains": asdict(self.gains)}
 
 
 # ----------------------------------------------------------------- PD ----
@@ -227,35 +212,20 @@ def pd_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u_out,
     diag[D_RESIDUAL] = state[E_RESIDUAL]
 
 
-class TaskPdController(SampledController):
+class TaskPdController(CompiledController):
     """Task-space PD + gravity compensation, with allocation and force loops."""
 
     name = "pd"
+    state_size = N_PD_STATE
+    default_gains = PdGains
+    cycle = staticmethod(pd_cycle)
+    gains: PdGains
 
-    def __init__(self, model: NominalModel, gains: PdGains | None = None, period_s: float = 1e-3):
-        super().__init__(period_s)
-        self.model = model
-        self.gains = gains or PdGains()
+    def pack_gains(self) -> F64:
         g = self.gains
-        self._gains = np.array(
+        return np.array(
             [*g.kp_nm_per_rad, *g.kd_nm_s_per_rad,
-             derivative_filter_coefficient(g.derivative_cutoff_hz, period_s),
-             g.force_loop.gain_per_kn / 1000.0, g.force_loop.feedforward, period_s,
+             derivative_filter_coefficient(g.derivative_cutoff_hz, self.period_s),
+             g.force_loop.gain_per_kn / 1000.0, g.force_loop.feedforward, self.period_s,
              g.force_loop.preload_n]
         )  # fmt: skip
-        self._scratch = make_scratch()
-
-    def initial_state(self, q0: F64 | None = None) -> F64:
-        st = np.zeros(N_PD_STATE)
-        if q0 is not None:
-            st[E_Q : E_Q + 3] = q0
-        return st
-
-    def step(self, state: F64, meas: F64, ref: F64, health: F64, u_out: F64, diag: F64) -> None:
-        pd_cycle(
-            state, meas, ref, health, self.model.constants, self.model.base, self.model.plat,
-            self._gains, self._scratch, u_out, diag,
-        )  # fmt: skip
-
-    def describe(self) -> dict[str, object]:
-        return {**super().describe(), "gains": asdict(self.gains)}

@@ -50,7 +50,7 @@ from controller.base import (
     REF_Q,
     REF_QD,
     REF_QDD,
-    SampledController,
+    CompiledController,
 )  # fmt: skip
 from controller.estimator import (
     E_Q,
@@ -61,9 +61,9 @@ from controller.estimator import (
     estimate_into,
 )
 from controller.force_loop import force_command
-from controller.nominal import M_AA, M_AB, M_COM, M_FMAX, M_FMIN, M_IM, M_LHOME, M_MG, NominalModel
+from controller.nominal import M_AA, M_AB, M_COM, M_FMAX, M_FMIN, M_IM, M_LHOME, M_MG
 from plant.config import ParameterError, require_non_negative, require_positive
-from plant.kinematics import ik_into, make_scratch, matmul43_33_into, rate_map_into, rotation_into
+from plant.kinematics import ik_into, matmul43_33_into, rate_map_into, rotation_into
 from plant.ranges import Range, check_ranges
 from plant.rigid_body import gravity_torque_into, rotated_inertia_into
 
@@ -343,31 +343,14 @@ def vsc_cycle(
     diag[D_RESIDUAL] = state[E_RESIDUAL]
 
 
-class VariableStructureController(SampledController):
+class VariableStructureController(CompiledController):
     """The paper's VSC with redundant force allocation and inner force loops."""
 
     name = "vsc"
+    state_size = N_CSTATE
+    default_gains = VscGains
+    cycle = staticmethod(vsc_cycle)
+    gains: VscGains
 
-    def __init__(self, model: NominalModel, gains: VscGains | None = None, period_s: float = 1e-3):
-        super().__init__(period_s)
-        self.model = model
-        self.gains = gains or VscGains()
-        self._gains = pack_gains(self.gains, period_s)
-        self._scratch = make_scratch()
-
-    def initial_state(self, q0: F64 | None = None) -> F64:
-        st = np.zeros(N_CSTATE)
-        if q0 is not None:
-            st[E_Q : E_Q + 3] = q0
-        return st
-
-    def step(self, state: F64, meas: F64, ref: F64, health: F64, u_out: F64, diag: F64) -> None:
-        vsc_cycle(
-            state, meas, ref, health, self.model.constants, self.model.base, self.model.plat,
-            self._gains, self._scratch, u_out, diag,
-        )  # fmt: skip
-
-    def describe(self) -> dict[str, object]:
-        from dataclasses import asdict
-
-        return {**super().describe(), "gains": asdict(self.gains)}
+    def pack_gains(self) -> F64:
+        return pack_gains(self.gains, self.period_s)

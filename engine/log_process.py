@@ -67,7 +67,11 @@ def _serve(
                 pass
         try:
             conn.send(("error", (summary, detail)))
-        except OSError:
+            # Keep reading until the run has seen the error: a writer that quit
+            # with the run's blocks unread would reset the pipe and lose the reply.
+            while conn.recv()[0] != "close":
+                pass
+        except (OSError, EOFError):
             pass
 
 
@@ -100,7 +104,7 @@ class BackgroundRunLog:
     def _raise_reply(self) -> None:
         try:
             status, detail = self._conn.recv()
-        except EOFError:
+        except (EOFError, OSError):  # the writer is gone before it could say why
             raise LogWriterError(f"writing {self.path} failed: the writer died") from None
         raise self._error(detail)
 
@@ -136,7 +140,7 @@ class BackgroundRunLog:
             raise
         try:
             status, detail = self._conn.recv()
-        except EOFError:
+        except (EOFError, OSError):
             status, detail = "error", "the writer exited without finishing the file"
         self._proc.join(timeout=30)
         self._conn.close()

@@ -34,7 +34,7 @@ def test_report_compares_several_logs(tmp_path):
     logs = [str(tmp_path / k / "run.mcap") for k in ("vsc", "pid")]
     assert main(["report", *logs, "--out", str(out)]) == 0
     md = (out / "report.md").read_text()
-    assert "## Comparison" in md and "vsc (run)" in md and "pid (run)" in md
+    assert "## Comparison" in md and "vsc / " in md and "pid / " in md
     m = json.loads((out / "metrics.json").read_text())
     assert len(m["runs"]) == 2
 
