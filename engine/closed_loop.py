@@ -85,8 +85,7 @@ class DirectLink:
         self.noise = plant.sensor_noise(scenario.seed, n_cycles)
 
     def _faulted(self, t: float) -> int:
-        f = self.fault
-        return f.leg - 1 if f.leg and t >= f.time_s - 1e-12 else -1
+        return self.fault.failed_leg(t) - 1
 
     def read(self, x: F64, k: int, t: float, meas_out: F64, health_out: F64) -> None:
         self.plant.measure_into(x, self.noise[k], meas_out)
@@ -166,7 +165,6 @@ def run_closed_loop(
     state = ctl.initial_state(ref[0, 0:3])
     steps = scenario.steps_per_cycle
     dist = scenario.disturbance
-    tau_step = np.asarray(dist.torque_step_nm, dtype=np.float64)
 
     rows = LogBlock(
         t=t,
@@ -214,7 +212,7 @@ def run_closed_loop(
             u_prev[:] = u_cmd
         else:
             drive.write(u_cmd, tk, valve, bypass)
-        u_in[4:7] = tau_step if tk >= dist.torque_step_time_s - 1e-12 else 0.0
+        u_in[4:7] = dist.torque_nm(tk)
         rows.meas[k] = meas
         rows.diag[k] = diag
         rows.u[k] = valve

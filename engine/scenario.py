@@ -39,6 +39,10 @@ Vec3 = tuple[float, float, float]
 ControllerKind = Literal["vsc", "pid", "pd"]
 
 
+EVENT_TOL_S = 1e-12
+"""Events at t fire in the cycle whose sample time is t (despite rounding of k T)."""
+
+
 @dataclass(frozen=True)
 class DisturbanceConfig:
     """External torque about O (fixed frame) switched on at ``torque_step_time_s``."""
@@ -54,6 +58,12 @@ class DisturbanceConfig:
     def __post_init__(self) -> None:
         check_ranges(self)
         require_non_negative("torque_step_time_s", self.torque_step_time_s)
+
+    def torque_nm(self, t: float) -> tuple[float, float, float]:
+        """The external torque at time t (s): the step once it is on."""
+        return (
+            self.torque_step_nm if t >= self.torque_step_time_s - EVENT_TOL_S else (0.0, 0.0, 0.0)
+        )
 
 
 @dataclass(frozen=True)
@@ -78,6 +88,10 @@ class FaultConfig:
         if self.leg not in (0, 1, 2, 3, 4):
             raise ParameterError("leg", f"must be 1-4 (or 0 for none), got {self.leg}")
         require_non_negative("time_s", self.time_s)
+
+    def failed_leg(self, t: float) -> int:
+        """The failed leg (1-4) at time t (s), or 0."""
+        return self.leg if self.leg and t >= self.time_s - EVENT_TOL_S else 0
 
 
 @dataclass(frozen=True)

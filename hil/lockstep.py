@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from engine.hil_params import HilParams
+from engine.scenario import FaultConfig
 from hil import protocol as p
 from hil.buses import ScreenCounts, open_bus, screen
 from hil.busmodel import OUTSIDE_NODE, Arbiter, BusParams, FrameRecord, ModeledBus
@@ -57,7 +58,7 @@ class LockstepSegment:
         hil: HilParams,
         seed: int = 0,
         fail_safe: str = "float",
-        drive_fault: tuple[int, float] | None = None,
+        fault: FaultConfig | None = None,
         period_s: float = 1e-3,
     ) -> None:
         self.period_s = period_s
@@ -94,7 +95,7 @@ class LockstepSegment:
             PlausibilityLimits.for_cylinder(plant.cylinder, plant.sensors),
             ParityCheck(plant.geometry, hil.consistency_threshold_m),
         )
-        self.drive_fault = drive_fault
+        self.fault = fault or FaultConfig()
         self.drive_screen = ScreenCounts()
         # Frames each side still has to receive: key -> their times on the wire.
         self._expect: dict[str, dict[tuple[int, bytes, bool], deque[float]]] = {
@@ -198,8 +199,9 @@ class LockstepSegment:
         self.k = k
         self.clock_t = t
         self.machine.x = x
-        if self.drive_fault and t >= self.drive_fault[1] - 1e-12:
-            self.drives[self.drive_fault[0] - 1].inject_fault()
+        leg = self.fault.failed_leg(t)
+        if leg:
+            self.drives[leg - 1].inject_fault()
         for d in self.drives:
             d.tick(t)
         self.link.begin_cycle(t)

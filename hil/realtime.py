@@ -98,11 +98,9 @@ class DriveSide:
             if k > 0:
                 self.machine.advance(sc.steps_per_cycle)
             t = k * sc.period_s
-            dist = sc.disturbance
-            on = t >= dist.torque_step_time_s - 1e-12
-            self.machine.set_torque(np.asarray(dist.torque_step_nm) if on else np.zeros(3))
-            if sc.fault.leg and t >= sc.fault.time_s - 1e-12:
-                self.drives[sc.fault.leg - 1].inject_fault()
+            self.machine.set_torque(np.asarray(sc.disturbance.torque_nm(t)))
+            if sc.fault.failed_leg(t):
+                self.drives[sc.fault.failed_leg(t) - 1].inject_fault()
             self.machine.sample(k)
             self.history_x[k] = self.machine.x
             for d in self.drives:

@@ -88,7 +88,6 @@ def run_lockstep(
     _, ref = reference_samples(scenario, base_dir)
     x0 = initial_state(plant, controller, ref[0, 0:3])
     machine = Machine(plant, x0, scenario.seed, scenario.n_cycles)
-    fault = (scenario.fault.leg, scenario.fault.time_s) if scenario.fault.leg else None
     seg = LockstepSegment(
         bus_spec,
         machine,
@@ -96,7 +95,7 @@ def run_lockstep(
         hil,
         seed=scenario.seed,
         fail_safe=scenario.fault.valve,
-        drive_fault=fault,
+        fault=scenario.fault,
         period_s=scenario.period_s,
     )
     try:
