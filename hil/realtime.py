@@ -195,200 +195,216 @@ def run_realtime(
     """Run on the wall clock; on a virtual bus the drive side is a thread of
     this process, on SocketCAN it is a separate process."""
     controller = make_controller(scenario, kind)
-    n = scenario.n_cycles
-    period = scenario.period_s
     t_grid, ref = reference_samples(scenario, base_dir)
-    separate = bus_spec.startswith("socketcan")
     drive_side: DriveSide | None = None
-    proc = None
-    if separate:
-        if scenario_file is None:
-            raise ValueError("a separate drive process needs the scenario file")
-        hist = (out_dir or Path(".")) / "drive_history.npz"
-        ready = hist.with_suffix(".ready")
-        ready.unlink(missing_ok=True)
-        args = ["--bus", bus_spec, "--scenario", str(scenario_file), "--rate", str(1 / period),
-                "--duration", str(scenario.duration_s), "--history", str(hist),
-                "--ready", str(ready)]  # fmt: skip
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "hil.realtime", "drives", *args],
-            stdout=hist.with_suffix(".log").open("w"),
-            stderr=subprocess.STDOUT,
-        )
-        deadline = time.monotonic() + 600  # imports and kernels can be slow under emulation
-        while not ready.exists():
-            if proc.poll() is not None:
-                raise StartupError(f"the drive process exited with status {proc.returncode}")
-            if time.monotonic() > deadline:
-                proc.kill()
-                raise StartupError("the drive process did not get ready within 600 s")
-            time.sleep(0.05)
+    proc, hist = None, None
+    if bus_spec.startswith("socketcan"):
+        proc, hist = _spawn_drive_process(scenario, bus_spec, scenario_file, out_dir)
     else:
         drive_side = DriveSide(bus_spec, scenario, base_dir)
         drive_side.start()
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(2e-4)  # let the other thread in quickly
-    raw = open_bus(bus_spec)
-    wire = _MasterWire(raw)
-    link = CanDriveLink(
-        wire.send,
-        PlausibilityLimits.for_cylinder(scenario.plant.cylinder, scenario.plant.sensors),
-        ParityCheck(scenario.plant.geometry, hil.consistency_threshold_m),
-        # On the wall clock a drive process on a loaded (or emulated) machine
-        # may answer late; lockstep runs keep 50 ms of simulation time.
-        sdo_timeout_s=1.0,
-    )
-    wire.link = link
-    tpdo_ids = {p.TPDO1_BASE + nid for nid in link.node_ids} | {
-        p.TPDO2_BASE + nid for nid in link.node_ids
-    }
-    expected = len(tpdo_ids)
-
-    def receive(deadline: float | None) -> tuple[int, float]:
-        """Dispatch frames in this thread: until all TPDOs of the cycle are in
-        (or the deadline passes), or, with no deadline, whatever is queued."""
-        n_tpdo, t_last = 0, 0.0
-        while True:
-            if deadline is None:
-                timeout = 0.0
-            else:
-                timeout = deadline - time.perf_counter()
-                if timeout <= 0 or n_tpdo >= expected:
-                    return n_tpdo, t_last
-            msg = raw.recv(timeout)
-            if msg is None:
-                return n_tpdo, t_last
-            if wire.receive(msg) == "valid" and msg.arbitration_id in tpdo_ids:
-                n_tpdo += 1
-                t_last = time.perf_counter()
-
-    t_sched = np.zeros(n)
-    t_sync = np.zeros(n)
-    latency = np.full(n, np.nan)
-    overrun = np.zeros(n, dtype=bool)
-    meas = np.zeros(N_MEASUREMENTS)
-    health = np.ones(4)
-    u = np.zeros(4)
-    diag = np.zeros(N_DIAG)
-    rows_meas = np.zeros((n, N_MEASUREMENTS))
-    rows_diag = np.zeros((n, N_DIAG))
-    rows_health = np.zeros((n, 4))
-    cycle_us = np.zeros(n)
-    slips: list[float] = []
+    master = _Master(open_bus(bus_spec), scenario, hil)
     try:
-        wire.t0 = time.perf_counter()
-
-        def poll() -> float:
-            receive(time.perf_counter() + 1e-3)
-            link.sdo.poll(wire.now())
-            return wire.now()
-
-        link.now = wire.now()
-        link.start_up(poll, max_polls=10_000)
-        for cw in (p.CW_ENABLE, p.CW_ENABLE | p.CW_ACTIVE):
-            link.send_control_word(cw)
-            for _ in range(10):
-                poll()
-        state = controller.initial_state(ref[0, 0:3])
-        controller.step(state.copy(), meas[:12], ref[0], health.copy(), u, diag)  # warm-up
-        u[:] = 0.0
-        # A full garbage collection stops every thread for tens of ms: collect
-        # now, move what exists out of the collector's sight, and pause it.
-        gc.collect()
-        gc.freeze()
-        gc.disable()
-        start = time.perf_counter() + 0.05
-        wire.t0 = start  # the run's time: 0 at the first SYNC
-        for k in range(n):
-            if STOP.requested:
-                n = k  # log the cycles run so far, then stop
-                break
-            t_sched[k] = start + k * period
-            behind = time.perf_counter() - t_sched[k]
-            if behind > period:
-                # The machine stalled us by more than a cycle: count the slip and
-                # re-base the schedule instead of firing missed cycles back to back.
-                slips.append(behind)
-                start += behind
-                t_sched[k] += behind
-            receive(None)  # heartbeats, EMCY and stragglers since the last cycle
-            sleep_until(t_sched[k])
-            link.begin_cycle(t_grid[k])
-            t_sync[k] = time.perf_counter()
-            link.sync()
-            n_tpdo, t_last = receive(t_sync[k] + 0.6 * period)
-            got = n_tpdo >= expected
-            if got:
-                latency[k] = t_last - t_sync[k]
-            link.collect(meas, health)
-            c0 = time.perf_counter()
-            controller.step(state, meas[:12], ref[k], health, u, diag)
-            cycle_us[k] = (time.perf_counter() - c0) * 1e6
-            link.send_setpoints(u)
-            if drive_side is not None:
-                drive_side.record_inputs()
-            rows_meas[k], rows_diag[k], rows_health[k] = meas, diag, health
-            overrun[k] = (not got) or time.perf_counter() > t_sched[k] + period
-            if drive_side is not None and drive_side.error is not None:
-                raise RuntimeError(f"drive side failed: {drive_side.error!r}")
-        link.sync()  # the drives advance the plant over the last cycle
-        time.sleep(5 * period)
+        master.start_up()
+        rows = _control_loop(master, controller, scenario, t_grid, ref, drive_side)
     finally:
         gc.enable()
         gc.unfreeze()
         sys.setswitchinterval(old_switch)
-        raw.shutdown()
+        master.raw.shutdown()
         if drive_side is not None:
             drive_side.stop()
-    if proc is not None:
+    if proc is not None and hist is not None:
         proc.wait(timeout=60)
         data = np.load(hist)
         hx, hu = data["x"], data["u"]
     else:
         assert drive_side is not None
         hx, hu = drive_side.history_x, drive_side.history_u
+    n = rows.n
     if log is not None:
-        plant = Plant(scenario.plant)
-        legs = np.zeros((n, 8))
-        for k in range(n):
-            plant.leg_motion_into(hx[k], legs[k])
-        block = LogBlock(
-            t=t_grid[:n],
-            x=hx[:n],
-            ref=ref[:n],
-            meas=rows_meas[:n],
-            diag=rows_diag[:n],
-            u=hu[:n, 0:4],
-            tau_ext=hu[:n, 4:7],
-            bypass=hu[:n, 7:11],
-            health=rows_health[:n],
-            legs=legs,
-            cycle_time_us=cycle_us[:n],
-        )
-        log = FrameLog(log, wire.records)
-        for a in range(0, n, scenario.log.flush_every_cycles):
-            z = min(n, a + scenario.log.flush_every_cycles)
-            log.write_block(LogBlock(**{f: v[a:z] for f, v in vars(block).items()}))
-        log.flush_frames()
+        _write_log(log, scenario, master.records, rows, t_grid[:n], ref[:n], hx[:n], hu[:n])
     STOP.check()  # a requested stop ends here, with the log written
     return RealtimeResult(
-        t_sched[:n], t_sync[:n], latency[:n], overrun[:n], link, n, np.array(slips),
-        wire.records, int(rows_diag[n - 1, D_MODE]) if n else 0,
+        rows.t_sched[:n], rows.t_sync[:n], rows.latency[:n], rows.overrun[:n], master.link, n,
+        np.array(rows.slips), master.records, int(rows.diag[n - 1, D_MODE]) if n else 0,
     )  # fmt: skip
 
 
-class _MasterWire:
-    """The master's socket: sends and receives, and records both with the
-    run's time (the wall clock from the first SYNC)."""
+def _spawn_drive_process(
+    scenario: Scenario, bus_spec: str, scenario_file: Path | None, out_dir: Path | None
+) -> tuple[subprocess.Popen[bytes], Path]:
+    """Start ``python -m hil.realtime drives`` and wait until its drives listen."""
+    if scenario_file is None:
+        raise ValueError("a separate drive process needs the scenario file")
+    hist = (out_dir or Path(".")) / "drive_history.npz"
+    ready = hist.with_suffix(".ready")
+    ready.unlink(missing_ok=True)
+    rate = str(1 / scenario.period_s)
+    args = ["--bus", bus_spec, "--scenario", str(scenario_file), "--rate", rate,
+            "--duration", str(scenario.duration_s), "--history", str(hist),
+            "--ready", str(ready)]  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil.realtime", "drives", *args],
+        stdout=hist.with_suffix(".log").open("w"),
+        stderr=subprocess.STDOUT,
+    )
+    deadline = time.monotonic() + 600  # imports and kernels can be slow under emulation
+    while not ready.exists():
+        if proc.poll() is not None:
+            raise StartupError(f"the drive process exited with status {proc.returncode}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            raise StartupError("the drive process did not get ready within 600 s")
+        time.sleep(0.05)
+    return proc, hist
 
-    def __init__(self, raw: can.BusABC) -> None:
+
+@dataclass
+class _Rows:
+    """What the control loop measured and logged, per cycle."""
+
+    n: int
+    t_sched: np.ndarray
+    t_sync: np.ndarray
+    latency: np.ndarray
+    overrun: np.ndarray
+    meas: np.ndarray
+    diag: np.ndarray
+    health: np.ndarray
+    cycle_us: np.ndarray
+    slips: list[float]
+
+    @classmethod
+    def empty(cls, n: int) -> _Rows:
+        return cls(
+            n, np.zeros(n), np.zeros(n), np.full(n, np.nan), np.zeros(n, dtype=bool),
+            np.zeros((n, N_MEASUREMENTS)), np.zeros((n, N_DIAG)), np.zeros((n, 4)), np.zeros(n),
+            [],
+        )  # fmt: skip
+
+
+def _control_loop(
+    master: _Master,
+    controller: Any,
+    scenario: Scenario,
+    t_grid: np.ndarray,
+    ref: np.ndarray,
+    drive_side: DriveSide | None,
+) -> _Rows:
+    """SYNC on an absolute schedule, TPDOs in, controller, setpoints out."""
+    n, period, link = scenario.n_cycles, scenario.period_s, master.link
+    rows = _Rows.empty(n)
+    meas, health, u, diag = np.zeros(N_MEASUREMENTS), np.ones(4), np.zeros(4), np.zeros(N_DIAG)
+    state = controller.initial_state(ref[0, 0:3])
+    controller.step(state.copy(), meas[:12], ref[0], health.copy(), u, diag)  # warm-up
+    u[:] = 0.0
+    # A full garbage collection stops every thread for tens of ms: collect
+    # now, move what exists out of the collector's sight, and pause it.
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    start = time.perf_counter() + 0.05
+    master.rebase(start)  # the run's time: 0 at the first SYNC; start-up before it
+    for k in range(n):
+        if STOP.requested:
+            rows.n = k  # log the cycles run so far, then stop
+            break
+        rows.t_sched[k] = start + k * period
+        behind = time.perf_counter() - rows.t_sched[k]
+        if behind > period:
+            # The machine stalled us by more than a cycle: count the slip and
+            # re-base the schedule instead of firing missed cycles back to back.
+            rows.slips.append(behind)
+            start += behind
+            rows.t_sched[k] += behind
+        master.receive_until(None)  # heartbeats, EMCY and stragglers since the last cycle
+        sleep_until(rows.t_sched[k])
+        link.begin_cycle(t_grid[k])
+        rows.t_sync[k] = time.perf_counter()
+        link.sync()
+        n_tpdo, t_last = master.receive_until(rows.t_sync[k] + 0.6 * period)
+        got = n_tpdo >= master.expected
+        if got:
+            rows.latency[k] = t_last - rows.t_sync[k]
+        link.collect(meas, health)
+        c0 = time.perf_counter()
+        controller.step(state, meas[:12], ref[k], health, u, diag)
+        rows.cycle_us[k] = (time.perf_counter() - c0) * 1e6
+        link.send_setpoints(u)
+        if drive_side is not None:
+            drive_side.record_inputs()
+        rows.meas[k], rows.diag[k], rows.health[k] = meas, diag, health
+        rows.overrun[k] = (not got) or time.perf_counter() > rows.t_sched[k] + period
+        if drive_side is not None and drive_side.error is not None:
+            raise RuntimeError(f"drive side failed: {drive_side.error!r}")
+    link.sync()  # the drives advance the plant over the last cycle
+    time.sleep(5 * period)
+    return rows
+
+
+def _write_log(
+    log: Any,
+    scenario: Scenario,
+    records: list[FrameRecord],
+    rows: _Rows,
+    t: np.ndarray,
+    ref: np.ndarray,
+    hx: np.ndarray,
+    hu: np.ndarray,
+) -> None:
+    """The run's rows (the plant as the drive side recorded it) and its frames."""
+    n = rows.n
+    plant = Plant(scenario.plant)
+    legs = np.zeros((n, 8))
+    for k in range(n):
+        plant.leg_motion_into(hx[k], legs[k])
+    block = LogBlock(
+        t=t, x=hx, ref=ref, meas=rows.meas[:n], diag=rows.diag[:n], u=hu[:, 0:4],
+        tau_ext=hu[:, 4:7], bypass=hu[:, 7:11], health=rows.health[:n], legs=legs,
+        cycle_time_us=rows.cycle_us[:n],
+    )  # fmt: skip
+    frames = FrameLog(log, records)
+    step = scenario.log.flush_every_cycles
+    for a in range(0, n, step):
+        frames.write_block(LogBlock(**{f: v[a : a + step] for f, v in vars(block).items()}))
+    frames.flush_frames()
+
+
+class _Master:
+    """The master's socket and link: sends and receives, records both with
+    the run's time (the wall clock from the first SYNC), and runs the
+    start-up on the wall clock."""
+
+    def __init__(self, raw: can.BusABC, scenario: Scenario, hil: HilParams) -> None:
         self.raw = raw
         self.t0 = time.perf_counter()
         self.records: list[FrameRecord] = []
-        self.link: CanDriveLink | None = None
+        self.link = CanDriveLink(
+            self.send,
+            PlausibilityLimits.for_cylinder(scenario.plant.cylinder, scenario.plant.sensors),
+            ParityCheck(scenario.plant.geometry, hil.consistency_threshold_m),
+            # On the wall clock a drive process on a loaded (or emulated) machine
+            # may answer late; lockstep runs keep 50 ms of simulation time.
+            sdo_timeout_s=1.0,
+        )
+        nodes = self.link.node_ids
+        self.tpdo_ids = {p.TPDO1_BASE + n for n in nodes} | {p.TPDO2_BASE + n for n in nodes}
+        self.expected = len(self.tpdo_ids)
 
     def now(self) -> float:
         return time.perf_counter() - self.t0
+
+    def rebase(self, t0: float) -> None:
+        """Make perf_counter time ``t0`` the run's zero; frames so far move before it."""
+        shift = t0 - self.t0
+        for r in self.records:
+            r.t_submit -= shift
+            r.t_start -= shift
+            r.t_end -= shift
+        self.t0 = t0
 
     def send(self, cob_id: int, data: bytes) -> None:
         t = self.now()
@@ -396,7 +412,6 @@ class _MasterWire:
         self.records.append(FrameRecord(t, t, t, cob_id, bytes(data), 0, "ok"))
 
     def receive(self, msg: can.Message) -> str:
-        assert self.link is not None
         t = self.now()
         cls = self.link.receive(msg)
         self.records.append(
@@ -405,6 +420,41 @@ class _MasterWire:
                         msg.is_fd)
         )  # fmt: skip
         return cls
+
+    def receive_until(self, deadline: float | None) -> tuple[int, float]:
+        """Dispatch frames: until all TPDOs of the cycle are in (or the
+        deadline passes), or, with no deadline, whatever is queued. Returns
+        the TPDOs counted and the time of the last."""
+        n_tpdo, t_last = 0, 0.0
+        while True:
+            if deadline is None:
+                timeout = 0.0
+            else:
+                timeout = deadline - time.perf_counter()
+                if timeout <= 0 or n_tpdo >= self.expected:
+                    return n_tpdo, t_last
+            msg = self.raw.recv(timeout)
+            if msg is None:
+                return n_tpdo, t_last
+            if self.receive(msg) == "valid" and msg.arbitration_id in self.tpdo_ids:
+                n_tpdo += 1
+                t_last = time.perf_counter()
+
+    def start_up(self) -> None:
+        """Configure and enable the drives (up to 10 s of wall clock)."""
+        self.t0 = time.perf_counter()
+
+        def poll() -> float:
+            self.receive_until(time.perf_counter() + 1e-3)
+            self.link.sdo.poll(self.now())
+            return self.now()
+
+        self.link.now = self.now()
+        self.link.start_up(poll, max_polls=10_000)
+        for cw in (p.CW_ENABLE, p.CW_ENABLE | p.CW_ACTIVE):
+            self.link.send_control_word(cw)
+            for _ in range(10):
+                poll()
 
 
 # ------------------------------------------------------- drive process ----
