@@ -5,6 +5,8 @@ hil.drive read its sensors and set its valves.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -30,6 +32,20 @@ class Machine:
         self.inputs = np.zeros(N_INPUTS)
         self.meas = np.zeros(N_MEASUREMENTS)
         self.t = 0.0
+
+    @classmethod
+    def for_scenario(
+        cls, scenario: Any, base_dir: str | None = None, kind: str | None = None, spare: int = 0
+    ) -> Machine:
+        """The scenario's machine at rest at its first reference pose, holding
+        the forces its controller (``kind``) allocates there (as a direct run
+        starts); noise for n_cycles + ``spare`` samples."""
+        from engine.closed_loop import initial_state, make_controller, reference_samples
+
+        plant = Plant(scenario.plant)
+        _, ref = reference_samples(scenario, base_dir)
+        x0 = initial_state(plant, make_controller(scenario, kind), ref[0, 0:3])
+        return cls(plant, x0, scenario.seed, scenario.n_cycles + spare)
 
     def sample(self, k: int) -> None:
         self.plant.measure_into(self.x, self.noise[min(k, len(self.noise) - 1)], self.meas)

@@ -33,7 +33,7 @@ import canopen
 import numpy as np
 
 from controller.base import D_MODE, N_DIAG
-from engine.closed_loop import initial_state, make_controller, reference_samples
+from engine.closed_loop import make_controller, reference_samples
 from engine.hil_params import HilParams
 from engine.mcap_log import LogBlock
 from engine.scenario import Scenario, load_scenario
@@ -55,12 +55,9 @@ class DriveSide:
 
     def __init__(self, bus_spec: str, scenario: Scenario, base_dir: str | None = None) -> None:
         self.scenario = scenario
-        self.plant = Plant(scenario.plant)
-        controller = make_controller(scenario)
-        _, ref = reference_samples(scenario, base_dir)
-        x0 = initial_state(self.plant, controller, ref[0, 0:3])
         n = scenario.n_cycles
-        self.machine = Machine(self.plant, x0, scenario.seed, n + 1)
+        self.machine = Machine.for_scenario(scenario, base_dir, spare=1)
+        self.plant = self.machine.plant
         self.raw = open_bus(bus_spec)
         self.net = canopen.Network(self.raw)
         self.screen = ScreenCounts()

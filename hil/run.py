@@ -16,9 +16,7 @@ import numpy as np
 
 from engine.closed_loop import (
     RunResult,
-    initial_state,
     make_controller,
-    reference_samples,
     run_closed_loop,
 )
 from engine.hil_params import HilParams
@@ -27,7 +25,6 @@ from hil import protocol as p
 from hil.framelog import FrameLog
 from hil.lockstep import LockstepSegment
 from hil.machine import Machine
-from plant.model import Plant
 
 LOAD_WARNING = 0.70
 
@@ -84,10 +81,7 @@ def run_lockstep(
 ) -> HilResult:
     """The scenario's closed loop with every exchange over CAN in simulation time."""
     controller = make_controller(scenario, kind)
-    plant = Plant(scenario.plant)
-    _, ref = reference_samples(scenario, base_dir)
-    x0 = initial_state(plant, controller, ref[0, 0:3])
-    machine = Machine(plant, x0, scenario.seed, scenario.n_cycles)
+    machine = Machine.for_scenario(scenario, base_dir, kind)
     seg = LockstepSegment(
         bus_spec,
         machine,
