@@ -13,6 +13,7 @@ import numpy as np
 
 from engine.progress import progress
 from hvsc.outputs import out_folder, prepare_out, save_png, write_text_atomic
+from hvsc.tables import markdown
 from plant.indices import performance_indices
 from plant.kinematics import jacobian
 from plant.params import PlantConfig, load_plant_config
@@ -112,9 +113,7 @@ def text_table(rows: list[TableRow]) -> str:
 
 
 def markdown_table(rows: list[TableRow]) -> str:
-    lines = ["| " + " | ".join(CSV_COLUMNS) + " |", "|" + "---|" * len(CSV_COLUMNS)]
-    lines += ["| " + " | ".join(r) + " |" for r in _fmt_rows(rows)]
-    return "\n".join(lines) + "\n"
+    return markdown([list(CSV_COLUMNS), *_fmt_rows(rows)]) + "\n"
 
 
 def grid_statistics(cfg: PlantConfig, step_deg: float) -> dict[str, object]:

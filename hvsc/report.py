@@ -14,6 +14,7 @@ from engine.mcap_log import RunLog
 from engine.metrics import AXES, MIN_PRESSURE_TARGET_PA, compute_metrics
 from hvsc.outputs import write_text_atomic
 from hvsc.run_plots import overlay, plot_run
+from hvsc.tables import html_table, markdown
 
 
 def _fmt(v: Any, digits: int = 4) -> str:
@@ -30,20 +31,6 @@ def _fmt(v: Any, digits: int = 4) -> str:
 
 def _table(header: list[str], rows: list[list[Any]]) -> list[list[str]]:
     return [header] + [[_fmt(c) for c in r] for r in rows]
-
-
-def _md(table: list[list[str]]) -> str:
-    head, *body = table
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join(r) + " |" for r in body]
-    return "\n".join(lines)
-
-
-def _html_table(table: list[list[str]]) -> str:
-    head, *body = table
-    h = "".join(f"<th>{html.escape(c)}</th>" for c in head)
-    b = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in body)
-    return f"<table><thead><tr>{h}</tr></thead><tbody>{b}</tbody></table>"
 
 
 def run_label(log: RunLog, m: dict[str, Any]) -> str:
@@ -264,9 +251,11 @@ def write_report(logs: list[RunLog], out: Path) -> dict[str, Any]:
     if len(logs) > 1:
         cmp = comparison(labels, ms)
         overlays = overlay(logs, labels, out)
-        md += ["## Comparison", "", _md(cmp), ""] + [f"![{p.stem}]({p.name})" for p in overlays]
+        md += ["## Comparison", "", markdown(cmp), ""] + [
+            f"![{p.stem}]({p.name})" for p in overlays
+        ]
         md += [""]
-        body += ["<h2>Comparison</h2>", _html_table(cmp)] + [_img(p) for p in overlays]
+        body += ["<h2>Comparison</h2>", html_table(cmp)] + [_img(p) for p in overlays]
     for k, (log, m, lab) in enumerate(zip(logs, ms, labels, strict=True)):
         prefix = f"run{k + 1}_" if len(logs) > 1 else ""
         plots = plot_run(log, out, m, prefix)
@@ -286,11 +275,11 @@ def write_report(logs: list[RunLog], out: Path) -> dict[str, Any]:
             md += [f"> {note}", ""]
             body.append(f"<p><b>{note}</b></p>")
         tg = targets(m)
-        md += ["### Targets", "", _md(tg), ""]
-        body += ["<h3>Targets</h3>", _html_table(tg)]
+        md += ["### Targets", "", markdown(tg), ""]
+        body += ["<h3>Targets</h3>", html_table(tg)]
         for title, table in sections(m):
-            md += [f"### {title}", "", _md(table), ""]
-            body += [f"<h3>{html.escape(title)}</h3>", _html_table(table)]
+            md += [f"### {title}", "", markdown(table), ""]
+            body += [f"<h3>{html.escape(title)}</h3>", html_table(table)]
         md += [f"![{p.stem}]({p.name})" for p in plots] + [""]
         body += [_img(p) for p in plots]
     write_text_atomic(out / "report.md", "\n".join(md))
