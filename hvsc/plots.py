@@ -125,10 +125,10 @@ def figure(rows: int, height: float = 2.2, width: float = 9.0) -> tuple[Any, Any
     )
 
 
-def finish(fig: Any, axs: Any, title: str, path: Path) -> Path:
+def finish(fig: Any, axs: Any, title: str, path: Path, xlabel: str = "time [s]") -> Path:
     axs = np.atleast_1d(axs).ravel()
     axs[0].set_title(title)
-    axs[-1].set_xlabel("time [s]")
+    axs[-1].set_xlabel(xlabel)
     for ax in axs:
         ax.grid(alpha=0.3)
     save_png(fig, path, dpi=100)

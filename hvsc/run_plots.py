@@ -223,9 +223,8 @@ def cycle_time(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> P
             ha="right",
             fontsize=8,
         )
-    ax.set_xlabel("controller cycle time [us]")
     ax.set_ylabel("cycles")
-    return finish(fig, np.array([ax]), "Controller cycle time", path)
+    return finish(fig, np.array([ax]), "Controller cycle time", path, "controller cycle time [us]")
 
 
 RUN_PLOTS: dict[str, Callable[[RunLog, list[Event], Path, dict[str, Any]], Path | None]] = {
@@ -300,11 +299,12 @@ def latency(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path
     ok = k >= 0
     lat = np.zeros(syncs.size)
     np.maximum.at(lat, k[ok], tpdo[ok] - syncs[k[ok]])
-    lat = lat[lat > 0] * 1e6
+    lat = np.round(lat[lat > 0] * 1e6, 1)  # 0.1 us: below that it is float noise
     if lat.size == 0:
         return None
     fig, ax = plt.subplots(figsize=(9, 3.2), constrained_layout=True)
-    ax.hist(lat, bins=60)
+    lo, hi = float(lat.min()), float(lat.max())
+    ax.hist(lat, bins=60 if hi - lo > 30 else list(np.arange(lo - 5, hi + 6, 1.0)))
     for v, name in (
         (np.median(lat), "median"),
         (np.percentile(lat, 99), "p99"),
@@ -320,9 +320,8 @@ def latency(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path
             ha="right",
             fontsize=8,
         )
-    ax.set_xlabel("SYNC to last TPDO of the cycle [us]")
     ax.set_ylabel("cycles")
-    return finish(fig, np.array([ax]), "SYNC-to-TPDO latency", path)
+    return finish(fig, np.array([ax]), "SYNC-to-TPDO latency", path, "SYNC to last TPDO [us]")
 
 
 def frame_classes(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path | None:
@@ -351,7 +350,7 @@ def frame_classes(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -
         )
     ax.set_yscale("log")
     ax.set_ylabel("frames")
-    return finish(fig, np.array([ax]), "Frames received by the master, by class", path)
+    return finish(fig, np.array([ax]), "Frames received by the master, by class", path, "class")
 
 
 HIL_PLOTS = {"bus_load": bus_load, "latency": latency, "frame_classes": frame_classes}
