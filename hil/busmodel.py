@@ -29,7 +29,6 @@ a frame reaches the other side only when the arbiter flushes (at once with
 
 from __future__ import annotations
 
-import copy
 import random
 from dataclasses import dataclass, field
 from typing import Any
@@ -448,6 +447,3 @@ class ModeledBus(can.BusABC):
             return
         super().shutdown()
         self.inner.shutdown()
-
-
-__all__ = ["Arbiter", "BusParams", "FrameRecord", "ModeledBus", "OUTSIDE_NODE", "copy", "forge"]

@@ -257,7 +257,7 @@ class CanDriveLink:
             return "implausible"
         w = self.nodes[nid]
         w.last_heartbeat = self.now
-        prev, w.nmt_state = w.nmt_state, state
+        w.nmt_state = state
         if state == p.NMT_BOOTUP:
             w.booted = True
             if w.phase not in ("starting",):
@@ -266,8 +266,6 @@ class CanDriveLink:
         elif state != p.NMT_OPERATIONAL and w.phase == "up":
             name = p.NMT_STATE_NAMES[state]
             self._node_down(nid, f"heartbeat reports {name}")
-        elif prev != state and state == p.NMT_OPERATIONAL and w.phase == "down":
-            pass
         return "valid"
 
     # -- configuration and recovery ------------------------------------------

@@ -11,6 +11,7 @@ import control
 import numpy as np
 
 from hvsc.outputs import out_folder, prepare_out, save_png, write_text_atomic
+from hvsc.plots import vline
 from plant.linearize import (
     axis_input_directions,
     axis_transfer,
@@ -131,20 +132,10 @@ def write_bode(
     def mark(ax: Any, label: bool) -> None:
         last = -1.0
         for text, f in sorted(marks.items(), key=lambda kv: kv[1]):
-            ax.axvline(f, color="tab:orange", ls=":", lw=0.9)
             crowded = last > 0 and f < 1.15 * last  # close modes: label the first only
             last = f
-            if label and not crowded:
-                ax.annotate(
-                    text.rsplit(" (", 1)[0],
-                    (f, 1.0),
-                    xycoords=("data", "axes fraction"),
-                    rotation=90,
-                    va="top",
-                    ha="right",
-                    fontsize=7,
-                    color="tab:orange",
-                )
+            shown = text.rsplit(" (", 1)[0] if label and not crowded else ""
+            vline(ax, f, shown, "tab:orange", fontsize=7)
 
     paths = []
     for k, name in enumerate(names):

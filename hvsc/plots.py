@@ -85,24 +85,21 @@ def _merged(events: list[Event], within_s: float = 0.01) -> list[Event]:
     return out
 
 
+def vline(ax: Any, x: float, label: str = "", colour: str = "k", fontsize: int = 8) -> None:
+    """A dotted vertical line at x with its label written upwards along it."""
+    ax.axvline(x, color=colour, lw=0.9, ls=":", zorder=0)
+    if label:
+        ax.annotate(label, (x, 1.0), xycoords=("data", "axes fraction"), rotation=90,
+                    va="top", ha="right", fontsize=fontsize, color=colour)  # fmt: skip
+
+
 def mark_events(axes: Any, events: list[Event], label_top: bool = True) -> None:
     """Vertical lines at the events on every axis; labels on the first."""
     axs = list(np.atleast_1d(axes).ravel())
     for e in _merged(events)[:40]:  # a flapping drive would bury the plot
-        for ax in axs:
-            ax.axvline(e.t, color=EVENT_COLOURS.get(e.kind, "grey"), lw=0.9, ls=":", zorder=0)
-        if label_top and axs:
-            ax0 = axs[0]
-            ax0.annotate(
-                e.label,
-                (e.t, 1.0),
-                xycoords=("data", "axes fraction"),
-                rotation=90,
-                va="top",
-                ha="right",
-                fontsize=7,
-                color=EVENT_COLOURS.get(e.kind, "grey"),
-            )
+        colour = EVENT_COLOURS.get(e.kind, "grey")
+        for k, ax in enumerate(axs):
+            vline(ax, e.t, e.label if label_top and k == 0 else "", colour, fontsize=7)
 
 
 def band(ax: Any, half_width: float, label: str) -> None:

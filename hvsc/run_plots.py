@@ -25,6 +25,7 @@ from hvsc.plots import (
     limit,
     mark_events,
     run_events,
+    vline,
 )
 
 RMS_TARGET_PCT = 1.0
@@ -213,16 +214,7 @@ def cycle_time(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> P
     ax.set_xscale("log")
     ax.set_yscale("log")
     for v, name in ((p50, "p50"), (p99, "p99"), (top, "max")):
-        ax.axvline(v, color="k", ls=":", lw=0.9)
-        ax.annotate(
-            f"{name} {v:.1f} us",
-            (v, 1.0),
-            xycoords=("data", "axes fraction"),
-            rotation=90,
-            va="top",
-            ha="right",
-            fontsize=8,
-        )
+        vline(ax, v, f"{name} {v:.1f} us")
     ax.set_ylabel("cycles")
     return finish(fig, np.array([ax]), "Controller cycle time", path, "controller cycle time [us]")
 
@@ -310,16 +302,7 @@ def latency(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path
         (np.percentile(lat, 99), "p99"),
         (lat.max(), "max"),
     ):
-        ax.axvline(v, color="k", ls=":", lw=0.9)
-        ax.annotate(
-            f"{name} {v:.0f} us",
-            (v, 1.0),
-            xycoords=("data", "axes fraction"),
-            rotation=90,
-            va="top",
-            ha="right",
-            fontsize=8,
-        )
+        vline(ax, v, f"{name} {v:.0f} us")
     ax.set_ylabel("cycles")
     return finish(fig, np.array([ax]), "SYNC-to-TPDO latency", path, "SYNC to last TPDO [us]")
 
