@@ -1,9 +1,11 @@
 """Benchmark: the default scenario end to end (plant, controller, MCAP logging).
 
-Prints the real-time factor of the whole run including logging (wall time
-from the first cycle to the closed log file), the controller's cycle times,
-and the default scenario's tracking figures for the VSC and the PID
-baseline side by side (their ratio per axis).
+Prints, side by side in one run: the real-time factor of a run that keeps
+only its rows (what a sweep needs) in the compiled loop and in the Python
+loop, and of a run with the full MCAP log (wall time from the first cycle
+to the closed log file); the controller's cycle times; and the default
+scenario's tracking figures for the VSC and the PID baseline (their ratio
+per axis). Best of ``--repeats``.
 """
 
 from __future__ import annotations
@@ -43,6 +45,15 @@ def main() -> None:
     for kind in ("vsc", "pid"):
         run_closed_loop(warm, make_controller(warm, kind), show_progress=False)
 
+    def best_of(compiled: bool) -> float:
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            run_closed_loop(sc, show_progress=False, compiled=compiled)
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    rows_compiled, rows_python = best_of(True), best_of(False)
     best, result = np.inf, None
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.repeats):
@@ -73,8 +84,13 @@ def main() -> None:
     print(f"controller_cycle_p99: {np.percentile(c, 99):.1f} us")
     print(f"controller_cycle_max: {c.max():.1f} us")
     print(f"controller_cycle_median: {np.median(c):.1f} us")
-    print(f"wall_time: {best:.3f} s")
-    print(f"real_time_factor: {sc.duration_s / best:.1f} x")
+    print(f"rows_only_python_loop_wall_time: {rows_python:.3f} s")
+    print(f"rows_only_python_loop_real_time_factor: {sc.duration_s / rows_python:.1f} x")
+    print(f"rows_only_compiled_loop_wall_time: {rows_compiled:.3f} s")
+    print(f"compiled_to_python_loop_speedup: {rows_python / rows_compiled:.2f} x")
+    print(f"full_log_wall_time: {best:.3f} s")
+    print(f"full_log_real_time_factor: {sc.duration_s / best:.1f} x")
+    print(f"rows_only_compiled_loop_real_time_factor: {sc.duration_s / rows_compiled:.1f} x")
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ Per control cycle k at t_k = k T:
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -24,17 +25,18 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.allocation import allocate
-from controller.base import N_DIAG, SampledController
+from controller.base import N_DIAG, CompiledController, SampledController
 from controller.baselines import JointPidController, TaskPdController
 from controller.nominal import M_FMAX, M_FMIN, NominalModel
 from controller.reference import build_reference, check_inside_workspace
 from controller.vsc import VariableStructureController
+from engine.compiled_loop import controller_kind, pack_events, run_cycles
 from engine.mcap_log import LogBlock
-from engine.progress import progress
+from engine.progress import progress_bar
 from engine.scenario import Scenario
 from engine.signals import STOP
 from plant.kinematics import jacobian_rates, rate_map, rotation_matrix
-from plant.model import N_INPUTS, Plant
+from plant.model import N_INPUTS, Plant, SimulationError
 from plant.rigid_body import gravity_torque
 from plant.sensors import N_MEASUREMENTS, N_NOISE
 
@@ -154,8 +156,15 @@ def run_closed_loop(
     link: DriveLink | None = None,
     base_dir: str | None = None,
     show_progress: bool = True,
+    compiled: bool = True,
 ) -> RunResult:
-    """Run one scenario; returns every cycle's row and logs them if ``log`` is given."""
+    """Run one scenario; returns every cycle's row and logs them if ``log`` is given.
+
+    With the direct link and a compiled controller the cycles run in one
+    compiled kernel (engine.compiled_loop, the same result to the bit);
+    ``compiled=False`` forces the Python loop (the reference it is checked
+    against).
+    """
     ctl = controller or make_controller(scenario)
     plant = Plant(scenario.plant)
     n = scenario.n_cycles
@@ -163,8 +172,6 @@ def run_closed_loop(
     drive = link or DirectLink(plant, scenario, n)
     x = initial_state(plant, ctl, ref[0, 0:3])
     state = ctl.initial_state(ref[0, 0:3])
-    steps = scenario.steps_per_cycle
-    dist = scenario.disturbance
 
     rows = LogBlock(
         t=t,
@@ -182,7 +189,6 @@ def run_closed_loop(
     u_cmd = np.zeros(4)
     u_prev = np.zeros(4)
     u_in = np.zeros(N_INPUTS)
-    valve, bypass = u_in[0:4], u_in[7:11]
     meas = np.empty(N_MEASUREMENTS)
     health = np.ones(4)
     diag = np.zeros(N_DIAG)
@@ -191,39 +197,131 @@ def run_closed_loop(
     plant.measure_into(x, np.zeros(N_NOISE), meas)  # not through the link: no side effects
     ctl.step(state.copy(), meas[:12], ref[0], health.copy(), u_cmd, diag)
     u_cmd[:] = 0.0
-    flush = scenario.log.flush_every_cycles
+    buffers = u_cmd, u_prev, u_in, meas, health, diag
+    kind = controller_kind(ctl) if link is None and compiled else -1
+    if kind >= 0:
+        blocks = _compiled_blocks(
+            plant, ctl, kind, state, scenario, drive, t, x, ref, rows, buffers
+        )
+    else:
+        blocks = _python_blocks(plant, ctl, state, scenario, drive, t, x, ref, rows, buffers)
+    flush = scenario.log.flush_every_cycles if log is not None else max(1000, n // 100)
+    last = 0
+    bar = progress_bar(n, desc=f"run {ctl.name}") if show_progress else None
+    try:
+        while last < n:
+            if STOP.requested:
+                STOP.check()
+            end = min(n, last + flush)
+            try:
+                blocks(last, end)
+            except SimulationError as exc:
+                if log is not None and exc.cycle > last:
+                    log.write_block(_slice(rows, last, exc.cycle + 1))
+                raise
+            if log is not None:
+                log.write_block(_slice(rows, last, end))
+            if bar is not None:
+                bar.update(end - last)
+            last = end
+    finally:
+        if bar is not None:
+            bar.close()
+    return RunResult(rows, ctl.name)
+
+
+Buffers = tuple[F64, F64, F64, F64, F64, F64]
+
+
+def _python_blocks(
+    plant: Plant,
+    ctl: SampledController,
+    state: F64,
+    scenario: Scenario,
+    drive: DriveLink,
+    t: F64,
+    x: F64,
+    ref: F64,
+    rows: LogBlock,
+    buffers: Buffers,
+) -> Callable[[int, int], None]:
+    """Cycles k0 .. k1-1 through the link, one Python call per component."""
+    u_cmd, u_prev, u_in, meas, health, diag = buffers
+    valve, bypass = u_in[0:4], u_in[7:11]
+    steps = scenario.steps_per_cycle
+    dist = scenario.disturbance
     step_ctl = ctl.step
     perf = time.perf_counter_ns
-    last_flush = 0
-    for k in progress(range(n), total=n, desc=f"run {ctl.name}") if show_progress else range(n):
-        if STOP.requested:
-            if log is not None and k > last_flush:
-                log.write_block(_slice(rows, last_flush, k))
-            STOP.check()
-        tk = t[k]
-        rows.x[k] = x
-        plant.leg_motion_into(x, rows.legs[k])
-        drive.read(x, k, tk, meas, health)
-        c0 = perf()
-        step_ctl(state, meas[:12], ref[k], health, u_cmd, diag)
-        rows.cycle_time_us[k] = (perf() - c0) * 1e-3
-        if scenario.computation_delay:
-            drive.write(u_prev, tk, valve, bypass)
-            u_prev[:] = u_cmd
-        else:
-            drive.write(u_cmd, tk, valve, bypass)
-        u_in[4:7] = dist.torque_nm(tk)
-        rows.meas[k] = meas
-        rows.diag[k] = diag
-        rows.u[k] = valve
-        rows.bypass[k] = bypass
-        rows.health[k] = health
-        rows.tau_ext[k] = u_in[4:7]
-        plant.advance_in_place(x, u_in, steps, tk)
-        if log is not None and (k + 1 - last_flush >= flush or k == n - 1):
-            log.write_block(_slice(rows, last_flush, k + 1))
-            last_flush = k + 1
-    return RunResult(rows, ctl.name)
+
+    def blocks(k0: int, k1: int) -> None:
+        for k in range(k0, k1):
+            tk = t[k]
+            rows.x[k] = x
+            plant.leg_motion_into(x, rows.legs[k])
+            drive.read(x, k, tk, meas, health)
+            c0 = perf()
+            step_ctl(state, meas[:12], ref[k], health, u_cmd, diag)
+            rows.cycle_time_us[k] = (perf() - c0) * 1e-3
+            if scenario.computation_delay:
+                drive.write(u_prev, tk, valve, bypass)
+                u_prev[:] = u_cmd
+            else:
+                drive.write(u_cmd, tk, valve, bypass)
+            u_in[4:7] = dist.torque_nm(tk)
+            rows.meas[k] = meas
+            rows.diag[k] = diag
+            rows.u[k] = valve
+            rows.bypass[k] = bypass
+            rows.health[k] = health
+            rows.tau_ext[k] = u_in[4:7]
+            try:
+                plant.advance_in_place(x, u_in, steps, tk)
+            except SimulationError as exc:
+                exc.cycle = k
+                raise
+
+    return blocks
+
+
+def _compiled_blocks(
+    plant: Plant,
+    ctl: SampledController,
+    kind: int,
+    state: F64,
+    scenario: Scenario,
+    drive: DriveLink,
+    t: F64,
+    x: F64,
+    ref: F64,
+    rows: LogBlock,
+    buffers: Buffers,
+) -> Callable[[int, int], None]:
+    """Cycles k0 .. k1-1 in one compiled kernel (engine.compiled_loop)."""
+    assert isinstance(ctl, CompiledController) and isinstance(drive, DirectLink)
+    m = ctl.model
+    plant_args = (
+        plant.constants, plant._base, plant._plat, plant._home_lengths, plant._sensor_params,
+        plant.step_s, scenario.steps_per_cycle, plant._work, plant._scratch,
+    )  # fmt: skip
+    ctl_args = (kind, state, m.constants, m.base, m.plat, ctl._gains, ctl._scratch)
+    row_args = (
+        rows.x, rows.meas, rows.diag, rows.u, rows.tau_ext, rows.bypass, rows.health, rows.legs,
+        rows.cycle_time_us,
+    )  # fmt: skip
+    events = pack_events(scenario)
+
+    def blocks(k0: int, k1: int) -> None:
+        k, bad, step = run_cycles(
+            k0, k1, t, x, plant_args, ctl_args, events, drive.noise, ref, *buffers, row_args
+        )
+        if bad >= 0:
+            try:
+                plant._raise(bad, t[k] + step * plant.step_s, x)
+            except SimulationError as exc:
+                exc.cycle = k
+                raise
+
+    return blocks
 
 
 def _slice(b: LogBlock, a: int, z: int) -> LogBlock:

@@ -14,3 +14,8 @@ T = TypeVar("T")
 def progress(items: Iterable[T], total: int | None = None, desc: str = "") -> Iterator[T]:
     """Wrap ``items`` in a progress bar that appears only after one second."""
     yield from tqdm(items, total=total, desc=desc, delay=1.0, file=sys.stderr, leave=False)
+
+
+def progress_bar(total: int, desc: str = "") -> tqdm:  # type: ignore[type-arg,unused-ignore]
+    """A bar to ``update(n)`` by hand that appears only after one second."""
+    return tqdm(total=total, desc=desc, delay=1.0, file=sys.stderr, leave=False)

@@ -36,7 +36,7 @@ def rotation_into(psi: float, theta: float, phi: float, r: F64) -> None:
     )  # fmt: skip
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def rotation_from_trig_into(
     cps: float, sps: float, cth: float, sth: float, cph: float, sph: float, r: F64
 ) -> None:
@@ -68,7 +68,7 @@ def rate_map_into(theta: float, phi: float, e: F64) -> None:
     e[2, 2] = 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def ik_into(base: F64, plat_m: F64, r: F64, b_out: F64, lengths: F64, units: F64, jac: F64) -> None:
     """Inverse kinematics and J (w.r.t. omega) for one rotation matrix ``r``.
 

@@ -53,7 +53,7 @@ from plant.kinematics import (
     rotation_into,
 )
 from plant.params import PlantConfig
-from plant.rigid_body import GRAVITY_M_PER_S2, gravity_torque_into
+from plant.rigid_body import GRAVITY_M_PER_S2, gravity_torque_at_into
 from plant.sensors import N_MEASUREMENTS, N_NOISE, measure_into, pack_sensor_params
 
 F64 = NDArray[np.float64]
@@ -95,6 +95,9 @@ MAX_SPOOL_RATE = 1e5
 
 class SimulationError(RuntimeError):
     """The integration produced NaN or left the physical range."""
+
+    cycle: int = -1
+    """The closed loop's control cycle it happened in (set by the loop), or -1."""
 
 
 def pack_constants(cfg: PlantConfig) -> F64:
@@ -139,7 +142,21 @@ def plant_derivatives_into(
     (4, 3); ``scratch`` from :func:`plant.kinematics.make_scratch`.
     Nothing is allocated (this runs ~10^5 times per simulated second).
     """
-    r, _, b, ln, un, jac = scratch[0], scratch[1], scratch[2], scratch[3], scratch[4], scratch[5]
+    r, b, ln, un, jac, tg = scratch[0], scratch[2], scratch[3], scratch[4], scratch[5], scratch[8]
+    derivatives_into(x, u, p, base, plat, r, b, ln, un, jac, tg, dx)
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def derivatives_into(
+    x: F64, u: F64, p: F64, base: F64, plat: F64, r: F64, b: F64, ln: F64, un: F64, jac: F64,
+    tg: F64, dx: F64,
+) -> None:  # fmt: skip
+    """:func:`plant_derivatives_into` with the scratch arrays passed one by one.
+
+    The integrator's hot path: taking arrays out of a tuple or slicing one
+    costs an atomic reference-count update each (numba's NRT), which was
+    40 % of a step.
+    """
     wx, wy, wz = x[3], x[4], x[5]
     cps, sps = math.cos(x[0]), math.sin(x[0])
     cth, sth = math.cos(x[1]), math.sin(x[1])
@@ -186,8 +203,7 @@ def plant_derivatives_into(
         ty += jac[i, 1] * f
         tz += jac[i, 2] * f
 
-    tg = scratch[8]  # a free 3-vector of the scratch set
-    gravity_torque_into(r, p[C_COM : C_COM + 3], p[C_MG], tg)
+    gravity_torque_at_into(r, p, C_COM, p[C_MG], tg)
     tx += tg[0]
     ty += tg[1]
 
@@ -223,7 +239,7 @@ def plant_derivatives_into(
     dx[2] = wz + sth * psid
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _project(x: F64, p: F64) -> None:
     for i in range(4):
         y = x[S_Y + i]
@@ -239,7 +255,7 @@ def _project(x: F64, p: F64) -> None:
             x[k] = min(p[C_PREL], max(p[C_PVAP], x[k]))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _check(x: F64) -> int:
     """Index of the first state that is NaN or out of range, or -1."""
     for k in range(N_STATES):
@@ -255,7 +271,10 @@ def _check(x: F64) -> int:
     return -1
 
 
-@njit(cache=True)
+# No reference counting (numba's NRT): it would count references atomically
+# on every array passed to the inlined derivative, about half of a step. The
+# integrator allocates nothing; compiling fails loudly if it ever does.
+@njit(cache=True, _nrt=False)  # type: ignore[call-overload]
 def rk4_advance(
     x: F64, u: F64, p: F64, base: F64, plat: F64, h: float, n_steps: int, work: F64,
     scratch: Scratch,
@@ -270,17 +289,18 @@ def rk4_advance(
         if not math.isfinite(u[k]):
             return N_STATES + k, 0
     k1, k2, k3, k4, xt = work[0], work[1], work[2], work[3], work[4]
+    r, b, ln, un, jac, tg = scratch[0], scratch[2], scratch[3], scratch[4], scratch[5], scratch[8]
     for step in range(n_steps):
-        plant_derivatives_into(x, u, p, base, plat, scratch, k1)
+        derivatives_into(x, u, p, base, plat, r, b, ln, un, jac, tg, k1)
         for k in range(N_STATES):
             xt[k] = x[k] + 0.5 * h * k1[k]
-        plant_derivatives_into(xt, u, p, base, plat, scratch, k2)
+        derivatives_into(xt, u, p, base, plat, r, b, ln, un, jac, tg, k2)
         for k in range(N_STATES):
             xt[k] = x[k] + 0.5 * h * k2[k]
-        plant_derivatives_into(xt, u, p, base, plat, scratch, k3)
+        derivatives_into(xt, u, p, base, plat, r, b, ln, un, jac, tg, k3)
         for k in range(N_STATES):
             xt[k] = x[k] + h * k3[k]
-        plant_derivatives_into(xt, u, p, base, plat, scratch, k4)
+        derivatives_into(xt, u, p, base, plat, r, b, ln, un, jac, tg, k4)
         for k in range(N_STATES):
             x[k] += h / 6.0 * (k1[k] + 2.0 * k2[k] + 2.0 * k3[k] + k4[k])
         _project(x, p)

@@ -62,8 +62,17 @@ def gravity_torque_into(r: np.ndarray, com_m: np.ndarray, mg: float, out: np.nda
     ``r`` (3, 3) the rotation, ``com_m`` (3,) the centre of mass in the moving
     frame (m), ``mg`` the weight (N); writes ``out`` (3,).
     """
-    cx = r[0, 0] * com_m[0] + r[0, 1] * com_m[1] + r[0, 2] * com_m[2]
-    cy = r[1, 0] * com_m[0] + r[1, 1] * com_m[1] + r[1, 2] * com_m[2]
+    gravity_torque_at_into(r, com_m, 0, mg, out)
+
+
+@njit(cache=True, inline="always")
+def gravity_torque_at_into(
+    r: np.ndarray, v: np.ndarray, i: int, mg: float, out: np.ndarray
+) -> None:
+    """:func:`gravity_torque_into` with the centre of mass at ``v[i : i + 3]``
+    (a slice would cost an array view in the plant's hot path)."""
+    cx = r[0, 0] * v[i] + r[0, 1] * v[i + 1] + r[0, 2] * v[i + 2]
+    cy = r[1, 0] * v[i] + r[1, 1] * v[i + 1] + r[1, 2] * v[i + 2]
     out[0] = -cy * mg
     out[1] = cx * mg
     out[2] = 0.0

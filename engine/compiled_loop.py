@@ -1,0 +1,162 @@
+"""The closed loop with the drives wired directly, as one compiled kernel.
+
+The Python loop in :mod:`engine.closed_loop` calls the plant, the sensors,
+the controller and the direct link once per cycle from Python; that
+per-cycle overhead was about half of a run. Here the same kernels are
+called, in the same order and on the same arrays, from one numba loop over
+a block of cycles, so the result is the Python loop's to the last bit
+(``tests/engine/test_compiled_loop.py``). The caller runs it block by block
+(a log flush, a progress update, a stop request between blocks).
+
+Only the direct link: a CAN link (hil/) lives in Python, and so does any
+controller that is not one of the compiled kernels; both keep the Python loop.
+
+The controller's cycle time is read from the monotonic clock inside the
+loop (``clock_gettime`` through an LLVM intrinsic: ctypes would make the
+kernel uncacheable), so the logs keep their cycle-time histogram.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
+from numpy.typing import NDArray
+
+from controller.baselines import pd_cycle, pid_cycle
+from controller.vsc import vsc_cycle
+from plant.model import _leg_motion_into, rk4_advance
+from plant.sensors import measure_into
+
+F64 = NDArray[np.float64]
+
+KIND_VSC, KIND_PD, KIND_PID = 0, 1, 2
+_KINDS = {id(vsc_cycle): KIND_VSC, id(pd_cycle): KIND_PD, id(pid_cycle): KIND_PID}
+
+_CLOCK_MONOTONIC = 1
+
+
+@intrinsic
+def monotonic_ns(typingctx: Any) -> Any:
+    """CLOCK_MONOTONIC in nanoseconds (int64), callable from compiled code."""
+    del typingctx
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        i64, i32 = ir.IntType(64), ir.IntType(32)
+        timespec = ir.LiteralStructType([i64, i64])
+        fnty = ir.FunctionType(i32, [i32, timespec.as_pointer()])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "clock_gettime")
+        ts = cgutils.alloca_once(builder, timespec)
+        builder.call(fn, [i32(_CLOCK_MONOTONIC), ts])
+        sec = builder.load(cgutils.gep(builder, ts, 0, 0))
+        nsec = builder.load(cgutils.gep(builder, ts, 0, 1))
+        return builder.add(builder.mul(sec, i64(1_000_000_000)), nsec)
+
+    return types.int64(), codegen
+
+
+@njit(cache=True)
+def clock_ns() -> int:
+    """:func:`monotonic_ns` from Python (an intrinsic is callable only from compiled code)."""
+    return monotonic_ns()  # type: ignore[call-arg]
+
+
+def controller_kind(controller: Any) -> int:
+    """KIND_* of a compiled controller, or -1 (run it in the Python loop)."""
+    cycle = getattr(controller, "cycle", None)
+    return _KINDS.get(id(cycle), -1) if cycle is not None else -1
+
+
+# Event parameters packed for the kernel (see pack_events).
+EV_FAULT_LEG, EV_FAULT_T, EV_FAULT_FLOAT, EV_DIST_T, EV_DIST_TAU, EV_DELAY, N_EV = (
+    0, 1, 2, 3, 4, 7, 8,
+)  # fmt: skip
+
+
+def pack_events(scenario: Any) -> F64:
+    """The scenario's fault, disturbance and computation delay as a flat array."""
+    from engine.scenario import EVENT_TOL_S
+
+    ev = np.zeros(N_EV)
+    f, d = scenario.fault, scenario.disturbance
+    ev[EV_FAULT_LEG] = f.leg
+    ev[EV_FAULT_T] = f.time_s - EVENT_TOL_S
+    ev[EV_FAULT_FLOAT] = 1.0 if f.valve == "float" else 0.0
+    ev[EV_DIST_T] = d.torque_step_time_s - EVENT_TOL_S
+    ev[EV_DIST_TAU : EV_DIST_TAU + 3] = d.torque_step_nm
+    ev[EV_DELAY] = 1.0 if scenario.computation_delay else 0.0
+    return ev
+
+
+@njit(cache=True)
+def _controller_cycle(kind, state, meas, ref, health, model, base, plat, gains, scratch, u, diag):  # type: ignore[no-untyped-def,unused-ignore]
+    if kind == KIND_VSC:
+        vsc_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u, diag)
+    elif kind == KIND_PD:
+        pd_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u, diag)
+    else:
+        pid_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u, diag)
+
+
+@njit(cache=True, inline="always")
+def _put(rows: F64, k: int, src: F64, start: int, n: int) -> None:
+    """rows[k, :n] = src[start : start + n], without a temporary copy."""
+    for i in range(n):
+        rows[k, i] = src[start + i]
+
+
+@njit(cache=True)
+def run_cycles(  # type: ignore[no-untyped-def,unused-ignore]
+    k0, k1, t, x, plant, ctl, ev, noise, ref, u_cmd, u_prev, u_in, meas, health, diag, rows
+):
+    """Cycles k0 .. k1-1 of the closed loop (engine.closed_loop's steps 1-5).
+
+    ``plant`` = (constants, base, plat, home lengths, sensor params, step h,
+    steps per cycle, RK4 work, scratch); ``ctl`` = (kind, state, model
+    constants, base, plat, packed gains, scratch); ``rows`` = (x, meas, diag,
+    u, tau_ext, bypass, health, legs, cycle_time_us), each (N, ...).
+    Returns (k, bad state index, RK4 step) of a diverged step, or (k1, -1, 0).
+    """
+    p, base, plat, home, sp, h, steps, work, pscr = plant
+    kind, cstate, model, mbase, mplat, gains, cscr = ctl
+    rx, rmeas, rdiag, ru, rtau, rbyp, rhealth, rlegs, rct = rows
+    fault_leg = int(ev[EV_FAULT_LEG])
+    for k in range(k0, k1):
+        tk = t[k]
+        failed = fault_leg - 1 if fault_leg > 0 and tk >= ev[EV_FAULT_T] else -1
+        _put(rx, k, x, 0, x.size)
+        _leg_motion_into(x, base, plat, home, pscr, rlegs[k])
+        measure_into(x, base, plat, home, sp, noise[k], pscr, meas)
+        for i in range(4):
+            health[i] = 0.0 if i == failed else 1.0
+        c0: int = monotonic_ns()  # type: ignore[call-arg]
+        _controller_cycle(
+            kind, cstate, meas[:12], ref[k], health, model, mbase, mplat, gains, cscr, u_cmd, diag
+        )
+        rct[k] = (monotonic_ns() - c0) * 1e-3  # type: ignore[call-arg,unused-ignore]
+        delayed = ev[EV_DELAY] != 0.0
+        on = tk >= ev[EV_DIST_T]
+        for i in range(4):
+            u_in[i] = u_prev[i] if delayed else u_cmd[i]
+            if delayed:
+                u_prev[i] = u_cmd[i]
+            u_in[7 + i] = 0.0
+        if failed >= 0:
+            u_in[failed] = 0.0
+            u_in[7 + failed] = ev[EV_FAULT_FLOAT]
+        for i in range(3):
+            u_in[4 + i] = ev[EV_DIST_TAU + i] if on else 0.0
+        _put(rmeas, k, meas, 0, meas.size)
+        _put(rdiag, k, diag, 0, diag.size)
+        _put(ru, k, u_in, 0, 4)
+        _put(rbyp, k, u_in, 7, 4)
+        _put(rhealth, k, health, 0, 4)
+        _put(rtau, k, u_in, 4, 3)
+        bad, step = rk4_advance(x, u_in, p, base, plat, h, steps, work, pscr)
+        if bad >= 0:
+            return k, bad, step
+    return k1, -1, 0
