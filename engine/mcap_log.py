@@ -295,6 +295,70 @@ class RunLog:
             raise LogFormatError(f"{self.path}: no field {name!r} on channel {topic}") from None
 
 
+def channels_of_rows(b: LogBlock) -> dict[str, dict[str, np.ndarray]]:
+    """The channels a log of these rows reads back as (:func:`read_run`),
+    without writing it: what a metrics-only run (a sweep) computes from."""
+    from controller.base import (
+        D_E,
+        D_FD,
+        D_FMEAS,
+        D_LAMBDA,
+        D_MODE,
+        D_Q,
+        D_QDOT,
+        D_RESIDUAL,
+        D_S,
+        D_STATUS,
+        D_TAU,
+    )  # fmt: skip
+
+    t, x, r, d, m = b.t, b.x, b.ref, b.diag, b.meas
+    status = d[:, D_STATUS].astype(np.int64)
+    out: dict[str, dict[str, np.ndarray]] = {
+        "/platform/state": {"t": t, "q": x[:, 0:3], "omega": x[:, 3:6]},
+        "/platform/reference": {
+            "t": t,
+            "q_d": r[:, 0:3],
+            "qdot_d": r[:, 3:6],
+            "qddot_d": r[:, 6:9],
+        },  # fmt: skip
+        "/controller/sliding_surface": {
+            "t": t,
+            "s": d[:, D_S : D_S + 3],
+            "e": d[:, D_E : D_E + 3],
+            "q_est": d[:, D_Q : D_Q + 3],
+            "qdot_est": d[:, D_QDOT : D_QDOT + 3],
+            "fk_residual": d[:, D_RESIDUAL],
+            "mode": d[:, D_MODE].astype(np.int64),
+            "health": b.health,
+            "cycle_time_us": b.cycle_time_us,
+        },  # fmt: skip
+        "/controller/torque": {"t": t, "tau": d[:, D_TAU : D_TAU + 3], "tau_ext": b.tau_ext},
+        "/allocation/forces": {
+            "t": t,
+            "f_desired": d[:, D_FD : D_FD + 4],
+            "f_measured": d[:, D_FMEAS : D_FMEAS + 4],
+            "lambda": d[:, D_LAMBDA],
+            "saturated": status == 1,
+            "status": status,
+        },  # fmt: skip
+    }
+    for i in range(4):
+        out[f"/cylinder/{i + 1}"] = {
+            "t": t, "position": b.legs[:, i], "velocity": b.legs[:, 4 + i],
+            "p_A": x[:, 14 + i], "p_B": x[:, 18 + i], "spool": x[:, 6 + i],
+            "command": b.u[:, i], "bypass": b.bypass[:, i], "position_measured": m[:, i],
+            "p_A_measured": m[:, 4 + i], "p_B_measured": m[:, 8 + i],
+        }  # fmt: skip
+    return out
+
+
+def run_in_memory(rows: LogBlock, metadata: dict[str, dict[str, str]]) -> RunLog:
+    """A :class:`RunLog` of rows that were never written (path ``<memory>``)."""
+    channels = channels_of_rows(rows)
+    return RunLog(Path("<memory>"), channels, metadata, {}, message_count=9 * len(rows.t))
+
+
 class LogFormatError(ValueError):
     """The file is not a run log this tool can read."""
 

@@ -14,7 +14,11 @@ Definitions (per axis unless stated):
 * chattering index: mean power of the valve command above 20 Hz
   (integral of its Welch PSD above 20 Hz), per leg;
 * chamber pressures min/max, internal preload lambda, allocation
-  saturation count, structure-mode changes, controller cycle times.
+  saturation count, structure-mode changes, controller cycle times;
+* safety: how far the platform went beyond its workspace (deg, per axis and
+  worst), the smallest piston distance to an end stop (mm), and ``safe``:
+  within the workspace + 0.5 deg, off the end stops, every chamber within
+  [0.5 MPa, relief).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from plant.hydraulics import CylinderParams, signed_sqrt
 AXES = ("psi", "theta", "phi")
 CHATTER_HZ = 20.0
 MIN_PRESSURE_TARGET_PA = 0.5e6
+WORKSPACE_TOLERANCE_DEG = 0.5
 
 
 def scenario_of(log: RunLog) -> dict[str, Any]:
@@ -88,6 +93,7 @@ def compute_metrics(log: RunLog) -> dict[str, Any]:
     out["pressures"] = _pressures(log)
     out["allocation"] = _allocation(log)
     out["timing"] = _timing(log)
+    out["safety"] = _safety(log, sc, q, out["pressures"])
     return out
 
 
@@ -262,6 +268,42 @@ def _force_loop(a: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
         }
         for i in range(err.shape[1])
     }
+
+
+def _safety(
+    log: RunLog, sc: dict[str, Any], q: np.ndarray, pressures: dict[str, Any]
+) -> dict[str, Any]:
+    from plant.workspace import Workspace
+
+    try:
+        ws = build(Workspace, sc.get("plant", {}).get("workspace", {}), "log metadata")
+    except ConfigError:
+        ws = Workspace()
+    cyl = _logged_cylinder(sc)
+    qdeg = np.degrees(q)
+    res: dict[str, Any] = {}
+    for i, axis in enumerate(AXES):
+        lo, hi = ws.bounds_deg(axis)
+        res[f"{axis}_beyond_workspace_deg"] = float(
+            max(qdeg[:, i].max() - hi, lo - qdeg[:, i].min())
+        )
+    worst = max(res.values())
+    positions = [log.channels[f"/cylinder/{i}"]["position"] for i in range(1, 5)
+                 if f"/cylinder/{i}" in log.channels]  # fmt: skip
+    margin = (
+        float((cyl.stroke_m / 2 - max(np.abs(p).max() for p in positions)) * 1e3)
+        if positions else float("nan")
+    )  # fmt: skip
+    res["beyond_workspace_deg"] = worst
+    res["end_stop_margin_mm"] = margin
+    relief_mpa = cyl.relief_pressure_pa / 1e6
+    res["safe"] = bool(
+        worst <= WORKSPACE_TOLERANCE_DEG
+        and margin > 0.0
+        and pressures["min_mpa"] >= MIN_PRESSURE_TARGET_PA / 1e6
+        and pressures["max_mpa"] < relief_mpa
+    )
+    return res
 
 
 def _timing(log: RunLog) -> dict[str, Any]:

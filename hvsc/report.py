@@ -39,12 +39,12 @@ def run_label(log: RunLog, m: dict[str, Any]) -> str:
     return f"{m.get('controller', '?')} / {scenario} ({log.path.parent.name}/{log.path.name})"
 
 
-def _img(path: Path) -> str:
+def img(path: Path) -> str:
     """An <img> with the PNG embedded, so that report.html is one self-contained file."""
     data = base64.b64encode(path.read_bytes()).decode()
     alt = html.escape(path.stem.replace("_", " "))
-    img = f'<img src="data:image/png;base64,{data}" alt="{alt}">'
-    return f"<figure>{img}<figcaption>{alt}</figcaption></figure>"
+    tag = f'<img src="data:image/png;base64,{data}" alt="{alt}">'
+    return f"<figure>{tag}<figcaption>{alt}</figcaption></figure>"
 
 
 def sections(m: dict[str, Any]) -> list[tuple[str, list[list[str]]]]:
@@ -255,7 +255,7 @@ def write_report(logs: list[RunLog], out: Path) -> dict[str, Any]:
             f"![{p.stem}]({p.name})" for p in overlays
         ]
         md += [""]
-        body += ["<h2>Comparison</h2>", html_table(cmp)] + [_img(p) for p in overlays]
+        body += ["<h2>Comparison</h2>", html_table(cmp)] + [img(p) for p in overlays]
     for k, (log, m, lab) in enumerate(zip(logs, ms, labels, strict=True)):
         prefix = f"run{k + 1}_" if len(logs) > 1 else ""
         plots = plot_run(log, out, m, prefix)
@@ -281,24 +281,30 @@ def write_report(logs: list[RunLog], out: Path) -> dict[str, Any]:
             md += [f"### {title}", "", markdown(table), ""]
             body += [f"<h3>{html.escape(title)}</h3>", html_table(table)]
         md += [f"![{p.stem}]({p.name})" for p in plots] + [""]
-        body += [_img(p) for p in plots]
+        body += [img(p) for p in plots]
     write_text_atomic(out / "report.md", "\n".join(md))
-    style = (
-        "body{font-family:sans-serif;max-width:1000px;margin:auto}table{border-collapse:"
-        "collapse;margin:8px 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}"
-        "img{max-width:100%}figure{margin:12px 0}figcaption{font-size:80%;color:#555}"
-        "code{background:#f3f3f3;padding:1px 4px}"
-    )
-    write_text_atomic(
-        out / "report.html",
-        f"<!doctype html><html><head><meta charset='utf-8'><title>hvsc report</title>"
-        f"<style>{style}</style></head><body>{''.join(body)}</body></html>\n",
-    )
+    write_text_atomic(out / "report.html", html_page("hvsc report", body))
     metrics: dict[str, Any] = (
         ms[0] if len(ms) == 1 else {"runs": dict(zip(labels, ms, strict=True))}
     )
     write_text_atomic(out / "metrics.json", json.dumps(_clean(metrics), indent=2) + "\n")
     return metrics
+
+
+STYLE = (
+    "body{font-family:sans-serif;max-width:1000px;margin:auto}table{border-collapse:"
+    "collapse;margin:8px 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}"
+    "img{max-width:100%}figure{margin:12px 0}figcaption{font-size:80%;color:#555}"
+    "code{background:#f3f3f3;padding:1px 4px}"
+)
+
+
+def html_page(title: str, body: list[str]) -> str:
+    """One self-contained HTML page (images are embedded by :func:`img`)."""
+    return (
+        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+        f"<style>{STYLE}</style></head><body>{''.join(body)}</body></html>\n"
+    )
 
 
 def _clean(v: Any) -> Any:
