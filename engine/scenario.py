@@ -17,6 +17,7 @@ Top-level keys and tables (all optional; defaults in brackets):
     [fault]                      a drive fault or loss
     [log]                        logging options
     [hil], [[hil.faults]]        CAN link for hvsc hil (engine.hil_params)
+    include = "gains.toml"       files merged underneath this one (e.g. hvsc tune output)
 """
 
 from __future__ import annotations
@@ -25,13 +26,13 @@ import math
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 from controller.baselines import PdGains, PidGains
 from controller.reference import ReferenceConfig
 from controller.vsc import VscGains
 from engine.hil_params import HilParams
-from plant.config import ParameterError, build, read_toml, require_non_negative
+from plant.config import ConfigError, ParameterError, build, read_toml, require_non_negative
 from plant.params import PlantConfig
 from plant.ranges import Range, check_ranges
 
@@ -219,4 +220,35 @@ def load_scenario(path: str | Path | None) -> tuple[Scenario, Path]:
     """Load a scenario file (None: the embedded default); returns it and its folder
     (CSV trajectory paths are relative to it)."""
     p = default_scenario_path() if path is None else Path(path)
-    return build(Scenario, read_toml(p), str(p)), p.resolve().parent
+    return build(Scenario, read_scenario_data(p), str(p)), p.resolve().parent
+
+
+def read_scenario_data(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A scenario file's TOML data with its ``include`` files merged underneath.
+
+    ``include = "tuned_pd.toml"`` (or a list, merged in order; paths relative
+    to the including file) supplies tables such as tuned gains; the including
+    file's own keys win. An include of an include works; a cycle is an error.
+    """
+    data = read_toml(path)
+    inc = data.pop("include", None)
+    if inc is None:
+        return data
+    names = [inc] if isinstance(inc, str) else inc
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise ConfigError(str(path), "include", "must be a file name or a list of file names")
+    merged: dict[str, Any] = {}
+    here = path.resolve()
+    for name in names:
+        q = (here.parent / name).resolve()
+        if q == here or q in chain:
+            raise ConfigError(str(path), "include", f"{name} includes itself (a cycle)")
+        merged = _merge(merged, read_scenario_data(q, (*chain, here)))
+    return _merge(merged, data)
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out

@@ -42,7 +42,7 @@ import numpy as np
 from scipy import stats
 from scipy.stats import qmc
 
-from engine.scenario import Scenario, default_scenario_path
+from engine.scenario import Scenario, default_scenario_path, read_scenario_data
 from plant.config import ConfigError, build, read_toml
 from plant.ranges import Range
 
@@ -145,7 +145,7 @@ def load_sweep(path: str | Path, samples: int | None = None) -> SweepSpec:
     if not isinstance(scen, str):
         raise fail("scenario", 'must be a file path or "default"')
     scenario_path = default_scenario_path() if scen == "default" else (p.parent / scen).resolve()
-    base = read_toml(scenario_path)
+    base = read_scenario_data(scenario_path)
     base_scenario = build(Scenario, base, str(scenario_path))
     controller = data.get("controller")
     if controller is not None and controller not in ("vsc", "pd", "pid"):

@@ -1,0 +1,110 @@
+"""`hvsc tune`: tune a controller's gains on a tuning scenario, on Dask."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from engine.scenario import Scenario
+from hvsc.outputs import out_folder, prepare_out, write_text_atomic
+from hvsc.sweep_cmd import _positive
+from hvsc.tuning import Limits
+
+DEFAULT_TUNING_SCENARIO = Path(__file__).resolve().parent.parent / "examples" / "tuning.toml"
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "tune",
+        help="tune a controller's gains (differential evolution on Dask)",
+        description="Minimise the worst axis' RMS tracking error on a tuning scenario under "
+        "limits on valve-command RMS, chattering and minimum chamber pressure; write "
+        "OUT/tuned_<controller>.toml (a scenario fragment: include it from a scenario) and "
+        "OUT/tune.json. Every controller is tuned with the same procedure and limits.",
+    )
+    p.add_argument("--controller", choices=("vsc", "pd", "pid"), required=True)
+    p.add_argument("--scenario", type=Path, help="tuning scenario (default examples/tuning.toml)")
+    p.add_argument("--budget", type=_positive, default=300, help="closed-loop runs (about)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the optimiser")
+    p.add_argument("--out", type=out_folder, default=Path("out/tune"), help="output folder")
+    p.add_argument("--scheduler", help="address of a running Dask scheduler")
+    p.add_argument("--workers", type=_positive, help="local cluster size (default: all cores)")
+    p.add_argument("--max-command-rms", type=float, default=0.08)
+    p.add_argument("--max-chattering", type=float, default=1e-6)
+    p.add_argument("--min-pressure-mpa", type=float, default=0.5)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from engine.scenario import load_scenario
+    from hvsc.sweep_run import SweepError, dask_client, warm_up
+    from hvsc.tuning import KNOBS, fragment, tune
+
+    source = args.scenario or DEFAULT_TUNING_SCENARIO
+    scenario, _ = load_scenario(source)
+    limits = Limits(args.max_command_rms, args.max_chattering, args.min_pressure_mpa)
+    for name, v in (("--max-command-rms", limits.command_rms),
+                    ("--max-chattering", limits.chattering_index),
+                    ("--min-pressure-mpa", limits.min_pressure_mpa)):  # fmt: skip
+        if not v > 0:
+            print(f"hvsc tune: error: {name} must be positive, got {v}", file=sys.stderr)
+            return 2
+    out = prepare_out(args.out)
+    try:
+        with dask_client(args.scheduler, args.workers) as client:
+            client.run(warm_up)
+
+            def dask_map(func, iterable):  # type: ignore[no-untyped-def,unused-ignore]
+                return client.gather(client.map(func, list(iterable), pure=False))
+
+            result = tune(scenario, args.controller, args.budget, limits, dask_map, args.seed)
+    except SweepError as exc:
+        print(f"hvsc tune: error: {exc}", file=sys.stderr)
+        return 1
+    header = (
+        f"hvsc tune --controller {args.controller} --budget {args.budget} --seed {args.seed}\n"
+        f"tuning scenario: {source}\n"
+        f"objective: worst-axis RMS error (% of amplitude); limits: valve-command RMS <= "
+        f"{limits.command_rms:g}, chattering index <= {limits.chattering_index:g}, chamber "
+        f"pressure >= {limits.min_pressure_mpa:g} MPa\n"
+        f"differential evolution (scipy), {result.evaluations} closed-loop runs, started from "
+        "the scenario's gains\n"
+        f"tuned: J = {result.j:.4g} ({result.parts.get('error_pct', float('nan')):.3f} % error); "
+        f"start: J = {result.start_j:.4g}"
+    )
+    frag = out / f"tuned_{args.controller}.toml"
+    write_text_atomic(frag, fragment(scenario, result, header))
+    # The fragment, read back through a scenario that includes it: what a user gets.
+    check = out / f".check_{args.controller}.toml"
+    check.write_text(f'include = ["{source.resolve()}", "{frag.name}"]\n')
+    tuned_scenario, _ = load_scenario(check)
+    check.unlink()
+    j_frag, parts_frag = evaluate_gains(tuned_scenario, args.controller, limits)
+    write_text_atomic(out / "tune.json", json.dumps({
+        "controller": args.controller, "scenario": str(source), "budget": args.budget,
+        "evaluations": result.evaluations, "seed": args.seed,
+        "knobs": [k.path for k in KNOBS[args.controller]],
+        "log10_values": [float(v) for v in result.x],
+        "tuned": {"J": result.j, **result.parts},
+        "tuned_from_fragment": {"J": j_frag, **parts_frag},
+        "start": {"J": result.start_j, **result.start_parts},
+        "best_J_per_generation": result.history,
+    }, indent=2) + "\n")  # fmt: skip
+    print(
+        f"{args.controller}: J {result.start_j:.4g} -> {j_frag:.4g} (worst-axis RMS error "
+        f"{result.start_parts.get('error_pct', float('nan')):.3f} % -> "
+        f"{parts_frag.get('error_pct', float('nan')):.3f} %) in {result.evaluations} runs"
+    )
+    print(f"wrote {frag} and {out / 'tune.json'}")
+    return 0
+
+
+def evaluate_gains(scenario: Scenario, kind: str, limits: Limits) -> tuple[float, dict]:
+    """J of a scenario's own gains (the fragment's, after the TOML round trip)."""
+    from engine.batch import run_metrics
+    from hvsc.tuning import score
+
+    status, _, metrics = run_metrics(scenario, kind)
+    return score(metrics, status, limits)
