@@ -56,6 +56,9 @@ class SampledController(ABC):
         """Parameters for the run's metadata."""
         return {"name": self.name, "period_s": self.period_s}
 
+    def close(self) -> None:  # noqa: B027 - a hook: most controllers hold nothing
+        """Release what the controller holds outside Python (an FMU instance)."""
+
 
 class CompiledController(SampledController):
     """A controller whose whole cycle is one compiled kernel on a nominal model.

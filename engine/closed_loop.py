@@ -44,8 +44,17 @@ F64 = NDArray[np.float64]
 
 
 def make_controller(scenario: Scenario, kind: str | None = None) -> SampledController:
-    """The controller a scenario asks for, on its nominal model."""
+    """The controller a scenario asks for, on its nominal model.
+
+    ``kind`` "vsc", "pd", "pid", or ``fmu:PATH[,MAPPING]``: a co-simulation
+    FMU (controller.fmu) with an optional mapping file of variable names.
+    """
     kind = kind or scenario.controller
+    if kind.startswith("fmu:"):
+        from controller.fmu import FmuController
+
+        path, _, mapping = kind[4:].partition(",")
+        return FmuController(path, scenario.period_s, mapping or None)
     if kind == "vsc":
         model = NominalModel.from_config(scenario.nominal, scenario.vsc.force_loop.force_margin)
         return VariableStructureController(model, scenario.vsc, scenario.period_s)
@@ -157,20 +166,21 @@ def run_closed_loop(
     base_dir: str | None = None,
     show_progress: bool = True,
     compiled: bool = True,
+    x0: F64 | None = None,
 ) -> RunResult:
     """Run one scenario; returns every cycle's row and logs them if ``log`` is given.
 
     With the direct link and a compiled controller the cycles run in one
     compiled kernel (engine.compiled_loop, the same result to the bit);
     ``compiled=False`` forces the Python loop (the reference it is checked
-    against).
+    against). ``x0`` replaces the initial plant state of :func:`initial_state`.
     """
     ctl = controller or make_controller(scenario)
     plant = Plant(scenario.plant)
     n = scenario.n_cycles
     t, ref = reference_samples(scenario, base_dir)
     drive = link or DirectLink(plant, scenario, n)
-    x = initial_state(plant, ctl, ref[0, 0:3])
+    x = initial_state(plant, ctl, ref[0, 0:3]) if x0 is None else np.array(x0, dtype=float)
     state = ctl.initial_state(ref[0, 0:3])
 
     rows = LogBlock(
@@ -195,7 +205,8 @@ def run_closed_loop(
     # Warm-up on throwaway copies: the first call loads the compiled kernel,
     # which would otherwise show up as the run's slowest controller cycle.
     plant.measure_into(x, np.zeros(N_NOISE), meas)  # not through the link: no side effects
-    ctl.step(state.copy(), meas[:12], ref[0], health.copy(), u_cmd, diag)
+    if isinstance(ctl, CompiledController):  # (an FMU's step is not free of side effects)
+        ctl.step(state.copy(), meas[:12], ref[0], health.copy(), u_cmd, diag)
     u_cmd[:] = 0.0
     buffers = u_cmd, u_prev, u_in, meas, health, diag
     kind = controller_kind(ctl) if link is None and compiled else -1
@@ -227,6 +238,8 @@ def run_closed_loop(
     finally:
         if bar is not None:
             bar.close()
+        if controller is None:
+            ctl.close()
     return RunResult(rows, ctl.name)
 
 
@@ -255,30 +268,33 @@ def _python_blocks(
 
     def blocks(k0: int, k1: int) -> None:
         for k in range(k0, k1):
-            tk = t[k]
-            rows.x[k] = x
-            plant.leg_motion_into(x, rows.legs[k])
-            drive.read(x, k, tk, meas, health)
-            c0 = perf()
-            step_ctl(state, meas[:12], ref[k], health, u_cmd, diag)
-            rows.cycle_time_us[k] = (perf() - c0) * 1e-3
-            if scenario.computation_delay:
-                drive.write(u_prev, tk, valve, bypass)
-                u_prev[:] = u_cmd
-            else:
-                drive.write(u_cmd, tk, valve, bypass)
-            u_in[4:7] = dist.torque_nm(tk)
-            rows.meas[k] = meas
-            rows.diag[k] = diag
-            rows.u[k] = valve
-            rows.bypass[k] = bypass
-            rows.health[k] = health
-            rows.tau_ext[k] = u_in[4:7]
             try:
-                plant.advance_in_place(x, u_in, steps, tk)
+                cycle(k)
             except SimulationError as exc:
                 exc.cycle = k
                 raise
+
+    def cycle(k: int) -> None:
+        tk = t[k]
+        rows.x[k] = x
+        plant.leg_motion_into(x, rows.legs[k])
+        drive.read(x, k, tk, meas, health)
+        c0 = perf()
+        step_ctl(state, meas[:12], ref[k], health, u_cmd, diag)
+        rows.cycle_time_us[k] = (perf() - c0) * 1e-3
+        if scenario.computation_delay:
+            drive.write(u_prev, tk, valve, bypass)
+            u_prev[:] = u_cmd
+        else:
+            drive.write(u_cmd, tk, valve, bypass)
+        u_in[4:7] = dist.torque_nm(tk)
+        rows.meas[k] = meas
+        rows.diag[k] = diag
+        rows.u[k] = valve
+        rows.bypass[k] = bypass
+        rows.health[k] = health
+        rows.tau_ext[k] = u_in[4:7]
+        plant.advance_in_place(x, u_in, steps, tk)
 
     return blocks
 

@@ -28,7 +28,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hvsc import hil_cmd, indices_cmd, linearize_cmd, run_cmd, sweep_cmd, tune_cmd
+    from hvsc import fmu_cmd, hil_cmd, indices_cmd, linearize_cmd, run_cmd, sweep_cmd, tune_cmd
 
     parser = _Parser(
         prog="hvsc",
@@ -45,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     hil_cmd.add_parsers(sub)
     sweep_cmd.add_parser(sub)
     tune_cmd.add_parser(sub)
+    fmu_cmd.add_parser(sub)
     return parser
 
 

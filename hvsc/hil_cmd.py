@@ -12,7 +12,7 @@ from engine.log_process import BackgroundRunLog, LogWriterError
 from engine.mcap_log import LogFormatError, read_run
 from engine.scenario import default_scenario_path, load_scenario
 from engine.signals import RunStopped
-from hvsc.outputs import out_folder, prepare_out, write_text_atomic
+from hvsc.outputs import controller_choice, out_folder, prepare_out, write_text_atomic
 from hvsc.report import write_report
 from hvsc.run_cmd import print_summary, run_metadata
 from plant.model import SimulationError
@@ -32,7 +32,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     h.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     h.add_argument("--rate", type=float, help="control cycle in Hz (default: [hil] rate_hz)")
     h.add_argument("--duration", type=float, help="override the scenario's duration (s)")
-    h.add_argument("--controller", choices=("vsc", "pid", "pd"))
+    h.add_argument(
+        "--controller",
+        type=controller_choice,
+        metavar="{vsc,pd,pid,fmu:PATH[,MAPPING]}",
+        help="override the scenario's controller; fmu:PATH steps a co-simulation FMU",
+    )
     h.add_argument("--out", type=out_folder, default=Path("out/hil"))
     h.add_argument("--no-progress", action="store_true")
     h.add_argument(

@@ -23,6 +23,23 @@ def out_folder(text: str) -> Path:
     return Path(text)
 
 
+def controller_choice(text: str) -> str:
+    """argparse type of ``--controller``: vsc, pd, pid or fmu:PATH[,MAPPING] (files exist)."""
+    import argparse
+
+    if text in ("vsc", "pd", "pid"):
+        return text
+    if text.startswith("fmu:"):
+        path, _, mapping = text[4:].partition(",")
+        for what, p in (("FMU", path), ("mapping file", mapping)):
+            if p and not Path(p).is_file():
+                raise argparse.ArgumentTypeError(f"{what} {p!r} not found")
+        if not path:
+            raise argparse.ArgumentTypeError("fmu: needs a path (fmu:controller.fmu)")
+        return text
+    raise argparse.ArgumentTypeError(f"{text!r}: choose vsc, pd, pid or fmu:PATH")
+
+
 def prepare_out(out: Path | str, flag: str = "--out") -> Path:
     """Create the output folder (and parents) and check that files can be
     written in it; raises OutputError naming the folder and the reason."""

@@ -16,7 +16,7 @@ from engine.metrics import AXES
 from engine.scenario import Scenario, default_scenario_path, load_scenario
 from engine.signals import RunStopped
 from hvsc import __version__
-from hvsc.outputs import out_folder, prepare_out
+from hvsc.outputs import controller_choice, out_folder, prepare_out
 from hvsc.report import write_report
 from plant.model import SimulationError
 
@@ -30,7 +30,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "DIR/metrics.json, DIR/report.md, DIR/report.html and PNG plots.",
     )
     p.add_argument("scenario", nargs="?", type=Path, help="scenario TOML (default: embedded)")
-    p.add_argument("--controller", choices=("vsc", "pid", "pd"), help="override the scenario's")
+    p.add_argument(
+        "--controller",
+        type=controller_choice,
+        metavar="{vsc,pd,pid,fmu:PATH[,MAPPING]}",
+        help="override the scenario's controller; fmu:PATH steps a co-simulation FMU",
+    )
     p.add_argument("--out", type=out_folder, default=Path("out/run"), help="output folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

@@ -12,7 +12,13 @@ from hvsc.outputs import out_folder, prepare_out, write_text_atomic
 from hvsc.sweep_cmd import _positive
 from hvsc.tuning import Limits
 
-DEFAULT_TUNING_SCENARIO = Path(__file__).resolve().parent.parent / "examples" / "tuning.toml"
+
+
+def default_tuning_scenario() -> Path:
+    """The embedded tuning scenario (engine/data/tuning.toml): not the evaluation scenario."""
+    from importlib import resources
+
+    return Path(str(resources.files("engine") / "data" / "tuning.toml"))
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -25,7 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "OUT/tune.json. Every controller is tuned with the same procedure and limits.",
     )
     p.add_argument("--controller", choices=("vsc", "pd", "pid"), required=True)
-    p.add_argument("--scenario", type=Path, help="tuning scenario (default examples/tuning.toml)")
+    p.add_argument("--scenario", type=Path, help="tuning scenario (default: the embedded one)")
     p.add_argument("--budget", type=_positive, default=300, help="closed-loop runs (about)")
     p.add_argument("--seed", type=int, default=0, help="seed of the optimiser")
     p.add_argument("--out", type=out_folder, default=Path("out/tune"), help="output folder")
@@ -42,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     from hvsc.sweep_run import SweepError, dask_client, warm_up
     from hvsc.tuning import KNOBS, fragment, tune
 
-    source = args.scenario or DEFAULT_TUNING_SCENARIO
+    source = args.scenario or default_tuning_scenario()
     scenario, _ = load_scenario(source)
     limits = Limits(args.max_command_rms, args.max_chattering, args.min_pressure_mpa)
     for name, v in (("--max-command-rms", limits.command_rms),

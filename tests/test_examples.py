@@ -48,3 +48,16 @@ def test_hil_hostile_bus_example_counts_undoes_and_rejects(tmp_path):
     assert s["master_counters"]["foreign_nmt"] == 1 and s["recovered_at_s"]["2"] > 0.5
     assert s["master_counters"]["config_tampered"] >= 1
     assert s["master_counters"]["position_step"] == 2
+
+
+@pytest.mark.slow
+def test_the_sweep_example_runs_on_a_local_cluster(tmp_path):
+    import pyarrow.parquet as pq
+
+    args = ["sweep", str(EXAMPLES / "sweep_payload.toml"), "--samples", "4", "--workers", "2",
+            "--out", str(tmp_path), "--no-progress"]  # fmt: skip
+    assert main(args) == 0
+    table = pq.read_table(tmp_path / "runs.parquet")
+    assert table["sample_id"].to_pylist() == [0, 1, 2, 3]
+    assert set(table["status"].to_pylist()) <= {"ok", "unsafe"}
+    assert len(list((tmp_path / "worst").glob("sample-*/report.html"))) == 3

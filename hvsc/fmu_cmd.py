@@ -1,0 +1,45 @@
+"""`hvsc fmu export`: the plant as an FMI 2.0 co-simulation FMU."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "fmu",
+        help="export the plant as an FMI 2.0 co-simulation FMU",
+        description="FMI 2.0 co-simulation. 'hvsc fmu export' writes the platform with its "
+        "four cylinders as an FMU (pythonfmu; it runs hvsc's plant in the importing tool's "
+        "Python, which needs hvsc installed) and checks it with fmpy. Controller FMUs run "
+        "in the loop with 'hvsc run --controller fmu:PATH'.",
+    )
+    fsub = p.add_subparsers(title="actions", metavar="ACTION", required=True)
+    e = fsub.add_parser("export", help="write the plant FMU")
+    e.add_argument("--config", type=Path,
+                   help="scenario TOML whose [plant.*] tables configure the FMU (default: the "
+                   "documented defaults)")  # fmt: skip
+    e.add_argument("--out", type=Path, default=Path("plant.fmu"), help="FMU file to write")
+    e.set_defaults(func=export)
+
+
+def export(args: argparse.Namespace) -> int:
+    from engine.scenario import load_scenario
+    from hvsc.fmu.export import FmuExportError, export_plant_fmu
+    from hvsc.outputs import OutputError, prepare_out
+    from plant.params import PlantConfig
+
+    config = load_scenario(args.config)[0].plant if args.config else PlantConfig()
+    out: Path = args.out
+    if out.suffix != ".fmu":
+        raise OutputError(f"--out {out}: an FMU file name ends in .fmu")
+    prepare_out(out.parent if str(out.parent) else Path("."), "--out")
+    try:
+        export_plant_fmu(config, out)
+    except FmuExportError as exc:
+        print(f"hvsc fmu: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote {out} (FMI 2.0 co-simulation, fmpy validation passed)")
+    return 0
