@@ -9,7 +9,10 @@ controller so that logs and reports need not know which one ran).
 
 Measurements (12,): piston positions x_i (m), p_A,i, p_B,i (Pa).
 Reference (9,): q_d (rad), qdot_d (rad/s), qddot_d (rad/s^2).
-Health (4,): 1.0 for a drive that is up and fault-free, 0.0 otherwise.
+Health (4,): 1.0 for a drive that is up and fault-free; 0.0 for a drive
+that is lost or faulted with its cylinder passive (bypass open, or not
+known); -1.0 for a faulted drive that reports its fail-safe as "block"
+(spool centred: the cylinder is a rigid link, a constraint on the motion).
 """
 
 from __future__ import annotations
@@ -30,8 +33,10 @@ D_Q, D_QDOT, D_RESIDUAL, D_S, D_TAU = 0, 3, 6, 7, 10
 D_FD, D_FMEAS, D_LAMBDA, D_STATUS, D_MODE, D_U, D_E = 13, 17, 21, 22, 23, 24, 28
 N_DIAG = 31
 
-#: Structure modes reported in D_MODE.
-MODE_FOUR_LEGS, MODE_THREE_LEGS, MODE_HOLD = 0, 1, 2
+#: Structure modes reported in D_MODE: all legs; three legs (one passive);
+#: safe hold (latched); a locked leg (three legs track the reference projected
+#: onto the locked leg's constraint, the locked one carries its reaction).
+MODE_FOUR_LEGS, MODE_THREE_LEGS, MODE_HOLD, MODE_LOCKED = 0, 1, 2, 3
 
 
 class SampledController(ABC):

@@ -48,7 +48,13 @@ from controller.estimator import (
     estimate_into,
 )
 from controller.nominal import M_AA, M_AB, M_LHOME
-from controller.vsc import ForceLoopGains, allocate_and_drive, nominal_dynamics_into, observe_into
+from controller.vsc import (
+    ForceLoopGains,
+    allocate_and_drive,
+    constrained_reference,
+    nominal_dynamics_into,
+    observe_into,
+)
 from plant.config import require_non_negative, require_positive
 from plant.kinematics import ik_into, rotation_into
 from plant.ranges import Range, check_ranges
@@ -99,8 +105,9 @@ def pid_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u_out
     kp, ki, kd, ilim, a, period = gains[0], gains[1], gains[2], gains[3], gains[4], gains[5]
     lengths = np.empty(4)
     qn = np.empty(3)
+    weights = np.abs(health)  # a locked leg's position is still measured
     estimate_into(
-        base, plat, model[M_LHOME : M_LHOME + 4], meas[0:4], health, period, a, state, lengths,
+        base, plat, model[M_LHOME : M_LHOME + 4], meas[0:4], weights, period, a, state, lengths,
         qn, scratch,
     )  # fmt: skip
     rotation_into(ref[REF_Q], ref[REF_Q + 1], ref[REF_Q + 2], r)
@@ -191,6 +198,7 @@ def pd_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u_out,
     )
     q = state[E_Q : E_Q + 3]
     qdot = state[E_QDOT : E_QDOT + 3]
+    ref = constrained_reference(ref, health, meas, model, base, plat, mode)
     m = np.empty((3, 3))
     h = np.empty(3)
     nominal_dynamics_into(q, np.zeros(3), model, r, e, m, h)  # h(q, 0): gravity only

@@ -46,6 +46,7 @@ from controller.base import (
     MEAS_PB,
     MODE_FOUR_LEGS,
     MODE_HOLD,
+    MODE_LOCKED,
     MODE_THREE_LEGS,
     REF_Q,
     REF_QD,
@@ -167,12 +168,16 @@ def update_mode(state: F64, health: F64, je: F64, mode_index: int, hold_index: i
         return mode
     lost = -1
     n_lost = 0
+    locked = False
     for i in range(4):
         if health[i] <= 0.0:
             lost = i
             n_lost += 1
+            locked = health[i] < 0.0
     if n_lost == 0:
         mode = MODE_FOUR_LEGS
+    elif n_lost == 1 and locked:
+        mode = MODE_LOCKED
     elif n_lost == 1 and three_leg_rank_ok(je, lost):
         mode = MODE_THREE_LEGS
     else:
@@ -203,8 +208,11 @@ def observe_into(
     )
     lengths = np.empty(4)
     qn = np.empty(3)
+    weights = np.empty(4)  # a locked leg's position is still measured (and rigid)
+    for i in range(4):
+        weights[i] = abs(health[i])
     estimate_into(
-        base, plat, model[M_LHOME : M_LHOME + 4], meas[0:4], health, period_s, filter_a, state,
+        base, plat, model[M_LHOME : M_LHOME + 4], meas[0:4], weights, period_s, filter_a, state,
         lengths, qn, scratch,
     )  # fmt: skip
     rotation_into(state[E_Q], state[E_Q + 1], state[E_Q + 2], r)
@@ -263,8 +271,13 @@ def allocate_and_drive(
     n = np.zeros(4)
     status, lam = ALLOC_RANK_DEFICIENT, 0.0
     if mode != MODE_HOLD:
+        # A locked leg takes part in the allocation: its share is the rigid
+        # link's reaction (no command reaches it; its force is not controlled).
+        weights = np.empty(4)
+        for i in range(4):
+            weights[i] = 1.0 if mode == MODE_LOCKED else health[i]
         status, lam = allocate_into(
-            je, health, tau, model[M_FMIN : M_FMIN + 4], model[M_FMAX : M_FMAX + 4], preload_n,
+            je, weights, tau, model[M_FMIN : M_FMIN + 4], model[M_FMAX : M_FMAX + 4], preload_n,
             f_d, n, w33, w3,
         )  # fmt: skip
         if status == ALLOC_RANK_DEFICIENT:
@@ -289,6 +302,50 @@ def allocate_and_drive(
 
 
 @njit(cache=True)
+def constrained_reference(
+    ref: F64, health: F64, meas: F64, model: F64, base: F64, plat: F64, mode: int
+) -> F64:
+    """The reference the three free legs can follow when one leg is locked.
+
+    A locked leg j keeps its length L_j (measured: l_home + x_j), a
+    constraint l_j(q) = L_j on the three angles. The pose reference is
+    projected onto that surface (Gauss-Newton along grad l_j, the row of
+    J E), the rates and accelerations onto its tangent plane, so the
+    controller never pushes against the locked cylinder. Otherwise ``ref``.
+    """
+    if mode != MODE_LOCKED:
+        return ref
+    j = 0
+    for i in range(4):
+        if health[i] < 0.0:
+            j = i
+    length = model[M_LHOME + j] + meas[j]
+    out = ref.copy()
+    r = np.empty((3, 3))
+    e = np.empty((3, 3))
+    b = np.empty((4, 3))
+    ln = np.empty(4)
+    un = np.empty((4, 3))
+    jac = np.empty((4, 3))
+    grad = np.zeros(3)
+    for _ in range(4):
+        rotation_into(out[REF_Q], out[REF_Q + 1], out[REF_Q + 2], r)
+        ik_into(base, plat, r, b, ln, un, jac)
+        rate_map_into(out[REF_Q + 1], out[REF_Q + 2], e)
+        for k in range(3):
+            grad[k] = jac[j, 0] * e[0, k] + jac[j, 1] * e[1, k] + jac[j, 2] * e[2, k]
+        nn = grad[0] ** 2 + grad[1] ** 2 + grad[2] ** 2
+        step = (ln[j] - length) / nn
+        for k in range(3):
+            out[REF_Q + k] -= grad[k] * step
+    for block in (REF_QD, REF_QDD):
+        dot = grad[0] * out[block] + grad[1] * out[block + 1] + grad[2] * out[block + 2]
+        for k in range(3):
+            out[block + k] -= grad[k] * dot / nn
+    return out
+
+
+@njit(cache=True)
 def vsc_cycle(
     state: F64,
     meas: F64,
@@ -310,6 +367,7 @@ def vsc_cycle(
     )  # fmt: skip
     q = state[E_Q : E_Q + 3]
     qdot = state[E_QDOT : E_QDOT + 3]
+    ref = constrained_reference(ref, health, meas, model, base, plat, mode)
 
     err = np.empty(3)
     s = np.empty(3)

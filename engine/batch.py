@@ -52,14 +52,16 @@ def run_metrics(
 
 def unsafe_reason(metrics: dict[str, Any]) -> str:
     """What made a finished run unsafe, in one line."""
-    s, p = metrics["safety"], metrics["pressures"]
+    s = metrics["safety"]
     why = []
     if s["beyond_workspace_deg"] > 0.5:
         why.append(f"{s['beyond_workspace_deg']:.2f} deg beyond the workspace")
     if not s["end_stop_margin_mm"] > 0:
         why.append("a piston reached its end stop")
-    if p["min_mpa"] < 0.5:
-        why.append(f"chamber pressure down to {p['min_mpa']:.2f} MPa")
+    if s["active_chamber_min_mpa"] < 0.5:
+        why.append(f"chamber pressure down to {s['active_chamber_min_mpa']:.2f} MPa")
+    if s["failed_leg_chamber_min_mpa"] < 0.02:
+        why.append(f"the failed leg cavitates ({s['failed_leg_chamber_min_mpa']:.3f} MPa)")
     return "; ".join(why) or "chamber pressure at the relief valve"
 
 

@@ -102,8 +102,8 @@ class DirectLink:
         self.plant.measure_into(x, self.noise[k], meas_out)
         health_out[:] = 1.0
         j = self._faulted(t)
-        if j >= 0:
-            health_out[j] = 0.0
+        if j >= 0:  # the drive reports its fail-safe: a blocked cylinder is a rigid link
+            health_out[j] = -1.0 if self.fault.fail_safe() == "block" else 0.0
 
     def write(self, u_cmd: F64, t: float, valve_out: F64, bypass_out: F64) -> None:
         valve_out[:] = u_cmd
@@ -111,7 +111,7 @@ class DirectLink:
         j = self._faulted(t)
         if j >= 0:
             valve_out[j] = 0.0
-            bypass_out[j] = 1.0 if self.fault.valve == "float" else 0.0
+            bypass_out[j] = 1.0 if self.fault.fail_safe() == "float" else 0.0
 
 
 @dataclass

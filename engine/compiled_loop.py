@@ -85,7 +85,7 @@ def pack_events(scenario: Any) -> F64:
     f, d = scenario.fault, scenario.disturbance
     ev[EV_FAULT_LEG] = f.leg
     ev[EV_FAULT_T] = f.time_s - EVENT_TOL_S
-    ev[EV_FAULT_FLOAT] = 1.0 if f.valve == "float" else 0.0
+    ev[EV_FAULT_FLOAT] = 1.0 if f.fail_safe() == "float" else 0.0
     ev[EV_DIST_T] = d.torque_step_time_s - EVENT_TOL_S
     ev[EV_DIST_TAU : EV_DIST_TAU + 3] = d.torque_step_nm
     ev[EV_DELAY] = 1.0 if scenario.computation_delay else 0.0
@@ -132,7 +132,9 @@ def run_cycles(  # type: ignore[no-untyped-def,unused-ignore]
         _leg_motion_into(x, base, plat, home, pscr, rlegs[k])
         measure_into(x, base, plat, home, sp, noise[k], pscr, meas)
         for i in range(4):
-            health[i] = 0.0 if i == failed else 1.0
+            health[i] = 1.0
+        if failed >= 0:  # as DirectLink.read: -1 reports a blocked (rigid) cylinder
+            health[failed] = ev[EV_FAULT_FLOAT] - 1.0
         c0: int = monotonic_ns()  # type: ignore[call-arg]
         _controller_cycle(
             kind, cstate, meas[:12], ref[k], health, model, mbase, mplat, gains, cscr, u_cmd, diag

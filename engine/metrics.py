@@ -24,6 +24,7 @@ Definitions (per axis unless stated):
 from __future__ import annotations
 
 import json
+import math
 from typing import Any
 
 import numpy as np
@@ -36,6 +37,8 @@ from plant.hydraulics import CylinderParams, signed_sqrt
 AXES = ("psi", "theta", "phi")
 CHATTER_HZ = 20.0
 MIN_PRESSURE_TARGET_PA = 0.5e6
+CAVITATION_MARGIN = 2.0
+"""A failed leg's chambers must stay above this multiple of the vapour pressure."""
 WORKSPACE_TOLERANCE_DEG = 0.5
 
 
@@ -94,7 +97,21 @@ def compute_metrics(log: RunLog) -> dict[str, Any]:
     out["allocation"] = _allocation(log)
     out["timing"] = _timing(log)
     out["safety"] = _safety(log, sc, q, out["pressures"])
+    if sc.get("fault", {}).get("leg"):
+        out["fault"] = _fault(sc["fault"])
     return out
+
+
+def _fault(fault: dict[str, Any]) -> dict[str, Any]:
+    """The run's drive fault as it happened: leg, time, fail-safe, axes it left free."""
+    from engine.scenario import FaultConfig
+
+    try:
+        f = build(FaultConfig, fault, "log metadata")
+    except ConfigError:
+        return {}
+    return {"leg": f.leg, "time_s": f.time_s, "fail_safe": f.fail_safe(),
+            "uncontrollable_axes": list(f.uncontrollable_axes())}  # fmt: skip
 
 
 def _amplitudes_deg(ref: dict[str, Any], qd: np.ndarray) -> list[float]:
@@ -296,14 +313,41 @@ def _safety(
     )  # fmt: skip
     res["beyond_workspace_deg"] = worst
     res["end_stop_margin_mm"] = margin
+    active, failed = _chamber_minima(log, sc)
+    res["active_chamber_min_mpa"] = active
+    res["failed_leg_chamber_min_mpa"] = failed
     relief_mpa = cyl.relief_pressure_pa / 1e6
     res["safe"] = bool(
         worst <= WORKSPACE_TOLERANCE_DEG
         and margin > 0.0
-        and pressures["min_mpa"] >= MIN_PRESSURE_TARGET_PA / 1e6
+        and active >= MIN_PRESSURE_TARGET_PA / 1e6
+        and (
+            not math.isfinite(failed) or failed >= CAVITATION_MARGIN * cyl.vapour_pressure_pa / 1e6
+        )
         and pressures["max_mpa"] < relief_mpa
     )
     return res
+
+
+def _chamber_minima(log: RunLog, sc: dict[str, Any]) -> tuple[float, float]:
+    """Lowest chamber pressure (MPa) of the legs in service, and of the failed
+    leg after its fault (NaN without a fault). A failed leg is exempt from the
+    0.5 MPa margin: floating, its chambers are open to the tank by design; it
+    must still not cavitate."""
+    fault = sc.get("fault", {})
+    leg, t_f = int(fault.get("leg", 0) or 0), float(fault.get("time_s", 0.0))
+    active, failed = math.inf, math.nan
+    for i in range(1, 5):
+        c = log.channels.get(f"/cylinder/{i}", {})
+        if not c:
+            continue
+        p = np.minimum(c["p_A"], c["p_B"]) / 1e6
+        after = c["t"] >= t_f - 1e-12 if leg == i else np.zeros(len(p), dtype=bool)
+        if (~after).any():
+            active = min(active, float(p[~after].min()))
+        if after.any():
+            failed = float(p[after].min())
+    return active, failed
 
 
 def _timing(log: RunLog) -> dict[str, Any]:

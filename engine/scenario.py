@@ -67,18 +67,32 @@ class DisturbanceConfig:
         )
 
 
+DEFAULT_FAIL_SAFE = {1: "float", 2: "float", 3: "float", 4: "block"}
+"""The fail-safe each drive is configured with unless a scenario says otherwise.
+
+Legs 1-3 float: the other three legs still control all three axes, so a
+passive cylinder is the gentlest failure. Leg 4 blocks: legs 1-3 are
+radial and cannot turn the platform about its vertical axis, so a floating
+leg 4 would leave yaw free (it coasts out of the workspace); locked, it
+holds yaw while legs 1-3 go on tracking roll and pitch."""
+
+#: Axes a single floating leg leaves without control (the others' lines of action).
+UNCONTROLLABLE_IF_FLOATING = {4: ("phi",)}
+
+
 @dataclass(frozen=True)
 class FaultConfig:
     """A drive that faults (or falls silent) at ``time_s``.
 
     ``leg`` 0 means no fault. The faulted drive stops following commands;
     ``valve`` is its fail-safe: "float" opens its bypass (the cylinder goes
-    passive), "block" centres its spool (the cylinder locks).
+    passive), "block" centres its spool (the cylinder locks), "default" the
+    drive's configured one (:data:`DEFAULT_FAIL_SAFE`).
     """
 
     leg: int = 0
     time_s: float = 5.0
-    valve: Literal["float", "block"] = "float"
+    valve: Literal["float", "block", "default"] = "default"
 
     RANGES: ClassVar[dict[str, Range]] = {
         "time_s": Range(0.0, 3600.0, "s", "within the longest run"),
@@ -93,6 +107,19 @@ class FaultConfig:
     def failed_leg(self, t: float) -> int:
         """The failed leg (1-4) at time t (s), or 0."""
         return self.leg if self.leg and t >= self.time_s - EVENT_TOL_S else 0
+
+    def fail_safe(self, leg: int | None = None) -> Literal["float", "block"]:
+        """ "float" or "block": what drive ``leg`` (default: the failing one) does on a fault."""
+        leg = self.leg if leg is None else leg
+        if leg == self.leg and self.valve != "default":
+            return self.valve
+        return "block" if DEFAULT_FAIL_SAFE.get(leg) == "block" else "float"
+
+    def uncontrollable_axes(self) -> tuple[str, ...]:
+        """Axes the fault leaves without control (a floating leg 4: yaw)."""
+        if self.leg and self.fail_safe() == "float":
+            return UNCONTROLLABLE_IF_FLOATING.get(self.leg, ())
+        return ()
 
 
 @dataclass(frozen=True)
@@ -198,6 +225,18 @@ class Scenario:
                         f"{ref.offset_deg[k] + reach:g} deg, outside the workspace "
                         f"[{lo:g}, {hi:g}] deg (plant.workspace.{axis}_deg)",
                     )
+
+    def warnings(self) -> list[str]:
+        """What the scenario asks for that will not end well, one line each."""
+        out = []
+        axes = self.fault.uncontrollable_axes()
+        if axes:
+            out.append(
+                f"fault: leg {self.fault.leg} floating leaves {', '.join(axes)} uncontrollable "
+                "(the other legs have no moment about that axis): the platform will drift; "
+                f"its default fail-safe is {DEFAULT_FAIL_SAFE[self.fault.leg]}"
+            )
+        return out
 
     @property
     def n_cycles(self) -> int:

@@ -57,7 +57,6 @@ class LockstepSegment:
         plant: PlantConfig,
         hil: HilParams,
         seed: int = 0,
-        fail_safe: str = "float",
         fault: FaultConfig | None = None,
         period_s: float = 1e-3,
     ) -> None:
@@ -86,8 +85,9 @@ class LockstepSegment:
         self.machine = machine
         self.drive_net.subscribe(p.SYNC_ID, self._machine_sync)
         half = plant.cylinder.stroke_m / 2
+        fault = fault or FaultConfig()
         self.drives = [
-            DriveEmulator(n, self.drive_net, machine, half, fail_safe)  # type: ignore[arg-type]
+            DriveEmulator(n, self.drive_net, machine, half, fault.fail_safe(n))
             for n in (1, 2, 3, 4)
         ]
         self.link = CanDriveLink(

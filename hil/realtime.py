@@ -65,7 +65,7 @@ class DriveSide:
         self.net.subscribe(p.SYNC_ID, self._on_sync)  # before the drives: sample first
         half = scenario.plant.cylinder.stroke_m / 2
         self.drives = [
-            DriveEmulator(i, self.net, self.machine, half, scenario.fault.valve)
+            DriveEmulator(i, self.net, self.machine, half, scenario.fault.fail_safe(i))
             for i in (1, 2, 3, 4)
         ]
         self.history_x = np.zeros((n + 1, 22))

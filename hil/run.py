@@ -88,7 +88,6 @@ def run_lockstep(
         scenario.plant,
         hil,
         seed=scenario.seed,
-        fail_safe=scenario.fault.valve,
         fault=scenario.fault,
         period_s=scenario.period_s,
     )

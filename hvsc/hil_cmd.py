@@ -76,6 +76,8 @@ def run_hil(args: argparse.Namespace) -> int:
     from plant.config import ParameterError
 
     scenario, base_dir = load_scenario(args.scenario)
+    for warning in scenario.warnings():
+        print(f"hvsc hil: warning: {warning}", file=sys.stderr)
     source = args.scenario or default_scenario_path()
     hil: HilParams = scenario.hil
     rate = hil.rate_hz if args.rate is None else args.rate

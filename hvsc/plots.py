@@ -22,7 +22,7 @@ from engine.mcap_log import RunLog  # noqa: E402
 from engine.metrics import scenario_of  # noqa: E402
 from hvsc.outputs import save_png  # noqa: E402
 
-MODE_LABELS = {0: "four legs", 1: "three legs", 2: "safe hold"}
+MODE_LABELS = {0: "four legs", 1: "three legs", 2: "safe hold", 3: "locked leg"}
 EVENT_COLOURS = {
     "disturbance": "tab:purple",
     "fault": "tab:red",
@@ -53,7 +53,9 @@ def run_events(log: RunLog) -> list[Event]:
     fault = sc.get("fault", {})
     if fault.get("leg"):
         ev.append(
-            Event(float(fault["time_s"]), "fault", f"leg {fault['leg']} fails ({fault['valve']})")
+            Event(
+                float(fault["time_s"]), "fault", f"leg {fault['leg']} fails ({_fail_safe(fault)})"
+            )
         )
     s = log.channels.get("/controller/sliding_surface", {})
     if s and "mode" in s:
@@ -72,6 +74,13 @@ def run_events(log: RunLog) -> list[Event]:
     if t_run is not None and len(t_run):
         ev = [e for e in ev if t_run[0] <= e.t <= t_run[-1]]
     return sorted(ev, key=lambda e: e.t)
+
+
+def _fail_safe(fault: dict[str, Any]) -> str:
+    from engine.scenario import DEFAULT_FAIL_SAFE
+
+    valve = str(fault.get("valve", "default"))
+    return DEFAULT_FAIL_SAFE.get(int(fault["leg"]), "float") if valve == "default" else valve
 
 
 def _merged(events: list[Event], within_s: float = 0.01) -> list[Event]:

@@ -116,6 +116,8 @@ def execute(
 
 def run(args: argparse.Namespace) -> int:
     scenario, base_dir = load_scenario(args.scenario)
+    for warning in scenario.warnings():
+        print(f"hvsc run: warning: {warning}", file=sys.stderr)
     source = args.scenario or default_scenario_path()
     out = prepare_out(args.out)
     path, error, stop = execute(

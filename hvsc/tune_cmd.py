@@ -13,7 +13,6 @@ from hvsc.sweep_cmd import _positive
 from hvsc.tuning import Limits
 
 
-
 def default_tuning_scenario() -> Path:
     """The embedded tuning scenario (engine/data/tuning.toml): not the evaluation scenario."""
     from importlib import resources

@@ -85,3 +85,32 @@ def test_saturated_allocation_takes_the_minimax_preload():
     assert worst(lam) <= worst(best) + 1e-6  # as good as the finest grid point, or better
     assert worst(lam) <= min(worst(lam - 1.0), worst(lam + 1.0))  # and a minimum
     assert np.all((fmin - 1e-9 <= f) & (f <= fmax + 1e-9))  # then clipped into range
+
+
+@pytest.mark.parametrize("leg", [0, 1, 2, 3])
+def test_a_locked_leg_constrains_the_reference_it_leaves(leg):
+    """The projected reference keeps the locked leg at its measured length (a
+    finite-difference check of the tangent: grad l_j . qdot_p = 0) and changes
+    nothing while no leg is locked."""
+    from controller.base import MODE_FOUR_LEGS, MODE_LOCKED
+    from controller.nominal import M_LHOME
+    from controller.vsc import constrained_reference
+
+    model = NominalModel.from_config(PlantConfig())
+    rng = np.random.default_rng(leg)
+    ref = np.concatenate([np.radians(rng.uniform(-2, 2, 3)), rng.normal(0, 0.1, 6)])
+    health = np.ones(4)
+    health[leg] = -1.0
+    locked_at = np.radians([0.5, -0.3, 1.0])
+    x = leg_lengths(PlantConfig().geometry, locked_at) - model.constants[M_LHOME : M_LHOME + 4]
+    meas = np.concatenate([x, np.zeros(8)])
+    out = constrained_reference(ref, health, meas, model.constants, model.base, model.plat,
+                                MODE_LOCKED)  # fmt: skip
+    length = leg_lengths(PlantConfig().geometry, out[:3])[leg]
+    assert length == pytest.approx(leg_lengths(PlantConfig().geometry, locked_at)[leg], abs=1e-10)
+    h = 1e-7
+    rate = (leg_lengths(PlantConfig().geometry, out[:3] + h * out[3:6])[leg] - length) / h
+    assert abs(rate) < 1e-6 * np.linalg.norm(out[3:6]) + 1e-9
+    same = constrained_reference(ref, np.ones(4), meas, model.constants, model.base, model.plat,
+                                 MODE_FOUR_LEGS)  # fmt: skip
+    np.testing.assert_array_equal(same, ref)

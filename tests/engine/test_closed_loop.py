@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from controller.base import D_MODE, MODE_HOLD, MODE_THREE_LEGS
+from controller.base import D_MODE, MODE_HOLD, MODE_LOCKED, MODE_THREE_LEGS
 from engine.closed_loop import make_controller, run_closed_loop
-from engine.scenario import DisturbanceConfig
+from engine.scenario import DisturbanceConfig, FaultConfig
 
 from .conftest import shortened, with_fault
 
@@ -67,8 +67,11 @@ def test_losing_one_of_legs_1_to_3_keeps_tracking(default_scenario, leg):
     assert r.rows.x[:, healthy].min() > 0.5e6  # the floating leg drains to tank, as it should
 
 
-def test_losing_leg_4_holds_safely(default_scenario):
-    sc = with_fault(quiet(default_scenario, 3.0), 4, 1.5)
+def test_a_floating_leg_4_is_warned_about_and_held(default_scenario):
+    sc = dataclasses.replace(
+        quiet(default_scenario, 3.0), fault=FaultConfig(leg=4, time_s=1.5, valve="float")
+    )
+    assert any("phi uncontrollable" in w for w in sc.warnings())
     r = run_closed_loop(sc, show_progress=False)
     assert np.all(r.rows.diag[1501:, D_MODE] == MODE_HOLD)
     q = r.rows.x[:, :3]
@@ -78,10 +81,22 @@ def test_losing_leg_4_holds_safely(default_scenario):
     # to a stop on its own cylinder's friction.
     assert drift[0] < 0.2 and drift[1] < 0.2 and drift[2] < 3.0, drift
     assert np.abs(r.rows.x[-200:, 3:6]).max() < 0.01  # at rest at the end
-    assert np.all(r.rows.u[1501:] == 0.0)
-    cyl = sc.plant.cylinder
-    p = r.rows.x[:, 14:22]
-    assert p.min() >= cyl.vapour_pressure_pa and p.max() <= cyl.relief_pressure_pa
+
+
+def test_leg_4_blocks_by_default_and_the_others_go_on_tracking_roll_and_pitch(default_scenario):
+    sc = with_fault(quiet(default_scenario, 4.0), 4, 1.5)
+    assert sc.fault.fail_safe() == "block" and not sc.warnings()
+    r = run_closed_loop(sc, show_progress=False)
+    assert np.all(r.rows.diag[1501:, D_MODE] == MODE_LOCKED)
+    e = np.degrees(errors(r)[2500:])
+    rms = np.sqrt(np.mean(e**2, axis=0))
+    assert rms[0] < 0.05 * 2.5 and rms[1] < 0.05 * 2.5, rms  # roll and pitch still tracked
+    # The locked leg only creeps (leakage of its centred valve, the oil column's
+    # give under the changing load) and is not fought: its chambers stay in range.
+    creep = abs(r.rows.legs[-1, 3] - r.rows.legs[2000, 3]) / (r.rows.t[-1] - r.rows.t[2000])
+    assert creep < 3e-3
+    locked = r.rows.x[1500:, [17, 21]]
+    assert locked.min() > 0.5e6 and locked.max() < sc.plant.cylinder.relief_pressure_pa
 
 
 def test_computation_delay_still_tracks(default_scenario):
