@@ -186,8 +186,8 @@ class PdGains:
         require_positive("derivative_cutoff_hz", self.derivative_cutoff_hz)
 
 
-PD_MODE, PD_HOLD = E_SIZE, E_SIZE + 1
-N_PD_STATE = E_SIZE + 4
+PD_MODE, PD_HOLD = E_SIZE, E_SIZE + 1  # then the rejoin blend at PD_HOLD + 3 (controller.vsc)
+N_PD_STATE = E_SIZE + 6
 
 
 @njit(cache=True)
@@ -209,7 +209,7 @@ def pd_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u_out,
         tau[k] = -gains[k] * err[k] - gains[3 + k] * (qdot[k] - ref[REF_QD + k]) + h[k]
     allocate_and_drive(
         state, PD_MODE, PD_HOLD, mode, je, health, tau, qdot, meas, model, gains[10], gains[7],
-        gains[8], w33, w3b, u_out, diag,
+        gains[8], w33, w3b, u_out, diag, gains[9],
     )  # fmt: skip
     for k in range(3):
         diag[D_Q + k] = q[k]

@@ -3,8 +3,10 @@
 Per cycle, from the drives' sensors only:
 
 1. q by forward kinematics, qdot by a filtered derivative (estimator);
-2. e = q - q_d, s = edot + Lambda e;
-3. tau* = M(q) (qddot_d - Lambda edot) + h(q, qdot) - K sat(s / Phi) - K_d s
+2. e = q - q_d, s = edot + Lambda e + Lambda_I int e (an integral sliding
+   surface: a steady disturbance torque leaves no offset, the switching and
+   reaching law stay those of a sliding-mode design);
+3. tau* = M(q) (qddot_d - Lambda edot - Lambda_I e) + h(q, qdot) - K sat(s / Phi) - K_d s
    with M = E^T I_B E and h = E^T (I_B Edot qdot + omega x I_B omega - tau_g)
    from the controller's nominal model (generalised forces conjugate to q);
 4. leg forces with (J E)^T f = tau* and the internal preload (allocation);
@@ -74,11 +76,16 @@ Vec3 = tuple[float, float, float]
 # Gains vector layout
 G_LAMBDA, G_K, G_PHI, G_KD = 0, 3, 6, 9
 G_PRELOAD, G_KF, G_KFF, G_FILTER_A, G_PERIOD = 12, 13, 14, 15, 16
-N_GAINS = 17
-# Controller state layout: estimator, then mode and hold pose.
+G_LAMBDA_I, G_ILIM = 17, 20
+N_GAINS = 21
+# Controller state layout: estimator, then mode, hold pose, rejoin blend
+# (remaining fraction, leg; at hold + 3, shared with the PD), integral of e.
 CS_MODE = E_SIZE
 CS_HOLD = E_SIZE + 1
-N_CSTATE = E_SIZE + 4
+CS_INT = E_SIZE + 6
+N_CSTATE = E_SIZE + 9
+REJOIN_S = 0.2
+"""A drive that comes back takes over its share of the forces over this time."""
 
 
 @dataclass(frozen=True)
@@ -121,6 +128,13 @@ class VscGains:
     """Phi: width of the boundary layer against chattering, rad/s."""
     damping_nm_s: Vec3 = (20000.0, 20000.0, 12000.0)
     """K_d, N m s/rad."""
+    integral_per_s2: Vec3 = (900.0, 900.0, 900.0)
+    """Lambda_I of the integral sliding surface s = edot + Lambda e + Lambda_I int e:
+    a steady disturbance leaves no offset (0 gives the classical surface). The
+    default Lambda^2 / 4 makes the motion on the surface critically damped
+    (e'' + Lambda e' + Lambda_I e = 0: a double pole at -Lambda / 2)."""
+    integral_limit_rad_s: float = 1e-4
+    """Anti-windup: |int e| is kept within this, rad s."""
     derivative_cutoff_hz: float = 60.0
     """Cut-off of the filtered derivative that estimates qdot."""
     force_loop: ForceLoopGains = field(default_factory=ForceLoopGains)
@@ -130,6 +144,8 @@ class VscGains:
         "switching_nm": Range(0.0, 1e7, "N m", "switching gain"),
         "boundary_layer_rad_s": Range(1e-6, 100.0, "rad/s", "boundary layer width"),
         "damping_nm_s": Range(0.0, 1e8, "N m s/rad", "linear damping"),
+        "integral_per_s2": Range(0.0, 1e6, "1/s^2", "integral sliding-surface gain"),
+        "integral_limit_rad_s": Range(0.0, 1.0, "rad s", "integral anti-windup bound"),
         "derivative_cutoff_hz": Range(
             0.1, 5000.0, "Hz", "below the Nyquist rate of the fastest controller"
         ),
@@ -140,7 +156,7 @@ class VscGains:
         for name in ("lambda_per_s", "boundary_layer_rad_s"):
             for i, v in enumerate(getattr(self, name)):
                 require_positive(f"{name}[{i}]", v)
-        for name in ("switching_nm", "damping_nm_s"):
+        for name in ("switching_nm", "damping_nm_s", "integral_per_s2"):
             for i, v in enumerate(getattr(self, name)):
                 require_non_negative(f"{name}[{i}]", v)
         require_positive("derivative_cutoff_hz", self.derivative_cutoff_hz)
@@ -157,6 +173,8 @@ def pack_gains(g: VscGains, period_s: float) -> F64:
     v[G_KFF] = g.force_loop.feedforward
     v[G_FILTER_A] = derivative_filter_coefficient(g.derivative_cutoff_hz, period_s)
     v[G_PERIOD] = period_s
+    v[G_LAMBDA_I : G_LAMBDA_I + 3] = g.integral_per_s2
+    v[G_ILIM] = g.integral_limit_rad_s
     return v
 
 
@@ -174,12 +192,17 @@ def update_mode(state: F64, health: F64, je: F64, mode_index: int, hold_index: i
             lost = i
             n_lost += 1
             locked = health[i] < 0.0
+    blend = hold_index + 3  # (remaining fraction, leg) of a rejoin blend
     if n_lost == 0:
+        if mode in (MODE_THREE_LEGS, MODE_LOCKED):
+            state[blend] = 1.0  # the dropped leg is back: blend it in (allocate_and_drive)
         mode = MODE_FOUR_LEGS
     elif n_lost == 1 and locked:
         mode = MODE_LOCKED
+        state[blend], state[blend + 1] = 0.0, lost
     elif n_lost == 1 and three_leg_rank_ok(je, lost):
         mode = MODE_THREE_LEGS
+        state[blend], state[blend + 1] = 0.0, lost
     else:
         mode = MODE_HOLD
         for k in range(3):
@@ -261,7 +284,7 @@ def nominal_dynamics_into(
 def allocate_and_drive(
     state: F64, mode_index: int, hold_index: int, mode: int, je: F64, health: F64, tau: F64,
     qdot: F64, meas: F64, model: F64, preload_n: float, force_gain: float, feedforward: float,
-    w33: F64, w3: F64, u_out: F64, diag: F64,
+    w33: F64, w3: F64, u_out: F64, diag: F64, period_s: float,
 ) -> int:  # fmt: skip
     """The task-space controllers' common tail: allocate tau onto the healthy
     legs (falling back to the safe hold when that is impossible), run the
@@ -285,6 +308,27 @@ def allocate_and_drive(
             state[mode_index] = MODE_HOLD
             for k in range(3):
                 state[hold_index + k] = state[E_Q + k]
+        blend = hold_index + 3
+        if mode == MODE_FOUR_LEGS and state[blend] > 0.0:
+            # Bumpless rejoin: a convex combination of the three-leg and the
+            # four-leg solutions still gives tau exactly, and the returning
+            # leg's force (its chambers near tank after floating) ramps up
+            # instead of jumping, which drove its chambers to relief.
+            back = int(state[blend + 1])
+            w3legs = np.ones(4)
+            w3legs[back] = 0.0
+            f3 = np.zeros(4)
+            n3 = np.zeros(4)
+            st3, lam3 = allocate_into(
+                je, w3legs, tau, model[M_FMIN : M_FMIN + 4], model[M_FMAX : M_FMAX + 4],
+                preload_n, f3, n3, w33, w3,
+            )  # fmt: skip
+            r = state[blend]
+            if st3 != ALLOC_RANK_DEFICIENT:
+                for i in range(4):
+                    f_d[i] = (1.0 - r) * f_d[i] + r * f3[i]
+                lam = (1.0 - r) * lam + r * lam3
+            state[blend] = max(0.0, r - period_s / REJOIN_S)
     for i in range(4):
         pa, pb = meas[MEAS_PA + i], meas[MEAS_PB + i]
         diag[D_FMEAS + i] = pa * model[M_AA] - pb * model[M_AB]
@@ -375,11 +419,14 @@ def vsc_cycle(
     m = np.empty((3, 3))
     h = np.empty(3)
     nominal_dynamics_into(q, qdot, model, r, e, m, h)
+    lim = gains[G_ILIM]
     for k in range(3):
         err[k] = q[k] - ref[REF_Q + k]
         edot = qdot[k] - ref[REF_QD + k]
-        s[k] = edot + gains[G_LAMBDA + k] * err[k]
-        w3[k] = ref[REF_QDD + k] - gains[G_LAMBDA + k] * edot
+        if mode != MODE_HOLD:
+            state[CS_INT + k] = min(lim, max(-lim, state[CS_INT + k] + err[k] * gains[G_PERIOD]))
+        s[k] = edot + gains[G_LAMBDA + k] * err[k] + gains[G_LAMBDA_I + k] * state[CS_INT + k]
+        w3[k] = ref[REF_QDD + k] - gains[G_LAMBDA + k] * edot - gains[G_LAMBDA_I + k] * err[k]
     for k in range(3):
         sat = s[k] / gains[G_PHI + k]
         sat = min(1.0, max(-1.0, sat))
@@ -390,7 +437,7 @@ def vsc_cycle(
 
     mode = allocate_and_drive(
         state, CS_MODE, CS_HOLD, mode, je, health, tau, qdot, meas, model, gains[G_PRELOAD],
-        gains[G_KF], gains[G_KFF], w33, w3b, u_out, diag,
+        gains[G_KF], gains[G_KFF], w33, w3b, u_out, diag, gains[G_PERIOD],
     )  # fmt: skip
     for k in range(3):
         diag[D_Q + k] = q[k]

@@ -6,9 +6,11 @@ Definitions (per axis unless stated):
 * steps (reference kind "steps"): overshoot beyond the target in % of the
   step, settling time into a 2 % band (from the step's start), and the
   steady-state error as the mean error over the last 20 % of the hold;
-* disturbance rejection (torque step at t_d): peak |e| after t_d, and the
-  recovery time after which |e| stays below e_pre + 10 % (peak - e_pre),
-  with e_pre the largest |e| in the second before t_d;
+* disturbance rejection (torque step at t_d): peak |e| after t_d; the
+  recovery time after which |e| stays within 2 e_pre to the end of the run
+  (e_pre the largest |e| in the second before t_d), "not recovered" (None)
+  unless it does so for at least 0.5 s; the residual offset (mean error of
+  the last second minus that of the second before the step);
 * control effort: valve command RMS; hydraulic supply power p_S Q_S from
   the logged spool and pressures through the nominal valve law;
 * chattering index: mean power of the valve command above 20 Hz
@@ -40,6 +42,8 @@ MIN_PRESSURE_TARGET_PA = 0.5e6
 CAVITATION_MARGIN = 2.0
 """A failed leg's chambers must stay above this multiple of the vapour pressure."""
 WORKSPACE_TOLERANCE_DEG = 0.5
+RECOVERY_BAND = 2.0
+RECOVERY_HOLD_S = 0.5
 
 
 def scenario_of(log: RunLog) -> dict[str, Any]:
@@ -157,25 +161,38 @@ def _step_metrics(t: np.ndarray, q: np.ndarray, ref: dict[str, Any]) -> list[dic
 
 
 def _disturbance_metrics(t: np.ndarray, e: np.ndarray, t_d: float) -> dict[str, Any]:
-    res: dict[str, Any] = {"time_s": t_d}
+    """Rejection of the torque step at t_d, per axis (see the module docstring).
+
+    Recovered only if |e| comes back within RECOVERY_BAND x its largest
+    value of the second before the step *and stays there to the end*, with
+    at least RECOVERY_HOLD_S of run left to show it; otherwise "not
+    recovered". The residual offset is the mean error over the last second
+    minus the mean error of the second before the step.
+    """
+    res: dict[str, Any] = {"time_s": t_d, "band_x_pre_error": RECOVERY_BAND}
     pre = (t >= t_d - 1.0) & (t < t_d)
     post = t >= t_d
+    if not post.any():
+        return res
+    tail = t >= max(t_d, t[-1] - 1.0)
     for i, axis in enumerate(AXES):
-        if not post.any():
-            break
         ea = np.abs(e[:, i])
         e_pre = float(ea[pre].max()) if pre.any() else 0.0
         tp, ep = t[post], ea[post]
-        k = int(np.argmax(ep))
-        peak = float(ep[k])
-        band = e_pre + 0.1 * (peak - e_pre)
-        above = np.flatnonzero(ep[k:] > band)
-        rec = float(tp[k + above[-1]] - t_d) if above.size else float(tp[k] - t_d)
-        recovered = not above.size or k + above[-1] < len(tp) - 1
+        band = RECOVERY_BAND * e_pre
+        above = np.flatnonzero(ep > band)
+        if not above.size:
+            rec: float | None = 0.0
+        else:
+            k = above[-1] + 1
+            rec = float(tp[k] - t_d) if k < len(tp) and tp[-1] - tp[k] >= RECOVERY_HOLD_S else None
+        offset = float(e[tail, i].mean() - (e[pre, i].mean() if pre.any() else 0.0))
         res[axis] = {
-            "peak_error_deg": float(np.degrees(peak)),
+            "peak_error_deg": float(np.degrees(ep.max())),
             "pre_error_deg": float(np.degrees(e_pre)),
-            "recovery_time_s": rec if recovered else None,
+            "recovered": rec is not None,
+            "recovery_time_s": rec,
+            "residual_offset_deg": float(np.degrees(offset)),
         }
     return res
 

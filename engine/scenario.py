@@ -282,12 +282,15 @@ def read_scenario_data(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, An
         q = (here.parent / name).resolve()
         if q == here or q in chain:
             raise ConfigError(str(path), "include", f"{name} includes itself (a cycle)")
-        merged = _merge(merged, read_scenario_data(q, (*chain, here)))
-    return _merge(merged, data)
+        merged = merge_data(merged, read_scenario_data(q, (*chain, here)))
+    return merge_data(merged, data)
 
 
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+def merge_data(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """TOML data ``over`` laid over ``base``, table by table (``over`` wins)."""
     out = dict(base)
     for k, v in over.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        out[k] = (
+            merge_data(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        )
     return out

@@ -414,15 +414,18 @@ class CanDriveLink:
             fresh[k] = self._accept(k, nid, w)
             hb_old = w.last_heartbeat >= 0 and self.now - w.last_heartbeat > hb_limit
             state = w.status & p.SW_STATE_MASK
-            healthy = (
+            alive = (
                 w.phase == "up"
-                and w.misses < self.miss_limit
                 and not hb_old
                 and w.fault != "confirmed"
-                and not w.sensor_fault
                 and state == p.STATE_ACTIVE
             )
-            self._set_health(k, nid, healthy)
+            healthy = alive and w.misses < self.miss_limit and not w.sensor_fault
+            # A drive dropped for its sensor while it is alive (its readings are
+            # rejected, its heartbeat and status are current) still obeys: it gets
+            # centred setpoints (nothing is commanded to a dropped leg), so its
+            # cylinder is locked: report it as such (-1), not as passive.
+            self._set_health(k, nid, healthy, locked=alive and w.sensor_fault)
         self._check_parity(fresh)
         if self.hold_requested:
             self.health[:] = 0.0
@@ -504,7 +507,8 @@ class CanDriveLink:
         else:
             w.fault_cycles = 0
 
-    def _set_health(self, k: int, nid: int, healthy: bool) -> None:
+    def _set_health(self, k: int, nid: int, healthy: bool, locked: bool = False) -> None:
+        """1 healthy; -1 dropped but obeying centred setpoints (locked); 0 lost."""
         was = self.health[k] > 0
         if was and not healthy:
             self.stats.lost_at.setdefault(nid, self.now)
@@ -512,7 +516,7 @@ class CanDriveLink:
         elif healthy and not was:
             self.stats.recovered_at[nid] = self.now
             self.event(nid, "recovered")
-        self.health[k] = 1.0 if healthy else 0.0
+        self.health[k] = 1.0 if healthy else (-1.0 if locked else 0.0)
 
     def _check_parity(self, fresh: NDArray[np.bool_]) -> None:
         """All four positions fresh and trusted: they must agree with one pose."""

@@ -112,17 +112,17 @@ def sections(m: dict[str, Any]) -> list[tuple[str, list[list[str]]]]:
     if "disturbance" in m:
         d = m["disturbance"]
         rows = [
-            [ax, d[ax]["pre_error_deg"], d[ax]["peak_error_deg"], d[ax]["recovery_time_s"]]
+            [ax, d[ax]["pre_error_deg"], d[ax]["peak_error_deg"],
+             d[ax]["recovery_time_s"] if d[ax].get("recovered") else "not recovered",
+             d[ax].get("residual_offset_deg")]
             for ax in AXES
             if ax in d
-        ]
+        ]  # fmt: skip
+        header = ["axis", "error before [deg]", "peak error after [deg]",
+                  f"back within {d.get('band_x_pre_error', 2):g}x and stays [s]",
+                  "residual offset [deg]"]  # fmt: skip
         out.append(
-            (
-                f"Disturbance rejection (torque step at {d['time_s']:g} s)",
-                _table(
-                    ["axis", "error before [deg]", "peak error after [deg]", "recovery [s]"], rows
-                ),
-            )
+            (f"Disturbance rejection (torque step at {d['time_s']:g} s)", _table(header, rows))
         )
     eff, pr = m.get("effort", {}), m.get("pressures", {})
     rows = []

@@ -117,7 +117,12 @@ def sensitivity(table: pa.Table, params: list[str]) -> list[dict[str, Any]]:
             ok = np.isfinite(x) & np.isfinite(y)
             if ok.sum() >= 3 and np.ptp(x[ok]) > 0 and np.ptp(y[ok]) > 0:
                 rho = float(spearmanr(x[ok], y[ok]).statistic)
-                res.append({"parameter": p, "spearman_rho": rho})
+                # A V-shaped effect (an offset either way hurts) has no monotonic
+                # trend: rank the distance from the median too.
+                dev = np.abs(x[ok] - np.median(x[ok]))
+                rho_dev = float(spearmanr(dev, y[ok]).statistic) if np.ptp(dev) > 0 else 0.0
+                res.append({"parameter": p, "spearman_rho": rho,
+                            "spearman_rho_distance_from_median": rho_dev})  # fmt: skip
             continue
         groups: dict[str, list[float]] = {}
         for v, h in zip(table[p].to_pylist(), y, strict=True):
@@ -129,7 +134,13 @@ def sensitivity(table: pa.Table, params: list[str]) -> list[dict[str, Any]]:
                 "median_by_value": {k: float(np.median(v)) for k, v in sorted(groups.items())},
             }
         )
-    return sorted(res, key=lambda r: -abs(r.get("spearman_rho", 0.0)))
+    return sorted(res, key=lambda r: -_strength(r))
+
+
+def _strength(r: dict[str, Any]) -> float:
+    return max(
+        abs(r.get("spearman_rho", 0.0)), abs(r.get("spearman_rho_distance_from_median", 0.0))
+    )
 
 
 # ------------------------------------------------------------------ writing
@@ -177,10 +188,12 @@ def _tables(s: dict[str, Any], params: list[str]) -> list[tuple[str, list[list[s
         [str(w["sample_id"]), w["status"], _fmt(w[HEADLINE]), *[_fmt(w.get(p)) for p in params]]
         for w in s["worst"]
     ]
-    sens = [["parameter", "Spearman rho with " + HEADLINE]] + [
+    head = ["parameter", f"Spearman rho with {HEADLINE}", "rho of the distance from the median"]
+    sens = [head] + [
         [r["parameter"].removeprefix("param."),
          _fmt(r["spearman_rho"]) if "spearman_rho" in r else
-         "median by value: " + ", ".join(f"{k}: {v:.3g}" for k, v in r["median_by_value"].items())]
+         "median by value: " + ", ".join(f"{k}: {v:.3g}" for k, v in r["median_by_value"].items()),
+         _fmt(r.get("spearman_rho_distance_from_median"))]
         for r in s["sensitivity"]
     ]  # fmt: skip
     out = [("Metrics (percentiles over the runs)", rows), ("Worst samples", worst),
@@ -237,9 +250,14 @@ def _plots(table: pa.Table, params: list[str], s: dict[str, Any], out: Path) -> 
         ax = axs[0][0]
         names = [r["parameter"].removeprefix("param.") for r in ranked][::-1]
         rho = [r["spearman_rho"] for r in ranked][::-1]
-        ax.barh(names, rho, color=["tab:red" if r > 0 else "tab:blue" for r in rho])
+        dev = [r["spearman_rho_distance_from_median"] for r in ranked][::-1]
+        y = np.arange(len(names))
+        ax.barh(y + 0.2, rho, height=0.4, color="tab:blue", label="rho (value)")
+        ax.barh(y - 0.2, dev, height=0.4, color="tab:orange", label="rho (distance from median)")
+        ax.set_yticks(y, names)
         ax.set_xlim(-1, 1)
-        paths.append(finish(fig, axs, "Sensitivity: Spearman rho with the worst-axis error",
+        ax.legend(fontsize=7)
+        paths.append(finish(fig, axs, "Sensitivity: rank correlation with the worst-axis error",
                             out / "sweep_sensitivity.png", "rank correlation"))  # fmt: skip
     return paths
 

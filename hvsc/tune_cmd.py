@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -13,11 +14,13 @@ from hvsc.sweep_cmd import _positive
 from hvsc.tuning import Limits
 
 
-def default_tuning_scenario() -> Path:
-    """The embedded tuning scenario (engine/data/tuning.toml): not the evaluation scenario."""
+def default_tuning_scenarios() -> list[Path]:
+    """The embedded tuning scenarios (engine/data/tuning*.toml): none is an evaluation
+    scenario; the second has the hydraulics off nominal (robustness)."""
     from importlib import resources
 
-    return Path(str(resources.files("engine") / "data" / "tuning.toml"))
+    data = resources.files("engine") / "data"
+    return [Path(str(data / "tuning.toml")), Path(str(data / "tuning_soft.toml"))]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -30,7 +33,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "OUT/tune.json. Every controller is tuned with the same procedure and limits.",
     )
     p.add_argument("--controller", choices=("vsc", "pd", "pid"), required=True)
-    p.add_argument("--scenario", type=Path, help="tuning scenario (default: the embedded one)")
+    p.add_argument("--scenario", type=Path, action="append",
+                   help="tuning scenario; repeat for several (the worst counts); default: the "
+                   "embedded nominal and soft-hydraulics ones")  # fmt: skip
     p.add_argument("--budget", type=_positive, default=300, help="closed-loop runs (about)")
     p.add_argument("--seed", type=int, default=0, help="seed of the optimiser")
     p.add_argument("--out", type=out_folder, default=Path("out/tune"), help="output folder")
@@ -47,8 +52,9 @@ def run(args: argparse.Namespace) -> int:
     from hvsc.sweep_run import SweepError, dask_client, warm_up
     from hvsc.tuning import KNOBS, fragment, tune
 
-    source = args.scenario or default_tuning_scenario()
-    scenario, _ = load_scenario(source)
+    sources = args.scenario or default_tuning_scenarios()
+    scenarios = tuple(load_scenario(p)[0] for p in sources)
+    scenario = scenarios[0]
     limits = Limits(args.max_command_rms, args.max_chattering, args.min_pressure_mpa)
     for name, v in (("--max-command-rms", limits.command_rms),
                     ("--max-chattering", limits.chattering_index),
@@ -64,18 +70,23 @@ def run(args: argparse.Namespace) -> int:
             def dask_map(func, iterable):  # type: ignore[no-untyped-def,unused-ignore]
                 return client.gather(client.map(func, list(iterable), pure=False))
 
-            result = tune(scenario, args.controller, args.budget, limits, dask_map, args.seed)
+            result = tune(scenarios, args.controller, args.budget, limits, dask_map, args.seed)
     except SweepError as exc:
         print(f"hvsc tune: error: {exc}", file=sys.stderr)
         return 1
+    names = (
+        "the embedded engine/data/tuning.toml and tuning_soft.toml"
+        if args.scenario is None
+        else ", ".join(str(p) for p in sources)
+    )
     header = (
         f"hvsc tune --controller {args.controller} --budget {args.budget} --seed {args.seed}\n"
-        f"tuning scenario: {source}\n"
+        f"tuning scenarios (the worst counts): {names}\n"
         f"objective: worst-axis RMS error (% of amplitude); limits: valve-command RMS <= "
         f"{limits.command_rms:g}, chattering index <= {limits.chattering_index:g}, chamber "
         f"pressure >= {limits.min_pressure_mpa:g} MPa\n"
-        f"differential evolution (scipy), {result.evaluations} closed-loop runs, started from "
-        "the scenario's gains\n"
+        f"differential evolution (scipy), {result.evaluations} candidates x {len(scenarios)} "
+        "scenarios, started from the scenario's gains\n"
         f"tuned: J = {result.j:.4g} ({result.parts.get('error_pct', float('nan')):.3f} % error); "
         f"start: J = {result.start_j:.4g}"
     )
@@ -83,12 +94,17 @@ def run(args: argparse.Namespace) -> int:
     write_text_atomic(frag, fragment(scenario, result, header))
     # The fragment, read back through a scenario that includes it: what a user gets.
     check = out / f".check_{args.controller}.toml"
-    check.write_text(f'include = ["{source.resolve()}", "{frag.name}"]\n')
+    check.write_text(f'include = ["{Path(sources[0]).resolve()}", "{frag.name}"]\n')
     tuned_scenario, _ = load_scenario(check)
     check.unlink()
-    j_frag, parts_frag = evaluate_gains(tuned_scenario, args.controller, limits)
+    tuned = tuple(
+        dataclasses.replace(sc, **{args.controller: getattr(tuned_scenario, args.controller)})
+        for sc in scenarios
+    )
+    j_frag, parts_frag = evaluate_gains(tuned, args.controller, limits)
     write_text_atomic(out / "tune.json", json.dumps({
-        "controller": args.controller, "scenario": str(source), "budget": args.budget,
+        "controller": args.controller, "scenarios": [str(p) for p in sources],
+        "budget": args.budget,
         "evaluations": result.evaluations, "seed": args.seed,
         "knobs": [k.path for k in KNOBS[args.controller]],
         "log10_values": [float(v) for v in result.x],
@@ -100,16 +116,20 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{args.controller}: J {result.start_j:.4g} -> {j_frag:.4g} (worst-axis RMS error "
         f"{result.start_parts.get('error_pct', float('nan')):.3f} % -> "
-        f"{parts_frag.get('error_pct', float('nan')):.3f} %) in {result.evaluations} runs"
+        f"{parts_frag.get('error_pct', float('nan')):.3f} %) in {result.evaluations} candidate "
+        f"evaluations ({result.evaluations * len(scenarios)} closed-loop runs)"
     )
     print(f"wrote {frag} and {out / 'tune.json'}")
     return 0
 
 
-def evaluate_gains(scenario: Scenario, kind: str, limits: Limits) -> tuple[float, dict]:
-    """J of a scenario's own gains (the fragment's, after the TOML round trip)."""
+def evaluate_gains(
+    scenarios: tuple[Scenario, ...], kind: str, limits: Limits
+) -> tuple[float, dict]:
+    """The worst J of the scenarios' own gains (the fragment's, after the TOML round trip)."""
     from engine.batch import run_metrics
     from hvsc.tuning import score
 
-    status, _, metrics = run_metrics(scenario, kind)
-    return score(metrics, status, limits)
+    results = [score(m, status, limits) for status, _, m in
+               (run_metrics(sc, kind) for sc in scenarios)]  # fmt: skip
+    return max(results, key=lambda r: r[0])

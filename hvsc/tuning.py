@@ -11,7 +11,11 @@ and a dependency for no gain at this size.
 Every controller is tuned the same way (the equal-effort rule of the
 comparison): the same scenario, objective, constraints and budget.
 
-Objective: the worst axis' RMS tracking error in % of amplitude. The
+Objective: the worst axis' RMS tracking error in % of amplitude, the worst
+over the tuning scenarios (by default a nominal one and one with softer
+oil, smaller and slower valves and more friction: gains tuned on nominal
+hydraulics alone sit at the edge of stability and oscillate on a machine
+that differs). The
 constraints (valve-command RMS, chattering index, minimum chamber
 pressure, a safe run) enter as penalties: J = error + 100 * sum of the
 relative violations; a diverged or unsafe run scores PENALTY_FAILED.
@@ -56,6 +60,7 @@ KNOBS: dict[str, tuple[Knob, ...]] = {
         Knob("switching_nm", -1.0, 1.0, scale=True),
         Knob("boundary_layer_rad_s", -3.0, -0.5),
         Knob("damping_nm_s", -1.0, 1.0, scale=True),
+        Knob("integral_per_s2", 1.0, 4.0),
         Knob("force_loop.gain_per_kn", -3.0, -0.5),
     ),
     "pd": (
@@ -149,23 +154,29 @@ def score(metrics: dict[str, Any], status: str, limits: Limits) -> tuple[float, 
     return err + PENALTY_WEIGHT * violation, {**parts, "violation": violation}
 
 
-def objective(x: np.ndarray, scenario: Scenario, kind: str, limits: Limits) -> float:
+def objective(x: np.ndarray, scenarios: tuple[Scenario, ...], kind: str, limits: Limits) -> float:
     """J at gains ``x`` (module level: Dask ships it by reference, not by pickle of code)."""
-    return evaluate(x, scenario, kind, limits)[0]
+    return evaluate(x, scenarios, kind, limits)[0]
 
 
 def evaluate(
-    x: np.ndarray, scenario: Scenario, kind: str, limits: Limits
+    x: np.ndarray, scenarios: tuple[Scenario, ...], kind: str, limits: Limits
 ) -> tuple[float, dict[str, float]]:
+    """The worst J over the tuning scenarios (gains that must work on each) and its parts."""
     from engine.batch import run_metrics
     from plant.config import ParameterError
 
-    try:
-        sc = apply(scenario, kind, x)
-    except ParameterError:
-        return PENALTY_FAILED, {"failed": 1.0}
-    status, _, metrics = run_metrics(sc, kind)
-    return score(metrics, status, limits)
+    worst: tuple[float, dict[str, float]] = (-math.inf, {})
+    for scenario in scenarios:
+        try:
+            sc = apply(scenario, kind, x)
+        except ParameterError:
+            return PENALTY_FAILED, {"failed": 1.0}
+        status, _, metrics = run_metrics(sc, kind)
+        j, parts = score(metrics, status, limits)
+        if j > worst[0]:
+            worst = (j, parts)
+    return worst
 
 
 @dataclass
@@ -181,35 +192,36 @@ class TuneResult:
 
 
 def tune(
-    scenario: Scenario,
+    scenarios: tuple[Scenario, ...],
     kind: str,
     budget: int,
     limits: Limits,
     map_fn: Callable[[Callable[..., Any], Any], Any],
     seed: int = 0,
 ) -> TuneResult:
-    """Differential evolution with about ``budget`` closed-loop runs, started
-    from (and never worse than) the scenario's own gains."""
+    """Differential evolution with about ``budget`` closed-loop runs (each
+    candidate runs every scenario), started from (and never worse than) the
+    first scenario's own gains."""
     from scipy.optimize import differential_evolution
 
     knobs = KNOBS[kind]
     dim = len(knobs)
     per_dim = 5
     population = per_dim * dim
-    maxiter = max(1, budget // population - 1)
-    x0 = start_point(scenario, kind)
+    maxiter = max(1, budget // (population * len(scenarios)) - 1)
+    x0 = start_point(scenarios[0], kind)
     history: list[float] = []
 
     def progress(intermediate_result: Any) -> None:
         history.append(float(intermediate_result.fun))
 
     res = differential_evolution(
-        objective, [(k.lo, k.hi) for k in knobs], args=(scenario, kind, limits),
+        objective, [(k.lo, k.hi) for k in knobs], args=(scenarios, kind, limits),
         popsize=per_dim, maxiter=maxiter, seed=seed, workers=map_fn, updating="deferred",
         polish=False, tol=0.0, init="latinhypercube", x0=x0, callback=progress,
     )  # fmt: skip
-    j, parts = evaluate(res.x, scenario, kind, limits)
-    j0, parts0 = evaluate(x0, scenario, kind, limits)
+    j, parts = evaluate(res.x, scenarios, kind, limits)
+    j0, parts0 = evaluate(x0, scenarios, kind, limits)
     return TuneResult(kind, res.x, j, parts, j0, parts0, int(res.nfev), history)
 
 
@@ -236,5 +248,5 @@ def _toml(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, float):
-        return repr(float(f"{v:.6g}"))
+        return repr(v)  # shortest exact form: the fragment scores what the optimiser found
     return repr(v) if not isinstance(v, str) else f'"{v}"'

@@ -103,3 +103,27 @@ def test_computation_delay_still_tracks(default_scenario):
     sc = dataclasses.replace(quiet(default_scenario, 2.0), computation_delay=True)
     r = run_closed_loop(sc, show_progress=False)
     assert np.degrees(np.abs(errors(r)).max()) < 0.1
+
+
+@pytest.mark.parametrize("integral", [0.0, 900.0])
+def test_the_integral_sliding_surface_leaves_no_offset_after_a_torque_step(
+    default_scenario, integral
+):
+    """A 500 N m step about X on a hold: without the integral term the error
+    settles to an offset (the switching term's boundary layer and K_d give a
+    finite stiffness); with it the offset goes (metrics' residual offset)."""
+    from controller.reference import ReferenceConfig
+    from engine.batch import run_metrics
+
+    hold = ReferenceConfig(kind="sine", amplitude_deg=(0.0, 0.0, 0.0))
+    sc = dataclasses.replace(
+        default_scenario, duration_s=6.0, reference=hold,
+        disturbance=DisturbanceConfig(torque_step_time_s=2.0, torque_step_nm=(500.0, 0.0, 0.0)),
+        vsc=dataclasses.replace(default_scenario.vsc, integral_per_s2=(integral,) * 3),
+    )  # fmt: skip
+    status, _, m = run_metrics(sc)
+    offset = abs(m["disturbance"]["psi"]["residual_offset_deg"])
+    if integral == 0.0:
+        assert offset > 5e-3
+    else:
+        assert offset < 5e-4

@@ -77,16 +77,30 @@ def test_step_overshoot_and_settling(tmp_path):
     assert abs(st["steady_state_error_deg"]) < 1e-6
 
 
-def test_disturbance_recovery_time(tmp_path):
-    n = 4000
+def test_disturbance_recovery_is_counted_only_if_it_lasts(tmp_path):
+    """A tracking ripple of 0.005 deg before the step; after it, a decaying
+    error (recovers between tau ln 5 and tau ln 10: the 2x band is 0.01 deg),
+    a decay onto a constant offset (never recovers; the offset is measured),
+    and one that is back in the band only in the last 0.3 s (not recovered)."""
+    n = 6000
     t = np.arange(n) * T
     tau = 0.2
-    e = np.where(t >= 2.0, np.radians(0.05) * np.exp(-(t - 2.0) / tau), 0.0)
+    ripple = np.radians(0.005) * np.sin(2 * np.pi * 3.0 * t)
+    step = t >= 2.0
+    decay = np.where(step, np.radians(0.05) * np.exp(-(t - 2.0) / tau), 0.0)
+    offset = np.where(step, np.radians(0.02) * (1 - np.exp(-(t - 2.0) / tau)), 0.0)
+    late = np.where(step & (t < t[-1] - 0.3), np.radians(0.05), 0.0)
+    e = np.c_[ripple + decay, ripple + offset, ripple + late]
     sc = {"disturbance": {"torque_step_time_s": 2.0, "torque_step_nm": [500, 0, 0]}}
-    m, _ = synthetic_log(tmp_path, np.c_[e, e * 0, e * 0], np.zeros((n, 3)), sc)
-    d = m["disturbance"]["psi"]
-    assert d["peak_error_deg"] == pytest.approx(0.05)
-    assert d["recovery_time_s"] == pytest.approx(tau * np.log(10), abs=2e-3)
+    m, _ = synthetic_log(tmp_path, e, np.zeros((n, 3)), sc)
+    d = m["disturbance"]
+    assert d["psi"]["recovered"] and tau * np.log(5) <= d["psi"]["recovery_time_s"] <= tau * np.log(
+        10
+    )
+    assert d["psi"]["residual_offset_deg"] == pytest.approx(0.0, abs=5e-4)
+    assert not d["theta"]["recovered"] and d["theta"]["recovery_time_s"] is None
+    assert d["theta"]["residual_offset_deg"] == pytest.approx(0.02, abs=5e-4)
+    assert not d["phi"]["recovered"]
 
 
 def test_chattering_index_sees_only_high_frequency(tmp_path):

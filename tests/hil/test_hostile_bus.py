@@ -11,7 +11,7 @@ import can
 import numpy as np
 import pytest
 
-from controller.base import D_MODE, MODE_FOUR_LEGS, MODE_HOLD, MODE_THREE_LEGS
+from controller.base import D_MODE, MODE_FOUR_LEGS, MODE_HOLD, MODE_LOCKED, MODE_THREE_LEGS
 from engine.hil_params import BusFault, HilParams
 from hil import protocol as p
 from hil.run import run_lockstep
@@ -258,7 +258,10 @@ def test_a_position_offset_step_on_one_leg_is_isolated_and_the_leg_dropped(hil_s
     k = int(0.5 / sc.period_s)
     assert s["lost_at_s"][str(leg)] - 0.5 <= 3 * sc.period_s
     assert any("sensor fault" in e["what"] for e in s["events"])
-    assert np.all(rows.health[k + 3 :, leg - 1] == 0.0)  # latched
+    # Latched, and reported locked (-1): the drive is alive and gets centred setpoints.
+    assert np.all(rows.health[k + 3 :, leg - 1] == -1.0)
+    assert np.all(rows.diag[k + 3 :, D_MODE] == MODE_LOCKED)
+    assert not s["emcy"]  # the other legs do not fight it into over-pressure
     # The forged length never reached the controller: it holds the last good one.
     assert np.all(rows.meas[k:, leg - 1] == rows.meas[k - 1, leg - 1])
     assert angles_deg(rows) < WORKSPACE_DEG + 0.5

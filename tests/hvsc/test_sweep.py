@@ -332,3 +332,18 @@ def test_cli_sweep_writes_table_summary_and_worst_reports(tmp_path, capsys):
         row = next(r for r in table.to_pylist() if r["sample_id"] == sid)
         m = compute_metrics(read_run(p))
         assert m["psi"]["rms_error_deg"] == pytest.approx(row["psi.rms_error_deg"], rel=1e-12)
+
+
+def test_sensitivity_ranks_a_v_shaped_effect_by_its_distance_from_the_median():
+    """y = |x| has no monotonic trend (rho ~ 0) but a perfect one in |x - median|."""
+    import pyarrow as pa
+
+    from hvsc.sweep_summary import sensitivity
+
+    rng = np.random.default_rng(0)
+    x, z = rng.uniform(-1, 1, 300), rng.uniform(0, 1, 300)
+    table = pa.table({"param.x": x, "param.z": z, "error_pct_worst_axis": np.abs(x) + 0.01 * z})
+    ranked = sensitivity(table, ["param.z", "param.x"])
+    assert ranked[0]["parameter"] == "param.x"
+    assert abs(ranked[0]["spearman_rho"]) < 0.2
+    assert ranked[0]["spearman_rho_distance_from_median"] > 0.9

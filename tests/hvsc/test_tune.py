@@ -65,7 +65,7 @@ def test_penalties_are_the_relative_violations():
 def test_tuning_never_ends_worse_than_it_started_and_is_reproducible(short):
     runs = []
     for _ in range(2):
-        r = tune(short, "pd", 20, Limits(), lambda f, xs: list(map(f, xs)), seed=3)
+        r = tune((short,), "pd", 20, Limits(), lambda f, xs: list(map(f, xs)), seed=3)
         runs.append(r)
     a, b = runs
     assert a.j <= a.start_j
@@ -74,7 +74,7 @@ def test_tuning_never_ends_worse_than_it_started_and_is_reproducible(short):
 
 
 def test_the_fragment_reads_back_as_the_tuned_gains(short, tmp_path):
-    x = start_point(short, "vsc") + np.array([0.3, -0.2, 0.1, 0.05, -0.1])
+    x = start_point(short, "vsc") + np.array([0.3, -0.2, 0.1, 0.05, 0.2, -0.1])
     res = TuneResult("vsc", x, 1.0, {}, 2.0, {}, 10, [])
     frag = tmp_path / "tuned.toml"
     frag.write_text(fragment(short, res, "header line"))
@@ -82,7 +82,7 @@ def test_the_fragment_reads_back_as_the_tuned_gains(short, tmp_path):
     sc, _ = load_scenario(tmp_path / "run.toml")
     want = apply(short, "vsc", x).vsc
     for a, b in zip(dataclasses.astuple(sc.vsc), dataclasses.astuple(want), strict=True):
-        np.testing.assert_allclose(np.ravel(a), np.ravel(b), rtol=1e-5)
+        np.testing.assert_array_equal(np.ravel(a), np.ravel(b))
 
 
 def test_include_merges_under_the_including_file_and_refuses_cycles(tmp_path):
@@ -113,8 +113,8 @@ def test_cli_tune_on_a_local_cluster_writes_a_fragment_that_scores_as_reported(t
     d = json.loads((out / "tune.json").read_text())
     assert d["knobs"] == [k.path for k in KNOBS["pid"]]
     assert d["tuned"]["J"] <= d["start"]["J"]
-    # the 6-digit fragment scores like the optimiser's own vector
-    assert d["tuned_from_fragment"]["J"] == pytest.approx(d["tuned"]["J"], rel=1e-3)
+    # the fragment (exact floats) scores what the optimiser found
+    assert d["tuned_from_fragment"]["J"] == d["tuned"]["J"]
     assert "[pid]" in (out / "tuned_pid.toml").read_text()
     assert main(["tune", "--controller", "pd", "--scenario", str(scen),
                  "--max-chattering", "0", "--out", str(out)]) == 2  # fmt: skip
