@@ -13,7 +13,7 @@ import numpy as np
 from engine.mcap_log import RunLog
 from engine.metrics import AXES, MIN_PRESSURE_TARGET_PA, compute_metrics
 from hvsc.outputs import write_text_atomic
-from hvsc.run_plots import overlay, plot_run
+from hvsc.run_plots import RMS_TARGET_PCT, overlay, plot_run
 from hvsc.tables import html_table, markdown
 
 
@@ -204,11 +204,19 @@ def targets(m: dict[str, Any]) -> list[list[str]]:
         if pct is not None:
             rows.append(
                 [
-                    f"RMS error {axis} <= 1 % of amplitude",
+                    f"RMS error {axis} <= {RMS_TARGET_PCT:g} % of amplitude",
                     f"{_fmt(pct)} %",
-                    "yes" if pct <= 1 else "no",
+                    "yes" if pct <= RMS_TARGET_PCT else "no",
                 ]
             )
+    dist = m.get("disturbance", {})
+    for axis in AXES:
+        d = dist.get(axis)
+        if d and d.get("peak_error_deg", 0) > 2 * d.get("pre_error_deg", 0):
+            rec = d.get("recovery_time_s")
+            rows.append([f"{axis} back within 2x its pre-step error within 0.5 s, for good",
+                         "not recovered" if rec is None else f"{rec:.3f} s",
+                         "yes" if rec is not None and rec <= 0.5 else "no"])  # fmt: skip
     sat = m.get("allocation", {}).get("saturation_count")
     if sat is not None:
         rows.append(["no allocation saturation", str(sat), "yes" if sat == 0 else "no"])

@@ -28,8 +28,8 @@ from hvsc.plots import (
     vline,
 )
 
-RMS_TARGET_PCT = 1.0
-"""The tracking target of the report's target table: RMS <= 1 % of amplitude."""
+RMS_TARGET_PCT = 0.15
+"""The tracking target of the report's target table: RMS <= 0.15 % of amplitude per axis."""
 
 
 def _angles(log: RunLog) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -64,7 +64,7 @@ def tracking(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Pat
 
 
 def error(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path | None:
-    """Tracking error per axis with the RMS target band (1 % of amplitude)."""
+    """Tracking error per axis with the RMS target band (RMS_TARGET_PCT of amplitude)."""
     a = _angles(log)
     if a is None:
         return None
