@@ -47,153 +47,130 @@ def img(path: Path) -> str:
     return f"<figure>{tag}<figcaption>{alt}</figcaption></figure>"
 
 
-def sections(m: dict[str, Any]) -> list[tuple[str, list[list[str]]]]:
+Section = tuple[str, list[list[str]]]
+
+
+def sections(m: dict[str, Any]) -> list[Section]:
     """(title, table) pairs describing one run."""
-    out = []
-    rows = []
-    for axis in AXES:
-        a = m.get(axis)
-        if a:
-            rows.append(
-                [
-                    axis,
-                    a["rms_error_deg"],
-                    a["rms_error_pct_of_amplitude"],
-                    a["max_error_deg"],
-                    a["iae_deg_s"],
-                    a["itae_deg_s2"],
-                ]
-            )
-    out.append(
-        (
-            "Tracking error",
-            _table(
-                [
-                    "axis",
-                    "RMS [deg]",
-                    "RMS [% of amplitude]",
-                    "max [deg]",
-                    "IAE [deg s]",
-                    "ITAE [deg s^2]",
-                ],
-                rows,
-            ),
-        )
-    )
+    out = [_tracking(m)]
     if "steps" in m:
-        rows = [
-            [
-                f"{s['time_s']:g}",
-                ax,
-                v["step_deg"],
-                v["overshoot_pct"],
-                v["settling_time_s"],
-                v["steady_state_error_deg"],
-            ]
-            for s in m["steps"]
-            for ax, v in s["axes"].items()
-        ]
-        out.append(
-            (
-                "Steps",
-                _table(
-                    [
-                        "start [s]",
-                        "axis",
-                        "step [deg]",
-                        "overshoot [%]",
-                        "settling 2 % [s]",
-                        "steady-state error [deg]",
-                    ],
-                    rows,
-                ),
-            )
-        )
+        out.append(_steps(m["steps"]))
     if "disturbance" in m:
-        d = m["disturbance"]
-        rows = [
-            [ax, d[ax]["pre_error_deg"], d[ax]["peak_error_deg"],
-             d[ax]["recovery_time_s"] if d[ax].get("recovered") else "not recovered",
-             d[ax].get("residual_offset_deg")]
-            for ax in AXES
-            if ax in d
+        out.append(_disturbance(m["disturbance"]))
+    if m.get("fault") or m.get("safety"):
+        out.append(_safety(m))
+    out.append(_cylinders(m))
+    out.append(_effort_and_allocation(m))
+    return out
+
+
+def _tracking(m: dict[str, Any]) -> Section:
+    header = ["axis", "RMS [deg]", "RMS [% of amplitude]", "max [deg]", "IAE [deg s]",
+              "ITAE [deg s^2]"]  # fmt: skip
+    rows = [
+        [axis, a["rms_error_deg"], a["rms_error_pct_of_amplitude"], a["max_error_deg"],
+         a["iae_deg_s"], a["itae_deg_s2"]]
+        for axis in AXES
+        if (a := m.get(axis))
+    ]  # fmt: skip
+    return "Tracking error", _table(header, rows)
+
+
+def _steps(steps: list[dict[str, Any]]) -> Section:
+    header = ["start [s]", "axis", "step [deg]", "overshoot [%]", "settling 2 % [s]",
+              "steady-state error [deg]"]  # fmt: skip
+    rows = [
+        [f"{s['time_s']:g}", ax, v["step_deg"], v["overshoot_pct"], v["settling_time_s"],
+         v["steady_state_error_deg"]]
+        for s in steps
+        for ax, v in s["axes"].items()
+    ]  # fmt: skip
+    return "Steps", _table(header, rows)
+
+
+def _disturbance(d: dict[str, Any]) -> Section:
+    header = ["axis", "error before [deg]", "peak error after [deg]",
+              f"back within {d.get('band_x_pre_error', 2):g}x and stays [s]",
+              "residual offset [deg]"]  # fmt: skip
+    rows = [
+        [ax, d[ax]["pre_error_deg"], d[ax]["peak_error_deg"],
+         d[ax]["recovery_time_s"] if d[ax].get("recovered") else "not recovered",
+         d[ax].get("residual_offset_deg")]
+        for ax in AXES
+        if ax in d
+    ]  # fmt: skip
+    return f"Disturbance rejection (torque step at {d['time_s']:g} s)", _table(header, rows)
+
+
+def _safety(m: dict[str, Any]) -> Section:
+    """The drive fault (fail-safe, axes it left without control) and the safety checks."""
+    f, s = m.get("fault", {}), m.get("safety", {})
+    rows: list[list[Any]] = []
+    if f:
+        free = ", ".join(f.get("uncontrollable_axes", [])) or "none"
+        rows += [
+            ["drive fault", f"leg {f['leg']} at {f['time_s']:g} s, fail-safe {f['fail_safe']}"],
+            ["axes the fault leaves without control", free],
+        ]
+    if s:
+        rows += [
+            ["beyond the workspace, worst axis [deg]", s.get("beyond_workspace_deg")],
+            ["smallest end-stop margin [mm]", s.get("end_stop_margin_mm")],
+            ["lowest chamber of the legs in service [MPa]", s.get("active_chamber_min_mpa")],
+            ["lowest chamber of the failed leg [MPa]", s.get("failed_leg_chamber_min_mpa")],
+            ["safe (workspace + 0.5 deg, end stops, [0.5 MPa, relief))",
+             "yes" if s.get("safe") else "no"],
         ]  # fmt: skip
-        header = ["axis", "error before [deg]", "peak error after [deg]",
-                  f"back within {d.get('band_x_pre_error', 2):g}x and stays [s]",
-                  "residual offset [deg]"]  # fmt: skip
-        out.append(
-            (f"Disturbance rejection (torque step at {d['time_s']:g} s)", _table(header, rows))
-        )
+    return "Fault and safety", _table(["quantity", "value"], rows)
+
+
+def _cylinders(m: dict[str, Any]) -> Section:
     eff, pr = m.get("effort", {}), m.get("pressures", {})
-    rows = []
     fl = m.get("allocation", {}).get("force_loop", {})
+    header = ["leg", "valve command RMS", "chattering index (>20 Hz power)",
+              "force-loop error mean [kN]", "force-loop error RMS [kN]", "p_A min [MPa]",
+              "p_A max [MPa]", "p_B min [MPa]", "p_B max [MPa]"]  # fmt: skip
+    rows = []
     for leg in ("1", "2", "3", "4"):
         if leg in eff.get("legs", {}):
             e, p = eff["legs"][leg], pr["legs"][leg]
             rows.append(
-                [
-                    leg,
-                    e["command_rms"],
-                    e["chattering_index"],
-                    fl.get(leg, {}).get("mean_error_kn"),
-                    fl.get(leg, {}).get("rms_error_kn"),
-                    p["p_A_min_mpa"],
-                    p["p_A_max_mpa"],
-                    p["p_B_min_mpa"],
-                    p["p_B_max_mpa"],
-                ]
-            )
-    out.append(
-        (
-            "Cylinders",
-            _table(
-                [
-                    "leg",
-                    "valve command RMS",
-                    "chattering index (>20 Hz power)",
-                    "force-loop error mean [kN]",
-                    "force-loop error RMS [kN]",
-                    "p_A min [MPa]",
-                    "p_A max [MPa]",
-                    "p_B min [MPa]",
-                    "p_B max [MPa]",
-                ],
-                rows,
-            ),
-        )
-    )
+                [leg, e["command_rms"], e["chattering_index"],
+                 fl.get(leg, {}).get("mean_error_kn"), fl.get(leg, {}).get("rms_error_kn"),
+                 p["p_A_min_mpa"], p["p_A_max_mpa"], p["p_B_min_mpa"], p["p_B_max_mpa"]]
+            )  # fmt: skip
+    return "Cylinders", _table(header, rows)
+
+
+def _effort_and_allocation(m: dict[str, Any]) -> Section:
+    eff, pr = m.get("effort", {}), m.get("pressures", {})
     al, tm = m.get("allocation", {}), m.get("timing", {})
+    changes = ", ".join(
+        f"{c['time_s']:g} s -> mode {c['mode']}" for c in al.get("mode_changes", [])
+    )
+    power = (
+        f"{_fmt(eff.get('hydraulic_power_mean_kw'))} / {_fmt(eff.get('hydraulic_power_peak_kw'))}"
+    )
+    chambers = f"{_fmt(pr.get('min_mpa'))} / {_fmt(pr.get('max_mpa'))}"
+    preload = (
+        f"{_fmt(al.get('preload_mean_n'))} [{_fmt(al.get('preload_min_n'))}, "
+        f"{_fmt(al.get('preload_max_n'))}]"
+    )
+    cycle = (
+        f"{_fmt(tm.get('cycle_time_median_us'))} / {_fmt(tm.get('cycle_time_p99_us'))} / "
+        f"{_fmt(tm.get('cycle_time_max_us'))}"
+    )
     rows = [
-        [
-            "hydraulic supply power, mean / peak [kW]",
-            f"{_fmt(eff.get('hydraulic_power_mean_kw'))} / "
-            f"{_fmt(eff.get('hydraulic_power_peak_kw'))}",
-        ],
-        [
-            "chamber pressure min / max [MPa]",
-            f"{_fmt(pr.get('min_mpa'))} / {_fmt(pr.get('max_mpa'))}",
-        ],
+        ["hydraulic supply power, mean / peak [kW]", power],
+        ["chamber pressure min / max [MPa]", chambers],
         ["cycles with a chamber below 0.5 MPa", pr.get("cycles_below_0.5_mpa")],
-        [
-            "internal preload lambda mean [min, max] [N]",
-            f"{_fmt(al.get('preload_mean_n'))} [{_fmt(al.get('preload_min_n'))}, "
-            f"{_fmt(al.get('preload_max_n'))}]",
-        ],
+        ["internal preload lambda mean [min, max] [N]", preload],
         ["allocation saturation count", al.get("saturation_count")],
-        [
-            "structure changes",
-            ", ".join(f"{c['time_s']:g} s -> mode {c['mode']}" for c in al.get("mode_changes", []))
-            or "none",
-        ],
+        ["structure changes", changes or "none"],
         ["FK consistency residual max [m]", al.get("fk_residual_max_m")],
-        [
-            "controller cycle median / p99 / max [us]",
-            f"{_fmt(tm.get('cycle_time_median_us'))} / {_fmt(tm.get('cycle_time_p99_us'))} / "
-            f"{_fmt(tm.get('cycle_time_max_us'))}",
-        ],
+        ["controller cycle median / p99 / max [us]", cycle],
     ]
-    out.append(("Effort, pressures, allocation", _table(["quantity", "value"], rows)))
-    return out
+    return "Effort, pressures, allocation", _table(["quantity", "value"], rows)
 
 
 def targets(m: dict[str, Any]) -> list[list[str]]:
