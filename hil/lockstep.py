@@ -47,6 +47,10 @@ def _key(msg: can.Message) -> tuple[int, bytes, bool]:
     return msg.arbitration_id, bytes(msg.data), msg.is_extended_id
 
 
+MAX_FOREIGN_PER_PUMP = 256
+"""Frames a pump reads once it has everything it waits for (see LockstepSegment._pump)."""
+
+
 class LockstepSegment:
     """Controller, drives and machine on one bus segment."""
 
@@ -170,8 +174,17 @@ class LockstepSegment:
 
     def _pump(self, raw: can.BusABC, side: str) -> None:
         expect = self._expect[side]
+        idle = 0
         while True:
             waiting = self._waiting[side]
+            if not waiting:
+                # Foreign traffic (another node flooding a real bus) can arrive as
+                # fast as a slow machine reads it: take a bounded share per pump
+                # and leave the rest in the socket for the next one, or the
+                # lockstep would never get past this loop.
+                idle += 1
+                if idle > MAX_FOREIGN_PER_PUMP:
+                    return
             msg = raw.recv(self.wait_s if waiting else 0.0)
             if msg is None:
                 if waiting:
