@@ -101,6 +101,11 @@ class CompiledController(SampledController):
             st[E_Q : E_Q + 3] = q0
         return st
 
+    def kernel_args(self) -> tuple[F64, F64, F64, F64, Any]:
+        """Model constants, hinge points, packed gains and scratch, as ``cycle`` takes them."""
+        m = self.model
+        return m.constants, m.base, m.plat, self._gains, self._scratch
+
     def step(self, state: F64, meas: F64, ref: F64, health: F64, u_out: F64, diag: F64) -> None:
         m = self.model
         self.cycle(

@@ -296,9 +296,7 @@ def allocate_and_drive(
     if mode != MODE_HOLD:
         # A locked leg takes part in the allocation: its share is the rigid
         # link's reaction (no command reaches it; its force is not controlled).
-        weights = np.empty(4)
-        for i in range(4):
-            weights[i] = 1.0 if mode == MODE_LOCKED else health[i]
+        weights = np.ones(4) if mode == MODE_LOCKED else health
         status, lam = allocate_into(
             je, weights, tau, model[M_FMIN : M_FMIN + 4], model[M_FMAX : M_FMAX + 4], preload_n,
             f_d, n, w33, w3,

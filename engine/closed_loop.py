@@ -314,12 +314,8 @@ def _compiled_blocks(
 ) -> Callable[[int, int], None]:
     """Cycles k0 .. k1-1 in one compiled kernel (engine.compiled_loop)."""
     assert isinstance(ctl, CompiledController) and isinstance(drive, DirectLink)
-    m = ctl.model
-    plant_args = (
-        plant.constants, plant._base, plant._plat, plant._home_lengths, plant._sensor_params,
-        plant.step_s, scenario.steps_per_cycle, plant._work, plant._scratch,
-    )  # fmt: skip
-    ctl_args = (kind, state, m.constants, m.base, m.plat, ctl._gains, ctl._scratch)
+    plant_args = plant.kernel_args(scenario.steps_per_cycle)
+    ctl_args = (kind, state, *ctl.kernel_args())
     row_args = (
         rows.x, rows.meas, rows.diag, rows.u, rows.tau_ext, rows.bypass, rows.health, rows.legs,
         rows.cycle_time_us,

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -529,6 +530,15 @@ class Plant:
             spool=x[S_Y : S_Y + 4].copy(),
             force=x[S_PA : S_PA + 4] * c.area_a_m2 - x[S_PB : S_PB + 4] * c.area_b_m2,
         )
+
+    def kernel_args(self, steps_per_cycle: int) -> tuple[Any, ...]:
+        """What a compiled caller passes to the step kernels (engine.compiled_loop):
+        constants, hinge points, home lengths, sensor parameters, step, steps per
+        cycle, RK4 work arrays and kinematics scratch."""
+        return (
+            self.constants, self._base, self._plat, self._home_lengths, self._sensor_params,
+            self.step_s, steps_per_cycle, self._work, self._scratch,
+        )  # fmt: skip
 
     def leg_motion_into(self, x: F64, out: F64) -> None:
         """True piston positions (4, m) and velocities (4, m/s) into ``out`` (8,)."""
