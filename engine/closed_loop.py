@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
@@ -241,6 +241,21 @@ def run_closed_loop(
         if controller is None:
             ctl.close()
     return RunResult(rows, ctl.name)
+
+
+def load_kernels(scenario: Scenario, kind: str | None = None, base_dir: str | None = None) -> None:
+    """Compile (or load from numba's cache) every kernel the Python loop of
+    this scenario calls, on a throwaway ten-cycle run through the direct link.
+
+    A run over a real bus calls it before it opens its sockets: a first
+    compile takes seconds (minutes on an emulated CPU), and frames other
+    nodes send meanwhile would fill the sockets' receive queues.
+    """
+    if kind is not None and kind.startswith("fmu:"):
+        kind = None  # an FMU is not numba's to compile: load the plant's kernels only
+    short = replace(scenario, duration_s=10 * scenario.period_s)
+    run_closed_loop(short, make_controller(short, kind), base_dir=base_dir, show_progress=False,
+                    compiled=False)  # fmt: skip
 
 
 Buffers = tuple[F64, F64, F64, F64, F64, F64]

@@ -10,6 +10,7 @@ the protocol's frame. Every frame for the emulated drives passes
 from __future__ import annotations
 
 import os
+import socket
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -36,10 +37,31 @@ def open_bus(spec: str, **kwargs: Any) -> can.BusABC:
         if not os.path.exists(f"/sys/class/net/{channel}"):
             raise BusSpecError(f"no CAN interface {channel!r} on this machine (see hvsc vcan)")
         try:
-            return can.Bus(interface="socketcan", channel=channel, **kwargs)
+            bus = can.Bus(interface="socketcan", channel=channel, **kwargs)
         except (OSError, can.CanError) as exc:
             raise BusSpecError(f"cannot open socketcan:{channel}: {exc}") from None
+        _enlarge_receive_queue(bus)
+        return bus
     raise BusSpecError(f"unknown bus {spec!r}: use virtual[:NAME] or socketcan:CHANNEL")
+
+
+RECEIVE_QUEUE_BYTES = 8 << 20
+"""Socket receive buffer asked for on a SocketCAN bus: about 10 000 frames
+(the kernel charges each one its buffer overhead), so that a pause of the
+reading process beside a flooding node does not drop the protocol's frames."""
+SO_RCVBUFFORCE = 33  # Linux; beyond net.core.rmem_max, with CAP_NET_ADMIN
+
+
+def _enlarge_receive_queue(bus: can.BusABC) -> None:
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return
+    for option in (SO_RCVBUFFORCE, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, RECEIVE_QUEUE_BYTES)
+            return
+        except OSError:  # not permitted: the plain option, capped at rmem_max
+            continue
 
 
 def check_bus_spec(spec: str) -> None:

@@ -11,6 +11,7 @@ is an error of the machine, not of the run.
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from typing import Any
 
@@ -107,6 +108,7 @@ class LockstepSegment:
             "drives": {},
         }
         self._waiting = {"master": 0, "drives": 0}
+        self._sent_at = 0.0  # wall time the frames waited for went on a real wire
         self.k = 0
 
     def _send_from_master(self, cob_id: int, data: bytes) -> None:
@@ -168,6 +170,7 @@ class LockstepSegment:
                     if (side == "master") != (r.node == 0) or r.node == OUTSIDE_NODE:
                         self._expect[side].setdefault(key, deque()).append(r.t_end)
                         self._waiting[side] += 1
+            self._sent_at = time.time()  # the clock of SocketCAN's receive timestamps
             self._pump(self._raw_drives, "drives")
             self._pump(self._raw_master, "master")
             self._drain_outside()
@@ -191,6 +194,16 @@ class LockstepSegment:
                     raise StartupError(f"the bus did not deliver {waiting} frame(s) to the {side}")
                 return
             times = expect.get(_key(msg))
+            late = msg.timestamp > self._sent_at + self.wait_s
+            if waiting and not times and self.wait_s and late:
+                # A socket delivers in wire order: a frame that went on the wire
+                # a second after the awaited ones means the kernel dropped them
+                # (receive queue overflow); a flooding node would keep this loop
+                # busy for ever.
+                raise StartupError(
+                    f"the bus lost {waiting} frame(s) to the {side}: other nodes' traffic "
+                    "overflowed the socket's receive queue"
+                )
             if times:
                 # One of the segment's own frames: it arrives at its wire time.
                 self.clock_t = max(self.clock_t, times.popleft())

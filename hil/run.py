@@ -16,6 +16,7 @@ import numpy as np
 
 from engine.closed_loop import (
     RunResult,
+    load_kernels,
     make_controller,
     run_closed_loop,
 )
@@ -82,6 +83,8 @@ def run_lockstep(
     """The scenario's closed loop with every exchange over CAN in simulation time."""
     controller = make_controller(scenario, kind)
     machine = Machine.for_scenario(scenario, base_dir, kind)
+    if not bus_spec.startswith("virtual"):
+        load_kernels(scenario, kind, base_dir)  # before the sockets open (see load_kernels)
     seg = LockstepSegment(
         bus_spec,
         machine,

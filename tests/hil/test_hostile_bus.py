@@ -341,3 +341,93 @@ def test_fuzz_20000_random_frames_are_each_counted_once_and_the_platform_stays_s
     )
     assert sum(s["frames_by_class"].values()) == heard  # each frame in exactly one class
     assert angles_deg(rows) < WORKSPACE_DEG + 0.5
+
+
+@pytest.mark.parametrize("lost_side", ["master", "drives"])
+def test_a_lost_frame_under_a_flood_ends_in_a_named_error_not_a_hang(hil_scenario, lost_side):
+    """Over a real socket whose receive queue overflowed, an awaited frame
+    never comes while a flooding node keeps recv busy: the first foreign
+    frame stamped more than the wait after the send ends the run with a
+    StartupError (before the guard, this loop never returned)."""
+    import time
+
+    from hil.link import StartupError
+    from hil.lockstep import LockstepSegment
+    from hil.machine import Machine
+
+    sc = hil_scenario
+    seg = LockstepSegment(
+        "virtual:overflow", Machine.for_scenario(sc), sc.plant, HilParams(), period_s=sc.period_s
+    )
+    seg.wait_s = 1.0  # as over SocketCAN
+    raw = seg._raw_master if lost_side == "master" else seg._raw_drives
+    late = []
+
+    def recv_flood_only(timeout=None):  # the kernel dropped every own frame
+        on_time = seg._waiting[lost_side] == 0
+        stamp = time.time() + (0.0 if on_time else 2.0)
+        if not on_time:
+            late.append(stamp)
+        return can.Message(arbitration_id=0x123, data=b"\x01", timestamp=stamp)
+
+    raw.recv = recv_flood_only
+    try:
+        with pytest.raises(StartupError, match=f"lost .* frame.* to the {lost_side}.*overflowed"):
+            seg.start()
+    finally:
+        seg.shutdown()
+    assert len(late) == 1  # it stopped at the first frame stamped after the wait
+
+
+def test_a_socket_bus_gets_a_larger_receive_queue_from_the_kernel():
+    import socket
+
+    from hil.buses import RECEIVE_QUEUE_BYTES, _enlarge_receive_queue
+
+    class SocketBus:  # what python-can's SocketcanBus exposes
+        def __init__(self) -> None:
+            self.socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    bus = SocketBus()
+    try:
+        before = bus.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        _enlarge_receive_queue(bus)
+        after = bus.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    finally:
+        bus.socket.close()
+    with open("/proc/sys/net/core/rmem_max") as fh:
+        cap = int(fh.read())
+    # Linux doubles the value for its bookkeeping; without CAP_NET_ADMIN it stops at rmem_max.
+    assert after > before
+    assert after in (2 * RECEIVE_QUEUE_BYTES, 2 * min(cap, RECEIVE_QUEUE_BYTES))
+
+
+def test_foreign_frames_stamped_within_the_wait_do_not_count_as_a_loss(hil_scenario):
+    """The other side of the guard: a backlog of foreign frames read while
+    waiting, all stamped before the wait ran out, then the awaited frames."""
+    import time
+
+    from hil.lockstep import LockstepSegment
+    from hil.machine import Machine
+
+    sc = hil_scenario
+    seg = LockstepSegment(
+        "virtual:backlog", Machine.for_scenario(sc), sc.plant, HilParams(), period_s=sc.period_s
+    )
+    seg.wait_s = 1.0
+    real_recv, served = seg._raw_master.recv, [0]
+
+    def recv_backlog_first(timeout=None):
+        if seg._waiting["master"] and served[0] % 20 != 19:
+            served[0] += 1
+            return can.Message(arbitration_id=0x123, data=b"\x02", timestamp=time.time() - 0.5)
+        served[0] += 1
+        return real_recv(timeout)
+
+    seg._raw_master.recv = recv_backlog_first
+    try:
+        seg.start()
+    finally:
+        seg.shutdown()
+    assert all(d.state == p.STATE_ACTIVE for d in seg.drives)
+    assert seg.link.stats.frames["foreign"] >= 19 * 10  # (python-can frames are 29-bit by default)
