@@ -220,107 +220,74 @@ def eds_text() -> str:
     return "\n".join(out)
 
 
+def _signal(name: str, start: int, length: int, scale: float = 1.0, **kw: Any) -> Any:
+    """A cantools signal with a linear scale (and value names, ``choices``)."""
+    from cantools.database.can import Signal
+    from cantools.database.conversion import BaseConversion
+
+    choices = kw.pop("choices", None)
+    conv = BaseConversion.factory(scale=scale, offset=0, choices=choices, is_float=False)
+    return Signal(name, start, length, conversion=conv, **kw)
+
+
+def _rpdo1(n: int) -> Any:
+    """Controller -> drive n: control word and spool setpoint."""
+    from cantools.database.can import Message
+
+    drive = [f"Drive{n}"]
+    spool = _signal("SpoolSetpoint", 16, 16, 1 / p.SPOOL_FULL_SCALE, is_signed=True,
+                    minimum=-2.0, maximum=2.0, receivers=drive)  # fmt: skip
+    control = _signal("ControlWord", 0, 16, is_signed=False, receivers=drive)
+    return Message(frame_id=p.RPDO1_BASE + n, name=f"RPDO1_Drive{n}", length=4,
+                   senders=["Controller"], signals=[control, spool])  # fmt: skip
+
+
+def _tpdo1(n: int) -> Any:
+    """Drive n -> controller: state, setpoint timeout, position, spool."""
+    from cantools.database.can import Message
+
+    to = ["Controller"]
+    signals = [
+        _signal("DeviceState", 0, 3, is_signed=False, choices=dict(p.STATE_NAMES), receivers=to),
+        _signal("SetpointTimeout", 4, 1, is_signed=False, receivers=to),
+        _signal(
+            "PositionActual", 16, 32, p.POSITION_UNIT_M, is_signed=True, unit="m", receivers=to
+        ),
+        _signal("SpoolActual", 48, 16, 1 / p.SPOOL_FULL_SCALE, is_signed=True, receivers=to),
+    ]
+    return Message(frame_id=p.TPDO1_BASE + n, name=f"TPDO1_Drive{n}", length=8,
+                   senders=[f"Drive{n}"], signals=signals)  # fmt: skip
+
+
+def _tpdo2(n: int) -> Any:
+    """Drive n -> controller: the two chamber pressures."""
+    from cantools.database.can import Message
+
+    signals = [
+        _signal(
+            f"Pressure{side}",
+            start,
+            16,
+            p.PRESSURE_UNIT_PA,
+            is_signed=True,
+            unit="Pa",
+            receivers=["Controller"],
+        )  # fmt: skip
+        for side, start in (("A", 0), ("B", 16))
+    ]
+    return Message(frame_id=p.TPDO2_BASE + n, name=f"TPDO2_Drive{n}", length=4,
+                   senders=[f"Drive{n}"], signals=signals)  # fmt: skip
+
+
 def dbc_text(n_nodes: int = 4) -> str:
     """DBC of the cyclic frames, physical values in SI units."""
     import cantools.database as cdb
     from cantools.database.can import Message
-    from cantools.database.can import Signal as _Signal
-    from cantools.database.conversion import BaseConversion
-
-    def Signal(name: str, start: int, length: int, scale: float = 1.0, **kw: Any) -> Any:  # noqa: N802
-        choices = kw.pop("choices", None)
-        conv = BaseConversion.factory(scale=scale, offset=0, choices=choices, is_float=False)
-        return _Signal(name, start, length, conversion=conv, **kw)
 
     msgs = [Message(frame_id=p.SYNC_ID, name="SYNC", length=0, signals=[], senders=["Controller"])]
     for n in range(1, n_nodes + 1):
-        drive = f"Drive{n}"
-        msgs.append(
-            Message(
-                frame_id=p.RPDO1_BASE + n,
-                name=f"RPDO1_Drive{n}",
-                length=4,
-                senders=["Controller"],
-                signals=[
-                    Signal("ControlWord", 0, 16, is_signed=False, receivers=[drive]),
-                    Signal(
-                        "SpoolSetpoint",
-                        16,
-                        16,
-                        is_signed=True,
-                        scale=1 / p.SPOOL_FULL_SCALE,
-                        minimum=-2.0,
-                        maximum=2.0,
-                        receivers=[drive],
-                    ),
-                ],
-            )
-        )
-        msgs.append(
-            Message(
-                frame_id=p.TPDO1_BASE + n,
-                name=f"TPDO1_Drive{n}",
-                length=8,
-                senders=[drive],
-                signals=[
-                    Signal(
-                        "DeviceState",
-                        0,
-                        3,
-                        is_signed=False,
-                        choices=dict(p.STATE_NAMES),
-                        receivers=["Controller"],
-                    ),
-                    Signal("SetpointTimeout", 4, 1, is_signed=False, receivers=["Controller"]),
-                    Signal(
-                        "PositionActual",
-                        16,
-                        32,
-                        is_signed=True,
-                        scale=p.POSITION_UNIT_M,
-                        unit="m",
-                        receivers=["Controller"],
-                    ),
-                    Signal(
-                        "SpoolActual",
-                        48,
-                        16,
-                        is_signed=True,
-                        scale=1 / p.SPOOL_FULL_SCALE,
-                        receivers=["Controller"],
-                    ),
-                ],
-            )
-        )
-        msgs.append(
-            Message(
-                frame_id=p.TPDO2_BASE + n,
-                name=f"TPDO2_Drive{n}",
-                length=4,
-                senders=[drive],
-                signals=[
-                    Signal(
-                        "PressureA",
-                        0,
-                        16,
-                        is_signed=True,
-                        scale=p.PRESSURE_UNIT_PA,
-                        unit="Pa",
-                        receivers=["Controller"],
-                    ),
-                    Signal(
-                        "PressureB",
-                        16,
-                        16,
-                        is_signed=True,
-                        scale=p.PRESSURE_UNIT_PA,
-                        unit="Pa",
-                        receivers=["Controller"],
-                    ),
-                ],
-            )
-        )
-    msgs += _nmt_frames(Message, Signal, n_nodes)
+        msgs += [_rpdo1(n), _tpdo1(n), _tpdo2(n)]
+    msgs += _nmt_frames(Message, _signal, n_nodes)
     nodes = [cdb.can.Node("Controller")] + [
         cdb.can.Node(f"Drive{n}") for n in range(1, n_nodes + 1)
     ]
