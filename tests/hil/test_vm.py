@@ -1,0 +1,83 @@
+"""The VM's boot pieces that run on the host: module load order from
+modules.dep, and the initramfs archive."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hil.vm_image import _cpio_newc, load_order
+
+
+@st.composite
+def module_graphs(draw):
+    """A random acyclic modules.dep: module i may need only modules j < i;
+    some modules are built in (no line), names mix '-' and '_' as the kernel's do."""
+    n = draw(st.integers(1, 25))
+    needs = {i: draw(st.sets(st.integers(0, i - 1), max_size=4)) if i else set() for i in range(n)}
+    builtin = draw(st.sets(st.integers(0, n - 1), max_size=n // 3))
+    name = {i: f"kernel/m/mod{'-' if i % 2 else '_'}{i}.ko" for i in range(n)}
+    lines = [
+        f"{name[i]}: {' '.join(name[j] for j in sorted(needs[i]) if j not in builtin)}"
+        for i in draw(st.permutations(range(n)))
+        if i not in builtin
+    ]
+    wanted = draw(st.lists(st.integers(0, n - 1), min_size=1, max_size=5, unique=True))
+    return "\n".join(lines) + "\n", needs, builtin, name, wanted
+
+
+@settings(max_examples=200, deadline=None)
+@given(module_graphs())
+def test_load_order_puts_every_module_after_what_it_needs(graph):
+    text, needs, builtin, name, wanted = graph
+    wanted_names = tuple(
+        name[w].split("/")[-1].replace(".ko", "").replace("_", "-") for w in wanted
+    )
+    order = load_order(text, wanted_names)
+    index = {path: k for k, path in enumerate(order)}
+    assert len(index) == len(order)  # each once
+    # Everything wanted, and everything it needs transitively, unless built in.
+    closure, todo = set(), [w for w in wanted]
+    while todo:
+        m = todo.pop()
+        if m in closure or m in builtin:
+            continue
+        closure.add(m)
+        todo += needs[m]
+    assert set(order) == {name[m] for m in closure}
+    for m in closure:
+        for d in needs[m] - builtin:
+            assert index[name[d]] < index[name[m]]
+
+
+@pytest.mark.skipif(shutil.which("busybox") is None, reason="busybox not installed")
+def test_initramfs_archive_extracts_to_the_same_tree(tmp_path):
+    root = tmp_path / "root"
+    (root / "bin").mkdir(parents=True)
+    (root / "bin" / "tool").write_bytes(b"#!/bin/sh\necho hi\n")
+    (root / "bin" / "tool").chmod(0o755)
+    (root / "lib" / "modules").mkdir(parents=True)
+    (root / "lib" / "modules" / "x.ko").write_bytes(os.urandom(70001))
+    (root / "empty").write_bytes(b"")
+    (root / "init").symlink_to("bin/tool")
+    out = tmp_path / "out"
+    out.mkdir()
+    subprocess.run(["busybox", "cpio", "-id"], input=_cpio_newc(root), cwd=out, check=True,
+                   capture_output=True)  # fmt: skip
+
+    def tree(d):
+        return {
+            str(p.relative_to(d)): (
+                os.readlink(p)
+                if p.is_symlink()
+                else p.is_dir() or (p.read_bytes(), os.access(p, os.X_OK))
+            )
+            for p in d.rglob("*")
+        }
+
+    assert tree(out) == tree(root)
