@@ -2,6 +2,12 @@
 :mod:`hil.protocol`. The shipped files under ``hil/data/`` are these
 outputs; ``python -m hil.device_files`` writes them anew and a test checks
 that they are current.
+
+The EDS is written here, not by canopen's ``export_eds`` (tried with
+canopen 2.4.1 on the same objects): it writes PDOMapping as ``0x0``/``0x1``
+where CiA 306 has a boolean ``0``/``1`` (our independent parser's check
+fails on it), adds ``EdsVersion=4.2`` beside a given ``EDSVersion``, and
+stamps the day it runs, so the shipped file could never be current.
 """
 
 from __future__ import annotations
