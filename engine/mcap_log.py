@@ -182,80 +182,32 @@ class RunLogWriter:
         self, b: LogBlock, extra: list[tuple[str, float, dict[str, Any]]] | None = None
     ) -> None:
         """Write a block of rows; ``extra`` messages (sorted by time) are
-        interleaved so that the file stays in time order."""
-        from controller.base import (
-            D_E,
-            D_FD,
-            D_FMEAS,
-            D_LAMBDA,
-            D_MODE,
-            D_Q,
-            D_QDOT,
-            D_RESIDUAL,
-            D_S,
-            D_STATUS,
-            D_TAU,
-        )
+        interleaved so that the file stays in time order.
 
-        dumps, opt, add = orjson.dumps, orjson.OPT_SERIALIZE_NUMPY, self._writer.add_message
-        ids = [self._ids[t] for t in CHANNELS]
+        The rows go through :func:`channels_of_rows` (the one mapping of rows
+        onto channels) and are encoded a channel at a time from plain lists,
+        which is several times faster than a dict of numpy views per message.
+        """
+        dumps = orjson.dumps
+        encoded = []
+        for topic, fields in channels_of_rows(b).items():
+            names = list(fields)
+            columns = [fields[name].tolist() for name in names]
+            encoded.append((self._ids[topic], [dumps(dict(zip(names, v, strict=True)))
+                                                for v in zip(*columns, strict=True)]))  # fmt: skip
+        times = b.t.tolist()
+        log_ns = (self.epoch_ns + np.round(b.t * 1e9).astype(np.int64)).tolist()
+        add, seq = self._writer.add_message, self._seq
         pending = extra or []
         j = 0
-        for k in range(len(b.t)):
-            t = float(b.t[k])
+        for k, t in enumerate(times):
             while j < len(pending) and pending[j][1] < t:
                 self.write(*pending[j])
                 j += 1
-            ns = self.epoch_ns + int(round(t * 1e9))
-            x, r, d, m = b.x[k], b.ref[k], b.diag[k], b.meas[k]
-            msgs = [
-                {"t": t, "q": x[0:3], "omega": x[3:6]},
-                {"t": t, "q_d": r[0:3], "qdot_d": r[3:6], "qddot_d": r[6:9]},
-                {
-                    "t": t,
-                    "s": d[D_S : D_S + 3],
-                    "e": d[D_E : D_E + 3],
-                    "q_est": d[D_Q : D_Q + 3],
-                    "qdot_est": d[D_QDOT : D_QDOT + 3],
-                    "fk_residual": float(d[D_RESIDUAL]),
-                    "mode": int(d[D_MODE]),
-                    "health": b.health[k],
-                    "cycle_time_us": float(b.cycle_time_us[k]),
-                },
-                {"t": t, "tau": d[D_TAU : D_TAU + 3], "tau_ext": b.tau_ext[k]},
-                {
-                    "t": t,
-                    "f_desired": d[D_FD : D_FD + 4],
-                    "f_measured": d[D_FMEAS : D_FMEAS + 4],
-                    "lambda": float(d[D_LAMBDA]),
-                    "saturated": bool(d[D_STATUS] == 1),
-                    "status": int(d[D_STATUS]),
-                },
-            ]
-            for i in range(4):
-                msgs.append(
-                    {
-                        "t": t,
-                        "position": float(b.legs[k, i]),
-                        "velocity": float(b.legs[k, 4 + i]),
-                        "p_A": float(x[14 + i]),
-                        "p_B": float(x[18 + i]),
-                        "spool": float(x[6 + i]),
-                        "command": float(b.u[k, i]),
-                        "bypass": float(b.bypass[k, i]),
-                        "position_measured": float(m[i]),
-                        "p_A_measured": float(m[4 + i]),
-                        "p_B_measured": float(m[8 + i]),
-                    }
-                )
-            for cid, msg in zip(ids, msgs, strict=True):
-                add(
-                    cid,
-                    log_time=ns,
-                    publish_time=ns,
-                    data=dumps(msg, option=opt),
-                    sequence=self._next_seq(cid),
-                )
+            ns = log_ns[k]
+            for cid, messages in encoded:
+                n = seq[cid] = seq.get(cid, 0) + 1
+                add(cid, log_time=ns, publish_time=ns, data=messages[k], sequence=n)
         for rest in pending[j:]:
             self.write(*rest)
         self._fh.flush()
