@@ -76,8 +76,8 @@ Vec3 = tuple[float, float, float]
 # Gains vector layout
 G_LAMBDA, G_K, G_PHI, G_KD = 0, 3, 6, 9
 G_PRELOAD, G_KF, G_KFF, G_FILTER_A, G_PERIOD = 12, 13, 14, 15, 16
-G_LAMBDA_I, G_ILIM = 17, 20
-N_GAINS = 21
+G_LAMBDA_I, G_ILIM, G_KFF_REF = 17, 20, 21
+N_GAINS = 22
 # Controller state layout: estimator, then mode, hold pose, rejoin blend
 # (remaining fraction, leg; at hold + 3, shared with the PD), integral of e.
 CS_MODE = E_SIZE
@@ -96,6 +96,13 @@ class ForceLoopGains:
     """Spool command per kN of force error."""
     feedforward: float = 1.0
     """Weight of the load-flow feed-forward A v / (K_v sqrt(dp))."""
+    feedforward_reference: float = 0.75
+    """Share of the feed-forward's leg velocity v taken from the reference
+    (J E qdot_d), the rest from the estimate (J E qdot_est). The reference is
+    free of the estimator's lag and noise (at 2 Hz the RMS error drops by a
+    third) but open loop: with the plant's valve and oil far from the
+    nominal ones, all-reference feed-forward doubles the error; 0.75 keeps
+    the mismatch case as it was (see the README's study)."""
     preload_n: float = 5000.0
     """Target internal preload lambda along the null vector (N)."""
     force_margin: float = 0.9
@@ -104,6 +111,7 @@ class ForceLoopGains:
     RANGES: ClassVar[dict[str, Range]] = {
         "gain_per_kn": Range(1e-6, 10.0, "1/kN", "spool command per kN of force error"),
         "feedforward": Range(0.0, 2.0, "", "weight of the load-flow feed-forward"),
+        "feedforward_reference": Range(0.0, 1.0, "", "share of reference velocity"),
         "preload_n": Range(0.0, 1e6, "N", "internal preload"),
         "force_margin": Range(0.01, 1.0, "", "fraction of the force range"),
     }
@@ -175,6 +183,7 @@ def pack_gains(g: VscGains, period_s: float) -> F64:
     v[G_PERIOD] = period_s
     v[G_LAMBDA_I : G_LAMBDA_I + 3] = g.integral_per_s2
     v[G_ILIM] = g.integral_limit_rad_s
+    v[G_KFF_REF] = g.force_loop.feedforward_reference
     return v
 
 
@@ -283,12 +292,15 @@ def nominal_dynamics_into(
 @njit(cache=True)
 def allocate_and_drive(
     state: F64, mode_index: int, hold_index: int, mode: int, je: F64, health: F64, tau: F64,
-    qdot: F64, meas: F64, model: F64, preload_n: float, force_gain: float, feedforward: float,
-    w33: F64, w3: F64, u_out: F64, diag: F64, period_s: float,
+    qdot: F64, qdot_ref: F64, meas: F64, model: F64, preload_n: float, force_gain: float,
+    feedforward: float, ff_reference_share: float, w33: F64, w3: F64, u_out: F64, diag: F64,
+    period_s: float,
 ) -> int:  # fmt: skip
     """The task-space controllers' common tail: allocate tau onto the healthy
     legs (falling back to the safe hold when that is impossible), run the
     inner force loops, and fill the force/command/mode part of ``diag``.
+    The force loops' feed-forward velocity blends ``qdot_ref`` (share
+    ``ff_reference_share``) with the estimate ``qdot``.
     Returns the (possibly changed) structure mode."""
     f_d = np.zeros(4)
     n = np.zeros(4)
@@ -333,7 +345,10 @@ def allocate_and_drive(
         if mode == MODE_HOLD or health[i] <= 0.0:
             u_out[i] = 0.0
         else:
-            v = je[i, 0] * qdot[0] + je[i, 1] * qdot[1] + je[i, 2] * qdot[2]
+            v = 0.0
+            for k in range(3):
+                v += je[i, k] * (ff_reference_share * qdot_ref[k]
+                                 + (1.0 - ff_reference_share) * qdot[k])  # fmt: skip
             u_out[i] = force_command(f_d[i], pa, pb, v, force_gain, feedforward, model)
         diag[D_FD + i] = f_d[i]
         diag[D_U + i] = u_out[i]
@@ -434,8 +449,9 @@ def vsc_cycle(
         )  # fmt: skip
 
     mode = allocate_and_drive(
-        state, CS_MODE, CS_HOLD, mode, je, health, tau, qdot, meas, model, gains[G_PRELOAD],
-        gains[G_KF], gains[G_KFF], w33, w3b, u_out, diag, gains[G_PERIOD],
+        state, CS_MODE, CS_HOLD, mode, je, health, tau, qdot, ref[REF_QD : REF_QD + 3], meas,
+        model, gains[G_PRELOAD], gains[G_KF], gains[G_KFF], gains[G_KFF_REF], w33, w3b, u_out,
+        diag, gains[G_PERIOD],
     )  # fmt: skip
     for k in range(3):
         diag[D_Q + k] = q[k]

@@ -114,3 +114,37 @@ def test_a_locked_leg_constrains_the_reference_it_leaves(leg):
     same = constrained_reference(ref, np.ones(4), meas, model.constants, model.base, model.plat,
                                  MODE_FOUR_LEGS)  # fmt: skip
     np.testing.assert_array_equal(same, ref)
+
+
+@pytest.mark.parametrize("controller", ["vsc", "pd"])
+@pytest.mark.parametrize("share", [0.0, 0.4, 1.0])
+def test_feed_forward_velocity_blends_reference_and_estimate(controller, share):
+    """At rest at home (estimated qdot = 0) with a moving reference, each
+    leg's command is the force loop's for v = share * (J E qdot_d)_i: J E
+    from the kinematics, f_d from the controller's own diagnostics."""
+    import dataclasses
+
+    from controller.base import D_FD, D_U, N_DIAG
+    from controller.baselines import PdGains, TaskPdController
+    from controller.vsc import ForceLoopGains, VariableStructureController, VscGains
+
+    model = NominalModel.from_config(CFG)
+    loop = ForceLoopGains(feedforward_reference=share)
+    if controller == "vsc":
+        ctl = VariableStructureController(model, VscGains(force_loop=loop), 1e-3)
+    else:
+        ctl = TaskPdController(model, dataclasses.replace(PdGains(), force_loop=loop), 1e-3)
+    state = ctl.initial_state(np.zeros(3))
+    meas = np.zeros(12)
+    meas[4:8], meas[8:12] = 9e6, 11e6
+    qdot_d = np.array([0.05, -0.03, 0.08])
+    ref = np.concatenate([np.zeros(3), qdot_d, np.zeros(3)])
+    u, diag = np.zeros(4), np.zeros(N_DIAG)
+    ctl.step(state, meas, ref, np.ones(4), u, diag)
+    v = jacobian_rates(CFG.geometry, np.zeros(3)) @ qdot_d
+    g = loop.gain_per_kn / 1000.0
+    for i in range(4):
+        want = force_command(diag[D_FD + i], 9e6, 11e6, share * v[i], g, loop.feedforward,
+                             model.constants)  # fmt: skip
+        assert diag[D_U + i] == pytest.approx(want, abs=1e-12)
+    assert np.abs(v).min() > 1e-3  # every leg moves: the feed-forward is seen on each
