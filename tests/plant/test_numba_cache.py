@@ -1,31 +1,69 @@
-"""Where the package folder cannot be written (an installed package, a
-read-only checkout), numba's cache moves to the user's cache folder instead
-of failing at import."""
+"""Where numba's compiled kernels live: a folder per fingerprint of the
+compiled packages' sources, so that an edit anywhere in them (numba's own
+cache only sees the kernel's file) never runs stale compiled code."""
 
 from __future__ import annotations
 
 import os
+import shutil
+from pathlib import Path
+
+import pytest
 
 import plant
 
+ROOT = Path(plant.__file__).resolve().parent.parent
 
-def test_read_only_package_moves_the_cache_to_the_user_cache(monkeypatch, tmp_path):
+
+@pytest.fixture
+def tree(tmp_path):
+    """A copy of the compiled packages' sources (and one other package)."""
+    for pkg in (*plant.COMPILED_PACKAGES, "hil"):
+        shutil.copytree(ROOT / pkg, tmp_path / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    return tmp_path
+
+
+def test_fingerprint_changes_with_any_compiled_source_and_only_those(tree):
+    base = plant.source_fingerprint(tree)
+    assert plant.source_fingerprint(tree) == base  # a digest, not a time stamp
+    vsc = tree / "controller" / "vsc.py"
+    vsc.write_text(vsc.read_text().replace("0.75", "0.5", 1))
+    edited = plant.source_fingerprint(tree)
+    assert edited != base
+    link = tree / "hil" / "link.py"
+    link.write_text(link.read_text() + "\n# a comment\n")  # hil/ has no kernels
+    assert plant.source_fingerprint(tree) == edited
+    (tree / "engine" / "new_module.py").write_text("X = 1\n")
+    assert plant.source_fingerprint(tree) != edited
+
+
+def test_the_cache_folder_is_named_by_the_fingerprint_under_the_user_cache(monkeypatch, tmp_path):
     monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    monkeypatch.setattr(os, "access", lambda path, mode: False)  # nothing writable
-    plant._numba_cache_fallback()
-    assert os.environ["NUMBA_CACHE_DIR"] == str(tmp_path / "hvsc" / "numba")
-
-
-def test_writable_package_keeps_numbas_default(monkeypatch):
-    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
-    monkeypatch.setattr(os, "access", lambda path, mode: True)
-    plant._numba_cache_fallback()
-    assert "NUMBA_CACHE_DIR" not in os.environ
+    base = tmp_path / "hvsc" / "numba"
+    for k in range(6):  # older folders of earlier sources
+        (base / f"old{k}").mkdir(parents=True)
+        os.utime(base / f"old{k}", (k, k))
+    plant._choose_numba_cache()
+    folder = Path(os.environ["NUMBA_CACHE_DIR"])
+    assert folder == base / plant.source_fingerprint(ROOT) and folder.is_dir()
+    left = sorted(p.name for p in base.iterdir())
+    assert len(left) == plant.KEEP_CACHES and folder.name in left
+    assert {"old5", "old4", "old3"} <= set(left)  # the newest of the old ones stay
 
 
 def test_an_explicit_cache_folder_wins(monkeypatch, tmp_path):
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
-    monkeypatch.setattr(os, "access", lambda path, mode: False)
-    plant._numba_cache_fallback()
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "elsewhere"))
+    plant._choose_numba_cache()
     assert os.environ["NUMBA_CACHE_DIR"] == str(tmp_path)
+    assert not (tmp_path / "elsewhere").exists()
+
+
+def test_an_unwritable_cache_home_leaves_numba_its_own_choice(monkeypatch, tmp_path):
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(blocker))
+    plant._choose_numba_cache()
+    assert "NUMBA_CACHE_DIR" not in os.environ
