@@ -6,7 +6,9 @@ import argparse
 import dataclasses
 import json
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from engine.log_process import BackgroundRunLog, LogWriterError
 from engine.mcap_log import LogFormatError, read_run
@@ -65,20 +67,29 @@ def _fail(msg: str, status: int = 2) -> int:
     return status
 
 
-def run_hil(args: argparse.Namespace) -> int:
-    from controller.base import D_MODE, MODE_HOLD
+@dataclass
+class _HilPlan:
+    """What a checked ``hvsc hil`` command line asks for."""
+
+    scenario: Any
+    hil: Any
+    rate_hz: float
+    base_dir: Path
+    source: Path
+
+
+def _plan(args: argparse.Namespace) -> _HilPlan | int:
+    """The scenario at the asked rate and duration, or the exit status of a
+    one-line error (flags out of range, a bus that cannot work, an overload)."""
     from engine.hil_params import HilParams
     from hil.buses import BusSpecError, check_bus_spec
-    from hil.framelog import write_candump
-    from hil.link import StartupError
     from hil.protocol import bus_load
-    from hil.run import LOAD_WARNING, run_lockstep, with_rate
+    from hil.run import LOAD_WARNING, with_rate
     from plant.config import ParameterError
 
     scenario, base_dir = load_scenario(args.scenario)
     for warning in scenario.warnings():
         print(f"hvsc hil: warning: {warning}", file=sys.stderr)
-    source = args.scenario or default_scenario_path()
     hil: HilParams = scenario.hil
     rate = hil.rate_hz if args.rate is None else args.rate
     if args.rate is not None:
@@ -112,103 +123,119 @@ def run_hil(args: argparse.Namespace) -> int:
             "frames will be late or lost",
             file=sys.stderr,
         )
-    out = prepare_out(args.out)
-    from engine.closed_loop import make_controller
+    source = Path(args.scenario or default_scenario_path())
+    return _HilPlan(scenario, hil, rate, Path(base_dir), source)
 
-    controller = make_controller(scenario, args.controller)
-    log = BackgroundRunLog(out / "run.mcap", scenario.log.chunk_size_bytes)
-    error = None
-    summary: dict[str, object] = {}
-    channel = args.bus.partition(":")[2] or ("hvsc" if args.bus.startswith("virtual") else "can0")
-    final_mode = None
+
+@dataclass
+class _HilOutcome:
+    summary: dict[str, Any] = field(default_factory=dict)
+    records: list[Any] = field(default_factory=list)
+    final_mode: int | None = None
+    error: str | None = None
     stop: RunStopped | None = None
-    try:
-        for name, data in run_metadata(scenario, source, controller).items():
-            log.add_metadata(name, data)
-        log.add_metadata("hil", {"bus": args.bus, "mode": args.mode, "rate_hz": str(rate)})
-        try:
-            if args.mode == "lockstep":
-                res = run_lockstep(
-                    scenario,
-                    hil,
-                    args.bus,
-                    kind=args.controller,
-                    log=log,
-                    base_dir=str(base_dir),
-                    show_progress=not args.no_progress,
-                )
-                summary = res.summary()
-                records = res.segment.arbiter.records
-                final_mode = int(res.run.rows.diag[-1, D_MODE])
-            else:
-                from hil.realtime import run_realtime
 
-                rt = run_realtime(
-                    scenario,
-                    hil,
-                    args.bus,
-                    kind=args.controller,
-                    log=log,
-                    base_dir=str(base_dir),
-                    out_dir=out,
-                    scenario_file=Path(source),
-                )
-                summary = rt.summary()
-                records = rt.records
-                final_mode = rt.final_mode
-        except (SimulationError, StartupError, LogWriterError) as exc:
-            error = str(exc)
-        except RunStopped as exc:
-            stop = exc
-            error = str(exc)
+
+def _run_on_bus(args: argparse.Namespace, plan: _HilPlan, log: Any, out: Path) -> _HilOutcome:
+    """The lockstep or real-time run; a failed or stopped run is an outcome."""
+    from controller.base import D_MODE
+    from hil.link import StartupError
+    from hil.run import run_lockstep
+
+    res = _HilOutcome()
+    try:
+        if args.mode == "lockstep":
+            lock = run_lockstep(plan.scenario, plan.hil, args.bus, kind=args.controller, log=log,
+                                base_dir=str(plan.base_dir),
+                                show_progress=not args.no_progress)  # fmt: skip
+            res.summary, res.records = lock.summary(), lock.segment.arbiter.records
+            res.final_mode = int(lock.run.rows.diag[-1, D_MODE])
         else:
-            summary["candump_frames"] = write_candump(
-                records, out / "frames.log", channel, log.epoch_ns / 1e9
+            from hil.realtime import run_realtime
+
+            rt = run_realtime(plan.scenario, plan.hil, args.bus, kind=args.controller, log=log,
+                              base_dir=str(plan.base_dir), out_dir=out,
+                              scenario_file=plan.source)  # fmt: skip
+            res.summary, res.records, res.final_mode = rt.summary(), rt.records, rt.final_mode
+    except (SimulationError, StartupError, LogWriterError) as exc:
+        res.error = str(exc)
+    except RunStopped as exc:
+        res.stop, res.error = exc, str(exc)
+    return res
+
+
+SUMMARY_FIGURES = (
+    "bus_load_measured_pct", "sync_to_tpdo_median_us", "sync_to_tpdo_p99_us",
+    "sync_to_tpdo_max_us", "jitter_median_us", "jitter_p99_us", "jitter_max_us", "overruns",
+)  # fmt: skip
+
+
+def _print_bus_summary(summary: dict[str, Any]) -> None:
+    for key in SUMMARY_FIGURES:
+        if key in summary:
+            print(f"  {key}: {float(summary[key]):.1f}")
+    if "frames_by_class" in summary:
+        listed = ", ".join(f"{k} {v}" for k, v in summary["frames_by_class"].items())
+        print(f"  frames received by the master: {listed}")
+
+
+def _exit_status(res: _HilOutcome) -> int:
+    from controller.base import MODE_HOLD
+
+    if res.stop is not None:
+        print(f"hvsc hil: {res.error}: the log and report cover the run up to then",
+              file=sys.stderr)  # fmt: skip
+        return res.stop.exit_status
+    if res.error:
+        return _fail(res.error, 1)
+    if res.final_mode == MODE_HOLD:
+        return _fail("the controller ended in safe hold (see events in hil.json)", 1)
+    lost = res.summary.get("unrecovered_drives") or []
+    if lost:
+        return _fail(f"drive(s) {lost} lost and not recovered (see events in hil.json)", 1)
+    return 0
+
+
+def run_hil(args: argparse.Namespace) -> int:
+    from engine.closed_loop import make_controller
+    from hil.framelog import write_candump
+
+    plan = _plan(args)
+    if isinstance(plan, int):
+        return plan
+    out = prepare_out(args.out)
+    controller = make_controller(plan.scenario, args.controller)
+    log = BackgroundRunLog(out / "run.mcap", plan.scenario.log.chunk_size_bytes)
+    channel = args.bus.partition(":")[2] or ("hvsc" if args.bus.startswith("virtual") else "can0")
+    res = _HilOutcome()
+    try:
+        for name, data in run_metadata(plan.scenario, plan.source, controller).items():
+            log.add_metadata(name, data)
+        log.add_metadata("hil", {"bus": args.bus, "mode": args.mode, "rate_hz": str(plan.rate_hz)})
+        res = _run_on_bus(args, plan, log, out)
+        if res.error is None:
+            res.summary["candump_frames"] = write_candump(
+                res.records, out / "frames.log", channel, log.epoch_ns / 1e9
             )
-        if summary:
-            log.add_metadata("hil_summary", {"json": json.dumps(summary, default=float)})
+        if res.summary:
+            log.add_metadata("hil_summary", {"json": json.dumps(res.summary, default=float)})
     finally:
         try:
             log.close()
         except LogWriterError as exc:
-            error = error or str(exc)
-    write_text_atomic(out / "hil.json", json.dumps(summary, indent=2, default=float) + "\n")
+            res.error = res.error or str(exc)
+    write_text_atomic(out / "hil.json", json.dumps(res.summary, indent=2, default=float) + "\n")
     try:
         metrics = write_report([read_run(out / "run.mcap")], out)
     except (LogFormatError, OSError) as exc:
-        return _fail(f"{error or ''} {exc}".strip(), 1)
+        return _fail(f"{res.error or ''} {exc}".strip(), 1)
     print_summary(metrics)
-    for key in (
-        "bus_load_measured_pct",
-        "sync_to_tpdo_median_us",
-        "sync_to_tpdo_p99_us",
-        "sync_to_tpdo_max_us",
-        "jitter_median_us",
-        "jitter_p99_us",
-        "jitter_max_us",
-        "overruns",
-    ):
-        if key in summary:
-            print(f"  {key}: {float(summary[key]):.1f}")  # type: ignore[arg-type]
-    if "frames_by_class" in summary:
-        classes: dict[str, int] = summary["frames_by_class"]  # type: ignore[assignment]
-        listed = ", ".join(f"{k} {v}" for k, v in classes.items())
-        print(f"  frames received by the master: {listed}")
+    _print_bus_summary(res.summary)
     print(
         f"wrote {out / 'run.mcap'}, {out / 'frames.log'}, {out / 'hil.json'}, "
         f"{out / 'report.md'} and plots in {out}/"
     )
-    if stop is not None:
-        print(f"hvsc hil: {error}: the log and report cover the run up to then", file=sys.stderr)
-        return stop.exit_status
-    if error:
-        return _fail(error, 1)
-    lost = summary.get("unrecovered_drives") or []
-    if final_mode == MODE_HOLD:
-        return _fail("the controller ended in safe hold (see events in hil.json)", 1)
-    if lost:
-        return _fail(f"drive(s) {lost} lost and not recovered (see events in hil.json)", 1)
-    return 0
+    return _exit_status(res)
 
 
 def run_vcan(args: argparse.Namespace) -> int:
