@@ -9,7 +9,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out/default
 
-.PHONY: run test lint bench clean
+.PHONY: run test lint bench coverage mutants clean
 
 $(STAMP): pyproject.toml
 	@test -n "$(PYTHON)" || { echo "make: no Python 3.11 or newer found (set PYTHON=...)"; exit 1; }
@@ -29,6 +29,17 @@ lint: $(STAMP)
 test: lint
 	$(BIN)/python -m pytest -n auto -m "not socketcan"
 	$(BIN)/python -m hil.vm socketcan-tests -q
+
+# Line coverage of the host tests (the SocketCAN tests run in the VM).
+coverage: $(STAMP)
+	$(BIN)/python -m coverage erase
+	$(BIN)/python -m coverage run -m pytest -q -m "not socketcan" -p no:cacheprovider
+	$(BIN)/python -m coverage combine -q
+	$(BIN)/python -m coverage report --skip-empty
+
+# Deliberate mutations of guarded formulas; each must be killed by its test.
+mutants: $(STAMP)
+	$(BIN)/python tools/mutants.py
 
 bench: $(STAMP)
 	for b in bench/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
