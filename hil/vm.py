@@ -141,6 +141,9 @@ def socketcan_tests(extra: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    if sys.argv[1:2] == ["socketcan-tests"]:
+    if sys.argv[1:2] != ["socketcan-tests"]:
+        raise SystemExit("usage: python -m hil.vm socketcan-tests [PYTEST ARGS]")
+    try:
         sys.exit(socketcan_tests(sys.argv[2:]))
-    raise SystemExit("usage: python -m hil.vm socketcan-tests [PYTEST ARGS]")
+    except VmError as exc:
+        raise SystemExit(f"hvsc vcan: {exc}") from None

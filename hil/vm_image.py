@@ -46,7 +46,10 @@ class VmError(RuntimeError):
 
 
 def _run(cmd: list[str], **kw: object) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(cmd, capture_output=True, text=True, **kw)  # type: ignore[call-overload]
+    try:
+        return subprocess.run(cmd, capture_output=True, text=True, **kw)  # type: ignore[call-overload]
+    except OSError as exc:  # the tool itself is missing or cannot run
+        raise VmError(f"cannot run {cmd[0]}: {exc.strerror or exc}") from None
 
 
 def ensure_tools() -> None:
@@ -135,7 +138,7 @@ def module_order(moddir: Path, wanted: tuple[str, ...] = WANTED_MODULES) -> list
     """
     dep = moddir / "modules.dep"
     if not dep.exists():
-        base, kver = moddir.parents[1], moddir.name
+        base, kver = moddir.parents[2], moddir.name  # <base>/lib/modules/<kver>
         r = _run([str(_busybox()), "depmod", "-b", str(base), kver])
         if r.returncode != 0 or not dep.exists():
             raise VmError(f"depmod -b {base} {kver} failed: {r.stderr.strip()}")

@@ -81,3 +81,30 @@ def test_initramfs_archive_extracts_to_the_same_tree(tmp_path):
         }
 
     assert tree(out) == tree(root)
+
+
+@pytest.mark.skipif(shutil.which("busybox") is None, reason="busybox not installed")
+def test_module_order_runs_depmod_on_an_unpacked_kernel_tree(tmp_path):
+    """An unpacked package has lib/modules/<version>/ without modules.dep:
+    depmod writes it there (no modules in this tree, so nothing to load)."""
+    from hil.vm_image import module_order
+
+    moddir = tmp_path / "kernel" / "lib" / "modules" / "6.1.0-test-amd64"
+    (moddir / "kernel").mkdir(parents=True)
+    (moddir / "modules.order").write_text("")
+    assert module_order(moddir) == []
+    assert (moddir / "modules.dep").exists()
+
+
+def test_a_vm_that_cannot_be_prepared_is_one_line_not_a_traceback(tmp_path):
+    import subprocess
+    import sys
+
+    env = {**os.environ, "HVSC_VCAN_CACHE": str(tmp_path / "cache"), "PATH": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-m", "hil.vm", "socketcan-tests"], env=env,
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    if "running the socketcan tests inside the VM" not in r.stdout:
+        pytest.skip("vcan0 exists here: the tests run natively")
+    assert r.returncode != 0
+    assert "Traceback" not in r.stderr
+    assert r.stderr.strip().startswith("hvsc vcan:") and len(r.stderr.strip().splitlines()) == 1
