@@ -123,6 +123,10 @@ _OBJECTS: dict[int, tuple[str, object]] = {
         "Malformed frames received",
         ("Malformed frames received", UNSIGNED32, "ro", "0", False),
     ),
+    p.FAULT_REACTION_INDEX: (
+        "Fault reaction",
+        ("Fault reaction", UNSIGNED8, "ro", str(p.FAULT_REACTION_FLOAT), False),
+    ),
     0x6040: ("Control word", ("Control word", UNSIGNED16, "rw", "0", True)),
     0x6041: ("Status word", ("Status word", UNSIGNED16, "ro", "0", True)),
     0x6042: ("Device mode", ("Device mode", INTEGER8, "rw", "1", False)),

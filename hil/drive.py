@@ -109,6 +109,7 @@ class DriveEmulator:
         self.emcy_sent: list[tuple[float, int]] = []
         self.timeout_s = float(self.node.sdo[0x2000].raw) / 1000.0  # type: ignore[union-attr,unused-ignore]
         node.add_write_callback(self._on_write)
+        node.add_read_callback(self._on_read)
 
     def _on_write(
         self, index: int, subindex: int = 0, od: object = None, data: bytes = b"", **_: object
@@ -125,6 +126,14 @@ class DriveEmulator:
         self.state = p.STATE_DISABLED
         self.machine.set_valve(self.leg, 0.0, 0.0)
         self._next_heartbeat = t
+
+    def _on_read(self, index: int, subindex: int, od: object) -> int | None:
+        """The fault reaction is the drive's build, not a stored setting: a
+        reset does not change it."""
+        if index == p.FAULT_REACTION_INDEX:
+            block = self.fail_safe == "block"
+            return p.FAULT_REACTION_BLOCK if block else p.FAULT_REACTION_FLOAT
+        return None
 
     def _on_reset(self, cmd: int) -> None:
         """Reset node restores every object to its EDS default, reset

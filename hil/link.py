@@ -103,6 +103,9 @@ class NodeWatch:
     step_bad_at: float = -1.0
     step_rejects: int = 0
     sensor_fault: bool = False
+    blocks_on_fault: bool = False
+    """The drive's fault reaction (0x2002, read at configuration): in FAULT its
+    spool centres (the cylinder is locked) instead of opening the bypass."""
     recoveries: int = 0
     config: dict[str, Any] = field(default_factory=dict)
     audit_next: float = 0.0
@@ -300,6 +303,8 @@ class CanDriveLink:
                 self._config_failed(nid, job.error)
                 return
             w.config[f"0x{job.index:04X}.{job.subindex}"] = job.result
+            if job.index == p.FAULT_REACTION_INDEX:
+                w.blocks_on_fault = job.value == p.FAULT_REACTION_BLOCK
             if job.index == 0x1000 and job.value != p.DEVICE_TYPE:
                 self._config_failed(
                     nid, f"device type 0x{job.value:08X}, expected 0x{p.DEVICE_TYPE:08X}"
@@ -308,6 +313,7 @@ class CanDriveLink:
         self.sdo.upload(nid, 0x1000, 0, check)
         self.sdo.upload(nid, 0x1008, 0, check)
         self.sdo.upload(nid, 0x1800, 1, check)
+        self.sdo.upload(nid, p.FAULT_REACTION_INDEX, 0, check)
         self._write_config(nid, then_start=True)
 
     def _write_config(self, nid: int, then_start: bool) -> None:
@@ -424,8 +430,11 @@ class CanDriveLink:
             # A drive dropped for its sensor while it is alive (its readings are
             # rejected, its heartbeat and status are current) still obeys: it gets
             # centred setpoints (nothing is commanded to a dropped leg), so its
-            # cylinder is locked: report it as such (-1), not as passive.
-            self._set_health(k, nid, healthy, locked=alive and w.sensor_fault)
+            # cylinder is locked: report it as such (-1), not as passive. So is
+            # a drive in FAULT whose fault reaction is to centre its spool.
+            confirmed = w.fault == "confirmed"
+            locked = (alive and w.sensor_fault) or (confirmed and w.blocks_on_fault)
+            self._set_health(k, nid, healthy, locked=locked)
         self._check_parity(fresh)
         if self.hold_requested:
             self.health[:] = 0.0

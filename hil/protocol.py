@@ -210,6 +210,11 @@ def cycle_frames(n_nodes: int = 4) -> list[tuple[str, int, int]]:
     return frames
 
 
+FAULT_REACTION_INDEX = 0x2002
+"""What the drive's valve does in FAULT (read-only, set by the drive's build):"""
+FAULT_REACTION_FLOAT, FAULT_REACTION_BLOCK = 0, 1
+"""bypass open (the cylinder is passive) / spool centred (the cylinder is locked)."""
+
 HEARTBEAT_MS = 50
 """Heartbeat producer time the master configures (0x1017)."""
 SETPOINT_TIMEOUT_MS = 20

@@ -11,7 +11,7 @@ import can
 import numpy as np
 import pytest
 
-from controller.base import D_MODE, MODE_FOUR_LEGS, MODE_HOLD, MODE_LOCKED, MODE_THREE_LEGS
+from controller.base import D_MODE, MODE_FOUR_LEGS, MODE_HOLD, MODE_LOCKED
 from engine.hil_params import BusFault, HilParams
 from hil import protocol as p
 from hil.run import run_lockstep
@@ -210,8 +210,9 @@ def test_a_spoofed_reset_does_not_readmit_a_faulted_drive(hil_scenario):
         ),
     )
     k = int(0.52 / sc.period_s)
-    assert np.all(rows.health[k:, 1] == 0.0) and "2" not in s["recovered_at_s"]
-    assert rows.diag[k, D_MODE] == MODE_THREE_LEGS
+    # Not readmitted: the blocked drive stays a locked leg (its fault reaction).
+    assert np.all(rows.health[k:, 1] == -1.0) and "2" not in s["recovered_at_s"]
+    assert np.all(rows.diag[k:, D_MODE] == MODE_LOCKED)
 
 
 def test_a_position_beyond_the_stroke_is_implausible(hil_scenario):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from engine.closed_loop import run_closed_loop
 from engine.hil_params import HilParams
@@ -71,3 +72,25 @@ def test_drive_fault_emcy_drops_the_leg(hil_scenario):
     assert st.lost_at[2] - 0.5 <= 2 * sc.period_s  # detected within a cycle or two
     assert np.all(r.run.rows.diag[260:, D_MODE] == MODE_THREE_LEGS)
     assert r.segment.drives[1].state == p.STATE_FAULT
+
+
+@pytest.mark.parametrize(("leg", "valve"), [(1, "block"), (2, "float"), (4, "default")])
+def test_a_faulted_drive_is_reported_by_its_fault_reaction_as_the_direct_link_does(
+    hil_scenario, leg, valve
+):
+    """The master reads each drive's fault reaction (0x2002) at configuration:
+    a drive in FAULT that centres its spool is a locked leg (health -1), one
+    that opens its bypass a passive one (0). Over CAN the controller then
+    takes the structure the direct link gives it for the same fault."""
+    from controller.base import D_MODE
+    from engine.scenario import FaultConfig
+
+    sc = dataclasses.replace(hil_scenario, fault=FaultConfig(leg=leg, time_s=0.5, valve=valve))
+    can_rows = run_lockstep(sc, HilParams(), show_progress=False).run.rows
+    direct = run_closed_loop(dataclasses.replace(sc, computation_delay=True),
+                             show_progress=False).rows  # fmt: skip
+    late = slice(int(0.6 / sc.period_s), None)  # after the fault is confirmed
+    want = -1.0 if sc.fault.fail_safe(leg) == "block" else 0.0
+    assert np.all(can_rows.health[late, leg - 1] == want)
+    assert np.all(direct.health[late, leg - 1] == want)
+    assert np.array_equal(can_rows.diag[late, D_MODE], direct.diag[late, D_MODE])
