@@ -28,7 +28,16 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hvsc import fmu_cmd, hil_cmd, indices_cmd, linearize_cmd, run_cmd, sweep_cmd, tune_cmd
+    from hvsc import (
+        fmu_cmd,
+        hil_cmd,
+        indices_cmd,
+        linearize_cmd,
+        run_cmd,
+        sweep_cmd,
+        tune_cmd,
+        vcan_cmd,
+    )
 
     parser = _Parser(
         prog="hvsc",
@@ -42,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     indices_cmd.add_parser(sub)
     linearize_cmd.add_parser(sub)
     run_cmd.add_parsers(sub)
-    hil_cmd.add_parsers(sub)
+    hil_cmd.add_parser(sub)
+    vcan_cmd.add_parser(sub)
     sweep_cmd.add_parser(sub)
     tune_cmd.add_parser(sub)
     fmu_cmd.add_parser(sub)
