@@ -26,6 +26,7 @@ from typing import Literal
 import canopen
 from canopen.nmt import NmtSlave
 
+from engine.scenario import FaultConfig
 from hil import protocol as p
 from hil.device_files import DATA_DIR, EDS_NAME
 from hil.machine import Machine
@@ -261,3 +262,13 @@ class DriveEmulator:
             p.TPDO1_BASE + self.id, p.pack_tpdo1(self.status_word(), pos, spool)
         )
         self.network.send_message(p.TPDO2_BASE + self.id, p.pack_tpdo2(pa, pb))
+
+
+def drive_emulators(
+    network: canopen.Network, machine: Machine, stroke_m: float, fault: FaultConfig
+) -> list[DriveEmulator]:
+    """The platform's four drives (nodes 1-4) on ``network``, each with the
+    fail-safe the scenario's fault gives it (engine.scenario.FaultConfig)."""
+    return [
+        DriveEmulator(n, network, machine, stroke_m / 2, fault.fail_safe(n)) for n in (1, 2, 3, 4)
+    ]

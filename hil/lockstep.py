@@ -25,7 +25,7 @@ from engine.scenario import FaultConfig
 from hil import protocol as p
 from hil.buses import ScreenCounts, open_bus, screen
 from hil.busmodel import OUTSIDE_NODE, Arbiter, BusParams, FrameRecord, ModeledBus
-from hil.drive import DriveEmulator
+from hil.drive import drive_emulators
 from hil.link import CanDriveLink, StartupError
 from hil.machine import Machine
 from hil.plausibility import ParityCheck, PlausibilityLimits
@@ -89,12 +89,9 @@ class LockstepSegment:
         self.drive_net = canopen.Network(self.drive_bus)
         self.machine = machine
         self.drive_net.subscribe(p.SYNC_ID, self._machine_sync)
-        half = plant.cylinder.stroke_m / 2
-        fault = fault or FaultConfig()
-        self.drives = [
-            DriveEmulator(n, self.drive_net, machine, half, fault.fail_safe(n))
-            for n in (1, 2, 3, 4)
-        ]
+        self.drives = drive_emulators(
+            self.drive_net, machine, plant.cylinder.stroke_m, fault or FaultConfig()
+        )
         self.link = CanDriveLink(
             self._send_from_master,
             PlausibilityLimits.for_cylinder(plant.cylinder, plant.sensors),

@@ -41,7 +41,7 @@ from engine.signals import STOP
 from hil import protocol as p
 from hil.buses import ScreenCounts, open_bus, screen
 from hil.busmodel import FrameRecord
-from hil.drive import DriveEmulator
+from hil.drive import drive_emulators
 from hil.framelog import FrameLog
 from hil.link import CanDriveLink, StartupError
 from hil.machine import Machine
@@ -63,11 +63,9 @@ class DriveSide:
         self.screen = ScreenCounts()
         self._notifier: can.Notifier | None = None
         self.net.subscribe(p.SYNC_ID, self._on_sync)  # before the drives: sample first
-        half = scenario.plant.cylinder.stroke_m / 2
-        self.drives = [
-            DriveEmulator(i, self.net, self.machine, half, scenario.fault.fail_safe(i))
-            for i in (1, 2, 3, 4)
-        ]
+        self.drives = drive_emulators(
+            self.net, self.machine, scenario.plant.cylinder.stroke_m, scenario.fault
+        )
         self.history_x = np.zeros((n + 1, 22))
         self.history_u = np.zeros((n + 1, N_INPUTS))
         self.k = 0
