@@ -7,7 +7,7 @@ TPDOs. The controller side produces SYNC on an absolute wall-clock
 schedule, waits for the TPDOs, runs the controller and sends the
 setpoints. Both sides run either as two threads on the python-can
 ``virtual`` bus, or as two processes over SocketCAN
-(``python -m hil.realtime drives ...`` is the drive process).
+(the drive side is hil.drive_side; over SocketCAN its own process).
 
 Measured: cycle jitter (SYNC send time against its schedule), SYNC-to-TPDO
 latency (until the last TPDO of the cycle arrived) and overruns (a cycle
@@ -17,111 +17,32 @@ SYNC was due).
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import gc
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import can
-import canopen
 import numpy as np
 
 from controller.base import D_MODE, N_DIAG
 from engine.closed_loop import make_controller, reference_samples
 from engine.hil_params import HilParams
 from engine.mcap_log import LogBlock
-from engine.scenario import Scenario, load_scenario
+from engine.scenario import Scenario
 from engine.signals import STOP
 from hil import protocol as p
-from hil.buses import ScreenCounts, open_bus, screen
+from hil.buses import open_bus
 from hil.busmodel import FrameRecord
-from hil.drive import drive_emulators
+from hil.drive_side import DriveSide
 from hil.framelog import FrameLog
 from hil.link import CanDriveLink, StartupError
-from hil.machine import Machine
 from hil.plausibility import ParityCheck, PlausibilityLimits
-from plant.model import N_INPUTS, Plant
+from plant.model import Plant
 from plant.sensors import N_MEASUREMENTS
-
-
-class DriveSide:
-    """Machine and drives on one bus, driven by SYNC frames (notifier thread)."""
-
-    def __init__(self, bus_spec: str, scenario: Scenario, base_dir: str | None = None) -> None:
-        self.scenario = scenario
-        n = scenario.n_cycles
-        self.machine = Machine.for_scenario(scenario, base_dir, spare=1)
-        self.plant = self.machine.plant
-        self.raw = open_bus(bus_spec)
-        self.net = canopen.Network(self.raw)
-        self.screen = ScreenCounts()
-        self._notifier: can.Notifier | None = None
-        self.net.subscribe(p.SYNC_ID, self._on_sync)  # before the drives: sample first
-        self.drives = drive_emulators(
-            self.net, self.machine, scenario.plant.cylinder.stroke_m, scenario.fault
-        )
-        self.history_x = np.zeros((n + 1, 22))
-        self.history_u = np.zeros((n + 1, N_INPUTS))
-        self.k = 0
-        self.n = n
-        self.done = threading.Event()
-        self.error: BaseException | None = None
-        # Load the compiled kernels now, not inside the first SYNC.
-        self.machine.sample(0)
-        self.plant.advance(self.machine.x, self.machine.inputs, self.plant.step_s)
-
-    def start(self) -> None:
-        """Listen (every frame through the screen) and power the drives on."""
-        listener = _ScreenListener(self.net, self.screen)
-        self._notifier = can.Notifier(self.raw, [listener], timeout=0.02)
-        for d in self.drives:
-            d.boot(0.0)
-
-    def _on_sync(self, can_id: int, data: bytearray, ts: float) -> None:
-        try:
-            sc = self.scenario
-            k = self.k
-            if k > self.n:
-                self.done.set()
-                return
-            if k > 0:
-                self.machine.advance(sc.steps_per_cycle)
-            t = k * sc.period_s
-            self.machine.set_torque(np.asarray(sc.disturbance.torque_nm(t)))
-            if sc.fault.failed_leg(t):
-                self.drives[sc.fault.failed_leg(t) - 1].inject_fault()
-            self.machine.sample(k)
-            self.history_x[k] = self.machine.x
-            for d in self.drives:
-                d.tick(t)
-            self.k = k + 1
-        except BaseException as exc:  # a broken drive side must not hang the run
-            self.error = exc
-            self.done.set()
-
-    def record_inputs(self) -> None:
-        if self.k > 0:
-            self.history_u[self.k - 1] = self.machine.inputs
-
-    def stop(self) -> None:
-        if self._notifier is not None:
-            self._notifier.stop()
-        self.raw.shutdown()
-
-
-class _ScreenListener(can.Listener):
-    def __init__(self, net: canopen.Network, counts: ScreenCounts) -> None:
-        self.net = net
-        self.counts = counts
-
-    def on_message_received(self, msg: can.Message) -> None:
-        screen(self.net, msg, self.counts)
 
 
 @dataclass
@@ -231,7 +152,7 @@ def run_realtime(
 def _spawn_drive_process(
     scenario: Scenario, bus_spec: str, scenario_file: Path | None, out_dir: Path | None
 ) -> tuple[subprocess.Popen[bytes], Path]:
-    """Start ``python -m hil.realtime drives`` and wait until its drives listen."""
+    """Start the drive process (``python -m hil.drive_side``) and wait until its drives listen."""
     if scenario_file is None:
         raise ValueError("a separate drive process needs the scenario file")
     hist = (out_dir or Path(".")) / "drive_history.npz"
@@ -242,7 +163,7 @@ def _spawn_drive_process(
             "--duration", str(scenario.duration_s), "--history", str(hist),
             "--ready", str(ready)]  # fmt: skip
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.realtime", "drives", *args],
+        [sys.executable, "-m", "hil.drive_side", *args],
         stdout=hist.with_suffix(".log").open("w"),
         stderr=subprocess.STDOUT,
     )
@@ -450,49 +371,3 @@ class _Master:
             self.link.send_control_word(cw)
             for _ in range(10):
                 poll()
-
-
-# ------------------------------------------------------- drive process ----
-
-
-def _drives_main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="python -m hil.realtime drives")
-    ap.add_argument("--bus", required=True)
-    ap.add_argument("--scenario", type=Path)
-    ap.add_argument("--rate", type=float, required=True)
-    ap.add_argument("--duration", type=float, required=True)
-    ap.add_argument("--history", type=Path, required=True)
-    ap.add_argument("--ready", type=Path, help="file to create once the drives listen")
-    args = ap.parse_args(argv)
-    sc, base = load_scenario(args.scenario)
-    sc = dataclasses.replace(sc, period_s=1 / args.rate, duration_s=args.duration)
-    side = DriveSide(args.bus, sc, str(base))
-
-    def record(can_id: int, data: bytearray, ts: float) -> None:
-        side.record_inputs()
-
-    for nid in (1, 2, 3, 4):
-        side.net.subscribe(p.RPDO1_BASE + nid, record)
-    side.start()
-    if args.ready:
-        args.ready.touch()
-    last = time.monotonic()
-    seen = 0
-    while not side.done.is_set():
-        time.sleep(0.05)
-        if side.k != seen:
-            seen, last = side.k, time.monotonic()
-        elif time.monotonic() - last > 5.0 and seen > 0:
-            break
-        elif time.monotonic() - last > 30.0:
-            print("drive process: no SYNC within 30 s", file=sys.stderr)
-            break
-    side.stop()
-    np.savez(args.history, x=side.history_x, u=side.history_u)
-    return 0 if side.error is None else 1
-
-
-if __name__ == "__main__":
-    if len(sys.argv) > 1 and sys.argv[1] == "drives":
-        sys.exit(_drives_main(sys.argv[2:]))
-    raise SystemExit("usage: python -m hil.realtime drives --bus ... (the drive process)")
