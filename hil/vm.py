@@ -23,7 +23,17 @@ import sys
 import time
 from pathlib import Path
 
-from hil.vm_image import BEGIN, CACHE, END, VmError, build_initramfs, ensure_kernel, ensure_tools
+from hil.vm_image import (
+    BEGIN,
+    CACHE,
+    END,
+    PROJECT,
+    VmError,
+    build_initramfs,
+    ensure_kernel,
+    ensure_tools,
+)  # fmt: skip
+from plant import source_fingerprint
 
 __all__ = ["VmError", "run_in_vm", "socketcan_tests"]
 
@@ -37,7 +47,10 @@ def _job_script(cmd: list[str], workdir: Path) -> Path:
     job.write_text(
         "#!/bin/sh\n"
         + env
-        + "export HOME=/tmp HVSC_IN_VM=1 NUMBA_CACHE_DIR=/var/cache/hvsc-numba\n"
+        # The VM's compiled kernels persist in a share: one folder per source
+        # fingerprint, so an edit never runs stale code there (see plant/__init__).
+        + "export HOME=/tmp HVSC_IN_VM=1 "
+        f"NUMBA_CACHE_DIR=/var/cache/hvsc-numba/{source_fingerprint(PROJECT)}\n"
         f"cd {shlex.quote(str(workdir))} || exit 97\n" + shlex.join(cmd) + "\n"
     )
     return job

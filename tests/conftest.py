@@ -1,10 +1,11 @@
-"""Shared fixtures, and a fresh numba cache for the session.
+"""Shared fixtures; where the session's compiled kernels live.
 
-numba's on-disk cache notices edits to a kernel's own file but not to the
-files it calls into, so a test run could pass on stale compiled code. Each
-session therefore compiles into a new folder (about 15 s), unless
-NUMBA_CACHE_DIR is set already (the SocketCAN VM sets its own, which lives
-only as long as the clone).
+numba's own cache notices edits to a kernel's file but not to the files it
+calls into; plant/__init__ therefore keeps compiled kernels in a folder per
+fingerprint of the compiled packages' sources, so a test run cannot pass on
+stale compiled code and a second run of unchanged sources compiles nothing.
+HVSC_TEST_FRESH_NUMBA=1 compiles into a throwaway folder instead (what a
+clean machine does anyway).
 """
 
 from __future__ import annotations
@@ -13,12 +14,12 @@ import os
 import tempfile
 
 _FRESH_CACHE = None
-if "NUMBA_CACHE_DIR" not in os.environ:
+if os.environ.get("HVSC_TEST_FRESH_NUMBA") == "1" and "NUMBA_CACHE_DIR" not in os.environ:
     _FRESH_CACHE = os.environ["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="hvsc-test-numba-")
 
 
 def pytest_sessionfinish(session, exitstatus):  # noqa: ARG001
-    """Remove the session's compiled kernels (xdist workers share the folder)."""
+    """Remove a throwaway folder of compiled kernels (xdist workers share it)."""
     import shutil
 
     if _FRESH_CACHE and not hasattr(session.config, "workerinput"):
