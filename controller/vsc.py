@@ -102,7 +102,8 @@ class ForceLoopGains:
     free of the estimator's lag and noise (at 2 Hz the RMS error drops by a
     third) but open loop: with the plant's valve and oil far from the
     nominal ones, all-reference feed-forward doubles the error; 0.75 keeps
-    the mismatch case as it was (see the README's study)."""
+    the mismatch case's error as it was, at more valve activity there (see
+    the README's study)."""
     preload_n: float = 5000.0
     """Target internal preload lambda along the null vector (N)."""
     force_margin: float = 0.9
@@ -339,16 +340,18 @@ def allocate_and_drive(
                     f_d[i] = (1.0 - r) * f_d[i] + r * f3[i]
                 lam = (1.0 - r) * lam + r * lam3
             state[blend] = max(0.0, r - period_s / REJOIN_S)
+    # The feed-forward's velocity: the reference's and the estimate's, blended once.
+    r = ff_reference_share
+    v0 = r * qdot_ref[0] + (1.0 - r) * qdot[0]
+    v1 = r * qdot_ref[1] + (1.0 - r) * qdot[1]
+    v2 = r * qdot_ref[2] + (1.0 - r) * qdot[2]
     for i in range(4):
         pa, pb = meas[MEAS_PA + i], meas[MEAS_PB + i]
         diag[D_FMEAS + i] = pa * model[M_AA] - pb * model[M_AB]
         if mode == MODE_HOLD or health[i] <= 0.0:
             u_out[i] = 0.0
         else:
-            v = 0.0
-            for k in range(3):
-                v += je[i, k] * (ff_reference_share * qdot_ref[k]
-                                 + (1.0 - ff_reference_share) * qdot[k])  # fmt: skip
+            v = je[i, 0] * v0 + je[i, 1] * v1 + je[i, 2] * v2
             u_out[i] = force_command(f_d[i], pa, pb, v, force_gain, feedforward, model)
         diag[D_FD + i] = f_d[i]
         diag[D_U + i] = u_out[i]

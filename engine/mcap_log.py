@@ -197,7 +197,7 @@ class RunLogWriter:
                                                 for v in zip(*columns, strict=True)]))  # fmt: skip
         times = b.t.tolist()
         log_ns = (self.epoch_ns + np.round(b.t * 1e9).astype(np.int64)).tolist()
-        add, seq = self._writer.add_message, self._seq
+        add, next_seq = self._writer.add_message, self._next_seq
         pending = extra or []
         j = 0
         for k, t in enumerate(times):
@@ -206,8 +206,7 @@ class RunLogWriter:
                 j += 1
             ns = log_ns[k]
             for cid, messages in encoded:
-                n = seq[cid] = seq.get(cid, 0) + 1
-                add(cid, log_time=ns, publish_time=ns, data=messages[k], sequence=n)
+                add(cid, log_time=ns, publish_time=ns, data=messages[k], sequence=next_seq(cid))
         for rest in pending[j:]:
             self.write(*rest)
         self._fh.flush()

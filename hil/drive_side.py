@@ -34,6 +34,10 @@ class DriveSide:
         n = scenario.n_cycles
         self.machine = Machine.for_scenario(scenario, base_dir, spare=1)
         self.plant = self.machine.plant
+        # Load the compiled kernels before the socket opens (see
+        # engine.closed_loop.load_kernels), not inside the first SYNC.
+        self.machine.sample(0)
+        self.plant.advance(self.machine.x, self.machine.inputs, self.plant.step_s)
         self.raw = open_bus(bus_spec)
         self.net = canopen.Network(self.raw)
         self.screen = ScreenCounts()
@@ -48,9 +52,6 @@ class DriveSide:
         self.n = n
         self.done = threading.Event()
         self.error: BaseException | None = None
-        # Load the compiled kernels now, not inside the first SYNC.
-        self.machine.sample(0)
-        self.plant.advance(self.machine.x, self.machine.inputs, self.plant.step_s)
 
     def start(self) -> None:
         """Listen (every frame through the screen) and power the drives on."""

@@ -191,8 +191,12 @@ class LockstepSegment:
                     raise StartupError(f"the bus did not deliver {waiting} frame(s) to the {side}")
                 return
             times = expect.get(_key(msg))
-            late = msg.timestamp > self._sent_at + self.wait_s
-            if waiting and not times and self.wait_s and late:
+            if (
+                waiting
+                and not times
+                and self.wait_s
+                and msg.timestamp > self._sent_at + self.wait_s
+            ):
                 # A socket delivers in wire order: a frame that went on the wire
                 # a second after the awaited ones means the kernel dropped them
                 # (receive queue overflow); a flooding node would keep this loop

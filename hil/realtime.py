@@ -29,7 +29,7 @@ import can
 import numpy as np
 
 from controller.base import D_MODE, N_DIAG
-from engine.closed_loop import make_controller, reference_samples
+from engine.closed_loop import load_kernels, make_controller, reference_samples
 from engine.hil_params import HilParams
 from engine.mcap_log import LogBlock
 from engine.scenario import Scenario
@@ -112,6 +112,7 @@ def run_realtime(
     this process, on SocketCAN it is a separate process."""
     controller = make_controller(scenario, kind)
     t_grid, ref = reference_samples(scenario, base_dir)
+    load_kernels(scenario, kind, base_dir)  # before any socket opens
     drive_side: DriveSide | None = None
     proc, hist = None, None
     if bus_spec.startswith("socketcan"):
