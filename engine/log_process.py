@@ -1,9 +1,10 @@
 """Run-log writing in a second process.
 
-Encoding a message (JSON) and adding it to the MCAP writer costs a few
-microseconds in Python; at ten channels per 1 ms cycle that is most of a
-run's time. A forked writer process does it on the other core while the
-simulation goes on: the run sends each block of rows down a pipe.
+Encoding, compressing and writing a cycle's nine messages costs about
+25 µs even in bulk (engine.log_encoding, engine.mcap_writer): more than the
+compiled loop's cycle itself. A forked writer process does it on the other
+core while the simulation goes on: the run sends each block of rows down a
+pipe.
 
 If the run process dies, the writer sees the pipe close and finishes the
 file properly (with everything it received); if both die, the file still

@@ -25,6 +25,9 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
+from engine.log_encoding import Template, encode_block, make_template, signature_of
+from engine.mcap_writer import ChunkedMcapWriter
+
 F64 = NDArray[np.float64]
 
 #: Channel topics and their fields: name -> (size or 0 for a scalar, unit, kind).
@@ -125,10 +128,11 @@ class RunLogWriter:
     ) -> None:
         self.path = Path(path)
         self._fh: IO[bytes] = self.path.open("wb")
-        self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.LZ4)
+        self._writer = ChunkedMcapWriter(self._fh, chunk_size=chunk_size, compression="lz4")
         self._writer.start(profile="", library="hvsc")
         self._ids: dict[str, int] = {}
         self._seq: dict[int, int] = {}
+        self._template: Template | None = None
         # log_time is absolute (ns since the epoch): the wall-clock start of the
         # run plus the simulation time each message also carries in "t".
         self.epoch_ns = time.time_ns() if epoch_ns is None else epoch_ns
@@ -182,34 +186,39 @@ class RunLogWriter:
         self, b: LogBlock, extra: list[tuple[str, float, dict[str, Any]]] | None = None
     ) -> None:
         """Write a block of rows; ``extra`` messages (sorted by time) are
-        interleaved so that the file stays in time order.
+        interleaved so that the file stays in time order: each goes before
+        the first row later than it.
 
         The rows go through :func:`channels_of_rows` (the one mapping of rows
-        onto channels) and are encoded a channel at a time from plain lists,
-        which is several times faster than a dict of numpy views per message.
+        onto channels) and are encoded a block at a time in compiled code
+        (engine.log_encoding), each message exactly as ``orjson.dumps`` of its
+        fields would spell it.
         """
-        dumps = orjson.dumps
-        encoded = []
-        for topic, fields in channels_of_rows(b).items():
-            names = list(fields)
-            columns = [fields[name].tolist() for name in names]
-            encoded.append((self._ids[topic], [dumps(dict(zip(names, v, strict=True)))
-                                                for v in zip(*columns, strict=True)]))  # fmt: skip
-        times = b.t.tolist()
-        log_ns = (self.epoch_ns + np.round(b.t * 1e9).astype(np.int64)).tolist()
-        add, next_seq = self._writer.add_message, self._next_seq
-        pending = extra or []
-        j = 0
-        for k, t in enumerate(times):
-            while j < len(pending) and pending[j][1] < t:
-                self.write(*pending[j])
-                j += 1
-            ns = log_ns[k]
-            for cid, messages in encoded:
-                add(cid, log_time=ns, publish_time=ns, data=messages[k], sequence=next_seq(cid))
-        for rest in pending[j:]:
-            self.write(*rest)
+        channels = channels_of_rows(b)
+        first = 0
+        for topic, t, msg in extra or []:
+            at = max(first, int(np.searchsorted(b.t, t, side="right")))
+            self._write_rows(channels, b.t, first, at)
+            self.write(topic, t, msg)
+            first = at
+        self._write_rows(channels, b.t, first, len(b.t))
         self._fh.flush()
+
+    def _write_rows(self, channels: dict[str, dict[str, np.ndarray]], t: F64, a: int,
+                    b: int) -> None:  # fmt: skip
+        if b <= a:
+            return
+        part = {topic: {k: v[a:b] for k, v in fields.items()} for topic, fields in channels.items()}
+        if self._template is None or self._template.signature != signature_of(part):
+            self._template = make_template(part)
+        ids = np.array([self._ids[topic] for topic in part], np.int64)
+        last = np.array([self._seq.get(int(cid), 0) for cid in ids], np.int64)
+        log_ns = self.epoch_ns + np.round(t[a:b] * 1e9).astype(np.int64)
+        records, ends = encode_block(self._template, part, ids, last, log_ns)
+        n = b - a
+        self._writer.add_records(records, ends, np.tile(ids, n), np.repeat(log_ns, len(ids)))
+        for cid, seq in zip(ids.tolist(), last.tolist(), strict=True):
+            self._seq[cid] = seq + n
 
     def close(self) -> None:
         if not self._closed:
