@@ -51,9 +51,9 @@ from controller.nominal import M_AA, M_AB, M_LHOME
 from controller.vsc import (
     ForceLoopGains,
     allocate_and_drive,
-    constrained_reference,
     nominal_dynamics_into,
     observe_into,
+    structure_reference,
 )
 from plant.config import require_non_negative, require_positive
 from plant.kinematics import ik_into, rotation_into
@@ -187,7 +187,8 @@ class PdGains:
 
 
 PD_MODE, PD_HOLD = E_SIZE, E_SIZE + 1  # then the rejoin blend at PD_HOLD + 3 (controller.vsc)
-N_PD_STATE = E_SIZE + 6
+PD_RETURN = E_SIZE + 6  # the reference return (controller.vsc.structure_reference)
+N_PD_STATE = E_SIZE + 11
 
 
 @njit(cache=True)
@@ -198,7 +199,8 @@ def pd_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u_out,
     )
     q = state[E_Q : E_Q + 3]
     qdot = state[E_QDOT : E_QDOT + 3]
-    ref = constrained_reference(ref, health, meas, model, base, plat, mode)
+    ref = structure_reference(ref, health, meas, model, base, plat, mode, state, PD_RETURN,
+                              gains[9])  # fmt: skip
     m = np.empty((3, 3))
     h = np.empty(3)
     nominal_dynamics_into(q, np.zeros(3), model, r, e, m, h)  # h(q, 0): gravity only

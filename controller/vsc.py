@@ -79,13 +79,20 @@ G_PRELOAD, G_KF, G_KFF, G_FILTER_A, G_PERIOD = 12, 13, 14, 15, 16
 G_LAMBDA_I, G_ILIM, G_KFF_REF = 17, 20, 21
 N_GAINS = 22
 # Controller state layout: estimator, then mode, hold pose, rejoin blend
-# (remaining fraction, leg; at hold + 3, shared with the PD), integral of e.
+# (remaining fraction, leg; at hold + 3, shared with the PD), integral of e,
+# reference return (offset 3, cycles left, cycles in all: see structure_reference).
 CS_MODE = E_SIZE
 CS_HOLD = E_SIZE + 1
 CS_INT = E_SIZE + 6
-N_CSTATE = E_SIZE + 9
+CS_RETURN = E_SIZE + 9
+N_CSTATE = E_SIZE + 14
 REJOIN_S = 0.2
 """A drive that comes back takes over its share of the forces over this time."""
+RETURN_RATE_RAD_S = 0.05
+RETURN_MIN_S, RETURN_MAX_S = 0.05, 1.0
+"""After a locked leg is back, the reference returns from the constrained
+one to the scenario's over |offset| / RETURN_RATE_RAD_S, within these bounds
+(a quintic: no jump in pose, rate or acceleration of the offset at either end)."""
 
 
 @dataclass(frozen=True)
@@ -406,6 +413,50 @@ def constrained_reference(
 
 
 @njit(cache=True)
+def structure_reference(
+    ref: F64, health: F64, meas: F64, model: F64, base: F64, plat: F64, mode: int,
+    state: F64, return_index: int, period_s: float,
+) -> F64:  # fmt: skip
+    """The reference the controller follows in this structure.
+
+    With a leg locked it is :func:`constrained_reference`, and its offset
+    from the scenario's pose reference is kept in ``state[return_index :
+    return_index + 3]``. When the leg is back the platform stands where the
+    constraint left it, possibly degrees away: the reference returns from
+    there over a time T set by the largest offset (:data:`RETURN_RATE_RAD_S`),
+    ``ref + c w(s)`` with ``s = t / T`` and ``w = 1 - 10 s^3 + 15 s^4 - 6
+    s^5`` (rates and accelerations with ``w'`` and ``w''``), instead of
+    jumping, which drove chambers to vapour pressure.
+    """
+    rem, dur = return_index + 3, return_index + 4
+    if mode == MODE_LOCKED:
+        out = constrained_reference(ref, health, meas, model, base, plat, mode)
+        largest = 0.0
+        for k in range(3):
+            state[return_index + k] = out[REF_Q + k] - ref[REF_Q + k]
+            largest = max(largest, abs(state[return_index + k]))
+        t_return = min(RETURN_MAX_S, max(RETURN_MIN_S, largest / RETURN_RATE_RAD_S))
+        state[dur] = max(1.0, math.ceil(t_return / period_s - 1e-9))  # whole cycles
+        state[rem] = state[dur]
+        return out
+    if state[rem] <= 0.0:
+        return ref
+    state[rem] -= 1.0
+    x = 1.0 - state[rem] / state[dur]
+    t_return = state[dur] * period_s
+    w = 1.0 - x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
+    dw = -30.0 * x * x * (1.0 - x) ** 2 / t_return
+    ddw = -60.0 * x * (1.0 - x) * (1.0 - 2.0 * x) / t_return**2
+    out = ref.copy()
+    for k in range(3):
+        c = state[return_index + k]
+        out[REF_Q + k] += c * w
+        out[REF_QD + k] += c * dw
+        out[REF_QDD + k] += c * ddw
+    return out
+
+
+@njit(cache=True)
 def vsc_cycle(
     state: F64,
     meas: F64,
@@ -427,7 +478,8 @@ def vsc_cycle(
     )  # fmt: skip
     q = state[E_Q : E_Q + 3]
     qdot = state[E_QDOT : E_QDOT + 3]
-    ref = constrained_reference(ref, health, meas, model, base, plat, mode)
+    ref = structure_reference(ref, health, meas, model, base, plat, mode, state, CS_RETURN,
+                              gains[G_PERIOD])  # fmt: skip
 
     err = np.empty(3)
     s = np.empty(3)

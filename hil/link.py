@@ -107,9 +107,39 @@ class NodeWatch:
     """The drive's fault reaction (0x2002, read at configuration): in FAULT its
     spool centres (the cylinder is locked) instead of opening the bypass."""
     recoveries: int = 0
+    dropped_at: float = -1.0
+    """When the master stopped following the drive (s; -1 while it follows)."""
     config: dict[str, Any] = field(default_factory=dict)
     audit_next: float = 0.0
     audit_k: int = 0
+
+
+def dropped_drive_is_locked(w: NodeWatch, dropped_for_s: float, watchdog_s: float) -> bool:
+    """Whether a drive the master has not followed for ``dropped_for_s``
+    holds its cylinder (health -1) rather than letting it float (0).
+
+    Every state of a drive but FAULT centres its spool. A drive in FAULT
+    (suspected or confirmed) floats unless its fault reaction (0x2002, read
+    at configuration) is to block. Otherwise the drive is locked at once
+    when the master knows its spool is centred: it reports HOLD or DISABLED,
+    it has left OPERATIONAL (a boot, a reconfiguration), or it was dropped
+    for its sensor while alive (it obeys the centred setpoints a dropped leg
+    gets). A drive that merely went quiet is locked once it has been quiet
+    for its setpoint watchdog time (0x2000, ``watchdog_s``): by then it
+    either still hears those centred setpoints or its watchdog has put it
+    in HOLD.
+
+    Before that a quiet drive is reported passive: pushing against the
+    centred leg for a few cycles costs less than switching to the
+    constrained structure and back for each burst of lost frames, but not
+    for longer (measured, node 2 quiet for 0.5 s: a chamber at vapour
+    pressure within 50 ms when taken as passive throughout).
+    """
+    if w.fault != "none":
+        return w.blocks_on_fault
+    centred = (w.status & p.SW_STATE_MASK) in (p.STATE_HOLD, p.STATE_DISABLED)
+    known = w.sensor_fault or w.phase != "up" or centred
+    return known or dropped_for_s >= watchdog_s - 1e-9
 
 
 class CanDriveLink:
@@ -427,13 +457,13 @@ class CanDriveLink:
                 and state == p.STATE_ACTIVE
             )
             healthy = alive and w.misses < self.miss_limit and not w.sensor_fault
-            # A drive dropped for its sensor while it is alive (its readings are
-            # rejected, its heartbeat and status are current) still obeys: it gets
-            # centred setpoints (nothing is commanded to a dropped leg), so its
-            # cylinder is locked: report it as such (-1), not as passive. So is
-            # a drive in FAULT whose fault reaction is to centre its spool.
-            confirmed = w.fault == "confirmed"
-            locked = (alive and w.sensor_fault) or (confirmed and w.blocks_on_fault)
+            if healthy:
+                w.dropped_at = -1.0
+            elif w.dropped_at < 0.0:
+                w.dropped_at = self.now
+            locked = dropped_drive_is_locked(
+                w, self.now - w.dropped_at, self.setpoint_timeout_ms / 1000.0
+            )
             self._set_health(k, nid, healthy, locked=locked)
         self._check_parity(fresh)
         if self.hold_requested:
@@ -517,7 +547,7 @@ class CanDriveLink:
             w.fault_cycles = 0
 
     def _set_health(self, k: int, nid: int, healthy: bool, locked: bool = False) -> None:
-        """1 healthy; -1 dropped but obeying centred setpoints (locked); 0 lost."""
+        """1 healthy; -1 dropped, holding its cylinder (locked); 0 dropped, passive."""
         was = self.health[k] > 0
         if was and not healthy:
             self.stats.lost_at.setdefault(nid, self.now)

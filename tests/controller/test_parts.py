@@ -116,6 +116,53 @@ def test_a_locked_leg_constrains_the_reference_it_leaves(leg):
     np.testing.assert_array_equal(same, ref)
 
 
+@pytest.mark.parametrize("leg", [0, 3])
+def test_reference_returns_from_the_constraint_smoothly_once_the_leg_is_back(leg):
+    """After a locked phase the reference starts where the constrained one
+    ended, reaches the scenario's after the return time, and its rate and
+    acceleration are the central differences of its pose and rate."""
+    from controller.base import MODE_FOUR_LEGS, MODE_LOCKED
+    from controller.nominal import M_LHOME
+    from controller.vsc import (
+        RETURN_MAX_S,
+        RETURN_MIN_S,
+        RETURN_RATE_RAD_S,
+        constrained_reference,
+        structure_reference,
+    )
+
+    model = NominalModel.from_config(PlantConfig())
+    dt = 1e-3
+
+    def scenario_ref(t):  # a moving reference: pose, rate, acceleration
+        w = np.array([2.0, 3.0, 1.5])
+        a = np.radians([1.5, -1.0, 2.0])
+        return np.concatenate([a * np.sin(w * t), a * w * np.cos(w * t), -a * w**2 * np.sin(w * t)])
+
+    health = np.ones(4)
+    health[leg] = -1.0
+    x = leg_lengths(PlantConfig().geometry, np.radians([0.5, -0.3, 1.0]))
+    meas = np.concatenate([x - model.constants[M_LHOME : M_LHOME + 4], np.zeros(8)])
+    state = np.zeros(5)
+    args = (meas, model.constants, model.base, model.plat)
+    locked = structure_reference(scenario_ref(0.0), health, *args, MODE_LOCKED, state, 0, dt)
+    expected = constrained_reference(scenario_ref(0.0), health, *args, MODE_LOCKED)
+    np.testing.assert_array_equal(locked, expected)
+    offset = np.max(np.abs(locked[:3] - scenario_ref(0.0)[:3]))
+    n = int(np.ceil(min(RETURN_MAX_S, max(RETURN_MIN_S, offset / RETURN_RATE_RAD_S)) / dt))
+    t_return = n * dt
+    out = np.array([structure_reference(scenario_ref(k * dt), np.ones(4), *args, MODE_FOUR_LEGS,
+                                        state, 0, dt) for k in range(1, n + 3)])  # fmt: skip
+    np.testing.assert_allclose(out[0, :3], locked[:3], atol=5 * offset * dt / t_return + 1e-4)
+    np.testing.assert_allclose(out[n - 1 :], [scenario_ref(k * dt) for k in range(n, n + 3)],
+                               atol=1e-12)  # fmt: skip
+    pose_rate = (out[2:, :3] - out[:-2, :3]) / (2 * dt)
+    np.testing.assert_allclose(pose_rate, out[1:-1, 3:6], atol=1e-3 * offset / t_return + 1e-6)
+    # (within the return: its end is a jump of the jerk, where a difference quotient errs by O(dt))
+    accel = (out[2:n, 3:6] - out[: n - 2, 3:6]) / (2 * dt)
+    np.testing.assert_allclose(accel, out[1 : n - 1, 6:9], atol=2e-2 * offset / t_return**2 + 1e-4)
+
+
 @pytest.mark.parametrize("controller", ["vsc", "pd"])
 @pytest.mark.parametrize("share", [0.0, 0.4, 1.0])
 def test_feed_forward_velocity_blends_reference_and_estimate(controller, share):
