@@ -25,10 +25,11 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
-from engine.log_encoding import Template, encode_block, make_template, signature_of
-from engine.mcap_writer import ChunkedMcapWriter
+from engine.log_encoding import Channels, Template, encode_block, make_template, signature_of
+from engine.mcap_writer import ChunkedMcapWriter, message_record
 
 F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
 
 #: Channel topics and their fields: name -> (size or 0 for a scalar, unit, kind).
 CHANNELS: dict[str, dict[str, tuple[int, str, str]]] = {
@@ -195,30 +196,75 @@ class RunLogWriter:
         fields would spell it.
         """
         channels = channels_of_rows(b)
-        first = 0
-        for topic, t, msg in extra or []:
-            at = max(first, int(np.searchsorted(b.t, t, side="right")))
-            self._write_rows(channels, b.t, first, at)
-            self.write(topic, t, msg)
-            first = at
-        self._write_rows(channels, b.t, first, len(b.t))
+        extra = extra or []
+        if any(topic in channels for topic, _, _ in extra):
+            self._write_in_segments(channels, b.t, extra)
+        else:
+            self._write_interleaved(channels, b.t, extra)
         self._fh.flush()
 
-    def _write_rows(self, channels: dict[str, dict[str, np.ndarray]], t: F64, a: int,
-                    b: int) -> None:  # fmt: skip
-        if b <= a:
+    def _write_interleaved(self, channels: Channels, t: F64,
+                           extra: list[tuple[str, float, dict[str, Any]]]) -> None:  # fmt: skip
+        """All rows encoded at once, the extra messages spliced in between."""
+        records, ends, cids, times = self._encode_rows(channels, t, 0, len(t))
+        if not extra:
+            self._writer.add_records(records, ends, cids, times)
             return
+        starts = np.concatenate(([0], ends[:-1]))
+        rows_mv = memoryview(records.data)
+        pieces: list[bytes | memoryview] = []
+        before, sizes, x_cids, x_times = [], [], [], []
+        row, done = 0, 0
+        for topic, t_s, msg in extra:
+            row = max(row, int(np.searchsorted(t, t_s, side="right")))
+            first = row * len(channels)  # the first record after this message
+            at = int(starts[first]) if first < len(ends) else len(records)
+            ns = self.epoch_ns + int(round(t_s * 1e9))
+            cid = self._ids[topic]
+            data = orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY)
+            record = message_record(cid, self._next_seq(cid), ns, ns, data)
+            pieces += (rows_mv[done:at], record)
+            done = at
+            before.append(first)
+            sizes.append(len(record))
+            x_cids.append(cid)
+            x_times.append(ns)
+        pieces.append(rows_mv[done:])
+        merged = np.frombuffer(b"".join(pieces), np.uint8)
+        all_sizes = np.insert(np.diff(ends, prepend=0), before, sizes)
+        self._writer.add_records(merged, np.cumsum(all_sizes), np.insert(cids, before, x_cids),
+                                 np.insert(times, before, x_times))  # fmt: skip
+
+    def _write_in_segments(self, channels: Channels, t: F64,
+                           extra: list[tuple[str, float, dict[str, Any]]]) -> None:  # fmt: skip
+        """Rows between extra messages encoded a run at a time: an extra
+        message on a row channel takes its place in that channel's numbering."""
+        first = 0
+        for topic, t_s, msg in extra:
+            at = max(first, int(np.searchsorted(t, t_s, side="right")))
+            self._writer.add_records(*self._encode_rows(channels, t, first, at))
+            self.write(topic, t_s, msg)
+            first = at
+        self._writer.add_records(*self._encode_rows(channels, t, first, len(t)))
+
+    def _encode_rows(self, channels: Channels, t: F64, a: int,
+                     b: int) -> tuple[NDArray[np.uint8], I64, I64, I64]:  # fmt: skip
+        """Message records of rows a .. b-1 (numbered on from each channel's
+        last message), their ends, channel ids and log times."""
+        n = max(0, b - a)
         part = {topic: {k: v[a:b] for k, v in fields.items()} for topic, fields in channels.items()}
+        ids = np.array([self._ids[topic] for topic in part], np.int64)
+        log_ns = self.epoch_ns + np.round(t[a:b] * 1e9).astype(np.int64)
+        if n == 0:
+            empty = np.zeros(0, np.int64)
+            return np.zeros(0, np.uint8), empty, empty, empty
         if self._template is None or self._template.signature != signature_of(part):
             self._template = make_template(part)
-        ids = np.array([self._ids[topic] for topic in part], np.int64)
         last = np.array([self._seq.get(int(cid), 0) for cid in ids], np.int64)
-        log_ns = self.epoch_ns + np.round(t[a:b] * 1e9).astype(np.int64)
         records, ends = encode_block(self._template, part, ids, last, log_ns)
-        n = b - a
-        self._writer.add_records(records, ends, np.tile(ids, n), np.repeat(log_ns, len(ids)))
         for cid, seq in zip(ids.tolist(), last.tolist(), strict=True):
             self._seq[cid] = seq + n
+        return records, ends, np.tile(ids, n), np.repeat(log_ns, len(ids))
 
     def close(self) -> None:
         if not self._closed:

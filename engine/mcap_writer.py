@@ -126,7 +126,7 @@ class ChunkedMcapWriter:
         # channel, log time and offset in the chunk (for its message indexes)
         self._pieces: list[bytes] = []
         self._count = 0
-        self._index_parts: list[tuple[I64, I64, I64]] = []
+        self._index: tuple[list[int], list[int], list[int]] = ([], [], [])
 
     # ------------------------------------------------------------- records
 
@@ -176,20 +176,36 @@ class ChunkedMcapWriter:
 
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
                     sequence: int = 0) -> None:  # fmt: skip
+        if log_time < 0 or publish_time < 0:
+            raise ValueError(f"log time {log_time} ns: MCAP times are unsigned")
         record = message_record(channel_id, sequence, log_time, publish_time, data)
-        self.add_records(np.frombuffer(record, np.uint8), np.array([len(record)]),
-                         np.array([channel_id]), np.array([log_time]))  # fmt: skip
+        self._channel_counts[channel_id] = self._channel_counts.get(channel_id, 0) + 1
+        first = self._message_count == 0
+        self._start_time = log_time if first else min(log_time, self._start_time)
+        self._end_time = max(log_time, self._end_time)
+        self._message_count += 1
+        cids, times, offsets = self._index
+        cids.append(channel_id)
+        times.append(log_time)
+        offsets.append(self._count)
+        self._pieces.append(record)
+        self._count += len(record)
+        if self._count > self._chunk_size:
+            self._finish_chunk()
 
     def add_records(self, records: NDArray[np.uint8], ends: I64, channel_ids: I64,
                     log_times: I64) -> None:  # fmt: skip
         """Append Message records laid end to end in ``records``; record i
-        ends at byte ``ends[i]`` and belongs to ``channel_ids[i]``."""
+        ends at byte ``ends[i]``, belongs to ``channel_ids[i]`` and is logged
+        at ``log_times[i]`` (what its header says: not checked here)."""
         n = len(ends)
         if n == 0:
             return
         ends = np.asarray(ends, np.int64)
         channel_ids = np.asarray(channel_ids, np.int64)
         log_times = np.asarray(log_times, np.int64)
+        if log_times.min() < 0:
+            raise ValueError(f"log time {log_times.min()} ns: MCAP times are unsigned")
         starts = np.concatenate(([0], ends[:-1]))
         self._count_messages(channel_ids, log_times)
         first = 0
@@ -200,8 +216,10 @@ class ChunkedMcapWriter:
             last = first + int(np.searchsorted(ends[first:], room, side="right"))
             stop = min(last + 1, n)
             self._pieces.append(records[base : ends[stop - 1]].tobytes())
-            self._index_parts.append((channel_ids[first:stop], log_times[first:stop],
-                                      starts[first:stop] - base + self._count))  # fmt: skip
+            cids, times, offsets = self._index
+            cids.extend(channel_ids[first:stop].tolist())
+            times.extend(log_times[first:stop].tolist())
+            offsets.extend((starts[first:stop] - base + self._count).tolist())
             self._count += int(ends[stop - 1]) - base
             if last < n:
                 self._finish_chunk()
@@ -218,10 +236,10 @@ class ChunkedMcapWriter:
         self._message_count += len(channel_ids)
 
     def _finish_chunk(self) -> None:
-        if not self._index_parts:
+        if not self._index[0]:
             return
         data = b"".join(self._pieces)
-        cids, times, offsets = (np.concatenate(p) for p in zip(*self._index_parts, strict=True))
+        cids, times, offsets = (np.array(x, np.int64) for x in self._index)
         compressed = lz4.frame.compress(data) if self._compression == "lz4" else data
         start_time, end_time = int(times.min()), int(times.max())
         chunk_start = self._pos
@@ -236,7 +254,7 @@ class ChunkedMcapWriter:
             compression=self._compression, compressed_size=len(compressed),
             uncompressed_size=len(data),
         ))  # fmt: skip
-        self._pieces, self._count, self._index_parts = [], 0, []
+        self._pieces, self._count, self._index = [], 0, ([], [], [])
 
     # -------------------------------------------------------------- finish
 

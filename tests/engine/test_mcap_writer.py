@@ -179,11 +179,26 @@ def run_rows(default_scenario):
     return run_closed_loop(shortened(default_scenario, 0.3), show_progress=False).rows
 
 
-@pytest.mark.parametrize("chunk_size", [1024, 32768])
-def test_run_log_is_byte_for_byte_the_mcap_library_file(run_rows, tmp_path, chunk_size):
+def _extras(t, kind):  # type: ignore[no-untyped-def]
+    """Extra messages beside the rows, sorted by time."""
+    if kind == "sparse":
+        return [("/extra", t[3], {"a": 1}), ("/extra", t[3] + 1e-4, {"b": [1.5]}),
+                ("/extra", t[-1] + 1.0, {"c": None})]  # fmt: skip
+    if kind == "dense":  # as a HIL run logs its frames: a dozen per cycle
+        return [("/extra", t[k] - j * 1e-5, {"id": 0x180 + j, "data": "00ff", "ok": j % 2 == 0})
+                for k in range(10, 70) for j in range(12, -1, -1)]  # fmt: skip
+    # on a row channel: it takes its place in that channel's sequence numbers
+    state = {"q": [0.0, 1.0, 2.0], "omega": [0, 0, 0]}
+    return [("/platform/state", t[k] + 1e-4, {"t": float(t[k]), **state}) for k in (0, 5, 51, 52)]
+
+
+@pytest.mark.parametrize(
+    ("chunk_size", "kind"),
+    [(1024, "sparse"), (32768, "sparse"), (4096, "dense"), (2048, "on a row channel")],
+)
+def test_run_log_is_byte_for_byte_the_mcap_library_file(run_rows, tmp_path, chunk_size, kind):
     n = len(run_rows.t)
-    extra = [("/extra", run_rows.t[3], {"a": 1}), ("/extra", run_rows.t[3] + 1e-4, {"b": [1.5]}),
-             ("/extra", run_rows.t[-1] + 1.0, {"c": None})]  # fmt: skip
+    extra = _extras(run_rows.t, kind)
     block = 50
 
     def piece(a, b):  # type: ignore[no-untyped-def]
@@ -208,5 +223,5 @@ def test_run_log_is_byte_for_byte_the_mcap_library_file(run_rows, tmp_path, chun
     assert ours.read_bytes() == theirs.read_bytes()
     with ours.open("rb") as fh:  # and the library reads it back, index and all
         reader = make_reader(fh)
-        assert reader.get_summary().statistics.message_count == 9 * n + 3
-        assert sum(1 for _ in reader.iter_messages()) == 9 * n + 3
+        assert reader.get_summary().statistics.message_count == 9 * n + len(extra)
+        assert sum(1 for _ in reader.iter_messages()) == 9 * n + len(extra)
