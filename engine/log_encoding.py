@@ -178,6 +178,19 @@ def encode_block(template: Template, channels: Channels, channel_ids: NDArray[np
                    np.asarray(last_sequence, np.int64), np.asarray(log_ns, np.int64))  # fmt: skip
 
 
+def load_kernel() -> None:
+    """Compile (or load from numba's cache) the encoder on a one-row block.
+
+    The background log writer calls it before it forks, so that its child
+    inherits the compiled kernel instead of compiling it (seconds; minutes
+    on an emulated CPU) beside a run that may already have sockets open.
+    """
+    one = {"/c": {"x": np.zeros(1), "v": np.zeros((1, 2)), "i": np.zeros(1, np.int64),
+                  "b": np.zeros(1, bool)}}  # fmt: skip
+    ids = np.ones(1, np.int64)
+    encode_block(make_template(one), one, ids, np.zeros(1, np.int64), np.zeros(1, np.int64))
+
+
 @njit(cache=True)
 def _token_spans(text, count):
     """Start and length of each number in orjson's ``[a,b,...]``."""

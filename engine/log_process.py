@@ -20,6 +20,7 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+from engine.log_encoding import load_kernel
 from engine.mcap_log import LogBlock, RunLogWriter
 
 
@@ -82,6 +83,7 @@ class BackgroundRunLog:
 
     def __init__(self, path: str | Path, chunk_size: int = 32768) -> None:
         self.path = Path(path)
+        load_kernel()  # the child inherits it compiled (see load_kernel)
         self.epoch_ns = time.time_ns()
         """Wall-clock start of the run: log_time = epoch_ns + t * 1e9."""
         ctx = mp.get_context("fork")
