@@ -71,7 +71,10 @@ def run_in_vm(cmd: list[str], memory: str = "1024M", timeout_s: float = 1800.0) 
         "-accel",
         "tcg",
         "-cpu",
-        "max",
+        # No AVX: QEMU 7.2's emulation of it gives wrong results (seen: numpy's
+        # argsort of nine reversed int64s out of order, then a segfault in
+        # np.unique), and numpy and numba's LLVM use it wherever it is offered.
+        "max,-avx,-avx2,-fma,-f16c,-avx-vnni",
         "-m",
         memory,
         "-smp",

@@ -31,6 +31,18 @@ def short(hil_scenario):
     return dataclasses.replace(hil_scenario, duration_s=0.3)
 
 
+def test_numpy_sorts_right_on_this_cpu():
+    """The VM's emulated CPU: QEMU 7.2's AVX gave numpy's argsort of nine
+    reversed integers out of order (and a segfault in np.unique), which is
+    why the VM's CPU offers no AVX (hil.vm). Checked against sorted()."""
+    rng = np.random.default_rng(0)
+    for n in range(1, 300):
+        for a in (np.arange(n)[::-1].copy(), rng.integers(0, 5, n), rng.integers(0, 10**9, n)):
+            a = a.astype(np.int64)
+            assert a[np.argsort(a)].tolist() == sorted(a.tolist()), n
+            assert np.unique(a).tolist() == sorted(set(a.tolist())), n
+
+
 def test_lockstep_over_socketcan_equals_the_virtual_bus(short):
     real = run_lockstep(short, HilParams(), "socketcan:vcan0", show_progress=False)
     virt = run_lockstep(short, HilParams(), "virtual:cmp", show_progress=False)
