@@ -120,9 +120,13 @@ def dask_client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
             client.close()
         return
     n = workers or os.cpu_count() or 1
+    # CRITICAL, not ERROR: at shutdown a worker's heartbeat can race the
+    # scheduler's close and distributed logs the CommClosedError with its
+    # traceback (seen once in bench/sweep.py). A failing run is a row of the
+    # table, never a worker log, so nothing of ours is silenced.
     with LocalCluster(
         n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-        silence_logs=logging.ERROR,
+        silence_logs=logging.CRITICAL,
     ) as cluster, Client(cluster) as client:  # fmt: skip
         yield client
 
