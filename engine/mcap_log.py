@@ -172,16 +172,22 @@ class RunLogWriter:
         self._seq[cid] = n
         return n
 
-    def write(self, topic: str, t_s: float, message: dict[str, Any]) -> None:
-        ns = self.epoch_ns + int(round(t_s * 1e9))
+    def _encoded(
+        self, topic: str, t_s: float, message: dict[str, Any]
+    ) -> tuple[int, int, int, bytes]:
+        """One message's channel id, log time (ns), sequence number and JSON data."""
         cid = self._ids[topic]
-        self._writer.add_message(
+        ns = self.epoch_ns + int(round(t_s * 1e9))
+        return (
             cid,
-            log_time=ns,
-            publish_time=ns,
-            data=orjson.dumps(message, option=orjson.OPT_SERIALIZE_NUMPY),
-            sequence=self._next_seq(cid),
+            ns,
+            self._next_seq(cid),
+            orjson.dumps(message, option=orjson.OPT_SERIALIZE_NUMPY),
         )
+
+    def write(self, topic: str, t_s: float, message: dict[str, Any]) -> None:
+        cid, ns, seq, data = self._encoded(topic, t_s, message)
+        self._writer.add_message(cid, log_time=ns, publish_time=ns, data=data, sequence=seq)
 
     def write_block(
         self, b: LogBlock, extra: list[tuple[str, float, dict[str, Any]]] | None = None
@@ -219,10 +225,8 @@ class RunLogWriter:
             row = max(row, int(np.searchsorted(t, t_s, side="right")))
             first = row * len(channels)  # the first record after this message
             at = int(starts[first]) if first < len(ends) else len(records)
-            ns = self.epoch_ns + int(round(t_s * 1e9))
-            cid = self._ids[topic]
-            data = orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY)
-            record = message_record(cid, self._next_seq(cid), ns, ns, data)
+            cid, ns, seq, data = self._encoded(topic, t_s, msg)
+            record = message_record(cid, seq, ns, ns, data)
             pieces += (rows_mv[done:at], record)
             done = at
             before.append(first)

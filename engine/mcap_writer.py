@@ -180,10 +180,7 @@ class ChunkedMcapWriter:
             raise ValueError(f"log time {log_time} ns: MCAP times are unsigned")
         record = message_record(channel_id, sequence, log_time, publish_time, data)
         self._channel_counts[channel_id] = self._channel_counts.get(channel_id, 0) + 1
-        first = self._message_count == 0
-        self._start_time = log_time if first else min(log_time, self._start_time)
-        self._end_time = max(log_time, self._end_time)
-        self._message_count += 1
+        self._note_times(log_time, log_time, 1)
         cids, times, offsets = self._index
         cids.append(channel_id)
         times.append(log_time)
@@ -230,10 +227,13 @@ class ChunkedMcapWriter:
         for k in np.argsort(first):  # the library counts channels in order of first message
             cid = int(ids[k])
             self._channel_counts[cid] = self._channel_counts.get(cid, 0) + int(counts[k])
-        lo, hi = int(log_times.min()), int(log_times.max())
+        self._note_times(int(log_times.min()), int(log_times.max()), len(channel_ids))
+
+    def _note_times(self, lo: int, hi: int, count: int) -> None:
+        """Statistics of ``count`` more messages logged between lo and hi (ns)."""
         self._start_time = lo if self._message_count == 0 else min(lo, self._start_time)
         self._end_time = max(hi, self._end_time)
-        self._message_count += len(channel_ids)
+        self._message_count += count
 
     def _finish_chunk(self) -> None:
         if not self._index[0]:
