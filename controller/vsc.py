@@ -30,7 +30,12 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from controller.allocation import ALLOC_RANK_DEFICIENT, allocate_into, three_leg_rank_ok
+from controller.allocation import (
+    ALLOC_RANK_DEFICIENT,
+    ALLOC_SATURATED,
+    allocate_into,
+    three_leg_rank_ok,
+)
 from controller.base import (
     D_E,
     D_FD,
@@ -80,12 +85,14 @@ G_LAMBDA_I, G_ILIM, G_KFF_REF = 17, 20, 21
 N_GAINS = 22
 # Controller state layout: estimator, then mode, hold pose, rejoin blend
 # (remaining fraction, leg; at hold + 3, shared with the PD), integral of e,
-# reference return (offset 3, cycles left, cycles in all: see structure_reference).
+# reference return (offset 3, cycles left, cycles in all: see structure_reference),
+# the last cycle's saturation flag (anti-windup).
 CS_MODE = E_SIZE
 CS_HOLD = E_SIZE + 1
 CS_INT = E_SIZE + 6
 CS_RETURN = E_SIZE + 9
-N_CSTATE = E_SIZE + 14
+CS_SAT = E_SIZE + 14
+N_CSTATE = E_SIZE + 15
 REJOIN_S = 0.2
 """A drive that comes back takes over its share of the forces over this time."""
 RETURN_RATE_RAD_S = 0.05
@@ -149,8 +156,13 @@ class VscGains:
     a steady disturbance leaves no offset (0 gives the classical surface). The
     default Lambda^2 / 4 makes the motion on the surface critically damped
     (e'' + Lambda e' + Lambda_I e = 0: a double pole at -Lambda / 2)."""
-    integral_limit_rad_s: float = 1e-4
-    """Anti-windup: |int e| is kept within this, rad s."""
+    integral_limit_rad_s: float = 5e-3
+    """A hard bound on |int e|, rad s (a last resort, not the anti-windup:
+    at the default gains it stands for Lambda_I lim (K_d + K / Phi) = 144
+    kN m, beyond what the legs can push, so it never caps rejection). The
+    anti-windup is conditional integration: while the last cycle saturated
+    (the allocation clipped a leg force or a valve command reached +-1),
+    the integral only moves towards zero."""
     derivative_cutoff_hz: float = 60.0
     """Cut-off of the filtered derivative that estimates qdot."""
     force_loop: ForceLoopGains = field(default_factory=ForceLoopGains)
@@ -457,6 +469,33 @@ def structure_reference(
 
 
 @njit(cache=True)
+def integrate_conditionally(
+    integral: float, err: float, period_s: float, limit: float, saturated: bool
+) -> float:
+    """One step of int e (rad s) with conditional-integration anti-windup.
+
+    While the actuators saturate, a step that would grow |int e| is skipped
+    (the integral may only unwind); otherwise it integrates freely within the
+    hard bound ``limit``.
+    """
+    step = err * period_s
+    if saturated and step * integral > 0.0:
+        return integral
+    return min(limit, max(-limit, integral + step))
+
+
+@njit(cache=True)
+def saturated(diag: F64) -> float:
+    """1.0 if this cycle's allocation clipped a force or a valve command hit +-1."""
+    if diag[D_STATUS] == ALLOC_SATURATED:
+        return 1.0
+    for i in range(4):
+        if abs(diag[D_U + i]) >= 1.0:
+            return 1.0
+    return 0.0
+
+
+@njit(cache=True)
 def vsc_cycle(
     state: F64,
     meas: F64,
@@ -492,7 +531,9 @@ def vsc_cycle(
         err[k] = q[k] - ref[REF_Q + k]
         edot = qdot[k] - ref[REF_QD + k]
         if mode != MODE_HOLD:
-            state[CS_INT + k] = min(lim, max(-lim, state[CS_INT + k] + err[k] * gains[G_PERIOD]))
+            state[CS_INT + k] = integrate_conditionally(
+                state[CS_INT + k], err[k], gains[G_PERIOD], lim, state[CS_SAT] != 0.0
+            )
         s[k] = edot + gains[G_LAMBDA + k] * err[k] + gains[G_LAMBDA_I + k] * state[CS_INT + k]
         w3[k] = ref[REF_QDD + k] - gains[G_LAMBDA + k] * edot - gains[G_LAMBDA_I + k] * err[k]
     for k in range(3):
@@ -508,6 +549,7 @@ def vsc_cycle(
         model, gains[G_PRELOAD], gains[G_KF], gains[G_KFF], gains[G_KFF_REF], w33, w3b, u_out,
         diag, gains[G_PERIOD],
     )  # fmt: skip
+    state[CS_SAT] = saturated(diag)
     for k in range(3):
         diag[D_Q + k] = q[k]
         diag[D_QDOT + k] = qdot[k]

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from typing import Any
 
 from engine.closed_loop import make_controller, run_closed_loop
 from engine.mcap_log import run_in_memory
-from engine.metrics import AXES, compute_metrics
+from engine.metrics import AXES, compute_metrics, paired_offset_deg
 from engine.scenario import Scenario
 from plant.model import SimulationError
 
@@ -72,3 +72,18 @@ def headline_error_pct(metrics: dict[str, Any]) -> float:
     ]
     finite = [v for v in values if v is not None and math.isfinite(v)]
     return max(finite) if finite else math.nan
+
+
+def paired_residual_offset_deg(
+    scenario: Scenario, kind: str | None = None, base_dir: str | None = None
+) -> list[float]:
+    """The residual offset of the scenario's torque step, per axis (deg), by
+    a paired run without the step (engine.metrics.paired_offset_deg).
+    Raises SimulationError if either run diverges."""
+    free = replace(scenario, disturbance=replace(scenario.disturbance, torque_step_nm=(0.0,) * 3))
+    errors = []
+    for sc in (scenario, free):
+        rows = run_closed_loop(sc, make_controller(sc, kind), base_dir=base_dir,
+                               show_progress=False).rows  # fmt: skip
+        errors.append(rows.x[:, 0:3] - rows.ref[:, 0:3])
+    return paired_offset_deg(rows.t, errors[0], errors[1])

@@ -13,8 +13,11 @@ Definitions (per axis unless stated):
   the last second minus that of the second before the step);
 * control effort: valve command RMS; hydraulic supply power p_S Q_S from
   the logged spool and pressures through the nominal valve law;
-* chattering index: mean power of the valve command above 20 Hz
-  (integral of its Welch PSD above 20 Hz), per leg;
+* chattering index: valve activity above 20 Hz, the mean power of the
+  valve command there (integral of its Welch PSD, 1024-sample segments,
+  above CHATTER_HZ), per leg and averaged; its noise floor is what the
+  pressure and position noise alone put through the force loop, about 5e-7
+  on the default run (a commanded 20 Hz sine of amplitude a adds a^2 / 2);
 * chamber pressures min/max, internal preload lambda, allocation
   saturation count, structure-mode changes, controller cycle times;
 * safety: how far the platform went beyond its workspace (deg, per axis and
@@ -195,6 +198,16 @@ def _disturbance_metrics(t: np.ndarray, e: np.ndarray, t_d: float) -> dict[str, 
             "residual_offset_deg": float(np.degrees(offset)),
         }
     return res
+
+
+def paired_offset_deg(t: np.ndarray, e_step: np.ndarray, e_free: np.ndarray) -> list[float]:
+    """Offset a disturbance leaves, per axis (deg): the mean over the last
+    second of the error difference between a run with the step and the same
+    run without it (``e_*`` (N, 3), rad, on the same sample times ``t``).
+    The periodic error, the same in both, cancels instead of leaking into
+    the window mean."""
+    tail = t >= t[-1] - 1.0
+    return [float(np.degrees(np.mean(e_step[tail, i] - e_free[tail, i]))) for i in range(3)]
 
 
 _signed_sqrt = np.vectorize(signed_sqrt, otypes=[np.float64])

@@ -1,0 +1,49 @@
+"""Anti-windup by conditional integration, and the rejection it leaves uncapped."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from controller.vsc import integrate_conditionally
+from engine.batch import paired_residual_offset_deg
+from engine.scenario import DisturbanceConfig, load_scenario
+from plant.model import SimulationError
+
+
+def test_conditional_integration_only_unwinds_while_saturated():
+    rng = np.random.default_rng(3)
+    for integral, err, lim in zip(
+        rng.normal(0, 1e-3, 500), rng.normal(0, 1e-2, 500), rng.uniform(1e-4, 1e-2, 500),
+        strict=True,
+    ):  # fmt: skip
+        integral = float(np.clip(integral, -lim, lim))
+        free = integrate_conditionally(integral, err, 1e-3, lim, False)
+        held = integrate_conditionally(integral, err, 1e-3, lim, True)
+        # unsaturated: the plain clamped Euler step
+        assert free == pytest.approx(float(np.clip(integral + err * 1e-3, -lim, lim)), abs=0)
+        # saturated: never further from zero than before
+        assert abs(held) <= abs(integral) + 1e-18 or abs(integral) < abs(err) * 1e-3
+        if err * integral > 0:
+            assert held == integral
+
+
+def test_large_torque_step_leaves_no_offset():
+    # 5 kN m about X and 2 kN m about Z at 6 s: the old 1e-4 rad s clamp left
+    # 0.108 deg (psi) for good; conditional integration absorbs it all. The
+    # offset is measured against the same run without the step.
+    sc, _ = load_scenario(None)
+    sc = dataclasses.replace(
+        sc, disturbance=DisturbanceConfig(torque_step_time_s=6.0,
+                                          torque_step_nm=(5000.0, 0.0, 2000.0)),
+    )  # fmt: skip
+    offsets = paired_residual_offset_deg(sc)
+    assert np.all(np.abs(offsets) <= 0.005), offsets
+    # and the clamp, had it stayed, caps it: the test can tell the two apart
+    capped = dataclasses.replace(sc, vsc=dataclasses.replace(sc.vsc, integral_limit_rad_s=1e-4))
+    try:
+        assert max(np.abs(paired_residual_offset_deg(capped))) > 0.05
+    except SimulationError:  # pragma: no cover - a diverged capped run tells them apart too
+        pass
