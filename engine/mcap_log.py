@@ -22,7 +22,6 @@ import orjson
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
 from numpy.typing import NDArray
 
 from engine.log_encoding import Channels, Template, encode_block, make_template, signature_of
@@ -452,7 +451,7 @@ def recover_run(path: str | Path) -> tuple[int, bool]:
     kept, cut = 0, False
     try:
         with p.open("rb") as src, tmp.open("wb") as dst:
-            w = Writer(dst, compression=CompressionType.LZ4)
+            w = ChunkedMcapWriter(dst)  # as a run writes it: no offsets to empty groups
             w.start(profile="", library="hvsc (recovered)")
             try:
                 for rec in _records(src):

@@ -11,6 +11,13 @@ per chunk, not per message. The records written per chunk or per message
 (Chunk, MessageIndex, Message) are packed here; every other record is
 serialised by the mcap library's own record classes.
 
+One deliberate difference: the summary holds a SummaryOffset only for a
+group that has records. The library writes one for every group, empty or
+not (a run log has no attachments, so an offset to an empty
+AttachmentIndex group), which MCAP checkers such as ``pymcap-cli doctor``
+report as an error (SUMMARY_OFFSET_WITHOUT_GROUP); the specification makes
+the offsets optional, so readers need none for a group that is not there.
+
 Only what a run log needs is here: schemas and channels (into the open
 chunk, as the library does), metadata, messages, LZ4 or no compression.
 Attachments are not written.
@@ -277,6 +284,8 @@ class ChunkedMcapWriter:
         ]
         body, offsets = b"", []
         for opcode, records in groups:
+            if not records:  # an offset to an empty group is an error to the spec's checkers
+                continue
             data = self._serialise(*records)
             offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + len(body),
                                          group_length=len(data)))  # fmt: skip

@@ -16,6 +16,7 @@ from engine.closed_loop import run_closed_loop
 from engine.log_process import BackgroundRunLog
 from engine.mcap_log import CHANNELS, RunLogWriter, read_run
 
+from ..mcap_doctor import doctor_errors
 from .conftest import shortened
 
 REQUIRED = [
@@ -42,6 +43,10 @@ def test_every_channel_has_a_json_schema(logged_run):
         assert schema["type"] == "object"
         assert set(schema["properties"]) == set(log.channels[topic])
     assert set(CHANNELS) >= set(REQUIRED)
+
+
+def test_an_mcap_checker_finds_nothing_wrong_with_a_run_log(logged_run):
+    assert doctor_errors(logged_run[0]) == []
 
 
 def test_round_trip_values_are_equal(logged_run):
@@ -140,6 +145,7 @@ def test_recover_rewrites_a_cut_log_as_a_complete_indexed_file(logged_run, tmp_p
         stats = reader.get_summary().statistics  # type: ignore[union-attr]
         assert stats.message_count == before.message_count
         assert sum(1 for _ in reader.iter_messages()) == before.message_count
+    assert doctor_errors(cut) == []
     after = read_run(cut)
     assert not after.truncated
     np.testing.assert_array_equal(
@@ -172,3 +178,4 @@ def test_hil_log_is_in_time_order_with_absolute_times_and_sequences(tmp_path):
             seqs[channel.id] = msg.sequence
             n += 1
     assert n > 3000
+    assert doctor_errors(tmp_path / "run.mcap") == []

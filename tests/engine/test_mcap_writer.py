@@ -1,11 +1,18 @@
 """The bulk MCAP writer and the compiled message encoder, against the mcap
-library's Writer and orjson: the same operations must give the same bytes."""
+library's Writer and orjson: the same operations must give the same bytes,
+but for one deliberate difference: the library writes a SummaryOffset for
+every summary group, empty or not, which MCAP checkers report as an error
+(SUMMARY_OFFSET_WITHOUT_GROUP); ours writes them only for groups that have
+records. The library's file is compared after dropping its offsets to
+empty groups (:func:`_without_empty_group_offsets`, which rebuilds the
+footer and its CRC from the specification)."""
 
 from __future__ import annotations
 
 import io
 import json
 import struct
+import zlib
 
 import numpy as np
 import orjson
@@ -20,6 +27,7 @@ from engine.log_encoding import encode_block, make_template
 from engine.mcap_log import CHANNELS, LogBlock, RunLogWriter, channels_of_rows, json_schema
 from engine.mcap_writer import ChunkedMcapWriter
 
+from ..mcap_doctor import doctor_errors
 from .conftest import shortened
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -39,6 +47,52 @@ operation = st.one_of(
     st.tuples(st.just("metadata"), names, st.dictionaries(names, names, max_size=3)),
     st.tuples(st.just("channel"), names, names),
 )
+
+
+FOOTER = struct.Struct("<BQQQI")  # opcode, length 20, summary start, offsets start, CRC
+SUMMARY_OFFSET = struct.Struct("<BQBQQ")  # opcode 0x0E, length 17, group opcode, start, length
+
+
+def _summary_offsets(data: bytes) -> tuple[int, int, list[bytes]]:
+    """The summary start, the summary offsets' start and each SummaryOffset
+    record of the MCAP file ``data``, read from its footer."""
+    end = len(data) - 8 - FOOTER.size
+    op, length, summary_start, offsets_start, _ = FOOTER.unpack_from(data, end)
+    assert (op, length) == (0x02, 20) and summary_start and offsets_start
+    records = [
+        data[a : a + SUMMARY_OFFSET.size] for a in range(offsets_start, end, SUMMARY_OFFSET.size)
+    ]
+    assert all(SUMMARY_OFFSET.unpack(r)[:2] == (0x0E, 17) for r in records)
+    return summary_start, offsets_start, records
+
+
+def _without_empty_group_offsets(data: bytes) -> bytes:
+    """The MCAP file ``data`` with its SummaryOffset records for empty
+    groups removed and the footer's summary CRC recomputed (spec: the CRC
+    covers the summary section and the footer up to the CRC field)."""
+    summary_start, offsets_start, records = _summary_offsets(data)
+    kept = b"".join(r for r in records if SUMMARY_OFFSET.unpack(r)[4])
+    summary = data[summary_start:offsets_start] + kept
+    head = FOOTER.pack(0x02, 20, summary_start, offsets_start, 0)[:-4]
+    crc = zlib.crc32(head, zlib.crc32(summary))
+    return data[:summary_start] + summary + head + struct.pack("<I", crc) + data[-8:]
+
+
+def test_the_library_points_to_its_empty_attachment_group_and_a_checker_objects(tmp_path):
+    """Why the comparison drops offsets: the library's file fails the
+    checker, the same file without them passes (if a future library stops
+    writing them, this fails and the exception can go)."""
+    stream = io.BytesIO()
+    w = Writer(stream)
+    w.start()
+    w.add_metadata("m", {"k": "v"})
+    w.finish()
+    theirs, fixed = tmp_path / "theirs.mcap", tmp_path / "fixed.mcap"
+    theirs.write_bytes(stream.getvalue())
+    fixed.write_bytes(_without_empty_group_offsets(stream.getvalue()))
+    errors = doctor_errors(theirs)
+    assert errors and all(e.startswith("SUMMARY_OFFSET_WITHOUT_GROUP") for e in errors)
+    assert doctor_errors(fixed) == []
 
 
 def _packed(msgs):  # type: ignore[no-untyped-def]
@@ -84,7 +138,9 @@ def test_writer_lays_out_the_file_as_the_mcap_library_does(chunk_size, lz4, prof
                 w.register_channel(op[1], op[2], 0)
     ours.finish()
     theirs.finish()
-    assert ours_stream.getvalue() == theirs_stream.getvalue()
+    assert ours_stream.getvalue() == _without_empty_group_offsets(theirs_stream.getvalue())
+    groups = [SUMMARY_OFFSET.unpack(r)[2] for r in _summary_offsets(ours_stream.getvalue())[2]]
+    assert 0x0A not in groups  # no attachments, so no AttachmentIndex group
 
 
 # ------------------------------------------------------------- the messages
@@ -220,7 +276,7 @@ def test_run_log_is_byte_for_byte_the_mcap_library_file(run_rows, tmp_path, chun
     theirs = tmp_path / "theirs.mcap"
     _reference_log(theirs, run_rows, chunk_size, 1_700_000_000_000_000_000, extra,
                    metadata_after=2 * block - 1)  # fmt: skip
-    assert ours.read_bytes() == theirs.read_bytes()
+    assert ours.read_bytes() == _without_empty_group_offsets(theirs.read_bytes())
     with ours.open("rb") as fh:  # and the library reads it back, index and all
         reader = make_reader(fh)
         assert reader.get_summary().statistics.message_count == 9 * n + len(extra)
