@@ -13,6 +13,7 @@ import numpy as np
 
 from engine.progress import progress
 from hvsc.outputs import out_folder, prepare_out, save_png, write_text_atomic
+from hvsc.paper_tables import comparison, comparison_csv, comparison_markdown
 from hvsc.tables import markdown
 from plant.indices import performance_indices
 from plant.kinematics import jacobian
@@ -75,11 +76,18 @@ def run(args: argparse.Namespace) -> int:
     md = markdown_table(rows)
     write_text_atomic(out / "tables.md", md)
     write_text_atomic(out / "indices.json", json.dumps(stats, indent=2) + "\n")
+    vs_paper = comparison(rows)
+    write_text_atomic(out / "tables_vs_paper.csv", comparison_csv(vs_paper))
+    vs_md = comparison_markdown(vs_paper)
+    write_text_atomic(out / "tables_vs_paper.md", vs_md)
     print(text_table(rows))
     print()
     print(md)
+    print("The paper's Tables 1-3 beside ours:")
+    print(vs_md)
     elapsed = time.perf_counter() - t0
-    print(f"wrote {out / 'tables.csv'}, {out / 'tables.md'}, {out / 'indices.json'}")
+    print(f"wrote {out / 'tables.csv'}, {out / 'tables.md'}, {out / 'tables_vs_paper.csv'}, "
+          f"{out / 'tables_vs_paper.md'}, {out / 'indices.json'}")  # fmt: skip
     for m in maps:
         print(f"wrote {m}")
     print(f"done in {elapsed:.2f} s; outputs in {out}/")

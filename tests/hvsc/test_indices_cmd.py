@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import pytest
 
 from hvsc.cli import main
+
+PAPER_CSV = Path(__file__).resolve().parents[2] / "hvsc" / "data" / "paper_tables.csv"
 
 
 def test_indices_writes_tables_maps_and_json(tmp_path, capsys):
@@ -32,6 +35,41 @@ def test_indices_writes_tables_maps_and_json(tmp_path, capsys):
     assert stats["grid"]["poses"] == 7 * 7 * 11
     printed = capsys.readouterr().out
     assert "| fixed_axis |" in printed and str(out) in printed
+    assert "The paper's Tables 1-3 beside ours:" in printed
+
+
+def test_indices_puts_the_papers_tables_beside_ours_within_half_a_percent(tmp_path):
+    """tables_vs_paper.csv: the printed values as the data file holds them,
+    ours from tables.csv scaled as the paper prints them (J x 20: load x 20,
+    drive x 20^3), and the difference; the model reproduces the paper's
+    Tables 1-3 to within 0.5 % (0.34 % at worst at the 0.25 deg step)."""
+    out = tmp_path / "ind"
+    assert main(["indices", "--step", "0.5", "--out", str(out)]) == 0
+    with (out / "tables.csv").open() as fh:
+        ours = {(r["fixed_axis"], float(r["fixed_deg"])): r for r in csv.DictReader(fh)}
+    printed = [line.split(",") for line in PAPER_CSV.read_text().splitlines()
+               if line and not line.startswith("#")]  # fmt: skip
+    with (out / "tables_vs_paper.csv").open() as fh:
+        got = list(csv.DictReader(fh))
+    assert len(got) == len(printed) == 9
+    for row, (table, axis, deg, *paper) in zip(got, printed, strict=True):
+        assert (row["table"], row["fixed_axis"], float(row["fixed_deg"])) == (
+            table,
+            axis,
+            float(deg),
+        )
+        mine = ours[(axis, float(deg))]
+        for name, value in zip(
+            ("load_min", "load_max", "drive_min", "drive_max"), paper, strict=True
+        ):
+            scale = 20.0 if name.startswith("load") else 8000.0
+            assert float(row[f"{name}_paper"]) == float(value)
+            assert float(row[f"{name}_ours"]) == pytest.approx(scale * float(mine[name]), abs=1e-4)
+            diff = 100 * (float(row[f"{name}_ours"]) - float(value)) / float(value)
+            assert float(row[f"{name}_diff_pct"]) == pytest.approx(diff, abs=0.006)
+            assert abs(diff) < 0.5, (axis, deg, name)
+    md = (out / "tables_vs_paper.md").read_text()
+    assert md.count("\n| ") == 9 and "8000 sqrt(det J^T J)" in md
 
 
 def test_indices_bad_config_is_reported(tmp_path, capsys):
