@@ -2,23 +2,32 @@
 the tests that should kill it: ``python tools/mutants.py [NAME ...]``.
 
 One line per mutant (killed / SURVIVED and the test that failed); exits 1 if
-any survives. The source file is restored after each run, also on Ctrl-C or SIGTERM.
-Run it in the checkout the environment imports from (a copy would test the
-installed checkout's code and report every mutant as surviving), and not
-beside other test runs of the same tree: they would see the mutant.
-Runs serially (each mutant compiles its kernels afresh: about a minute each).
+any survives or its original text is no longer (once) in its file.
+
+The mutants run in a throwaway copy of the checkout (its tracked and
+untracked, not ignored files, uncommitted edits included), imported from
+there (PYTHONPATH; checked before the first mutant), with the copy's own
+numba cache (XDG_CACHE_HOME inside it: one folder per source fingerprint,
+so a mutated kernel compiles afresh and the others are shared): the
+checkout is never edited, and the user's compiled kernels are never pruned
+or deleted. Other test runs of the checkout may run beside it. Runs
+serially (a mutant of a kernel compiles its kernels: about a minute).
 """
 
 from __future__ import annotations
 
+import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("plant", "controller", "engine", "hil", "hvsc")
 
 
 @dataclass(frozen=True)
@@ -44,8 +53,7 @@ MUTANTS = (
            "ff = aa * velocity / (kv * math.sqrt(max(ps - p_b, MIN_DROP_PA)))",
            ("tests/controller/test_parts.py",)),
     Mutant("feed-forward velocity: the estimate only", "controller/vsc.py",
-           "v += je[i, k] * (ff_reference_share * qdot_ref[k]",
-           "v += je[i, k] * (0.0 * qdot_ref[k]",
+           "r = ff_reference_share\n", "r = 0.0 * ff_reference_share\n",
            ("tests/controller/test_parts.py",)),
     Mutant("reference return: rate not the pose's derivative", "controller/vsc.py",
            "dw = -30.0 * x * x * (1.0 - x) ** 2 / t_return",
@@ -64,8 +72,7 @@ MUTANTS = (
            "hb_limit = 3.0 * self.heartbeat_ms / 1000.0 + 1e-9",
            ("tests/hil/test_link_parts.py",)),
     Mutant("a faulted drive's fault reaction ignored", "hil/link.py",
-           "locked = (alive and w.sensor_fault) or (confirmed and w.blocks_on_fault)",
-           "locked = alive and w.sensor_fault",
+           "return w.blocks_on_fault\n", "return False\n",
            ("tests/hil/test_lockstep.py",)),
     Mutant("log chunk closed at chunk_size, not past it", "engine/mcap_writer.py",
            'room, side="right"', 'room, side="left"',
@@ -80,41 +87,101 @@ MUTANTS = (
            "return lo <= p_a <= hi and lo <= p_b <= hi",
            "return p_a <= hi and p_b <= hi",
            ("tests/hil/test_link_parts.py",)),
+    Mutant("spool plausibility: a centred drive implausible", "hil/plausibility.py",
+           "lo, hi = min(0.0, *setpoints), max(0.0, *setpoints)",
+           "lo, hi = min(setpoints), max(setpoints)",
+           ("tests/hil/test_plausibility_limits.py",)),
+    Mutant("delay fault: jitter fixed at its mean", "hil/busmodel.py",
+           "ready += f.delay_s + f.jitter_s * self.rng.random()",
+           "ready += f.delay_s + 0.5 * f.jitter_s",
+           ("tests/hil/test_busmodel_queues.py",)),
+    Mutant("transmit queue holds one frame more", "hil/busmodel.py",
+           "if self._queued.get(node, 0) >= self.params.tx_queue_frames:",
+           "if self._queued.get(node, 0) > self.params.tx_queue_frames:",
+           ("tests/hil/test_busmodel_queues.py",)),
+    Mutant("settling band 4 %, not 2 %", "engine/metrics.py",
+           "outside = np.flatnonzero(np.abs(dev) > 0.02 * abs(delta))",
+           "outside = np.flatnonzero(np.abs(dev) > 0.04 * abs(delta))",
+           ("tests/engine/test_metrics_closed_forms.py",)),
+    Mutant("hydraulic power: a retracting leg fed through chamber A", "engine/metrics.py",
+           "-kv * y * _signed_sqrt(ps - pb, p_cr)",
+           "-kv * y * _signed_sqrt(ps - pa, p_cr)",
+           ("tests/engine/test_metrics_closed_forms.py",)),
 )  # fmt: skip
 
 
-def run(m: Mutant) -> tuple[bool, str]:
-    path = ROOT / m.path
+def throwaway_copy(dest: Path) -> Path:
+    """The checkout's files as git sees them (tracked, and untracked but not
+    ignored) copied under ``dest``; returns the copy's root."""
+    r = subprocess.run(
+        ["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
+        cwd=ROOT, capture_output=True, check=True,
+    )  # fmt: skip
+    root = dest / "checkout"
+    for rel in sorted(set(r.stdout.decode().split("\0")) - {""}):
+        src = ROOT / rel
+        if src.is_file():  # a file deleted but not yet staged is still listed
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, root / rel)
+    return root
+
+
+def copy_env(root: Path) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("NUMBA_CACHE_DIR", "HVSC_TEST_FRESH_NUMBA", "PYTHONPATH")}  # fmt: skip
+    return {**env, "PYTHONPATH": str(root), "XDG_CACHE_HOME": str(root / ".xdg-cache")}
+
+
+def check_imports_from(root: Path, env: dict[str, str]) -> None:
+    mods = ", ".join(PACKAGES)
+    code = f"import {mods}; print('\\n'.join(m.__file__ for m in ({mods})))"
+    r = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True,
+                       text=True)  # fmt: skip
+    files = r.stdout.split()
+    if r.returncode != 0 or not files or any(not Path(f).is_relative_to(root) for f in files):
+        where = files or r.stderr.strip()
+        raise SystemExit(f"mutants: the copy's packages are not the ones imported: {where}")
+
+
+def run(m: Mutant, root: Path, env: dict[str, str]) -> tuple[str, str]:
+    """(verdict, why): killed, SURVIVED or STALE (the original text is not
+    once in the file: update the list)."""
+    path = root / m.path
     source = path.read_text()
     if source.count(m.original) != 1:
-        raise SystemExit(f"{m.name}: the original text is not (once) in {m.path}: update the list")
+        return "STALE", f"the original text is not (once) in {m.path}"
     try:
         path.write_text(source.replace(m.original, m.mutated))
-        tests = [t for t in m.tests if (ROOT / t).exists()]
+        tests = [t for t in m.tests if (root / t).exists()]
         r = subprocess.run(
-            [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests],
-            cwd=ROOT, capture_output=True, text=True,
+            [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-n0", *tests],
+            cwd=root, env=env, capture_output=True, text=True,
         )  # fmt: skip
     finally:
         path.write_text(source)
     failed = re.findall(r"^FAILED (\S+)", r.stdout, re.M)
-    return r.returncode != 0, failed[0] if failed else r.stdout.strip().splitlines()[-1]
+    why = failed[0] if failed else (r.stdout.strip().splitlines() or ["no output"])[-1]
+    return ("killed" if r.returncode != 0 else "SURVIVED"), why
 
 
 def _exit_on_term(signum: int, frame: object) -> None:
-    raise SystemExit(143)  # so that run() restores the source file
+    raise SystemExit(143)  # so that the throwaway copy is removed
 
 
 def main(names: list[str]) -> int:
     signal.signal(signal.SIGTERM, _exit_on_term)
     chosen = [m for m in MUTANTS if not names or any(n in m.name for n in names)]
-    survived = 0
-    for m in chosen:
-        killed, why = run(m)
-        survived += not killed
-        print(f"{'killed' if killed else 'SURVIVED'}: {m.name} ({why})", flush=True)
-    print(f"mutants_survived: {survived} of {len(chosen)}")
-    return 1 if survived else 0
+    bad = 0
+    with tempfile.TemporaryDirectory(prefix="hvsc-mutants-") as tmp:
+        root = throwaway_copy(Path(tmp))
+        env = copy_env(root)
+        check_imports_from(root, env)
+        for m in chosen:
+            verdict, why = run(m, root, env)
+            bad += verdict != "killed"
+            print(f"{verdict}: {m.name} ({why})", flush=True)
+    print(f"mutants_not_killed: {bad} of {len(chosen)}")
+    return 1 if bad else 0
 
 
 if __name__ == "__main__":
