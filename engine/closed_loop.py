@@ -36,7 +36,7 @@ from engine.progress import progress_bar
 from engine.scenario import Scenario
 from engine.signals import STOP
 from plant.kinematics import jacobian_rates, rate_map, rotation_matrix
-from plant.model import N_INPUTS, Plant, SimulationError
+from plant.model import N_INPUTS, S_PA, S_PB, Plant, SimulationError, chamber_pressures
 from plant.rigid_body import gravity_torque
 from plant.sensors import N_MEASUREMENTS, N_NOISE
 
@@ -116,7 +116,8 @@ class DirectLink:
 
 @dataclass
 class RunResult:
-    """Every cycle's row; see :class:`engine.mcap_log.LogBlock` for the fields."""
+    """Every cycle's row; see :class:`engine.mcap_log.LogBlock` for the fields (the
+    chamber pressures in ``x`` are pressures: a void's at the vapour pressure)."""
 
     rows: LogBlock
     controller: str
@@ -216,6 +217,7 @@ def run_closed_loop(
         )
     else:
         blocks = _python_blocks(plant, ctl, state, scenario, drive, t, x, ref, rows, buffers)
+    pvap = plant.config.cylinder.vapour_pressure_pa
     flush = scenario.log.flush_every_cycles if log is not None else max(1000, n // 100)
     last = 0
     bar = progress_bar(n, desc=f"run {ctl.name}") if show_progress else None
@@ -227,9 +229,11 @@ def run_closed_loop(
             try:
                 blocks(last, end)
             except SimulationError as exc:
+                _log_pressures(rows, last, exc.cycle + 1, pvap)
                 if log is not None and exc.cycle > last:
                     log.write_block(_slice(rows, last, exc.cycle + 1))
                 raise
+            _log_pressures(rows, last, end, pvap)
             if log is not None:
                 log.write_block(_slice(rows, last, end))
             if bar is not None:
@@ -349,6 +353,13 @@ def _compiled_blocks(
                 raise
 
     return blocks
+
+
+def _log_pressures(rows: LogBlock, a: int, z: int, vapour_pressure_pa: float) -> None:
+    """Rows a .. z-1 log the chambers' pressures, not their pressure states:
+    a chamber with a vapour void is at the vapour pressure (plant.model)."""
+    x = rows.x[a:z]
+    x[:, S_PA : S_PB + 4] = chamber_pressures(x, vapour_pressure_pa)
 
 
 def _slice(b: LogBlock, a: int, z: int) -> LogBlock:

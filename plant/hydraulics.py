@@ -37,7 +37,8 @@ class CylinderParams:
     tank_pressure_pa: float = 0.3e6
     relief_pressure_pa: float = 23e6
     vapour_pressure_pa: float = 1e4
-    """Absolute pressure below which the oil cavitates; chambers never go below it."""
+    """Absolute pressure at which the oil cavitates: a chamber whose oil no longer
+    fills it holds a vapour void at this pressure (docs/model.md §4)."""
     rated_flow_l_per_min: float = 40.0
     rated_drop_pa: float = 7e6
     """Total valve pressure drop at rated flow (half per land)."""
@@ -225,8 +226,55 @@ def effective_bulk_modulus(p: float, beta: float, air: float) -> float:
     """
     if air <= 0.0:
         return beta
+    p = max(p, 1.0)  # a vapour pressure of 0 Pa: no division by zero
     g = air * (101325.0 / p) ** (1.0 / 1.4)
     return beta * (1.0 + g) / (1.0 + g * beta / (1.4 * p))
+
+
+@njit(cache=True, fastmath=True)
+def chamber_pressure(s: float, pvap: float) -> float:
+    """Absolute pressure (Pa) of a chamber whose pressure state is ``s`` (Pa).
+
+    Above the vapour pressure the state is the pressure; below it the
+    chamber holds a vapour void at ``pvap`` and ``s`` encodes the void's size
+    (:func:`vapour_volume`).
+    """
+    return s if s > pvap else pvap
+
+
+@njit(cache=True, fastmath=True)
+def chamber_state_rate(
+    s: float, q_net: float, q_in: float, v: float, beta: float, air: float, pvap: float
+) -> float:
+    """ds/dt (Pa/s) of a chamber's pressure state: the oil's mass balance.
+
+    ``q_net`` = Q_in - dV/dt and ``q_in`` = Q_in (m^3/s): the flows into
+    the chamber (valve, leakage, bypass) and its volume rate; ``v`` its
+    volume (m^3). The chamber's oil mass is m = rho_0 V exp(s / beta_e)
+    in both regimes, and dm/dt = rho(p) Q_in:
+
+    * s >= p_vap (filled): ds/dt = beta_e(s) / V (Q_in - dV/dt), the
+      usual pressure equation, unchanged;
+    * s < p_vap (a void at p_vap): the oil at p_vap fills
+      V_oil = V exp((s - p_vap) / beta_v), beta_v = beta_e(p_vap), and
+      dV_oil/dt = Q_in gives ds/dt = beta_v / V (Q_in exp((p_vap - s) / beta_v) - dV/dt).
+
+    So nothing is clipped: oil that leaves a cavitating chamber (or a volume
+    that grows) is a void that the same oil volume must refill before the
+    pressure rises again.
+    """
+    if s >= pvap:
+        return effective_bulk_modulus(s, beta, air) / v * q_net
+    bv = effective_bulk_modulus(pvap, beta, air)
+    return bv / v * (q_net + q_in * (math.exp((pvap - s) / bv) - 1.0))
+
+
+@njit(cache=True, fastmath=True)
+def vapour_volume(s: float, v: float, beta: float, air: float, pvap: float) -> float:
+    """Volume (m^3) of the vapour void of a chamber of volume ``v`` at state ``s``."""
+    if s >= pvap:
+        return 0.0
+    return v * (1.0 - math.exp((s - pvap) / effective_bulk_modulus(pvap, beta, air)))
 
 
 def hydraulic_frequency_hz(

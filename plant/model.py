@@ -6,8 +6,13 @@ State vector x (22,), SI, in this order (``STATE_NAMES``):
     3:6    omega                     angular velocity in the fixed frame, rad/s
     6:10   y_i                       normalised spool positions, 1
     10:14  ydot_i                    spool velocities, 1/s
-    14:18  p_A,i                     piston-side pressures (absolute), Pa
-    18:22  p_B,i                     rod-side pressures (absolute), Pa
+    14:18  p_A,i                     piston-side pressure states, Pa
+    18:22  p_B,i                     rod-side pressure states, Pa
+
+A pressure state is the chamber's absolute pressure while oil fills it;
+below the vapour pressure the chamber holds a vapour void at p_vap and the
+state measures the void (plant.hydraulics.chamber_pressure,
+vapour_volume; :func:`chamber_pressures` maps states to pressures).
 
 Input vector u (11,): four valve commands in [-1, 1] (clipped), the
 external torque about O in the fixed frame, N m, and four bypass openings
@@ -23,10 +28,11 @@ x_i = l_i(q) - l_i(home), xdot_i = (J omega)_i.
 Integration is classical fourth-order Runge-Kutta at a fixed step with the
 input held (zero-order hold) over each call. After every step the state is
 projected onto its physical bounds: spools onto [-1, 1] (mechanical stop,
-velocity zeroed when pushing outward) and pressures onto [p_vap, p_relief];
-inside the derivative a pressure at a bound does not move beyond it (ideal
-relief valve to tank, ideal cavitation). Same inputs and seed give the
-same trajectory bit for bit.
+velocity zeroed when pushing outward) and pressures onto (., p_relief]
+(inside the derivative a pressure at the relief setting does not rise: an
+ideal relief valve to tank). Cavitation is not a bound: the void it opens
+is part of the oil's mass balance (plant.hydraulics.chamber_state_rate).
+Same inputs and seed give the same trajectory bit for bit.
 """
 
 from __future__ import annotations
@@ -40,7 +46,8 @@ from numba import njit
 from numpy.typing import NDArray
 
 from plant.hydraulics import (
-    effective_bulk_modulus,
+    chamber_pressure,
+    chamber_state_rate,
     end_stop_force,
     friction_force,
     signed_sqrt,
@@ -174,7 +181,8 @@ def derivatives_into(
         vi = jac[i, 0] * wx + jac[i, 1] * wy + jac[i, 2] * wz
         y = min(1.0, max(-1.0, x[S_Y + i]))
         yd = x[S_YD + i]
-        pa, pb = x[S_PA + i], x[S_PB + i]
+        sa, sb = x[S_PA + i], x[S_PB + i]
+        pa, pb = chamber_pressure(sa, pvap), chamber_pressure(sb, pvap)
         qa, qb = valve_flows(y, pa, pb, ps, pt, p[C_KV], p[C_PCR])
         va = p[C_VA0] + aa * xi
         vb = p[C_VB0] - ab * xi
@@ -183,11 +191,13 @@ def derivatives_into(
         if byp > 0.0:
             qa -= p[C_KV] * byp * signed_sqrt(pa - pt, p[C_PCR])
             qb += p[C_KV] * byp * signed_sqrt(pb - pt, p[C_PCR])
-        dpa = effective_bulk_modulus(pa, p[C_BETA], p[C_AIR]) / va * (qa - aa * vi - ql)
-        dpb = effective_bulk_modulus(pb, p[C_BETA], p[C_AIR]) / vb * (-qb + ab * vi + ql)
-        if (pa >= prel and dpa > 0.0) or (pa <= pvap and dpa < 0.0):
+        beta, air = p[C_BETA], p[C_AIR]
+        dpa = chamber_state_rate(sa, qa - aa * vi - ql, qa - ql, va, beta, air, pvap)
+        dpb = chamber_state_rate(sb, -qb + ab * vi + ql, -qb + ql, vb, beta, air, pvap)
+        # Ideal relief valve to tank; below the vapour pressure a void opens (no bound).
+        if sa >= prel and dpa > 0.0:
             dpa = 0.0
-        if (pb >= prel and dpb > 0.0) or (pb <= pvap and dpb < 0.0):
+        if sb >= prel and dpb > 0.0:
             dpb = 0.0
         cmd = min(1.0, max(-1.0, u[i]))
         dx[S_Y + i] = yd
@@ -253,7 +263,7 @@ def _project(x: F64, p: F64) -> None:
             if x[S_YD + i] < 0.0:
                 x[S_YD + i] = 0.0
         for k in (S_PA + i, S_PB + i):
-            x[k] = min(p[C_PREL], max(p[C_PVAP], x[k]))
+            x[k] = min(p[C_PREL], x[k])
 
 
 @njit(cache=True, inline="always")
@@ -340,6 +350,13 @@ def _leg_motion_into(x: F64, base: F64, plat: F64, home: F64, scratch: Scratch, 
         out[4 + i] = jac[i, 0] * x[3] + jac[i, 1] * x[4] + jac[i, 2] * x[5]
 
 
+def chamber_pressures(x: F64, vapour_pressure_pa: float) -> F64:
+    """Absolute chamber pressures (..., 8) = p_A 1-4, p_B 1-4, Pa, of states
+    ``x`` (..., 22): the pressure states with a void's held at the vapour
+    pressure (plant.hydraulics.chamber_pressure)."""
+    return np.maximum(np.asarray(x)[..., S_PA : S_PB + 4], vapour_pressure_pa)
+
+
 # --------------------------------------------------------------------------
 # Python-facing plant
 # --------------------------------------------------------------------------
@@ -395,7 +412,9 @@ class Plant:
         self._work = np.zeros((5, N_STATES))
         self._scratch = make_scratch()
         self._home_lengths = self.constants[C_LHOME : C_LHOME + 4].copy()
-        self._sensor_params = pack_sensor_params(self.config.sensors)
+        self._sensor_params = pack_sensor_params(
+            self.config.sensors, self.config.cylinder.vapour_pressure_pa
+        )
 
     # -- dynamics ---------------------------------------------------------
     def derivatives(self, t: float, x: F64, u: F64) -> F64:
@@ -520,15 +539,16 @@ class Plant:
         legs = np.empty(8)
         self.leg_motion_into(x, legs)
         c = self.config.cylinder
+        p = chamber_pressures(x, c.vapour_pressure_pa)
         return PlantOutputs(
             q=x[S_Q : S_Q + 3].copy(),
             omega=x[S_W : S_W + 3].copy(),
             piston_position=legs[0:4],
             piston_velocity=legs[4:8],
-            p_a=x[S_PA : S_PA + 4].copy(),
-            p_b=x[S_PB : S_PB + 4].copy(),
+            p_a=p[0:4],
+            p_b=p[4:8],
             spool=x[S_Y : S_Y + 4].copy(),
-            force=x[S_PA : S_PA + 4] * c.area_a_m2 - x[S_PB : S_PB + 4] * c.area_b_m2,
+            force=p[0:4] * c.area_a_m2 - p[4:8] * c.area_b_m2,
         )
 
     def kernel_args(self, steps_per_cycle: int) -> tuple[Any, ...]:

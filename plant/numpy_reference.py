@@ -4,8 +4,10 @@
 It is an independent second implementation of the equations of
 :mod:`plant.model` (docs/model.md §3 and §4), used to cross-check the
 compiled kernel and as the side-by-side reference of ``bench/plant.py``.
-It has no state projection (spool stop, pressure bounds); away from the
-bounds the two agree to rounding.
+It has no state projection (spool stop, relief bound); away from them the
+two agree to rounding. Its cavitation is written from the mass balance in
+its own terms: the oil filling a chamber, V_oil = V exp((s - p_vap) / beta)
+below the vapour pressure, changes by the inflow, dV_oil/dt = Q_in.
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ def reference_params(cfg: PlantConfig) -> dict[str, Any]:
         "l_home": leg_lengths(cfg.geometry, np.zeros(3)),
         "A_A": c.area_a_m2, "A_B": c.area_b_m2,
         "V_A0": c.volume_a0_m3, "V_B0": c.volume_b0_m3,
-        "beta": c.bulk_modulus_pa, "p_S": c.supply_pressure_pa, "p_T": c.tank_pressure_pa,
+        "beta": c.bulk_modulus_pa, "p_vap": c.vapour_pressure_pa,
+        "p_S": c.supply_pressure_pa, "p_T": c.tank_pressure_pa,
         "K_v": c.valve_coefficient, "p_cr": c.laminar_drop_pa,
         "w_v": 2 * np.pi * c.spool_frequency_hz, "zeta_v": c.spool_damping,
         "C_in": c.leakage_m3_per_s_pa,
@@ -49,12 +52,25 @@ def _rot(q: np.ndarray) -> np.ndarray:
     return rz @ ry @ rx
 
 
+def _state_rate(
+    s: np.ndarray, q_in: np.ndarray, vdot: np.ndarray, vol: np.ndarray, P: dict[str, Any]
+) -> np.ndarray:
+    """ds/dt of pressure states s (constant bulk modulus, no air)."""
+    beta, pvap = P["beta"], P["p_vap"]
+    filled = beta / vol * (q_in - vdot)
+    # Void: V_oil = V e, e = exp((s - p_vap)/beta); dV_oil/dt = Vdot e + V e sdot/beta = Q_in.
+    e = np.exp(np.minimum(s - pvap, 0.0) / beta)
+    void = beta / (vol * e) * (q_in - vdot * e)
+    return np.where(s >= pvap, filled, void)
+
+
 def derivatives(t: float, x: np.ndarray, u: np.ndarray, params: dict[str, Any]) -> np.ndarray:
     """dx/dt for state (22,) and input (11,), layout as in :mod:`plant.model`."""
     P = params
     q, w = x[0:3], x[3:6]
     y, yd = np.clip(x[6:10], -1, 1), x[10:14]
-    pa, pb = x[14:18], x[18:22]
+    sa, sb = x[14:18], x[18:22]
+    pa, pb = np.maximum(sa, P["p_vap"]), np.maximum(sb, P["p_vap"])
     R = _rot(q)
     b = P["plat"] @ R.T
     legs = b - P["base"]
@@ -76,8 +92,8 @@ def derivatives(t: float, x: np.ndarray, u: np.ndarray, params: dict[str, Any]) 
     byp = np.clip(u[7:11], 0, 1)
     qa = qa - P["K_v"] * byp * sq(pa - P["p_T"])
     qb = qb + P["K_v"] * byp * sq(pb - P["p_T"])
-    dpa = P["beta"] / va * (qa - P["A_A"] * v - ql)
-    dpb = P["beta"] / vb * (-qb + P["A_B"] * v + ql)
+    dpa = _state_rate(sa, qa - ql, P["A_A"] * v, va, P)
+    dpb = _state_rate(sb, -qb + ql, -P["A_B"] * v, vb, P)
 
     fric = P["b_v"] * v + (P["F_c"] + P["F_s"] * np.exp(-((v / P["v_s"]) ** 2))) * np.tanh(
         v / P["v_eps"]

@@ -9,6 +9,7 @@ import numpy as np
 from numba import njit
 
 from plant.config import require_finite, require_non_negative
+from plant.hydraulics import chamber_pressure
 from plant.kinematics import ik_into, rotation_into
 from plant.ranges import Range, check_ranges
 
@@ -55,15 +56,18 @@ class SensorParams:
 
 # Packed sensor parameters for the compiled measurement kernel.
 SP_RES, SP_POS_NOISE, SP_P_NOISE, SP_SPOOL_NOISE, SP_OFFSET_A, SP_OFFSET_B = 0, 1, 2, 3, 4, 8
-N_SENSOR_PARAMS = 12
+SP_PVAP = 12  # vapour pressure: a chamber with a void reads it
+N_SENSOR_PARAMS = 13
 #: Standard-normal variates one measurement consumes.
 N_NOISE = 16
 #: Measurement vector layout: piston positions (4), p_A (4), p_B (4), spool (4).
 N_MEASUREMENTS = 16
 
 
-def pack_sensor_params(s: SensorParams) -> np.ndarray:
+def pack_sensor_params(s: SensorParams, vapour_pressure_pa: float = 0.0) -> np.ndarray:
+    """The sensor kernel's constants; ``vapour_pressure_pa`` that of the oil (Pa)."""
     v = np.zeros(N_SENSOR_PARAMS)
+    v[SP_PVAP] = vapour_pressure_pa
     v[SP_RES], v[SP_POS_NOISE] = s.position_resolution_m, s.position_noise_m
     v[SP_P_NOISE], v[SP_SPOOL_NOISE] = s.pressure_noise_pa, s.spool_noise
     v[SP_OFFSET_A : SP_OFFSET_A + 4] = s.pressure_a_offset_pa
@@ -92,6 +96,8 @@ def measure_into(
         if res > 0.0:
             pos = np.round(pos / res) * res
         out[i] = pos
-        out[4 + i] = x[14 + i] + sp[SP_OFFSET_A + i] + sp[SP_P_NOISE] * noise[4 + i]
-        out[8 + i] = x[18 + i] + sp[SP_OFFSET_B + i] + sp[SP_P_NOISE] * noise[8 + i]
+        pa = chamber_pressure(x[14 + i], sp[SP_PVAP])
+        pb = chamber_pressure(x[18 + i], sp[SP_PVAP])
+        out[4 + i] = pa + sp[SP_OFFSET_A + i] + sp[SP_P_NOISE] * noise[4 + i]
+        out[8 + i] = pb + sp[SP_OFFSET_B + i] + sp[SP_P_NOISE] * noise[8 + i]
         out[12 + i] = x[6 + i] + sp[SP_SPOOL_NOISE] * noise[12 + i]

@@ -129,6 +129,7 @@ class PlatformPlant(Fmi2Slave):
                 data[keys[0]][keys[1]][index] = self.values[name]
         config = build(PlantConfig, data, "FMU parameters")
         self._plant = Plant(config)
+        self._pvap = self._plant.config.cylinder.vapour_pressure_pa  # a void reads p_vap
         q0 = np.array([self.values[n] for n in INITIAL])
         self._x = self._plant.equilibrium(q0)
         self._u = np.zeros(11)
@@ -162,5 +163,5 @@ class PlatformPlant(Fmi2Slave):
             self.values[f"omega_{a}"] = float(x[3 + k])
         for i in range(4):
             self.values[f"x_{i + 1}"] = float(legs[i])
-            self.values[f"p_A_{i + 1}"] = float(x[14 + i])
-            self.values[f"p_B_{i + 1}"] = float(x[18 + i])
+            self.values[f"p_A_{i + 1}"] = float(max(x[14 + i], self._pvap))
+            self.values[f"p_B_{i + 1}"] = float(max(x[18 + i], self._pvap))

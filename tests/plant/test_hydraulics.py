@@ -9,12 +9,15 @@ import pytest
 
 from plant.hydraulics import (
     CylinderParams,
+    chamber_pressure,
+    chamber_state_rate,
     effective_bulk_modulus,
     end_stop_force,
     friction_force,
     hydraulic_frequency_hz,
     signed_sqrt,
     valve_flows,
+    vapour_volume,
 )
 
 CYL = CylinderParams()
@@ -106,3 +109,79 @@ def test_force_limits():
 def test_hydraulic_frequency_closed_form():
     k = 1.2e9 * (CYL.area_a_m2**2 / CYL.volume_a0_m3 + CYL.area_b_m2**2 / CYL.volume_b0_m3)
     assert hydraulic_frequency_hz(CYL, 1000.0) == pytest.approx(math.sqrt(k / 1000) / 2 / math.pi)
+
+
+def _integrate_chamber(s0, volume, q_in, t_end, n):
+    """RK4 of one chamber's state under a prescribed volume V(t) and inflow Q(t)."""
+    beta, pvap = CYL.bulk_modulus_pa, CYL.vapour_pressure_pa
+    h = t_end / n
+
+    def rate(t, s):
+        v, vdot = volume(t)
+        q = q_in(t)
+        return chamber_state_rate(s, q - vdot, q, v, beta, 0.0, pvap)
+
+    ts, ss = [0.0], [s0]
+    s, t = s0, 0.0
+    for _ in range(n):
+        k1 = rate(t, s)
+        k2 = rate(t + h / 2, s + h / 2 * k1)
+        k3 = rate(t + h / 2, s + h / 2 * k2)
+        k4 = rate(t + h, s + h * k3)
+        s += h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        t += h
+        ts.append(t)
+        ss.append(s)
+    return np.array(ts), np.array(ss)
+
+
+def test_closed_chamber_through_a_vapour_void_conserves_its_oil():
+    # A sealed chamber of oil (constant beta) at p0 expands by 2 % and back.
+    # Closed form: the oil fills V until V* = V0 exp((p0 - p_vap) / beta),
+    # p = p0 + beta ln(V0 / V); beyond, a void V - V* at p_vap. Back at V0
+    # the pressure is p0 again (clipping p at p_vap lost that oil: it came
+    # back at a lower pressure).
+    beta, pvap, p0, v0 = CYL.bulk_modulus_pa, CYL.vapour_pressure_pa, 5e6, 4e-4
+    amp = 0.02
+
+    def volume(t):
+        return v0 * (1 + amp * math.sin(math.pi * t)), v0 * amp * math.pi * math.cos(math.pi * t)
+
+    ts, ss = _integrate_chamber(p0, volume, lambda t: 0.0, 2.0, 4000)
+    v = np.array([volume(t)[0] for t in ts])
+    v_star = v0 * math.exp((p0 - pvap) / beta)
+    assert v.max() > 1.01 * v_star  # a real void opened
+    p_closed = np.where(v <= v_star, p0 + beta * np.log(v0 / v), pvap)
+    void_closed = np.maximum(v - v_star, 0.0)
+    p = np.array([chamber_pressure(s, pvap) for s in ss])
+    void = np.array([vapour_volume(s, vv, beta, 0.0, pvap) for s, vv in zip(ss, v, strict=True)])
+    np.testing.assert_allclose(p, p_closed, rtol=1e-7, atol=1.0)
+    np.testing.assert_allclose(void, void_closed, rtol=1e-6, atol=1e-12)
+    assert p[-1] == pytest.approx(p0, rel=1e-9)
+
+
+def test_inflow_refills_a_void_volume_for_volume():
+    # A fixed chamber with a 1 cm^3 void, fed 0.1 L/min: the void shrinks by
+    # the inflow (closed form W0 - Q t) and the pressure rises only once it is full.
+    beta, pvap, v0 = CYL.bulk_modulus_pa, CYL.vapour_pressure_pa, 4e-4
+    w0, q = 1e-6, 0.1e-3 / 60
+    s0 = pvap + beta * math.log(1 - w0 / v0)
+    ts, ss = _integrate_chamber(s0, lambda t: (v0, 0.0), lambda t: q, 1.0, 2000)
+    void = np.array([vapour_volume(s, v0, beta, 0.0, pvap) for s in ss])
+    np.testing.assert_allclose(void, np.maximum(w0 - q * ts, 0.0), rtol=1e-6, atol=1e-12)
+    full, voided = ts > w0 / q + 1e-3, ts < w0 / q - 1e-3  # one step either side
+    p = np.array([chamber_pressure(s, pvap) for s in ss])
+    assert np.all(p[voided] == pvap)
+    # once full, the oil is compressed: p = p_vap + beta q (t - t_full) / V (to first order)
+    np.testing.assert_allclose(p[full][-1], pvap + beta * q * (ts[-1] - w0 / q) / v0, rtol=1e-3)
+
+
+def test_chamber_rate_unchanged_above_the_vapour_pressure(rng):
+    # The filled branch is the usual pressure equation beta_e / V (Q - dV/dt).
+    for _ in range(50):
+        s = rng.uniform(CYL.vapour_pressure_pa, 25e6)
+        q_in, vdot, v = rng.normal(0, 1e-4), rng.normal(0, 1e-4), rng.uniform(1e-4, 1e-3)
+        air = rng.choice([0.0, 0.01])
+        want = effective_bulk_modulus(s, CYL.bulk_modulus_pa, air) / v * (q_in - vdot)
+        got = chamber_state_rate(s, q_in - vdot, q_in, v, CYL.bulk_modulus_pa, air, 1e4)
+        assert got == pytest.approx(want, rel=1e-12)

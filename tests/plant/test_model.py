@@ -8,7 +8,17 @@ import numpy as np
 import pytest
 
 from plant.kinematics import jacobian, jacobian_rates, leg_lengths, rotation_matrix
-from plant.model import N_INPUTS, S_PA, S_PB, S_Q, S_W, S_Y, Plant, SimulationError
+from plant.model import (
+    N_INPUTS,
+    S_PA,
+    S_PB,
+    S_Q,
+    S_W,
+    S_Y,
+    Plant,
+    SimulationError,
+    chamber_pressures,
+)
 from plant.numpy_reference import derivatives as numpy_derivatives
 from plant.numpy_reference import reference_params
 from plant.params import PlantConfig, SimulationParams
@@ -43,6 +53,55 @@ def test_compiled_derivative_equals_numpy_reference(rng):
         np.testing.assert_allclose(
             plant.derivatives(0, x, u), numpy_derivatives(0, x, u, params), rtol=1e-10, atol=1e-9
         )
+
+
+def test_compiled_derivative_equals_numpy_reference_with_vapour_voids(rng):
+    # Chambers below the vapour pressure (voids of up to ~1 % of the chamber):
+    # the twin's mass balance is written in terms of the oil volume.
+    plant = plant_with(air_fraction=0.0)
+    params = reference_params(plant.config)
+    for _ in range(20):
+        x = plant.equilibrium(np.radians(rng.uniform(-3, 3, 3)))
+        x[S_W : S_W + 3] = rng.normal(0, 0.05, 3)
+        x[6:14] = rng.normal(0, 0.3, 8)
+        voids = rng.random(8) < 0.5
+        x[14:][voids] = rng.uniform(-12e6, 0.0, voids.sum())
+        u = np.concatenate([rng.uniform(-1, 1, 4), rng.normal(0, 500, 3), rng.uniform(0, 1, 4)])
+        np.testing.assert_allclose(
+            plant.derivatives(0, x, u), numpy_derivatives(0, x, u, params), rtol=1e-9, atol=1e-6
+        )
+
+
+def test_oil_mass_conserved_through_a_vapour_event():
+    # Valves closed, no leakage, low chamber pressures (2 MPa): a torque swing
+    # opens vapour voids in the expanding chambers (pressure states down to
+    # about -7 MPa, voids of ~0.6 % of a chamber) and then stops. The oil
+    # mass rho V = V exp(s / beta) of every chamber stays what it was, the
+    # pressures never leave [p_vap, relief), and with the torque gone the
+    # platform settles back home at the starting pressures (with p clipped
+    # at p_vap the lost oil came back as lower pressures).
+    plant = plant_with(leakage_m3_per_s_pa=0.0)
+    cyl = plant.config.cylinder
+    x0 = plant.equilibrium()
+    x0[S_PA : S_PA + 4] = 2e6
+    x0[S_PB : S_PB + 4] = 2e6 * cyl.area_a_m2 / cyl.area_b_m2  # no net force
+    t = np.arange(1000) * 1e-3
+    u = held(0.0, n=1000)
+    u[:, 4] = 1e4 * np.sin(2 * np.pi * 2 * t) * (t < 0.5)
+    _, xs = plant.simulate(x0, u, 1e-3)
+    home = leg_lengths(plant.config.geometry, np.zeros(3))
+    pistons = leg_lengths(plant.config.geometry, xs[:, S_Q : S_Q + 3]) - home
+    va = cyl.volume_a0_m3 + cyl.area_a_m2 * pistons
+    vb = cyl.volume_b0_m3 - cyl.area_b_m2 * pistons
+    beta, pvap = cyl.bulk_modulus_pa, cyl.vapour_pressure_pa
+    assert xs[:, S_PA:].min() < pvap - 5e6  # a real vapour event
+    p = chamber_pressures(xs, pvap)
+    assert p.min() == pvap and p.max() < cyl.relief_pressure_pa
+    mass_a = va * np.exp(xs[:, S_PA : S_PA + 4] / beta)
+    mass_b = vb * np.exp(xs[:, S_PB : S_PB + 4] / beta)
+    np.testing.assert_allclose(mass_a / mass_a[0], 1.0, atol=1e-12)
+    np.testing.assert_allclose(mass_b / mass_b[0], 1.0, atol=1e-12)
+    np.testing.assert_allclose(p[-1], x0[S_PA:], rtol=1e-6)
 
 
 def test_equilibrium_is_at_rest(rng):
@@ -187,7 +246,7 @@ def test_bang_bang_keeps_pressures_and_pistons_in_bounds(rng):
     n = 5000  # 5 s at 1 ms
     switch = np.repeat(rng.choice([-1.0, 1.0], size=(n // 50, 4)), 50, axis=0)
     _, xs = plant.simulate(plant.equilibrium(), held(switch, n=n), 1e-3)
-    p = xs[:, S_PA:]
+    p = chamber_pressures(xs, cyl.vapour_pressure_pa)
     assert p.min() >= cyl.vapour_pressure_pa and p.max() <= cyl.relief_pressure_pa
     assert p.max() > 0.9 * cyl.supply_pressure_pa  # the test was violent
     pistons = leg_lengths(plant.config.geometry, xs[:, :3]) - leg_lengths(
