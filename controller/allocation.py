@@ -212,6 +212,70 @@ def three_leg_rank_ok(je: F64, dropped: int) -> bool:
     return three_leg_condition(je, rows[0], rows[1], rows[2]) >= MIN_THREE_LEG_CONDITION
 
 
+FLOAT_TENSION_N = 10000.0
+"""Tension (N) each of the three remaining legs carries when a passive leg
+leaves an axis without a moment arm (leg 4: legs 1-3 are radial and cannot
+yaw the platform). Legs in common tension gain a restoring yaw moment as the
+platform yaws, about +436 N m/rad per kN (a compression preload's moment
+destabilises yaw by as much): 10 kN holds yaw near 0 with about +4.4 kN m/rad
+while roll and pitch go on being tracked (20 kN drew a chamber to vapour)."""
+MIN_TENSION_CONDITION = 0.05
+"""Smallest |det| / (product of row norms) of the tension system below which
+the remaining three legs cannot share roll, pitch and a common tension."""
+
+
+@njit(cache=True)
+def tension_rank_ok(je: F64, dropped: int) -> bool:
+    """Whether the legs other than ``dropped`` can carry roll and pitch and a
+    common tension independently (rows: their roll, pitch columns and ones)."""
+    rows = [i for i in range(4) if i != dropped]
+    a, b, c = rows[0], rows[1], rows[2]
+    d = _det3(je[a, 0], je[b, 0], je[c, 0], je[a, 1], je[b, 1], je[c, 1], 1.0, 1.0, 1.0)
+    n0 = math.sqrt(je[a, 0] ** 2 + je[b, 0] ** 2 + je[c, 0] ** 2)
+    n1 = math.sqrt(je[a, 1] ** 2 + je[b, 1] ** 2 + je[c, 1] ** 2)
+    if n0 * n1 == 0.0:
+        return False
+    return abs(d) / (n0 * n1 * math.sqrt(3.0)) >= MIN_TENSION_CONDITION
+
+
+@njit(cache=True)
+def allocate_tension_into(
+    je: F64, dropped: int, tau: F64, f_min: F64, f_max: F64, tension_n: float, f_out: F64,
+    work33: F64, work3: F64,
+) -> int:  # fmt: skip
+    """Forces on the three legs other than ``dropped``: the roll and pitch
+    components of ``tau`` (generalised, N m) and a mean force of -``tension_n``
+    (N, tension); the yaw component is left to the tension's restoring
+    moment. The dropped leg gets 0. Returns the allocation status."""
+    cols = np.empty(3, dtype=np.int64)
+    k = 0
+    for i in range(4):
+        f_out[i] = 0.0
+        if i != dropped:
+            cols[k] = i
+            k += 1
+    if not tension_rank_ok(je, dropped):
+        return ALLOC_RANK_DEFICIENT
+    scale = 0.0
+    for c in range(3):
+        scale = max(scale, abs(je[cols[c], 0]), abs(je[cols[c], 1]))
+    for c in range(3):
+        work33[0, c] = je[cols[c], 0] / scale
+        work33[1, c] = je[cols[c], 1] / scale
+        work33[2, c] = 1.0
+    rhs = np.empty(3)
+    rhs[0], rhs[1], rhs[2] = tau[0] / scale, tau[1] / scale, -3.0 * tension_n
+    if not solve3_into(work33, rhs, work3):
+        return ALLOC_RANK_DEFICIENT
+    status = ALLOC_OK
+    for c in range(3):
+        i = cols[c]
+        if work3[c] < f_min[i] or work3[c] > f_max[i]:
+            status = ALLOC_SATURATED
+        f_out[i] = min(f_max[i], max(f_min[i], work3[c]))
+    return status
+
+
 def allocate(
     je: F64, tau: F64, f_min: F64, f_max: F64, preload_n: float = 0.0, weights: F64 | None = None
 ) -> tuple[F64, F64, int, float]:

@@ -35,8 +35,10 @@ N_DIAG = 31
 
 #: Structure modes reported in D_MODE: all legs; three legs (one passive);
 #: safe hold (latched); a locked leg (three legs track the reference projected
-#: onto the locked leg's constraint, the locked one carries its reaction).
-MODE_FOUR_LEGS, MODE_THREE_LEGS, MODE_HOLD, MODE_LOCKED = 0, 1, 2, 3
+#: onto the locked leg's constraint, the locked one carries its reaction);
+#: tension (a passive leg 4: legs 1-3 track roll and pitch and hold yaw by
+#: their common tension, controller.allocation.allocate_tension_into).
+MODE_FOUR_LEGS, MODE_THREE_LEGS, MODE_HOLD, MODE_LOCKED, MODE_TENSION = 0, 1, 2, 3, 4
 
 
 class SampledController(ABC):

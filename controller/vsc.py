@@ -13,9 +13,11 @@ Per cycle, from the drives' sensors only:
 5. spool commands from the inner force loop;
 6. structure switching: a lost or faulted drive is dropped and the
    allocation continues on three legs when they control all three axes
-   (any one of legs 1-3); otherwise (leg 4, or two drives) the controller
-   latches a safe hold: every healthy valve is centred, which locks the
-   cylinders on their oil columns where they are.
+   (any one of legs 1-3); a passive leg 4 leaves yaw without a moment arm:
+   legs 1-3 track roll and pitch and hold yaw by a common tension (its
+   restoring moment, controller.allocation.allocate_tension_into);
+   otherwise (two drives) the controller latches a safe hold: every healthy
+   valve is centred, which locks the cylinders on their oil columns.
 
 The cycle is one compiled function; the Python class only holds gains.
 """
@@ -30,7 +32,14 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from controller.allocation import ALLOC_RANK_DEFICIENT, allocate_into, three_leg_rank_ok
+from controller.allocation import (
+    ALLOC_RANK_DEFICIENT,
+    FLOAT_TENSION_N,
+    allocate_into,
+    allocate_tension_into,
+    tension_rank_ok,
+    three_leg_rank_ok,
+)
 from controller.base import (
     D_E,
     D_FD,
@@ -49,6 +58,7 @@ from controller.base import (
     MODE_FOUR_LEGS,
     MODE_HOLD,
     MODE_LOCKED,
+    MODE_TENSION,
     MODE_THREE_LEGS,
     REF_Q,
     REF_QD,
@@ -86,6 +96,10 @@ CS_HOLD = E_SIZE + 1
 CS_INT = E_SIZE + 6
 CS_RETURN = E_SIZE + 9
 N_CSTATE = E_SIZE + 14
+PASSIVE_SENSOR_WEIGHT = 1e-3
+"""Forward-kinematics weight of a passive leg's position: negligible beside
+three legs that fix the pose, but a floating leg 4 is the only one that sees
+yaw (legs 1-3 are radial), and without it the estimate of yaw is singular."""
 REJOIN_S = 0.2
 """A drive that comes back takes over its share of the forces over this time."""
 RETURN_RATE_RAD_S = 0.05
@@ -220,6 +234,9 @@ def update_mode(state: F64, health: F64, je: F64, mode_index: int, hold_index: i
     elif n_lost == 1 and three_leg_rank_ok(je, lost):
         mode = MODE_THREE_LEGS
         state[blend], state[blend + 1] = 0.0, lost
+    elif n_lost == 1 and tension_rank_ok(je, lost):
+        mode = MODE_TENSION  # a passive leg 4: yaw held by legs 1-3 in tension
+        state[blend], state[blend + 1] = 0.0, lost
     else:
         mode = MODE_HOLD
         for k in range(3):
@@ -250,7 +267,7 @@ def observe_into(
     qn = np.empty(3)
     weights = np.empty(4)  # a locked leg's position is still measured (and rigid)
     for i in range(4):
-        weights[i] = abs(health[i])
+        weights[i] = max(abs(health[i]), PASSIVE_SENSOR_WEIGHT)
     estimate_into(
         base, plat, model[M_LHOME : M_LHOME + 4], meas[0:4], weights, period_s, filter_a, state,
         lengths, qn, scratch,
@@ -313,7 +330,22 @@ def allocate_and_drive(
     f_d = np.zeros(4)
     n = np.zeros(4)
     status, lam = ALLOC_RANK_DEFICIENT, 0.0
-    if mode != MODE_HOLD:
+    if mode == MODE_TENSION:
+        dropped = 0
+        for i in range(4):
+            if health[i] <= 0.0:
+                dropped = i
+        status = allocate_tension_into(
+            je, dropped, tau, model[M_FMIN : M_FMIN + 4], model[M_FMAX : M_FMAX + 4],
+            FLOAT_TENSION_N, f_d, w33, w3,
+        )  # fmt: skip
+        lam = -FLOAT_TENSION_N
+        if status == ALLOC_RANK_DEFICIENT:
+            mode = MODE_HOLD
+            state[mode_index] = MODE_HOLD
+            for k in range(3):
+                state[hold_index + k] = state[E_Q + k]
+    elif mode != MODE_HOLD:
         # A locked leg takes part in the allocation: its share is the rigid
         # link's reaction (no command reaches it; its force is not controlled).
         weights = np.ones(4) if mode == MODE_LOCKED else health

@@ -73,8 +73,9 @@ DEFAULT_FAIL_SAFE = {1: "float", 2: "float", 3: "float", 4: "block"}
 Legs 1-3 float: the other three legs still control all three axes, so a
 passive cylinder is the gentlest failure. Leg 4 blocks: legs 1-3 are
 radial and cannot turn the platform about its vertical axis, so a floating
-leg 4 would leave yaw free (it coasts out of the workspace); locked, it
-holds yaw while legs 1-3 go on tracking roll and pitch."""
+leg 4 leaves yaw untracked (legs 1-3 hold it near 0 by their common
+tension, controller.allocation.FLOAT_TENSION_N); locked, it holds yaw where
+it is while legs 1-3 go on tracking roll and pitch."""
 
 #: Axes a single floating leg leaves without control (the others' lines of action).
 UNCONTROLLABLE_IF_FLOATING = {4: ("phi",)}
@@ -233,7 +234,8 @@ class Scenario:
         if axes:
             out.append(
                 f"fault: leg {self.fault.leg} floating leaves {', '.join(axes)} uncontrollable "
-                "(the other legs have no moment about that axis): the platform will drift; "
+                "(the other legs have no moment about that axis): it is held, not tracked, "
+                "by the other legs' common tension; "
                 f"its default fail-safe is {DEFAULT_FAIL_SAFE[self.fault.leg]}"
             )
         return out

@@ -85,3 +85,39 @@ def test_losing_leg4_is_rank_deficient(rng, geometry):
         assert not three_leg_rank_ok(je, 3)
         assert all(three_leg_rank_ok(je, j) for j in range(3))
         assert allocate(je, np.ones(3), LO, HI, weights=w)[2] == ALLOC_RANK_DEFICIENT
+
+
+def test_common_tension_of_legs_1_to_3_restores_yaw(geometry):
+    # Why a floating leg 4 is not hopeless: legs 1-3 in common tension gain a
+    # restoring yaw moment as the platform yaws (finite differences of their
+    # moment J E^T f about the vertical), compression a destabilising one.
+    from controller.allocation import FLOAT_TENSION_N
+
+    def yaw_moment(phi, force):
+        return jacobian_rates(geometry, np.array([0.0, 0.0, phi]))[:3, 2] @ np.full(3, force)
+
+    h = 1e-4
+    k_tension = -(yaw_moment(h, -FLOAT_TENSION_N) - yaw_moment(-h, -FLOAT_TENSION_N)) / (2 * h)
+    k_compression = -(yaw_moment(h, 2900.0) - yaw_moment(-h, 2900.0)) / (2 * h)
+    assert k_tension == pytest.approx(4361, rel=0.01)  # N m/rad: about +436 per kN
+    assert k_compression < -1200  # the old compression preload destabilised yaw
+
+
+def test_tension_allocation_carries_roll_pitch_and_the_tension(rng, geometry):
+    # Against numpy's least squares on the same three equations, and the
+    # resulting moments recomputed from the Jacobian.
+    from controller.allocation import allocate_tension_into
+
+    for q in poses(rng, 20):
+        je = jacobian_rates(geometry, q)
+        tau = rng.normal(0, 2000, 3)
+        f = np.zeros(4)
+        status = allocate_tension_into(
+            je, 3, tau, LO, HI, 10000.0, f, np.empty((3, 3)), np.empty(3)
+        )
+        assert status == ALLOC_OK
+        a = np.vstack([je[:3, 0], je[:3, 1], np.ones(3)])
+        want = np.linalg.lstsq(a, [tau[0], tau[1], -30000.0], rcond=None)[0]
+        np.testing.assert_allclose(f[:3], want, rtol=1e-9, atol=1e-6)
+        assert f[3] == 0.0
+        np.testing.assert_allclose((je.T @ f)[:2], tau[:2], atol=1e-6)

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from controller.base import D_MODE, MODE_HOLD, MODE_LOCKED, MODE_THREE_LEGS
+from controller.base import D_FMEAS, D_MODE, MODE_LOCKED, MODE_TENSION, MODE_THREE_LEGS
 from engine.closed_loop import make_controller, run_closed_loop
 from engine.scenario import DisturbanceConfig, FaultConfig
 
@@ -67,20 +67,23 @@ def test_losing_one_of_legs_1_to_3_keeps_tracking(default_scenario, leg):
     assert r.rows.x[:, healthy].min() > 0.5e6  # the floating leg drains to tank, as it should
 
 
-def test_a_floating_leg_4_is_warned_about_and_held(default_scenario):
+def test_a_floating_leg_4_is_warned_about_and_yaw_held_by_tension(default_scenario):
     sc = dataclasses.replace(
-        quiet(default_scenario, 3.0), fault=FaultConfig(leg=4, time_s=1.5, valve="float")
+        quiet(default_scenario, 4.0), fault=FaultConfig(leg=4, time_s=1.5, valve="float")
     )
     assert any("phi uncontrollable" in w for w in sc.warnings())
     r = run_closed_loop(sc, show_progress=False)
-    assert np.all(r.rows.diag[1501:, D_MODE] == MODE_HOLD)
-    q = r.rows.x[:, :3]
-    q_fault = q[1500]
-    drift = np.degrees(np.abs(q[1500:] - q_fault).max(axis=0))
-    # Roll and pitch locked on the oil columns; yaw (the floating leg) coasts
-    # to a stop on its own cylinder's friction.
-    assert drift[0] < 0.2 and drift[1] < 0.2 and drift[2] < 3.0, drift
-    assert np.abs(r.rows.x[-200:, 3:6]).max() < 0.01  # at rest at the end
+    assert np.all(r.rows.diag[1501:, D_MODE] == MODE_TENSION)
+    # Legs 1-3 pull together (measured forces), roll and pitch are tracked,
+    # yaw (which no leg in service can turn) stays in the workspace.
+    f_meas = r.rows.diag[2000:, D_FMEAS : D_FMEAS + 3]
+    assert f_meas.mean() < -5000.0
+    e = np.degrees(errors(r)[2500:])
+    rms = np.sqrt(np.mean(e**2, axis=0))
+    assert rms[0] < 0.01 * 2.5 and rms[1] < 0.01 * 2.5, rms
+    assert np.degrees(np.abs(r.rows.x[:, 2]).max()) < 5.0
+    healthy = [14, 15, 16, 18, 19, 20]
+    assert r.rows.x[:, healthy].min() > 0.5e6
 
 
 def test_leg_4_blocks_by_default_and_the_others_go_on_tracking_roll_and_pitch(default_scenario):
