@@ -212,6 +212,45 @@ class FmuController(SampledController):
         self.close()
 
 
+MAX_FMU_MEMBERS = 10_000
+"""Files an FMU archive may hold (binaries for a few platforms, sources, resources)."""
+MAX_FMU_UNCOMPRESSED_BYTES = 256 * 2**20
+"""What an FMU may unpack to, in all (it is extracted to a temporary folder per run)."""
+MAX_MODEL_DESCRIPTION_BYTES = 16 * 2**20
+"""modelDescription.xml, read into memory whole."""
+
+
+def check_archive(path: Path) -> None:
+    """Refuse an FMU whose archive is too large to unpack (a zip bomb, a 1 GiB
+    resource) from its central directory alone, before a byte is inflated.
+    zipfile never inflates a member beyond the size the directory declares."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            members = z.infolist()
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise ConfigError(str(path), "", f"not a valid FMU ({_one_line(exc)})") from None
+    if len(members) > MAX_FMU_MEMBERS:
+        raise ConfigError(
+            str(path), "", f"{len(members)} files in the archive, more than {MAX_FMU_MEMBERS}"
+        )
+    total = sum(m.file_size for m in members)
+    if total > MAX_FMU_UNCOMPRESSED_BYTES:
+        big = max(members, key=lambda m: m.file_size)
+        raise ConfigError(
+            str(path), "",
+            f"unpacks to {total} bytes, more than {MAX_FMU_UNCOMPRESSED_BYTES} (largest: "
+            f"{big.filename}, {big.file_size} bytes)",
+        )  # fmt: skip
+    md = [m for m in members if m.filename == "modelDescription.xml"]
+    if md and md[0].file_size > MAX_MODEL_DESCRIPTION_BYTES:
+        raise ConfigError(
+            str(path), "modelDescription.xml",
+            f"{md[0].file_size} bytes, more than {MAX_MODEL_DESCRIPTION_BYTES}",
+        )  # fmt: skip
+
+
 def _fmi_version(path: Path) -> str:
     """The fmiVersion attribute, read before fmpy validates against the FMI 2.0 schema
     (so that an FMI 1.0 or 3.0 FMU is named as such, not as a schema error)."""
@@ -236,6 +275,7 @@ def _model_description(path: Path) -> Any:
 
     if not path.is_file():
         raise ConfigError(str(path), "", "controller FMU not found")
+    check_archive(path)
     version = _fmi_version(path)
     if version != "2.0":
         raise ConfigError(str(path), "fmiVersion", f"{version}: only FMI 2.0 is supported")
@@ -252,9 +292,12 @@ def _read_mapping(path: str | Path | None) -> dict[str, dict[str, Any]]:
     if path is None:
         return {}
     data = read_toml(path)
-    for key in data:
+    for key, table in data.items():
         if key not in ("inputs", "outputs", "parameters"):
             raise ConfigError(str(path), key, "unknown table (inputs, outputs, parameters)")
+        if not isinstance(table, dict):
+            raise ConfigError(str(path), key, f"must be a table ([{key}] with name = value "
+                              f"lines), got {type(table).__name__} {table!r:.40}")  # fmt: skip
     for table, known in (("inputs", INPUTS), ("outputs", OUTPUTS)):
         for ours, theirs in data.get(table, {}).items():
             if ours not in known:

@@ -121,6 +121,7 @@ class ReferenceConfig:
     header: bool = False
     """csv: whether the file's first line is the header time_s,psi_deg,theta_deg,phi_deg."""
 
+    MAX_ITEMS: ClassVar[dict[str, int]] = {"components": 100, "steps": 1000}
     RANGES: ClassVar[dict[str, Range]] = {
         "amplitude_deg": Range(0.0, 90.0, "deg", "the workspace check bounds it further"),
         "frequency_hz": Range(
@@ -139,6 +140,15 @@ class ReferenceConfig:
             raise ParameterError("components", "kind 'multisine' needs [[reference.components]]")
         if self.kind == "steps" and not self.steps:
             raise ParameterError("steps", "kind 'steps' needs [[reference.steps]]")
+        order = sorted(range(len(self.steps)), key=lambda i: self.steps[i].time_s)
+        for a, b in zip(order, order[1:], strict=False):
+            end = self.steps[a].time_s + self.steps[a].duration_s
+            if self.steps[b].time_s < end - 1e-12:  # the moves would add up, not follow
+                raise ParameterError(
+                    f"steps[{b}].time_s",
+                    f"{self.steps[b].time_s:g} s starts before step {a} ends at {end:g} s "
+                    "(moves must not overlap)",
+                )
         if self.kind == "csv" and not self.path:
             raise ParameterError("path", "kind 'csv' needs the trajectory file's path")
 
@@ -195,6 +205,10 @@ class SmoothSteps:
         return q, dq, ddq
 
 
+MAX_TRAJECTORY_ROWS = 1_000_000
+"""Rows of a CSV trajectory (about 17 min at 1 kHz; the file limit is 64 MiB)."""
+
+
 @dataclass(frozen=True)
 class CsvTrajectory:
     """Trajectory from a CSV file, interpolated by a C2 cubic spline that
@@ -217,6 +231,11 @@ class CsvTrajectory:
         rows: list[list[float]] = []
         columns = ("time_s", "psi_deg", "theta_deg", "phi_deg")
         lines = text.splitlines()
+        if len(lines) > MAX_TRAJECTORY_ROWS:
+            raise ConfigError(
+                str(p), "", f"{len(lines)} lines, more than the {MAX_TRAJECTORY_ROWS} rows a "
+                "trajectory may have (the spline is built over all of them)",
+            )  # fmt: skip
         if header:
             first = [c.strip().lower() for c in next(csv.reader(lines[:1]), [])]
             if first != list(columns):

@@ -200,6 +200,7 @@ class HilParams:
     allow_overload: bool = False
     """Run even when the cyclic traffic exceeds the bus capacity."""
 
+    MAX_ITEMS: ClassVar[dict[str, int]] = {"faults": 256}  # each frame is checked against all
     RANGES: ClassVar[dict[str, Range]] = {
         "rate_hz": Range(1.0, 5000.0, "Hz", "above 5 kHz no classic CAN bus carries the cycle"),
         "bitrate": Range(10e3, 1e6, "bit/s", "classic CAN bit rates"),

@@ -40,6 +40,11 @@ Vec3 = tuple[float, float, float]
 ControllerKind = Literal["vsc", "pid", "pd"]
 
 
+N_DRIVES = 4
+"""Drives on the bus (one per leg), CAN nodes 1-4; the controller is node 0."""
+ATTACK_KINDS = ("foreign", "nmt", "sdo_write", "spoof")
+"""Fault kinds sent by a node outside the protocol (``node`` does not apply)."""
+
 EVENT_TOL_S = 1e-12
 """Events at t fire in the cycle whose sample time is t (despite rounding of k T)."""
 
@@ -205,6 +210,31 @@ class Scenario:
                 "(hours of computing): use a longer step or a shorter run",
             )
         self._check_workspace_reference()
+        self._check_hil_references()
+
+    def _check_hil_references(self) -> None:
+        """Each [[hil.faults]] names nodes the segment has (0 = controller, 1-4
+        drives): a fault on node 9 would match no frame and do nothing."""
+        drives = range(1, N_DRIVES + 1)
+        for i, f in enumerate(self.hil.faults):
+            where = f"hil.faults[{i}]"
+            if f.kind not in ATTACK_KINDS and not (f.node == -1 or 0 <= f.node <= N_DRIVES):
+                raise ParameterError(
+                    f"{where}.node",
+                    f"no node {f.node} on the bus (0 = controller, 1-{N_DRIVES} drives, -1 = any)",
+                )
+            if f.kind == "nmt" and f.target != 0 and f.target not in drives:
+                raise ParameterError(
+                    f"{where}.target", f"no drive {f.target} (0 = all, 1-{N_DRIVES})"
+                )
+            if f.kind == "sdo_write" and f.target not in drives:
+                raise ParameterError(f"{where}.target", f"no drive {f.target} (1-{N_DRIVES})")
+            if f.kind == "spoof" and (f.cob_id & 0x7F) not in drives:
+                raise ParameterError(
+                    f"{where}.cob_id",
+                    f"{f.cob_id:#x} is a frame of node {f.cob_id & 0x7F}: no such drive "
+                    f"(1-{N_DRIVES})",
+                )
 
     def _check_workspace_reference(self) -> None:
         """A reference outside the workspace cannot be tracked: say so at load time."""
@@ -248,6 +278,8 @@ class Scenario:
 
 
 DEFAULT_SCENARIO = "default_scenario.toml"
+MAX_INCLUDE_DEPTH = 16
+"""Files an include chain may nest (a tuned fragment in a scenario is depth 1)."""
 
 
 def default_scenario_path() -> Path:
@@ -276,6 +308,12 @@ def read_scenario_data(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, An
     names = [inc] if isinstance(inc, str) else inc
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise ConfigError(str(path), "include", "must be a file name or a list of file names")
+    if len(chain) >= MAX_INCLUDE_DEPTH:
+        raise ConfigError(
+            str(path), "include",
+            f"includes nested {len(chain) + 1} deep, more than {MAX_INCLUDE_DEPTH} "
+            f"(the chain starts at {chain[0] if chain else path})",
+        )  # fmt: skip
     merged: dict[str, Any] = {}
     here = path.resolve()
     for name in names:

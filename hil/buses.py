@@ -10,6 +10,7 @@ the protocol's frame. Every frame for the emulated drives passes
 from __future__ import annotations
 
 import os
+import re
 import socket
 from dataclasses import dataclass, field
 from typing import Any
@@ -64,6 +65,18 @@ def _enlarge_receive_queue(bus: can.BusABC) -> None:
             continue
 
 
+ARPHRD_CAN = 280
+"""Link type of a CAN interface in /sys/class/net/NAME/type (linux/if_arp.h)."""
+
+
+def _link_type(channel: str) -> int | None:
+    try:
+        with open(f"/sys/class/net/{channel}/type") as fh:
+            return int(fh.read())
+    except (OSError, ValueError):
+        return None
+
+
 def check_bus_spec(spec: str) -> None:
     """Raise BusSpecError for a spec that cannot work, without opening it."""
     kind, _, channel = spec.partition(":")
@@ -72,8 +85,12 @@ def check_bus_spec(spec: str) -> None:
     if kind == "socketcan":
         if not channel:
             raise BusSpecError("socketcan needs a channel, e.g. --bus socketcan:vcan0")
+        if not re.fullmatch(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,14}", channel) or channel == "..":
+            raise BusSpecError(f"{channel!r} is not a network interface name")
         if not os.path.exists(f"/sys/class/net/{channel}"):
             raise BusSpecError(f"no CAN interface {channel!r} on this machine (see hvsc vcan)")
+        if _link_type(channel) not in (None, ARPHRD_CAN):
+            raise BusSpecError(f"{channel!r} is a network interface, not a CAN one")
         return
     raise BusSpecError(f"unknown bus {spec!r}: use virtual[:NAME] or socketcan:CHANNEL")
 

@@ -39,8 +39,55 @@ keep out only what no such machine has or what the numerics cannot run.
 """
 
 
+def size_limits() -> list[tuple[str, str, str]]:
+    """(what, limit, why) of every size checked before it is allocated or run."""
+    from controller.fmu import (
+        MAX_FMU_MEMBERS,
+        MAX_FMU_UNCOMPRESSED_BYTES,
+        MAX_MODEL_DESCRIPTION_BYTES,
+    )
+    from controller.reference import MAX_TRAJECTORY_ROWS
+    from engine.scenario import MAX_CYCLES, MAX_INCLUDE_DEPTH, MAX_PLANT_STEPS
+    from hvsc.fmu.platform_plant import MAX_INTERNAL_STEPS
+    from hvsc.sweep_spec import MAX_RUNS, MAX_STD_PER_WINDOW
+    from hvsc.tuning import CHECK_RUNS_PER_SCENARIO, MIN_POPULATION
+    from plant.config import MAX_INPUT_BYTES
+
+    rows = [
+        ("input file (scenario, plant, trajectory, sweep, mapping)", f"{MAX_INPUT_BYTES} B",
+         "read whole; a FIFO or device is refused unopened"),
+        ("include chain of a scenario", f"{MAX_INCLUDE_DEPTH} files", "a tuned fragment is 1"),
+        ("control cycles of a run", f"{MAX_CYCLES}", "rows are held in memory"),
+        ("plant steps of a run", f"{MAX_PLANT_STEPS:.0e}", "hours of computing beyond"),
+        ("CSV trajectory rows", f"{MAX_TRAJECTORY_ROWS}", "counted before parsing"),
+        ("runs of a sweep (grid points x samples), grid `num`", f"{MAX_RUNS}",
+         "checked before a grid is built"),
+        ("truncated-normal std over its window", f"{MAX_STD_PER_WINDOW:g}",
+         "wider is uniform there"),
+        ("`hvsc tune --budget`", "runs, at least scenarios x (max(5, knobs) + "
+         f"{CHECK_RUNS_PER_SCENARIO})", f"one population of >= {MIN_POPULATION} candidates "
+         "and the fragment check"),
+        ("controller FMU: files in the archive", f"{MAX_FMU_MEMBERS}", "read from the "
+         "central directory before unpacking"),
+        ("controller FMU: unpacked size", f"{MAX_FMU_UNCOMPRESSED_BYTES} B",
+         "a zip bomb or a 1 GiB resource is refused unpacked"),
+        ("controller FMU: modelDescription.xml", f"{MAX_MODEL_DESCRIPTION_BYTES} B", ""),
+        ("plant FMU: internal RK4 steps per doStep", f"{MAX_INTERNAL_STEPS}",
+         "a longer communication step fails"),
+    ]  # fmt: skip
+    for cls in all_parameter_classes():
+        for name, n in getattr(cls, "MAX_ITEMS", {}).items():
+            rows.append((f"`{cls.__name__}.{name}` entries", str(n), "counted before building"))
+    return rows
+
+
 def document() -> str:
-    return HEADER + range_table(all_parameter_classes())
+    limits = ["", "## Size limits", "",
+              "Checked before anything is allocated or run; beyond them the loader or the "
+              "flag's check gives one line naming the file or flag.", "",
+              "| what | limit | why |", "|---|---|---|"]  # fmt: skip
+    limits += [f"| {a} | {b} | {c} |" for a, b, c in size_limits()]
+    return HEADER + range_table(all_parameter_classes()) + "\n".join(limits) + "\n"
 
 
 if __name__ == "__main__":

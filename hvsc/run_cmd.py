@@ -142,7 +142,23 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    return 0
+    return verdict_status(metrics, "hvsc run")
+
+
+def verdict_status(metrics: dict[str, Any], prog: str) -> int:
+    """Exit status of a finished run: 1 (with the reason on stderr) when its own
+    safety section says unsafe, else 0. A run that left the workspace or hit an
+    end stop has failed, whatever else its report says."""
+    from engine.batch import unsafe_reason
+
+    if metrics.get("safety", {}).get("safe", True):
+        return 0
+    print(
+        f"{prog}: error: the run was unsafe ({unsafe_reason(metrics)}); see the safety "
+        "section of the report",
+        file=sys.stderr,
+    )
+    return 1
 
 
 def print_summary(m: dict[str, Any]) -> None:

@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import re
 import shutil
 import sys
 import time
 from pathlib import Path
 
-from engine.signals import RunStopped
+from engine.signals import STOP, RunStopped
 from hvsc.outputs import out_folder, prepare_out
-from hvsc.sweep_spec import SweepSpec, load_sweep, samples, scenario_data
+from hvsc.sweep_spec import MAX_RUNS, SweepSpec, load_sweep, samples, scenario_data
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -24,7 +25,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("sweep", type=Path, help="sweep TOML file")
     p.add_argument("--out", type=out_folder, default=Path("out/sweep"), help="output folder")
-    p.add_argument("--scheduler", help="address of a running Dask scheduler (tcp://host:8786)")
+    p.add_argument(
+        "--scheduler",
+        type=scheduler_address,
+        help="address of a running Dask scheduler (tcp://host:8786)",
+    )
     p.add_argument("--workers", type=_positive, help="local cluster size (default: all cores)")
     p.add_argument("--samples", type=_positive, help="Monte Carlo draws (overrides the file)")
     p.add_argument("--resume", action="store_true", help="keep OUT's finished runs, run the rest")
@@ -32,13 +37,29 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+_ADDRESS = re.compile(
+    r"(?:(?:tcp|tls|ws|wss|ucx)://)?(?P<host>[A-Za-z0-9._-]+|\[[0-9A-Fa-f:]+\])(?::(?P<port>\d{1,5}))?"
+)
+
+
+def scheduler_address(text: str) -> str:
+    """argparse type of ``--scheduler``: [tcp|tls|ws|wss|ucx://]host[:port], checked
+    before anything starts (Dask's own parser raises deep inside the client)."""
+    m = _ADDRESS.fullmatch(text.strip())
+    if not m or (m["port"] and not 0 < int(m["port"]) < 65536):
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a Dask scheduler address (tcp://host:8786)"
+        )
+    return text.strip()
+
+
 def _positive(text: str) -> int:
     try:
         n = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if not 1 <= n <= 1_000_000:
-        raise argparse.ArgumentTypeError(f"{n} is outside 1..1000000")
+    if not 1 <= n <= MAX_RUNS:
+        raise argparse.ArgumentTypeError(f"{n} is outside 1..{MAX_RUNS}")
     return n
 
 
@@ -75,13 +96,30 @@ def run(args: argparse.Namespace) -> int:
               "--resume", file=sys.stderr)  # fmt: skip
         return exc.exit_status
     wall = time.monotonic() - t0
-    table = collect(out)
-    params = param_columns(spec)
-    summary = write_summary(table, params, out, max(5, spec.rerun_worst))
-    ran = table.filter(pc.is_in(table["status"], pa.array(["ok", "unsafe", "diverged"])))
-    _rerun_worst(spec, worst_rows(ran, params, spec.rerun_worst), out)
-    head = summary["metrics"].get(HEADLINE, {})
+    try:
+        table = collect(out)
+        params = param_columns(spec)
+        summary = write_summary(table, params, out, max(5, spec.rerun_worst))
+        ran = table.filter(pc.is_in(table["status"], pa.array(["ok", "unsafe", "diverged"])))
+        STOP.check()
+        _rerun_worst(spec, worst_rows(ran, params, spec.rerun_worst), out)
+        STOP.check()  # a signal after the last row still stops the sweep (130 / 143)
+    except SweepError as exc:
+        print(f"hvsc sweep: error: {exc}", file=sys.stderr)
+        return 1
+    except RunStopped as exc:
+        print(f"hvsc sweep: {exc} after the last run: {out / 'runs.parquet'} holds every "
+              "row; the summary or the worst samples' reports may be incomplete",
+              file=sys.stderr)  # fmt: skip
+        return exc.exit_status
     states = ", ".join(f"{n} {k}" for k, n in sorted(summary["status"].items()))
+    finished = pc.sum(pc.is_in(table["status"], pa.array(["ok", "unsafe"]))).as_py() or 0
+    if finished == 0:  # nothing to take percentiles of: the sweep failed
+        reason = table["reason"][0].as_py() if "reason" in table.column_names else ""
+        print(f"hvsc sweep: error: none of the {table.num_rows} runs finished ({states}); "
+              f"sample 0: {reason}", file=sys.stderr)  # fmt: skip
+        return 1
+    head = summary["metrics"].get(HEADLINE, {})
     nan = float("nan")
     print(
         f"{table.num_rows} runs in {wall:.1f} s ({states}); worst-axis RMS error "

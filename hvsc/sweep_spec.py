@@ -46,8 +46,11 @@ from engine.scenario import Scenario, default_scenario_path, read_scenario_data
 from plant.config import ConfigError, build, read_toml
 from plant.ranges import Range
 
+MAX_STD_PER_WINDOW = 1e3
+"""A truncated normal's std over its window (high - low), at most: wider is uniform there."""
 DISTRIBUTIONS = ("uniform", "normal", "log_uniform", "choice")
-MAX_RUNS = 1_000_000
+MAX_RUNS = 100_000
+"""Runs of one sweep (grid points x samples): every sample and its task are held in memory."""
 _INDEXED = re.compile(r"^(?P<name>[a-z_][a-z0-9_]*)\[(?P<index>\d+)\]$")
 
 
@@ -167,6 +170,14 @@ def load_sweep(path: str | Path, samples: int | None = None) -> SweepSpec:
     if not isinstance(vary_raw, dict) or not vary_raw:
         raise fail("vary", 'a sweep needs at least one [vary."path"] table')
     varied = tuple(_varied(k, v, fail) for k, v in vary_raw.items())
+    # A file path written in the sweep file is relative to the sweep file, not to
+    # the base scenario (which may be the embedded default, in the package).
+    fixed = {k: _against(p, k, v) for k, v in fixed.items()}
+    varied = tuple(
+        dataclasses.replace(v, grid=tuple(_against(p, v.ref.path, x) for x in v.grid),
+                            values=tuple(_against(p, v.ref.path, x) for x in v.values))
+        for v in varied
+    )  # fmt: skip
     both = sorted(set(fixed) & set(vary_raw))
     if both:
         raise fail(f"set.{both[0]}", "is also in [vary]")
@@ -177,6 +188,14 @@ def load_sweep(path: str | Path, samples: int | None = None) -> SweepSpec:
     if spec.n_runs > MAX_RUNS:
         raise fail("vary", f"{spec.n_runs} runs exceed {MAX_RUNS}")
     return spec
+
+
+def _against(sweep_file: Path, path: str, value: Any) -> Any:
+    """``value`` of the scenario field ``path``, a file path made absolute against the
+    sweep file's folder when the field is one (``reference.path``)."""
+    if path.split(".")[-1] != "path" or not isinstance(value, str) or not value:
+        return value
+    return value if Path(value).is_absolute() else str((sweep_file.parent / value).resolve())
 
 
 def _int(data: dict[str, Any], key: str, default: int, lo: int, hi: int, fail: Any) -> int:
@@ -275,8 +294,9 @@ def _varied(path: str, t: Any, fail: Any) -> Varied:
             if ref.kind is not float:
                 raise fail(where, "start/stop/num is for float fields; use values = [...]")
             num = t.get("num")
-            if not isinstance(num, int) or isinstance(num, bool) or num < 1:
-                raise fail(f"{where}.num", f"must be a positive integer, got {num!r}")
+            if not isinstance(num, int) or isinstance(num, bool) or not 1 <= num <= MAX_RUNS:
+                raise fail(f"{where}.num", f"must be an integer in 1..{MAX_RUNS} (the most runs "
+                           f"a sweep holds), got {num!r}")  # fmt: skip
             lo = _check_value(ref, t.get("start"), fail, f"{where}.start")
             hi = _check_value(ref, t.get("stop"), fail, f"{where}.stop")
             grid = tuple(float(v) for v in np.linspace(lo, hi, num))
@@ -314,6 +334,10 @@ def _varied(path: str, t: Any, fail: Any) -> Varied:
             if "high" in t or r else math.inf  # fmt: skip
         if not lo < hi:
             raise fail(f"{where}.high", f"must exceed low ({lo!r})")
+        if not std <= MAX_STD_PER_WINDOW * (hi - lo):  # truncnorm then returns the mean
+            raise fail(f"{where}.std", f"{std:g} is more than {MAX_STD_PER_WINDOW:g} times the "
+                       f"window {lo:g}..{hi:g}: inside it the draws are uniform; use "
+                       'distribution = "uniform"')  # fmt: skip
         return Varied(ref, dist, low=lo, high=hi, mean=mean, std=float(std))
     lo = _check_value(num, t["low"], fail, f"{where}.low")
     hi = _check_value(num, t["high"], fail, f"{where}.high")

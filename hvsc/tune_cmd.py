@@ -10,7 +10,7 @@ from pathlib import Path
 
 from engine.scenario import Scenario
 from hvsc.outputs import out_folder, prepare_out, write_text_atomic
-from hvsc.sweep_cmd import _positive
+from hvsc.sweep_cmd import _positive, scheduler_address
 from hvsc.tuning import Limits
 
 
@@ -36,10 +36,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", type=Path, action="append",
                    help="tuning scenario; repeat for several (the worst counts); default: the "
                    "embedded nominal and soft-hydraulics ones")  # fmt: skip
-    p.add_argument("--budget", type=_positive, default=300, help="closed-loop runs (about)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the optimiser")
+    p.add_argument("--budget", type=_positive, default=300,
+                   help="closed-loop runs, at most (every candidate runs every scenario; "
+                   "one run per scenario checks the written fragment)")  # fmt: skip
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the optimiser (0..2**32-1)")
     p.add_argument("--out", type=out_folder, default=Path("out/tune"), help="output folder")
-    p.add_argument("--scheduler", help="address of a running Dask scheduler")
+    p.add_argument(
+        "--scheduler",
+        type=scheduler_address,
+        help="address of a running Dask scheduler (tcp://host:8786)",
+    )
     p.add_argument("--workers", type=_positive, help="local cluster size (default: all cores)")
     p.add_argument("--max-command-rms", type=float, default=0.08)
     p.add_argument("--max-chattering", type=float, default=1e-6)
@@ -47,10 +53,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _seed(text: str) -> int:
+    """argparse type of ``--seed``: 0..2**32-1 as scipy takes it (checked before a cluster)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not 0 <= n < 2**32:
+        raise argparse.ArgumentTypeError(f"{n} is outside 0..{2**32 - 1}")
+    return n
+
+
 def run(args: argparse.Namespace) -> int:
     from engine.scenario import load_scenario
     from hvsc.sweep_run import SweepError, dask_client, warm_up
-    from hvsc.tuning import KNOBS, fragment, tune
+    from hvsc.tuning import KNOBS, fragment, plan, tune
 
     sources = args.scenario or default_tuning_scenarios()
     scenarios = tuple(load_scenario(p)[0] for p in sources)
@@ -62,6 +79,11 @@ def run(args: argparse.Namespace) -> int:
         if not v > 0:
             print(f"hvsc tune: error: {name} must be positive, got {v}", file=sys.stderr)
             return 2
+    try:
+        plan(args.budget, args.controller, len(scenarios))
+    except ValueError as exc:
+        print(f"hvsc tune: error: --budget {exc}", file=sys.stderr)
+        return 2
     out = prepare_out(args.out)
     try:
         with dask_client(args.scheduler, args.workers) as client:
@@ -104,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     j_frag, parts_frag = evaluate_gains(tuned, args.controller, limits)
     write_text_atomic(out / "tune.json", json.dumps({
         "controller": args.controller, "scenarios": [str(p) for p in sources],
-        "budget": args.budget,
+        "budget": args.budget, "runs": result.runs + len(scenarios),
         "evaluations": result.evaluations, "seed": args.seed,
         "knobs": [k.path for k in KNOBS[args.controller]],
         "log10_values": [float(v) for v in result.x],
@@ -117,7 +139,8 @@ def run(args: argparse.Namespace) -> int:
         f"{args.controller}: J {result.start_j:.4g} -> {j_frag:.4g} (worst-axis RMS error "
         f"{result.start_parts.get('error_pct', float('nan')):.3f} % -> "
         f"{parts_frag.get('error_pct', float('nan')):.3f} %) in {result.evaluations} candidate "
-        f"evaluations ({result.evaluations * len(scenarios)} closed-loop runs)"
+        f"evaluations ({result.runs + len(scenarios)} closed-loop runs with the fragment "
+        f"check; budget {args.budget})"
     )
     print(f"wrote {frag} and {out / 'tune.json'}")
     return 0

@@ -154,9 +154,19 @@ def score(metrics: dict[str, Any], status: str, limits: Limits) -> tuple[float, 
     return err + PENALTY_WEIGHT * violation, {**parts, "violation": violation}
 
 
+class Scored(float):
+    """J of one candidate, carrying its parts back from the worker (pickles as a float
+    with a ``parts`` attribute)."""
+
+    parts: dict[str, float]
+
+
 def objective(x: np.ndarray, scenarios: tuple[Scenario, ...], kind: str, limits: Limits) -> float:
     """J at gains ``x`` (module level: Dask ships it by reference, not by pickle of code)."""
-    return evaluate(x, scenarios, kind, limits)[0]
+    j, parts = evaluate(x, scenarios, kind, limits)
+    out = Scored(j)
+    out.parts = parts
+    return out
 
 
 def evaluate(
@@ -189,6 +199,33 @@ class TuneResult:
     start_parts: dict[str, float]
     evaluations: int
     history: list[float]
+    runs: int = 0
+    """Closed-loop runs made (candidates x scenarios), at most the budget."""
+
+
+MIN_POPULATION = 5
+"""scipy's smallest differential-evolution population (its best2bin strategy)."""
+CHECK_RUNS_PER_SCENARIO = 1
+"""Runs left in the budget for the fragment read back and scored (hvsc tune)."""
+
+
+def plan(budget: int, kind: str, n_scenarios: int) -> tuple[int, int]:
+    """(population per dimension, generations after the first) of a search that
+    makes at most ``budget`` closed-loop runs, including the fragment check;
+    raises ValueError naming the smallest budget when even one population
+    does not fit."""
+    dim = len(KNOBS[kind])
+    candidates = budget // n_scenarios - CHECK_RUNS_PER_SCENARIO
+    smallest = n_scenarios * (max(MIN_POPULATION, dim) + CHECK_RUNS_PER_SCENARIO)
+    if candidates < max(MIN_POPULATION, dim):
+        raise ValueError(
+            f"{budget} runs do not hold one population of {max(MIN_POPULATION, dim)} "
+            f"candidates on {n_scenarios} scenario(s) plus the fragment check: at least "
+            f"{smallest}"
+        )
+    per_dim = min(5, max(1, candidates // dim))
+    population = max(MIN_POPULATION, per_dim * dim)
+    return per_dim, candidates // population - 1
 
 
 def tune(
@@ -199,30 +236,48 @@ def tune(
     map_fn: Callable[[Callable[..., Any], Any], Any],
     seed: int = 0,
 ) -> TuneResult:
-    """Differential evolution with about ``budget`` closed-loop runs (each
-    candidate runs every scenario), started from (and never worse than) the
-    first scenario's own gains."""
+    """Differential evolution with at most ``budget`` closed-loop runs (each
+    candidate runs every scenario; ``CHECK_RUNS_PER_SCENARIO`` per scenario are
+    left for the fragment check), started from (and never worse than) the
+    first scenario's own gains. The start and the result are scored from the
+    evaluations the search made, not run again."""
     from scipy.optimize import differential_evolution
 
     knobs = KNOBS[kind]
-    dim = len(knobs)
-    per_dim = 5
-    population = per_dim * dim
-    maxiter = max(1, budget // (population * len(scenarios)) - 1)
+    per_dim, maxiter = plan(budget, kind, len(scenarios))
     x0 = start_point(scenarios[0], kind)
     history: list[float] = []
+    seen: list[tuple[np.ndarray, float, dict[str, float]]] = []
+
+    def scored_map(func: Callable[..., Any], iterable: Any) -> list[float]:
+        xs = [np.array(x, dtype=float) for x in iterable]
+        results = list(map_fn(func, xs))
+        seen.extend((x, float(r), dict(getattr(r, "parts", {}))) for x, r in
+                    zip(xs, results, strict=True))  # fmt: skip
+        return [float(r) for r in results]
 
     def progress(intermediate_result: Any) -> None:
         history.append(float(intermediate_result.fun))
 
     res = differential_evolution(
         objective, [(k.lo, k.hi) for k in knobs], args=(scenarios, kind, limits),
-        popsize=per_dim, maxiter=maxiter, seed=seed, workers=map_fn, updating="deferred",
+        popsize=per_dim, maxiter=maxiter, seed=seed, workers=scored_map, updating="deferred",
         polish=False, tol=0.0, init="latinhypercube", x0=x0, callback=progress,
     )  # fmt: skip
-    j, parts = evaluate(res.x, scenarios, kind, limits)
-    j0, parts0 = evaluate(x0, scenarios, kind, limits)
-    return TuneResult(kind, res.x, j, parts, j0, parts0, int(res.nfev), history)
+    candidates = len(seen)
+
+    def lookup(x: np.ndarray) -> tuple[float, dict[str, float]]:
+        nonlocal candidates
+        for y, j, parts in seen:
+            if np.allclose(x, y, rtol=1e-12, atol=1e-12):
+                return j, parts
+        candidates += 1  # not among the evaluations (scipy kept another copy)
+        return evaluate(x, scenarios, kind, limits)
+
+    j, parts = lookup(res.x)
+    j0, parts0 = lookup(x0)
+    return TuneResult(kind, res.x, j, parts, j0, parts0, candidates, history,
+                      candidates * len(scenarios))  # fmt: skip
 
 
 def fragment(scenario: Scenario, result: TuneResult, header: str) -> str:

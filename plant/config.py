@@ -8,6 +8,10 @@ A TOML file may override any subset of the fields; the loader rejects
   a list of the wrong length),
 * non-physical values, which each dataclass checks in ``__post_init__``
   by raising :class:`ParameterError` naming the field,
+* arrays of tables longer than the dataclass's ``MAX_ITEMS`` allows
+  (checked before a single entry is built),
+* integers whose ``_`` separators do not group thousands (``1_0`` is 10
+  to TOML, almost surely not what was meant),
 
 and always names the offending field *and* the file in the message.
 
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import stat
 import tomllib
 import types
@@ -117,11 +122,37 @@ def read_toml(path: str | Path) -> dict[str, Any]:
     """Parse a TOML file, turning I/O and syntax errors into ConfigError."""
     text = read_text(path, "file")
     try:
-        return tomllib.loads(text)
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), "", f"invalid TOML: {exc}") from None
     except RecursionError:
         raise ConfigError(str(path), "", "invalid TOML: nested too deeply") from None
+    _check_digit_groups(text, str(path))
+    return data
+
+
+_STRING = re.compile(r'"""[\s\S]*?"""|\'\'\'[\s\S]*?\'\'\'|"(?:\\.|[^"\\\n])*"|\'[^\'\n]*\'')
+_UNDERSCORED = re.compile(r"(?<![\w.])[+-]?(\d+(?:_\d+)+)")
+_THOUSANDS = re.compile(r"\d{1,3}(?:_\d{3})+")
+
+
+def _check_digit_groups(text: str, source: str) -> None:
+    """Refuse ``1_0``-style numbers: TOML reads them as 10, a typo of 1.0 or
+    1_000 far more often than meant. Underscores must group thousands."""
+    if "_" not in text:
+        return
+    code = _STRING.sub(lambda m: re.sub(r"[^\n]", " ", m.group()), text)
+    for lineno, line in enumerate(code.splitlines(), start=1):
+        line = line.split("#", 1)[0]
+        if line.lstrip().startswith("["):
+            continue  # a table header: its names may hold digits
+        for m in _UNDERSCORED.finditer(line.split("=", 1)[-1]):
+            if not _THOUSANDS.fullmatch(m.group(1)):
+                raise ConfigError(
+                    source, f"line {lineno}",
+                    f"{m.group(1)} reads as {m.group(1).replace('_', '')}: underscores in a "
+                    "number must group thousands (1_000)",
+                )  # fmt: skip
 
 
 def build(cls: type[T], data: Any, source: str, prefix: str = "") -> T:
@@ -145,8 +176,14 @@ def build(cls: type[T], data: Any, source: str, prefix: str = "") -> T:
         known = ", ".join(sorted(fields))
         raise ConfigError(source, _join(prefix, unknown[0]), f"unknown key (known keys: {known})")
     kwargs: dict[str, Any] = {}
+    limits: dict[str, int] = getattr(cls, "MAX_ITEMS", {})
     for name, f in fields.items():
         dotted = _join(prefix, name)
+        value = data.get(name)
+        if name in limits and isinstance(value, list) and len(value) > limits[name]:
+            raise ConfigError(
+                source, dotted, f"{len(value)} entries, more than the {limits[name]} allowed"
+            )
         if name not in data:
             no_default = f.default is dataclasses.MISSING
             if no_default and f.default_factory is dataclasses.MISSING:

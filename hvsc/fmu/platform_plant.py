@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +54,9 @@ OUTPUTS = (
 )
 INITIAL = tuple(f"{a}_0" for a in AXES)
 CONFIG_ENV = "HVSC_FMU_PLANT_CONFIG"
+MAX_INTERNAL_STEPS = 1_000_000
+"""RK4 steps one doStep may take (1000 s at 1 ms; seconds of computing): a longer
+communication step is refused, not computed for hours."""
 UNITS = {**{a: "rad" for a in AXES}, **{f"omega_{a}": "rad/s" for a in "xyz"},
          **{f"x_{i}": "m" for i in range(1, 5)}, **{f"p_{c}_{i}": "Pa" for c in "AB"
                                                     for i in range(1, 5)},
@@ -139,6 +143,13 @@ class PlatformPlant(Fmi2Slave):
         from plant.model import SimulationError
 
         plant = self._plant
+        if not math.isfinite(step_size) or step_size <= 0.0:
+            self.log(f"communication step {step_size} s: must be a positive number")
+            return False
+        if step_size > MAX_INTERNAL_STEPS * plant.step_s:
+            self.log(f"communication step {step_size:g} s is more than {MAX_INTERNAL_STEPS} "
+                     f"internal steps of {plant.step_s:g} s")  # fmt: skip
+            return False
         n = round(step_size / plant.step_s)
         if n < 1 or abs(n * plant.step_s - step_size) > 1e-9 * max(step_size, 1e-12):
             self.log(f"step {step_size} s is not a multiple of the internal step {plant.step_s} s")

@@ -181,3 +181,142 @@ def test_the_parameter_range_page_is_current():
     page = Path(__file__).resolve().parents[2] / "docs" / "parameters.md"
     assert page.read_text() == document()
     assert len(all_parameter_classes()) == 19
+
+
+# ------------------------------------------------------------ sizes, references, named errors
+
+
+@SETTINGS
+@given(groups=st.lists(st.integers(1, 4), min_size=2, max_size=5), sign=st.sampled_from(["", "-"]))
+def test_underscored_numbers_are_taken_only_when_they_group_thousands(tmp_path, groups, sign):
+    digits = [("1" + "0" * (n - 1)) if k == 0 else "0" * n for k, n in enumerate(groups)]
+    literal = sign + "_".join(digits)
+    path = tmp_path / "s.toml"
+    path.write_text(f"[log]\nchunk_size_bytes = {literal}\n")
+    thousands = all(n == 3 for n in groups[1:]) and groups[0] <= 3
+    value = int(literal.replace("_", ""))
+    try:
+        sc, _ = load_scenario(path)
+    except ConfigError as exc:
+        assert_clean_error(exc, path)
+        if not thousands:
+            assert "line 2" in str(exc) and "group thousands" in str(exc)
+        return
+    assert thousands and sc.log.chunk_size_bytes == value
+
+
+@pytest.mark.parametrize("depth", [1, 16, 17, 1100])
+def test_an_include_chain_deeper_than_the_limit_is_named_not_a_recursion(tmp_path, depth):
+    from engine.scenario import MAX_INCLUDE_DEPTH
+
+    for k in range(depth):
+        (tmp_path / f"f{k}.toml").write_text(f'include = "f{k + 1}.toml"\n')
+    (tmp_path / f"f{depth}.toml").write_text("duration_s = 0.5\n")
+    if depth <= MAX_INCLUDE_DEPTH:
+        assert load_scenario(tmp_path / "f0.toml")[0].duration_s == 0.5
+        return
+    with pytest.raises(ConfigError, match=f"more than {MAX_INCLUDE_DEPTH}") as info:
+        load_scenario(tmp_path / "f0.toml")
+    assert "\n" not in str(info.value) and "f0.toml" in str(info.value)
+
+
+@SETTINGS
+@given(node=st.integers(-1, 127), kind=st.sampled_from(["drop", "delay", "silent", "nmt"]),
+       target=st.integers(0, 127))  # fmt: skip
+def test_a_fault_on_a_node_the_bus_does_not_have_is_an_error(tmp_path, node, kind, target):
+    path = tmp_path / "s.toml"
+    extra = f"target = {target}\n" if kind == "nmt" else ""
+    path.write_text(f'[[hil.faults]]\nkind = "{kind}"\nnode = {node}\n{extra}')
+    exists = (node == -1 or 0 <= node <= 4) if kind != "nmt" else target <= 4
+    try:
+        load_scenario(path)
+    except ConfigError as exc:
+        assert_clean_error(exc, path)
+        assert not exists and "hil.faults[0]." in str(exc)
+        return
+    assert exists
+
+
+@pytest.mark.parametrize(("table", "entry", "limit"), [
+    ("hil.faults", 'kind = "drop"\nnode = 1\n', 256),
+    ("reference.steps", "duration_s = 0.001\n", 1000),
+])  # fmt: skip
+def test_arrays_of_tables_are_counted_before_they_are_built(tmp_path, table, entry, limit):
+    path = tmp_path / "s.toml"
+    path.write_text(f"[[{table}]]\n{entry}" * (limit + 1))
+    with pytest.raises(ConfigError, match=f"entries, more than the {limit} allowed") as info:
+        load_scenario(path)
+    assert_clean_error(info.value, path)
+
+
+@SETTINGS
+@given(steps=st.lists(st.tuples(st.floats(0, 5), st.floats(0.01, 2)), min_size=1, max_size=6))
+def test_steps_that_overlap_are_refused_and_the_others_taken(tmp_path, steps):
+    path = tmp_path / "s.toml"
+    body = "".join(f"[[reference.steps]]\ntime_s = {t!r}\nduration_s = {d!r}\n" for t, d in steps)
+    path.write_text('duration_s = 8.0\n[reference]\nkind = "steps"\n' + body)
+    ordered = sorted(steps)
+    overlap = any(b[0] < a[0] + a[1] - 1e-12 for a, b in zip(ordered, ordered[1:], strict=False))
+    try:
+        load_scenario(path)
+    except ConfigError as exc:
+        assert_clean_error(exc, path)
+        assert overlap and "overlap" in str(exc)
+        return
+    assert not overlap
+
+
+def test_a_trajectory_with_more_rows_than_the_limit_is_refused_unparsed(tmp_path):
+    from controller.reference import MAX_TRAJECTORY_ROWS
+
+    path = tmp_path / "t.csv"
+    path.write_text("0,0,0,0\n" * (MAX_TRAJECTORY_ROWS + 1))
+    with pytest.raises(ConfigError, match=f"more than the {MAX_TRAJECTORY_ROWS} rows") as info:
+        CsvTrajectory.load(path)
+    assert_clean_error(info.value, path)
+
+
+@pytest.mark.parametrize("text", ["[[inputs]]\nx_1 = 'a'\n", 'inputs = "x"\n', "outputs = 3\n",
+                                  "[[parameters]]\nkp = 1.0\n"])  # fmt: skip
+def test_a_mapping_file_whose_tables_are_not_tables_is_named(tmp_path, text):
+    from controller.fmu import _read_mapping
+
+    path = tmp_path / "map.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match="must be a table") as info:
+        _read_mapping(path)
+    assert_clean_error(info.value, path)
+
+
+@pytest.mark.parametrize("spec", ["socketcan:../../../etc", "socketcan:lo", "socketcan:a/b",
+                                  "socketcan:" + "x" * 16, "socketcan:.."])  # fmt: skip
+def test_a_bus_that_is_not_a_can_interface_is_named_before_the_output_folder(tmp_path, spec,
+                                                                              capsys):  # fmt: skip
+    from hvsc.cli import main
+
+    out = tmp_path / "never"
+    assert main(["hil", "--bus", spec, "--out", str(out), "--duration", "0.1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--bus" in err and "\n" not in err and not out.exists()
+
+
+@pytest.mark.parametrize("address", ["not a url", "tcp://", "http//x", "tcp://h:99999", ""])
+def test_a_scheduler_address_that_is_none_is_a_usage_error(tmp_path, address, capsys):
+    from hvsc.cli import main
+
+    sweep = tmp_path / "s.toml"
+    sweep.write_text('[vary."seed"]\nvalues = [1]\n')
+    assert main(["sweep", str(sweep), "--scheduler", address, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--scheduler" in err and "\n" not in err and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("flags", [["--seed", "-1"], ["--seed", str(2**32)], ["--budget", "5"],
+                                   ["--budget", "1"]])  # fmt: skip
+def test_tune_flags_are_checked_before_a_cluster_starts(tmp_path, flags, capsys):
+    from hvsc.cli import main
+
+    out = tmp_path / "o"
+    assert main(["tune", "--controller", "vsc", *flags, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert flags[0] in err and "\n" not in err and not out.exists()

@@ -52,3 +52,17 @@ def test_report_on_a_non_log(tmp_path, capsys):
     bad.write_bytes(b"nope")
     assert main(["report", str(bad), "--out", str(tmp_path / "r")]) == 2
     assert "not an MCAP run log" in capsys.readouterr().err
+
+
+def test_a_run_its_own_metrics_call_unsafe_exits_1_with_the_reason(tmp_path, capsys):
+    """A torque step far beyond what the legs hold drives the platform onto its
+    end stops: the report is written, and the exit status says the run failed."""
+    scen = tmp_path / "unsafe.toml"
+    scen.write_text('duration_s = 0.6\ncontroller = "pd"\n[disturbance]\ntorque_step_time_s = '
+                    "0.1\ntorque_step_nm = [200000.0, 0.0, 0.0]\n")  # fmt: skip
+    out = tmp_path / "out"
+    assert main(["run", str(scen), "--out", str(out), "--no-progress"]) == 1
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["safety"]["safe"] is False
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unsafe" in err[0] and "beyond the workspace" in err[0]

@@ -91,6 +91,20 @@ BAD = {
     ),
     "nothing varied": ("samples = 3\n", "vary"),
     "set and vary": ('[set]\n"plant.payload.mass_kg" = 1500.0\n' + GOOD_VARY, "also in [vary]"),
+    # sizes are checked before a grid or a sample is built (10**9 points were 23 GB)
+    "huge grid": (
+        '[vary."plant.payload.mass_kg"]\nstart = 100.0\nstop = 200.0\nnum = 1_000_000_000\n',
+        "vary.plant.payload.mass_kg.num",
+    ),
+    "grid times samples": (
+        'samples = 1000\n[vary."seed"]\nvalues = [' + "1, " * 200 + "1]\n" + GOOD_VARY,
+        "runs exceed",
+    ),
+    "std far wider than its window": (
+        '[vary."plant.payload.mass_kg"]\ndistribution = "normal"\nmean = 1500.0\n'
+        "std = 1e308\nlow = 1499.0\nhigh = 1501.0\n",
+        "uniform",
+    ),
 }
 
 
@@ -120,6 +134,18 @@ def test_generated_paths_resolve_or_are_named(tmp_path, path, body):
         assert f"vary.{dotted}" in str(exc) and "\n" not in str(exc)
     else:
         assert spec.varied[0].ref.path == dotted
+
+
+def test_a_trajectory_path_in_a_sweep_is_relative_to_the_sweep_file(tmp_path):
+    """Even when the base scenario is the embedded default (whose folder is the package's)."""
+    sub = tmp_path / "study"
+    sub.mkdir()
+    p = write(sub, '[set]\n"reference.kind" = "csv"\n[vary."reference.path"]\n'
+              'values = ["a.csv", "/abs/b.csv"]\n')  # fmt: skip
+    spec = load_sweep(p)
+    assert spec.varied[0].grid == (str(sub / "a.csv"), "/abs/b.csv")
+    data = scenario_data(spec, samples(spec)[0])
+    assert data["reference"]["path"] == str(sub / "a.csv")
 
 
 def test_cli_bad_sweep_file_is_one_line_exit_2(tmp_path, capsys):
@@ -301,6 +327,17 @@ def test_interrupted_sweep_keeps_its_runs_and_resumes_to_the_same_table(tmp_path
     a = rows_without_wall(pq.read_table(out / "runs.parquet"))
     b = rows_without_wall(pq.read_table(tmp_path / "fresh" / "runs.parquet"))
     assert a == b and len(a) == n
+
+
+@pytest.mark.slow
+def test_a_sweep_with_no_run_that_finished_exits_1_naming_why(tmp_path, capsys):
+    # 1 and 2 control cycles: every sample is an invalid scenario (a run needs 10)
+    sweep = write(tmp_path, 'rerun_worst = 0\n[vary."duration_s"]\nvalues = [0.001, 0.002]\n')
+    out = tmp_path / "out"
+    assert main(["sweep", str(sweep), "--out", str(out), "--workers", "1", "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "none of the 2 runs finished (2 invalid)" in err[0]
+    assert "duration_s" in err[0] and (out / "runs.parquet").exists()
 
 
 @pytest.mark.slow

@@ -119,3 +119,32 @@ def test_cli_tune_on_a_local_cluster_writes_a_fragment_that_scores_as_reported(t
     assert main(["tune", "--controller", "pd", "--scenario", str(scen),
                  "--max-chattering", "0", "--out", str(out)]) == 2  # fmt: skip
     assert "--max-chattering must be positive" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kind", ["vsc", "pd", "pid"])
+@pytest.mark.parametrize("n_scenarios", [1, 2])
+def test_the_budget_is_a_number_of_runs_never_exceeded(short, monkeypatch, kind, n_scenarios):
+    """Every budget from too small to a few populations: the search plus the
+    fragment check makes at most --budget runs, counted at the map."""
+    import hvsc.tuning as tuning
+
+    monkeypatch.setattr(tuning, "evaluate",
+                        lambda x, sc, k, lim: (float(np.sum(np.asarray(x) ** 2)), {}))  # fmt: skip
+    dim = len(KNOBS[kind])
+    smallest = n_scenarios * (max(5, dim) + 1)
+    for budget in range(1, 6 * smallest):
+        calls = []
+
+        def counting_map(f, xs, calls=calls):
+            xs = list(xs)
+            calls.append(len(xs))
+            return [f(x) for x in xs]
+
+        if budget < smallest:
+            with pytest.raises(ValueError, match=f"at least {smallest}"):
+                tune((short,) * n_scenarios, kind, budget, Limits(), counting_map)
+            continue
+        r = tune((short,) * n_scenarios, kind, budget, Limits(), counting_map)
+        runs = sum(calls) * n_scenarios + n_scenarios  # + the fragment check
+        assert r.runs == sum(calls) * n_scenarios and runs <= budget, (budget, runs)
+        assert runs > budget - n_scenarios * (5 * dim + 1) * 2  # the budget is used, roughly
