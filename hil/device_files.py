@@ -23,7 +23,6 @@ DBC_NAME = "cylinder_drives.dbc"
 
 BOOLEAN, INTEGER8, INTEGER16, INTEGER32 = 0x1, 0x2, 0x3, 0x4
 UNSIGNED8, UNSIGNED16, UNSIGNED32, VISIBLE_STRING = 0x5, 0x6, 0x7, 0x9
-MASTER_NODE_ID = 0x7F
 
 _Var = tuple[str, int, str, str, bool]  # name, data type, access, default, PDO-mappable
 
@@ -46,8 +45,7 @@ _OBJECTS: dict[int, tuple[str, object]] = {
     ),
     0x1005: ("COB-ID SYNC", ("COB-ID SYNC", UNSIGNED32, "rw", f"0x{p.SYNC_ID:08X}", False)),
     0x1014: ("COB-ID EMCY", ("COB-ID EMCY", UNSIGNED32, "rw", f"$NODEID+0x{p.EMCY_BASE:X}", False)),
-    # The master sends no heartbeat (its SYNC and the setpoint watchdog 0x2000
-    # guard the drive), so the consumer entry is off, as on the bus.
+    # Off until the master configures it (its node id and consumer time).
     0x1016: (
         "Consumer heartbeat time",
         {

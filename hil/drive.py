@@ -7,10 +7,18 @@ with a CiA 408 style device state machine in front of one cylinder.
   reported in the status word. Only ACTIVE follows the spool setpoint;
   HOLD and DISABLED centre the spool; FAULT goes to the fail-safe (bypass
   open, "float", or spool centred, "block").
-* On SYNC (NMT operational): check the setpoint watchdog (no RPDO for
-  0x2000 ms -> HOLD and EMCY 0x8250), apply the last setpoint, sample the
-  sensors and send TPDO1 and TPDO2. Over-pressure and end-stop contact
-  fault the drive with an EMCY.
+* Watchdogs on the drive's own clock, checked at every tick (not only at
+  SYNC: a master that is silent, bus-off or drowned out by a babbling node
+  sends no SYNC either): no RPDO for 0x2000 ms (EMCY 0x8250), or no
+  heartbeat of the master for its consumer time 0x1016.1 (EMCY 0x8130)
+  -> HOLD, spool centred at once. While the master's heartbeat is missing
+  no setpoint makes the drive ACTIVE again.
+* Setpoints from one producer only: a second RPDO in one SYNC period
+  (another node sends on the drive's identifier) is not applied; the drive
+  goes to HOLD at once (EMCY 0xFF03) and the next period starts afresh.
+* On SYNC (NMT operational): apply the last setpoint, sample the sensors
+  and send TPDO1 and TPDO2. Over-pressure and end-stop contact fault the
+  drive with an EMCY.
 * Frames it cannot use (wrong length) are counted in 0x2001, never fatal.
 
 Cyclic PDOs are packed with struct straight from hil.protocol's mapping
@@ -30,8 +38,20 @@ from engine.scenario import FaultConfig
 from hil import protocol as p
 from hil.device_files import DATA_DIR, EDS_NAME
 from hil.machine import Machine
+from plant.hydraulics import CylinderParams
 
-OVER_PRESSURE_PA = 22.5e6
+EPS_S = 1e-9
+OVER_PRESSURE_SHARE = 0.75
+"""Where between supply and relief pressure the drive's over-pressure trip
+sits: above anything the supply alone produces, below the relief valve's
+setting, so that a cylinder driven against the relief valve faults first
+(22.5 MPa for the default 21 MPa supply, 23 MPa relief)."""
+
+
+def over_pressure_limit_pa(cyl: CylinderParams) -> float:
+    """The drive's over-pressure trip (Pa) from its cylinder's supply and relief pressures."""
+    supply, relief = cyl.supply_pressure_pa, cyl.relief_pressure_pa
+    return supply + OVER_PRESSURE_SHARE * (relief - supply)
 
 
 class _SimTimeNmtSlave(NmtSlave):
@@ -83,6 +103,8 @@ class DriveEmulator:
         self.machine = machine
         self.half_stroke_m = half_stroke_m
         self.fail_safe = fail_safe
+        self.over_pressure_pa = over_pressure_limit_pa(machine.plant.config.cylinder)
+        """Chamber pressure above which the drive faults (EMCY 0xFF01), Pa."""
         node = canopen.LocalNode(node_id, str(DATA_DIR / EDS_NAME))
         nmt = _SimTimeNmtSlave(node_id, node)
         node._write_callbacks = [cb for cb in node._write_callbacks if cb != node.nmt.on_write]
@@ -99,6 +121,7 @@ class DriveEmulator:
         self.network = network
         network.subscribe(p.SYNC_ID, self.on_sync)
         network.subscribe(p.RPDO1_BASE + node_id, self.on_rpdo)
+        network.subscribe(p.HEARTBEAT_BASE + p.MASTER_NODE_ID, self.on_master_heartbeat)
         self.state = p.STATE_INIT
         self.control_word = 0
         self.setpoint = 0.0
@@ -108,15 +131,40 @@ class DriveEmulator:
         self.now = 0.0
         self._next_heartbeat = 0.0
         self.emcy_sent: list[tuple[float, int]] = []
-        self.timeout_s = float(self.node.sdo[0x2000].raw) / 1000.0  # type: ignore[union-attr,unused-ignore]
+        self.fail_safe_at: list[tuple[float, str]] = []
+        """(drive time s, why) of every fail-safe hold the drive's own checks took."""
+        self.timeout_s = 0.0
+        self.consumer_node = 0
+        self.consumer_s = 0.0
+        """Consumer heartbeat time of the master (0x1016.1; 0: not watched), s."""
+        self.master_heartbeat_t = -1.0
+        """When the master's heartbeat was last heard (-1: not yet; the watch starts with it)."""
+        self.rpdos_in_period = -1
+        """RPDOs since the last SYNC (-1: no SYNC since the drive became operational)."""
+        self.second_producer = False
+        self._load_settings()
         node.add_write_callback(self._on_write)
         node.add_read_callback(self._on_read)
+
+    def _load_settings(self) -> None:
+        """The watchdog settings from the object dictionary (at power on and reset)."""
+        sdo = self.node.sdo
+        self.timeout_s = float(sdo[0x2000].raw) / 1000.0  # type: ignore[union-attr,unused-ignore]
+        self._set_consumer(int(sdo[0x1016][1].raw))  # type: ignore[union-attr,index,unused-ignore]
+        self.master_heartbeat_t = -1.0
+
+    def _set_consumer(self, entry: int) -> None:
+        self.consumer_node = (entry >> 16) & 0x7F
+        self.consumer_s = (entry & 0xFFFF) / 1000.0 if self.consumer_node else 0.0
 
     def _on_write(
         self, index: int, subindex: int = 0, od: object = None, data: bytes = b"", **_: object
     ) -> None:
         if index == 0x2000:
             self.timeout_s = int.from_bytes(bytes(data[:2]), "little") / 1000.0
+        elif index == 0x1016 and subindex == 1:
+            self._set_consumer(int.from_bytes(bytes(data[:4]), "little"))
+            self.master_heartbeat_t = -1.0  # the watch starts with the next heartbeat (CiA 301)
 
     # -- NMT --------------------------------------------------------------
     def boot(self, t: float) -> None:
@@ -143,11 +191,12 @@ class DriveEmulator:
         for index in list(store):
             if cmd == p.NMT_RESET_NODE or 0x1000 <= index <= 0x1FFF:
                 del store[index]
-        self.timeout_s = float(self.node.sdo[0x2000].raw) / 1000.0  # type: ignore[union-attr,unused-ignore]
+        self._load_settings()
         self._go_safe()
         self.control_word = 0
         self.setpoint = 0.0
         self.timed_out = False
+        self.second_producer = False
         self._next_heartbeat = self.now
 
     def _on_nmt_state(self, before: int, after: int) -> None:
@@ -156,6 +205,7 @@ class DriveEmulator:
         non-operational node ignores; the heartbeat shows the new state."""
         if before == p.NMT_OPERATIONAL and after != p.NMT_OPERATIONAL:
             self._go_safe()
+        self.rpdos_in_period = -1
         self._next_heartbeat = self.now  # report the change with the next tick
 
     def _go_safe(self) -> None:
@@ -183,12 +233,43 @@ class DriveEmulator:
         return self.nmt_state == p.NMT_OPERATIONAL
 
     def tick(self, t: float) -> None:
-        """Advance the drive's clock: heartbeats are due by ``t``."""
+        """Advance the drive's clock: its watchdogs are checked and heartbeats
+        are due by ``t``."""
         self.now = t
+        self._watch()
         period = float(self.node.nmt._heartbeat_time_ms) / 1000.0
         if period > 0 and t + 1e-12 >= self._next_heartbeat:
             self.network.send_message(p.HEARTBEAT_BASE + self.id, bytes([self.node.nmt._state]))
             self._next_heartbeat = t + period
+
+    # -- watchdogs ----------------------------------------------------------
+    def master_alive(self) -> bool:
+        """The master's heartbeat is not overdue (or not watched, or not yet heard)."""
+        t_hb = self.master_heartbeat_t
+        return self.consumer_s <= 0 or t_hb < 0 or self.now - t_hb <= self.consumer_s + EPS_S
+
+    def _watch(self) -> None:
+        """The time-based watchdogs of an ACTIVE drive (every tick)."""
+        if not self.operational or self.state != p.STATE_ACTIVE:
+            return
+        if self.timeout_s > 0 and self.now - self.last_setpoint_t > self.timeout_s + EPS_S:
+            self.timed_out = True
+            self._hold(p.EMCY_SETPOINT_TIMEOUT, "setpoint timeout")
+        elif not self.master_alive():
+            self._hold(p.EMCY_HEARTBEAT, "master heartbeat lost")
+
+    def _hold(self, code: int, why: str) -> None:
+        """Fail-safe hold: HOLD with the spool centred now (not at the next
+        SYNC, which may never come), and the EMCY saying why."""
+        self.state = p.STATE_HOLD
+        self.machine.set_valve(self.leg, 0.0, 0.0)
+        self.fail_safe_at.append((self.now, why))
+        self.node.emcy.send(code, 0x10)
+        self.emcy_sent.append((self.now, code))
+
+    def on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self.consumer_node == p.MASTER_NODE_ID and len(data) == 1:
+            self.master_heartbeat_t = self.now
 
     # -- device state machine ---------------------------------------------
     def _apply_control_word(self, cw: int) -> None:
@@ -217,6 +298,10 @@ class DriveEmulator:
         sw = self.state & p.SW_STATE_MASK
         if self.timed_out:
             sw |= p.SW_SETPOINT_TIMEOUT
+        if not self.master_alive():
+            sw |= p.SW_MASTER_LOST
+        if self.second_producer:
+            sw |= p.SW_SECOND_PRODUCER
         return sw
 
     # -- frames -----------------------------------------------------------
@@ -227,7 +312,22 @@ class DriveEmulator:
             return
         if not self.operational:
             return
+        if self.rpdos_in_period >= 0:
+            self.rpdos_in_period += 1
+            if self.rpdos_in_period > 1:
+                # The master sends one setpoint per SYNC period: a second one
+                # means another producer, and the drive cannot tell which is
+                # the master's. Neither is followed in this period.
+                if not self.second_producer:
+                    self.second_producer = True
+                    self._hold(p.EMCY_SECOND_PRODUCER, "second setpoint producer")
+                else:
+                    self.state = p.STATE_HOLD
+                    self.machine.set_valve(self.leg, 0.0, 0.0)
+                return
         cw, sp = p.unpack_rpdo1(bytes(data))
+        if not self.master_alive():
+            cw &= ~p.CW_ACTIVE  # no setpoint is followed while the master is missing
         self.setpoint = max(-1.0, min(1.0, sp))
         self.last_setpoint_t = self.now
         if self.timed_out:
@@ -237,18 +337,12 @@ class DriveEmulator:
     def on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if not self.operational:
             return
-        timeout_s = self.timeout_s
-        if (
-            self.state == p.STATE_ACTIVE
-            and timeout_s > 0
-            and self.now - self.last_setpoint_t > timeout_s + 1e-9
-        ):
-            self.state = p.STATE_HOLD
-            self.timed_out = True
-            self.node.emcy.send(p.EMCY_SETPOINT_TIMEOUT, 0x10)
-            self.emcy_sent.append((self.now, p.EMCY_SETPOINT_TIMEOUT))
+        if self.rpdos_in_period == 1 and self.second_producer:
+            self.second_producer = False  # a period with the master's setpoint alone
+        self.rpdos_in_period = 0
+        self._watch()
         pos, pa, pb, spool = self.machine.reading(self.leg)
-        if max(pa, pb) > OVER_PRESSURE_PA:
+        if max(pa, pb) > self.over_pressure_pa:
             self._fault(p.EMCY_OVER_PRESSURE)
         if abs(pos) > self.half_stroke_m:
             self._fault(p.EMCY_END_STOP)

@@ -20,7 +20,7 @@ identifier alone. Every received frame is counted in exactly one class of
 * A drive that boots (reset by any node), or is stopped or put into
   pre-operational by another node, is re-configured over SDO, checked and
   started again (recovery, with its time in ``stats.events``).
-* SDO writes by other nodes to the objects the master depends on (0x1017,
+* SDO writes by other nodes to the objects the master configures (0x1016.1, 0x1017,
   0x2000) are seen on the bus and undone at once; an audit reads one of
   them per node and heartbeat period.
 """
@@ -40,8 +40,16 @@ from hil.plausibility import ParityCheck, PlausibilityLimits
 from hil.sdo import SdoClient, SdoJob, is_download_request
 
 F64 = NDArray[np.float64]
-WATCHED_OBJECTS = (0x1017, 0x2000)
-MAX_RECOVERIES = 5
+RESTART_BACKOFF_MIN_S = 0.02
+RESTART_BACKOFF_MAX_S = 1.0
+"""Restarts of a drive follow each other at growing intervals (doubling from
+the minimum up to the maximum), never a fixed number of them: a node that
+forges boot-ups or NMT commands can keep a drive down while it keeps
+sending, but not for longer."""
+RESTART_CALM_S = 1.0
+"""A restart this long after the previous one is immediate again."""
+RESTORE_TRIES = 2
+"""Restores of a running drive's configuration repeated before it is restarted."""
 
 
 class StartupError(RuntimeError):
@@ -107,11 +115,38 @@ class NodeWatch:
     """The drive's fault reaction (0x2002, read at configuration): in FAULT its
     spool centres (the cylinder is locked) instead of opening the bypass."""
     recoveries: int = 0
+    restart_at: float = -1.0
+    """When the master re-configures the drive (s; -1: none scheduled)."""
+    backoff_s: float = 0.0
+    restore_tries: int = 0
+    last_restart_t: float = -1e9
+    following: bool = True
+    """Whether the master follows the drive (its last health was 1)."""
     dropped_at: float = -1.0
     """When the master stopped following the drive (s; -1 while it follows)."""
     config: dict[str, Any] = field(default_factory=dict)
     audit_next: float = 0.0
     audit_k: int = 0
+
+
+def configured_objects(
+    heartbeat_ms: int, setpoint_timeout_ms: int
+) -> dict[tuple[int, int], tuple[int, int]]:
+    """(index, subindex) -> (value, size in bytes) of every object the master
+    writes in a drive, reads back and audits: the heartbeat it produces, its
+    setpoint watchdog, and its watch of the master's heartbeat."""
+    return {
+        (0x1017, 0): (heartbeat_ms, 2),
+        (0x2000, 0): (setpoint_timeout_ms, 2),
+        (0x1016, 1): (
+            p.consumer_heartbeat_entry(p.MASTER_NODE_ID, p.MASTER_HEARTBEAT_TIMEOUT_MS),
+            4,
+        ),
+    }
+
+
+def _config_name(index: int, subindex: int) -> str:
+    return f"0x{index:04X}.{subindex}"
 
 
 def dropped_drive_is_locked(w: NodeWatch, dropped_for_s: float, watchdog_s: float) -> bool:
@@ -164,6 +199,9 @@ class CanDriveLink:
         self.setpoint_timeout_ms = setpoint_timeout_ms
         self.miss_limit = miss_limit
         self.sdo = SdoClient(send, timeout_s=sdo_timeout_s)
+        self.config_objects = configured_objects(heartbeat_ms, setpoint_timeout_ms)
+        """(index, subindex) -> (value, size in bytes) the master writes in every drive."""
+        self._next_master_heartbeat = 0.0
         self.stats = LinkStats()
         self.nodes = {n: NodeWatch() for n in node_ids}
         self.meas = np.zeros(16)
@@ -171,6 +209,8 @@ class CanDriveLink:
         self.now = 0.0
         self.cw = p.CW_ENABLE | p.CW_ACTIVE
         self.hold_requested = False
+        self.running = False
+        """Start-up is over: failed configurations are retried (at start-up they are errors)."""
         self.period_s = 2e-3
         """The cycle, as the times passed to begin_cycle show it."""
         self._parity_bad = 0
@@ -185,6 +225,7 @@ class CanDriveLink:
             self._handlers[p.SDO_RX_BASE + nid] = self._on_sdo_request
             self._handlers[p.RPDO1_BASE + nid] = self._on_master_frame
         self._handlers[p.SYNC_ID] = self._on_master_frame
+        self._handlers[p.HEARTBEAT_BASE + p.MASTER_NODE_ID] = self._on_master_frame
         self._handlers[p.NMT_ID] = self._on_nmt
 
     def event(self, node: int, what: str) -> None:
@@ -212,9 +253,10 @@ class CanDriveLink:
         return cls
 
     def _on_master_frame(self, cob_id: int, data: bytes) -> str:
-        # Only this master sends SYNC and RPDOs, and a socket does not receive
-        # its own frames: another producer is on the bus.
-        self.stats.count(f"foreign_{'sync' if cob_id == p.SYNC_ID else 'rpdo'}")
+        # Only this master sends SYNC, RPDOs and its heartbeat, and a socket
+        # does not receive its own frames: another producer is on the bus.
+        what = {p.SYNC_ID: "sync", p.HEARTBEAT_BASE + p.MASTER_NODE_ID: "master_heartbeat"}
+        self.stats.count(f"foreign_{what.get(cob_id, 'rpdo')}")
         return "intruding"
 
     def _on_nmt(self, cob_id: int, data: bytes) -> str:
@@ -230,7 +272,7 @@ class CanDriveLink:
         nid = cob_id - p.SDO_RX_BASE
         self.stats.count("foreign_sdo")
         mux = is_download_request(data)
-        if mux is not None and mux[0] in WATCHED_OBJECTS and self.nodes[nid].phase == "up":
+        if mux is not None and mux in self.config_objects and self.nodes[nid].phase == "up":
             self.event(nid, f"SDO write to 0x{mux[0]:04X} by another node: restoring")
             self.stats.count("config_tampered")
             self._write_config(nid, then_start=False)
@@ -276,10 +318,10 @@ class CanDriveLink:
         code = int.from_bytes(data[0:2], "little")
         self.stats.emcy.append((self.now, nid, code))
         w = self.nodes[nid]
-        # A setpoint timeout is a warning (the drive holds and resumes on new
+        # A watchdog's hold is a warning (the drive holds and resumes on new
         # setpoints); a reset is no proof of health; anything else is a fault
         # report that the drive's own status word must confirm.
-        if code not in (p.EMCY_RESET, p.EMCY_SETPOINT_TIMEOUT) and w.fault == "none":
+        if code not in (p.EMCY_RESET, *p.EMCY_WARNINGS) and w.fault == "none":
             w.fault, w.fault_cycles = "suspect", 0
         return "valid"
 
@@ -314,11 +356,28 @@ class CanDriveLink:
             self.stats.lost_at.setdefault(nid, self.now)
         w.phase = "down"
         self.event(nid, f"down: {why}")
-        if w.recoveries >= MAX_RECOVERIES:
-            self.event(nid, "not recovered: too many restarts")
-            return
+        self._schedule_restart(nid)
+
+    def _schedule_restart(self, nid: int) -> None:
+        """Re-configure the drive now, or after a back-off when it was
+        restarted shortly before (RESTART_BACKOFF_MIN_S..MAX_S)."""
+        w = self.nodes[nid]
         w.recoveries += 1
-        self.configure_node(nid)
+        calm = self.now - w.last_restart_t > RESTART_CALM_S
+        w.backoff_s = 0.0 if calm else min(RESTART_BACKOFF_MAX_S,
+                                           max(RESTART_BACKOFF_MIN_S, 2 * w.backoff_s))  # fmt: skip
+        w.restart_at = self.now + w.backoff_s
+        if w.backoff_s > 0:
+            self.event(nid, f"restart in {w.backoff_s * 1e3:.0f} ms (back-off)")
+        else:
+            self._restart_due()
+
+    def _restart_due(self) -> None:
+        for nid, w in self.nodes.items():
+            if w.restart_at >= 0 and self.now + 1e-9 >= w.restart_at:
+                w.restart_at = -1.0
+                w.last_restart_t = self.now
+                self.configure_node(nid)
 
     def configure_node(self, nid: int) -> None:
         """Check the device, write and read back the configuration, start it."""
@@ -347,27 +406,42 @@ class CanDriveLink:
         self._write_config(nid, then_start=True)
 
     def _write_config(self, nid: int, then_start: bool) -> None:
+        """Write every configured object, then read each back; the drive is
+        started when the last read-back matches."""
         w = self.nodes[nid]
+        objects = list(self.config_objects.items())
+        last = objects[-1][0]
 
         def verify(job: SdoJob) -> None:
             if job.error:
                 self._config_failed(nid, job.error)
                 return
-            want = self.heartbeat_ms if job.index == 0x1017 else self.setpoint_timeout_ms
-            w.config[f"0x{job.index:04X}"] = job.value
+            key = (job.index, job.subindex)
+            want = self.config_objects[key][0]
+            w.config[_config_name(*key)] = job.value
             if job.value != want:
-                self._config_failed(nid, f"0x{job.index:04X} reads {job.value}, wrote {want}")
-            elif job.index == 0x2000 and then_start and w.phase == "configuring":
-                self._started(nid)
+                why = f"{_config_name(*key)} reads {job.value}, wrote {want}"
+                if not then_start and w.phase == "up" and w.restore_tries < RESTORE_TRIES:
+                    # A running drive is restored again before it is dropped:
+                    # the read-back may have been disturbed on the bus.
+                    w.restore_tries += 1
+                    self.sdo.cancel(nid)
+                    self._write_config(nid, then_start=False)
+                else:
+                    self._config_failed(nid, why)
+            elif key == last:
+                w.restore_tries = 0
+                if then_start and w.phase == "configuring":
+                    self._started(nid)
 
         def written(job: SdoJob) -> None:
             if job.error:
                 self._config_failed(nid, job.error)
 
-        self.sdo.download(nid, 0x1017, 0, self.heartbeat_ms.to_bytes(2, "little"), written)
-        self.sdo.download(nid, 0x2000, 0, self.setpoint_timeout_ms.to_bytes(2, "little"), written)
-        self.sdo.upload(nid, 0x1017, 0, verify)
-        self.sdo.upload(nid, 0x2000, 0, verify)
+        for (index, sub), (value, size) in objects:
+            self.sdo.download(nid, index, sub, value.to_bytes(size, "little"), written)
+        for (index, sub), _ in objects:
+            self.sdo.upload(nid, index, sub, verify)
 
     def _config_failed(self, nid: int, why: str) -> None:
         w = self.nodes[nid]
@@ -376,6 +450,8 @@ class CanDriveLink:
         self.sdo.cancel(nid)
         w.phase = "failed"
         self.event(nid, f"configuration failed: {why}")
+        if self.running:
+            self._schedule_restart(nid)  # an aborted or disturbed transfer is tried again
 
     def _started(self, nid: int) -> None:
         w = self.nodes[nid]
@@ -419,12 +495,13 @@ class CanDriveLink:
             )
         for w in self.nodes.values():
             w.recoveries = 0
+        self.running = True
         return {
             n: {
                 "device_type": int.from_bytes(w.config["0x1000.0"], "little"),
                 "name": w.config["0x1008.0"].decode(errors="replace"),
-                "heartbeat_ms": w.config["0x1017"],
-                "setpoint_timeout_ms": w.config["0x2000"],
+                "heartbeat_ms": w.config[_config_name(0x1017, 0)],
+                "setpoint_timeout_ms": w.config[_config_name(0x2000, 0)],
             }
             for n, w in self.nodes.items()
         }
@@ -466,6 +543,7 @@ class CanDriveLink:
             )
             self._set_health(k, nid, healthy, locked=locked)
         self._check_parity(fresh)
+        self._restart_due()
         if self.hold_requested:
             self.health[:] = 0.0
         meas_out[:] = self.meas
@@ -548,7 +626,8 @@ class CanDriveLink:
 
     def _set_health(self, k: int, nid: int, healthy: bool, locked: bool = False) -> None:
         """1 healthy; -1 dropped, holding its cylinder (locked); 0 dropped, passive."""
-        was = self.health[k] > 0
+        w = self.nodes[nid]
+        was, w.following = w.following, healthy
         if was and not healthy:
             self.stats.lost_at.setdefault(nid, self.now)
             self.event(nid, "lost")
@@ -597,17 +676,22 @@ class CanDriveLink:
             if w.phase != "up" or self.now < w.audit_next or self.sdo.busy(nid):
                 continue
             w.audit_next = self.now + p.AUDIT_HEARTBEATS * self.heartbeat_ms / 1000.0
-            index = WATCHED_OBJECTS[w.audit_k % len(WATCHED_OBJECTS)]
+            keys = list(self.config_objects)
+            index, sub = keys[w.audit_k % len(keys)]
             w.audit_k += 1
 
-            def audited(job: SdoJob, nid: int = nid) -> None:
-                want = self.heartbeat_ms if job.index == 0x1017 else self.setpoint_timeout_ms
-                if job.error is None and job.value != want:
-                    self.stats.count("config_tampered")
-                    self.event(nid, f"0x{job.index:04X} found at {job.value}: restoring")
-                    self._write_config(nid, then_start=False)
+            def audited(job: SdoJob, nid: int = nid, second: bool = False) -> None:
+                key = (job.index, job.subindex)
+                if job.error is not None or job.value == self.config_objects[key][0]:
+                    return
+                if not second:  # read again: one disturbed response is no tampering
+                    self.sdo.upload(nid, *key, lambda j: audited(j, nid, True))
+                    return
+                self.stats.count("config_tampered")
+                self.event(nid, f"{_config_name(*key)} found at {job.value}: restoring")
+                self._write_config(nid, then_start=False)
 
-            self.sdo.upload(nid, index, 0, audited)
+            self.sdo.upload(nid, index, sub, audited)
             return  # one audit per cycle: SDO bursts would crowd the cycle's frames
 
     def send_setpoints(self, u_cmd: F64) -> None:
@@ -616,7 +700,15 @@ class CanDriveLink:
             u = float(u_cmd[k])
             w.setpoints = [w.setpoints[1], w.setpoints[2], u]
             self._send(p.RPDO1_BASE + nid, p.pack_rpdo1(self.cw, u))
+        self.heartbeat()
         self.sdo.poll(self.now)
+
+    def heartbeat(self) -> None:
+        """The master's heartbeat (OPERATIONAL), every MASTER_HEARTBEAT_MS: the
+        drives consume it (0x1016) and hold when it stops."""
+        if self.now + 1e-9 >= self._next_master_heartbeat:
+            self._send(p.HEARTBEAT_BASE + p.MASTER_NODE_ID, bytes([p.NMT_OPERATIONAL]))
+            self._next_master_heartbeat = self.now + p.MASTER_HEARTBEAT_MS / 1000.0
 
     def send_control_word(self, cw: int) -> None:
         for nid in self.node_ids:

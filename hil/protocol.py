@@ -49,11 +49,17 @@ STATE_INIT, STATE_DISABLED, STATE_HOLD, STATE_ACTIVE, STATE_FAULT = 0, 1, 2, 3, 
 STATE_NAMES = {0: "INIT", 1: "DISABLED", 2: "HOLD", 3: "ACTIVE", 4: "FAULT"}
 SW_STATE_MASK = 0x0007
 SW_SETPOINT_TIMEOUT = 0x0010
+SW_MASTER_LOST = 0x0020  # the master's heartbeat is missing (0x1016)
+SW_SECOND_PRODUCER = 0x0040  # two setpoints in one SYNC period: another node sends RPDOs
 
 # EMCY error codes (CiA 301 ranges; fluid-power specifics in the manufacturer range).
 EMCY_OVER_PRESSURE = 0xFF01
 EMCY_END_STOP = 0xFF02
 EMCY_SETPOINT_TIMEOUT = 0x8250  # RPDO timeout (CiA 301)
+EMCY_HEARTBEAT = 0x8130  # life guard / heartbeat error (CiA 301)
+EMCY_SECOND_PRODUCER = 0xFF03  # a second producer of the drive's setpoint RPDO
+#: EMCY codes that report a drive's fail-safe hold, not a fault of the drive.
+EMCY_WARNINGS = (EMCY_SETPOINT_TIMEOUT, EMCY_HEARTBEAT, EMCY_SECOND_PRODUCER)
 EMCY_RESET = 0x0000
 
 # NMT (CiA 301): commands of the master's frame 0x000, and the node states a
@@ -219,6 +225,23 @@ HEARTBEAT_MS = 50
 """Heartbeat producer time the master configures (0x1017)."""
 SETPOINT_TIMEOUT_MS = 20
 """Setpoint watchdog the master configures (0x2000)."""
+MASTER_NODE_ID = 0x7F
+"""The master's node id: its heartbeat is 0x700 + this."""
+MASTER_HEARTBEAT_MS = 20
+"""The master's heartbeat producer time."""
+MASTER_HEARTBEAT_TIMEOUT_MS = 100
+"""Consumer heartbeat time the master configures in every drive (0x1016.1):
+five of the master's heartbeat periods, so that lost frames on a noisy bus
+(30 % in tests/hil/test_faults.py) do not trip it; a silent master is
+caught sooner by the setpoint watchdog (0x2000), this is its second line
+(setpoints from another node, or a watchdog switched off)."""
+
+
+def consumer_heartbeat_entry(node_id: int, time_ms: int) -> int:
+    """0x1016 sub-entry (CiA 301): node id in bits 16-23, time in ms in bits 0-15."""
+    return ((node_id & 0x7F) << 16) | (time_ms & 0xFFFF)
+
+
 AUDIT_HEARTBEATS = 2
 """The master reads back one watched object of each node every this many heartbeat periods."""
 
@@ -230,12 +253,14 @@ def bus_load(
     heartbeat_ms: float = HEARTBEAT_MS,
 ) -> float:
     """Fraction of the bus the cyclic traffic occupies: the cycle's frames, the
-    heartbeats, and the master's configuration audit (one SDO read, request
-    and response, per node every AUDIT_HEARTBEATS heartbeat periods)."""
+    heartbeats (the drives' and the master's), and the master's configuration
+    audit (one SDO read, request and response, per node every AUDIT_HEARTBEATS
+    heartbeat periods)."""
     bits = sum(frame_bits(dlc) for _, _, dlc in cycle_frames(n_nodes)) * cycle_hz
     if heartbeat_ms > 0:
         per_s = 1000.0 / heartbeat_ms
         bits += n_nodes * (frame_bits(1) + 2 * frame_bits(8) / AUDIT_HEARTBEATS) * per_s
+        bits += frame_bits(1) * 1000.0 / MASTER_HEARTBEAT_MS
     return bits / bitrate
 
 

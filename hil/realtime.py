@@ -108,8 +108,11 @@ def run_realtime(
     out_dir: Path | None = None,
     scenario_file: Path | None = None,
 ) -> RealtimeResult:
-    """Run on the wall clock; on a virtual bus the drive side is a thread of
-    this process, on SocketCAN it is a separate process."""
+    """Run on the wall clock at ``hil.rate_hz``; on a virtual bus the drive
+    side is a thread of this process, on SocketCAN it is a separate process."""
+    from hil.run import with_rate
+
+    scenario = with_rate(scenario, hil.rate_hz)
     controller = make_controller(scenario, kind)
     t_grid, ref = reference_samples(scenario, base_dir)
     load_kernels(scenario, kind, base_dir)  # before any socket opens

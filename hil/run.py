@@ -66,6 +66,8 @@ class HilResult:
 
 
 def with_rate(scenario: Scenario, rate_hz: float) -> Scenario:
+    """The scenario with its control cycle at ``rate_hz`` (Hz): over CAN the
+    cycle is the SYNC rate of ``[hil] rate_hz``, not the scenario's period_s."""
     period = 1.0 / rate_hz
     return dataclasses.replace(scenario, period_s=period)
 
@@ -80,7 +82,10 @@ def run_lockstep(
     base_dir: str | None = None,
     show_progress: bool = True,
 ) -> HilResult:
-    """The scenario's closed loop with every exchange over CAN in simulation time."""
+    """The scenario's closed loop with every exchange over CAN in simulation
+    time, at ``hil.rate_hz`` (a command line's ``--rate`` is applied to
+    ``hil`` before, in hvsc.hil_cmd)."""
+    scenario = with_rate(scenario, hil.rate_hz)
     controller = make_controller(scenario, kind)
     machine = Machine.for_scenario(scenario, base_dir, kind)
     if not bus_spec.startswith("virtual"):

@@ -79,8 +79,18 @@ def test_babbling_node_starves_the_bus_and_the_controller_holds(hil_scenario):
     assert set(s["lost_at_s"]) == {"1", "2", "3", "4"}
     assert all(v - 0.5 <= 3 * sc.period_s for v in s["lost_at_s"].values())
     assert np.all(mode[cycle(sc, 0.52) :] == MODE_HOLD)  # latched: an operator re-enables
-    # The drives' watchdogs centred their spools when the setpoints stopped.
-    assert {e["code"] for e in s["emcy"]} == {f"0x{p.EMCY_SETPOINT_TIMEOUT:04X}"}
+    # The drives' watchdogs centred their spools when the setpoints stopped;
+    # the master's queued setpoints then arrive in one SYNC period, which the
+    # drives cannot tell from a second producer (they hold for that period).
+    codes = {e["code"] for e in s["emcy"]}
+    assert f"0x{p.EMCY_SETPOINT_TIMEOUT:04X}" in codes
+    assert codes <= {f"0x{c:04X}" for c in (p.EMCY_SETPOINT_TIMEOUT, p.EMCY_SECOND_PRODUCER)}
+    for d in r.segment.drives:
+        assert d.fail_safe_at[0][1] == "setpoint timeout"
+        assert (
+            0.5 + WATCHDOG_S - sc.period_s <= d.fail_safe_at[0][0] <= 0.5 + WATCHDOG_S + sc.period_s
+        )
+        assert all(t >= 0.7 for t, why in d.fail_safe_at if why == "second setpoint producer")
     assert s["fault_counts"]["babble"] > 1000
 
 
@@ -103,7 +113,9 @@ def test_wrong_dlc_frames_are_counted_never_fatal(hil_scenario, node):
     r, s, mode, err = run(hil_scenario, BusFault(kind="wrong_dlc", node=node, probability=0.3))
     counted = s["malformed_at_drives"] if node == 0 else s["malformed_at_controller"]
     assert counted == s["fault_counts"]["wrong_dlc"] > 100
-    assert err < 0.5
+    # Two heartbeats of a drive lost in a row (9 % each) drop it for 75 ms as
+    # a locked leg: 0.65 deg measured with node 2.
+    assert err < 0.75
 
 
 def test_delay_and_jitter_raise_latency(hil_scenario):
@@ -167,3 +179,129 @@ def test_the_master_says_locked_only_of_legs_the_drives_hold(hil_scenario, fault
         lost = r.summary()["lost_at_s"][str(fault.node)]
         quiet = slice(cycle(sc, lost + WATCHDOG_S) + 1, cycle(sc, fault.end_s))
         assert np.all(health[quiet, leg] == -1.0)
+
+
+def beyond_workspace_deg(sc, rows):  # type: ignore[no-untyped-def]
+    """How far the platform went beyond its workspace box (deg, worst axis)."""
+    q = np.degrees(rows.x[:, :3])
+    ws = sc.plant.workspace
+    return max(
+        max(q[:, i].max() - ws.bounds_deg(a)[1], ws.bounds_deg(a)[0] - q[:, i].min())
+        for i, a in enumerate(("psi", "theta", "phi"))
+    )
+
+
+def end_stop_margin_m(sc, rows):  # type: ignore[no-untyped-def]
+    return sc.plant.cylinder.stroke_m / 2 - np.abs(rows.meas[:, 0:4]).max()
+
+
+@pytest.mark.parametrize(
+    "fault",
+    [
+        BusFault(kind="silent", node=0, start_s=1.0),
+        BusFault(kind="bus_off", node=0, start_s=1.0, end_s=1.5),
+        BusFault(kind="babble", node=9, babble_id=0x001, start_s=1.0),
+    ],
+    ids=["silent-master", "master-bus-off-0.5s", "babble"],
+)
+def test_without_the_master_every_drive_holds_on_its_own_clock(hil_scenario, fault):
+    """No SYNC comes either: the drives' setpoint watchdog runs on their
+    clock, each centres its spool within its 0x2000 time, and the platform
+    stays where it was (before: on its last setpoint into the end stop,
+    11.3 deg with a silent master)."""
+    sc = dataclasses.replace(hil_scenario, duration_s=2.5)
+    r, s, mode, err = run(sc, fault)
+    rows = r.run.rows
+    for d in r.segment.drives:
+        t_hold, why = d.fail_safe_at[0]
+        assert why == "setpoint timeout"
+        # The last setpoint came in the cycle before 1.0 s.
+        assert 1.0 + WATCHDOG_S - sc.period_s <= t_hold <= 1.0 + WATCHDOG_S + sc.period_s
+        k = cycle(sc, t_hold)
+        quiet_end = cycle(sc, min(fault.end_s, sc.duration_s))
+        assert np.all(rows.u[k:quiet_end, d.leg] == 0.0)  # spool centred, from that cycle
+    assert beyond_workspace_deg(sc, rows) <= 0.5
+    assert end_stop_margin_m(sc, rows) > 0.0
+    # Hydraulically locked from the hold on: the platform barely moves.
+    k = cycle(sc, 1.0 + WATCHDOG_S + sc.period_s)
+    assert np.degrees(np.abs(rows.x[k:, :3] - rows.x[k, :3])).max() < 0.5
+    assert chamber_min_mpa(r) > 0.5
+
+
+def test_the_drives_hold_when_the_masters_heartbeat_stops_and_resume_with_it(hil_scenario):
+    """Setpoints and SYNC keep coming, only the master's heartbeat is lost:
+    each drive holds once its consumer time (0x1016.1, which the master
+    configured) has passed without one, and takes setpoints again once the
+    heartbeat is back."""
+    sc = hil_scenario
+    hb_id = p.HEARTBEAT_BASE + p.MASTER_NODE_ID
+    r, s, mode, err = run(sc, BusFault(kind="silent", node=0, cob_id=hb_id, start_s=0.5,
+                                       end_s=1.0))  # fmt: skip
+    sent = [x.t_end for x in r.segment.arbiter.records if x.cob_id == hb_id and x.on_wire]
+    last_before = max(t for t in sent if t < 0.5)
+    first_after = min(t for t in sent if t >= 1.0)
+    timeout_s = p.MASTER_HEARTBEAT_TIMEOUT_MS / 1000
+    for d in r.segment.drives:
+        assert d.node.sdo[0x1016][1].raw == p.consumer_heartbeat_entry(
+            p.MASTER_NODE_ID, p.MASTER_HEARTBEAT_TIMEOUT_MS
+        )
+        (t_hold, why), *rest = d.fail_safe_at
+        assert why == "master heartbeat lost" and not rest
+        # Checked at every cycle of the drive's clock: within one cycle of the consumer time.
+        assert last_before + timeout_s < t_hold <= last_before + timeout_s + 2 * sc.period_s
+        assert (t_hold, p.EMCY_HEARTBEAT) in d.emcy_sent
+        assert np.all(rows_u(r)[cycle(sc, t_hold) : cycle(sc, 1.0), d.leg] == 0.0)
+        assert d.state == p.STATE_ACTIVE  # back with the heartbeat
+    assert first_after < 1.0 + 2 * sc.period_s
+    held = max(d.fail_safe_at[0][0] for d in r.segment.drives)
+    assert np.all(mode[cycle(sc, held) + 2 : cycle(sc, 1.0)] == MODE_HOLD)
+    assert chamber_min_mpa(r) > 0.5
+
+
+def rows_u(r):  # type: ignore[no-untyped-def]
+    return r.run.rows.u
+
+
+def test_the_over_pressure_trip_follows_the_cylinders_pressures():
+    from hil.drive import over_pressure_limit_pa
+    from plant.hydraulics import CylinderParams
+
+    assert over_pressure_limit_pa(CylinderParams()) == pytest.approx(22.5e6)
+    high = CylinderParams(supply_pressure_pa=30e6, relief_pressure_pa=33e6)
+    assert 30e6 < over_pressure_limit_pa(high) < 33e6
+
+
+def test_a_30_mpa_machine_runs_over_can_as_it_runs_direct(hil_scenario, tmp_path):
+    """Supply 30 MPa, relief 33 MPa (inside the documented ranges): the
+    drives' over-pressure trip comes from the cylinder, so no drive faults
+    (before: two drives faulted at 0.29 s on 22.5 MPa), and the error is the
+    direct link's within the CAN link's quantisation."""
+    from engine.closed_loop import run_closed_loop
+    from engine.scenario import load_scenario
+
+    toml = tmp_path / "p30.toml"
+    toml.write_text(
+        "duration_s = 1.0\n[disturbance]\ntorque_step_nm = [0.0, 0.0, 0.0]\n"
+        "[plant.cylinder]\nsupply_pressure_pa = 30e6\nrelief_pressure_pa = 33e6\n"
+        "[nominal.cylinder]\nsupply_pressure_pa = 30e6\nrelief_pressure_pa = 33e6\n"
+    )
+    sc = dataclasses.replace(load_scenario(toml)[0], period_s=0.002)
+    r, s, mode, err = run(sc)
+    assert not s["emcy"] and s["unrecovered_drives"] == []
+    assert np.all(mode == MODE_FOUR_LEGS)
+    assert r.run.rows.x[:, 14:22].max() > 22.5e6  # the old fixed trip would have faulted
+    # RPDOs act at the next SYNC: the direct link with its computation delay.
+    direct = run_closed_loop(dataclasses.replace(sc, computation_delay=True),
+                             show_progress=False)  # fmt: skip
+    e_direct = np.degrees(np.abs(direct.rows.x[:, :3] - direct.rows.ref[:, :3]).max())
+    assert err == pytest.approx(e_direct, rel=0.1)
+
+
+def test_a_library_caller_runs_at_the_hil_rate(hil_scenario):
+    """[hil] rate_hz is the cycle, whatever the scenario's period_s."""
+    sc = dataclasses.replace(hil_scenario, period_s=0.001, duration_s=0.2)
+    r = run_lockstep(sc, HilParams(rate_hz=250.0), show_progress=False)
+    recs = r.segment.arbiter.records
+    syncs = [x.t_start for x in recs if x.cob_id == p.SYNC_ID and x.t_start >= 0]
+    assert np.allclose(np.diff(syncs), 1 / 250.0)
+    assert len(r.run.rows.x) == pytest.approx(0.2 * 250, abs=1)

@@ -432,3 +432,35 @@ def test_foreign_frames_stamped_within_the_wait_do_not_count_as_a_loss(hil_scena
         seg.shutdown()
     assert all(d.state == p.STATE_ACTIVE for d in seg.drives)
     assert seg.link.stats.frames["foreign"] >= 19 * 10  # (python-can frames are 29-bit by default)
+
+
+def test_setpoints_from_another_node_are_not_followed(hil_scenario):
+    """RPDO1 of node 1 at +100 % after every master setpoint for 0.2 s: the
+    drive sees two setpoints in one SYNC period, follows neither, holds
+    (EMCY 0xFF03, status HOLD) and the master takes it as a locked leg
+    (before: the drive followed the attacker, 10.1/11.9 deg, three drives
+    in FAULT, chambers at vapour pressure and 23 MPa)."""
+    sc = hil_scenario
+    full = p.pack_rpdo1(p.CW_ENABLE | p.CW_ACTIVE, 1.0).hex()
+    attack = BusFault(kind="foreign", cob_id=p.RPDO1_BASE + 1, payload=full, period_s=sc.period_s,
+                      start_s=0.5 + 0.975 * sc.period_s, end_s=0.7)  # fmt: skip
+    r, s, rows = run(sc, attack)
+    recs = r.segment.arbiter.records
+    forged = [x for x in recs if x.node == 255 and x.on_wire]
+    assert len(forged) == 100 and s["master_counters"]["foreign_rpdo"] == 100
+    # Each forged frame went on the wire after the master's setpoint of its cycle.
+    for x in forged:
+        mine = [y.t_end for y in recs if y.cob_id == p.RPDO1_BASE + 1 and y.node == 0
+                and x.t_start - sc.period_s < y.t_end <= x.t_start]  # fmt: skip
+        assert len(mine) == 1
+    drive = r.segment.drives[0]
+    (t_hold, why), *rest = drive.fail_safe_at
+    assert why == "second setpoint producer" and not rest
+    assert 0.5 < t_hold <= 0.5 + 2 * sc.period_s
+    assert (t_hold, p.EMCY_SECOND_PRODUCER) in drive.emcy_sent
+    k0, k1 = int(round(t_hold / sc.period_s)), int(round(0.7 / sc.period_s))
+    assert np.all(rows.u[k0 : k1 + 1, 0] == 0.0)  # centred, never the attacker's +100 %
+    assert np.all(rows.health[k0 + 1 : k1, 0] == -1.0)  # reported HOLD: a locked leg
+    assert np.all(rows.diag[k1 + 5 :, D_MODE] == MODE_FOUR_LEGS)  # followed again after it
+    assert angles_deg(rows) < WORKSPACE_DEG
+    assert pressures_mpa(rows)[0] > 0.5

@@ -37,6 +37,7 @@ def test_bus_load_of_the_default_cycle():
     assert p.bus_load(500, heartbeat_ms=0) == pytest.approx(per_cycle * 500 / 1e6)
     # Heartbeats (1 byte) and the SDO audit (request + response, 8 bytes each).
     extra = 4 * 20 * (p.frame_bits(1) + 2 * p.frame_bits(8) / p.AUDIT_HEARTBEATS)
+    extra += 50 * p.frame_bits(1)  # the master's heartbeat, every 20 ms
     assert p.bus_load(500) == pytest.approx((per_cycle * 500 + extra) / 1e6)
     assert p.bus_load(500) < 0.70 < 1.0 < p.bus_load(1000)  # 1 kHz is infeasible (docs/model.md §6)
 

@@ -84,7 +84,8 @@ def test_realtime_in_two_processes_over_socketcan(short, tmp_path):
     scen = tmp_path / "s.toml"
     scen.write_text("duration_s = 0.5\n[disturbance]\ntorque_step_nm = [0, 0, 0]\n")
     sc = dataclasses.replace(short, period_s=0.02, duration_s=0.5)  # 50 Hz under emulation
-    r = run_realtime(sc, HilParams(), "socketcan:vcan0", out_dir=tmp_path, scenario_file=scen)
+    r = run_realtime(sc, HilParams(rate_hz=50), "socketcan:vcan0", out_dir=tmp_path,
+                     scenario_file=scen)  # fmt: skip
     s = r.summary()
     assert s["cycles"] == 25 and np.isfinite(s["jitter_max_us"])
 
@@ -205,7 +206,8 @@ def test_realtime_over_vcan0_beside_cangen(short, tmp_path):
     sc = dataclasses.replace(short, period_s=0.02, duration_s=0.5)
     gen = Background("cangen", "vcan0", "-I", "123", "-g", "2")
     try:
-        r = run_realtime(sc, HilParams(), "socketcan:vcan0", out_dir=tmp_path, scenario_file=scen)
+        r = run_realtime(sc, HilParams(rate_hz=50), "socketcan:vcan0", out_dir=tmp_path,
+                     scenario_file=scen)  # fmt: skip
     finally:
         gen.stop()
     s = r.summary()
