@@ -212,6 +212,7 @@ def pd_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u_out,
     allocate_and_drive(
         state, PD_MODE, PD_HOLD, mode, je, health, tau, qdot, ref[REF_QD : REF_QD + 3], meas,
         model, gains[10], gains[7], gains[8], gains[11], w33, w3b, u_out, diag, gains[9],
+        gains[12],
     )  # fmt: skip
     for k in range(3):
         diag[D_Q + k] = q[k]
@@ -237,5 +238,6 @@ class TaskPdController(CompiledController):
             [*g.kp_nm_per_rad, *g.kd_nm_s_per_rad,
              derivative_filter_coefficient(g.derivative_cutoff_hz, self.period_s),
              g.force_loop.gain_per_kn / 1000.0, g.force_loop.feedforward, self.period_s,
-             g.force_loop.preload_n, g.force_loop.feedforward_reference]
+             g.force_loop.preload_n, g.force_loop.feedforward_reference,
+             g.force_loop.friction_feedforward]
         )  # fmt: skip

@@ -21,7 +21,18 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from controller.nominal import M_AA, M_AB, M_KV, M_PS
+from controller.nominal import (
+    M_AA,
+    M_AB,
+    M_COUL,
+    M_KV,
+    M_PS,
+    M_STRIB,
+    M_VEPS,
+    M_VISC,
+    M_VS,
+)
+from plant.hydraulics import friction_force
 
 F64 = NDArray[np.float64]
 
@@ -48,3 +59,14 @@ def force_command(
         ff = ab * velocity / (kv * math.sqrt(max(ps - p_b, MIN_DROP_PA)))
     u = gain_per_n * (f_desired - f) + feedforward_gain * ff
     return min(1.0, max(-1.0, u))
+
+
+@njit(cache=True)
+def nominal_friction_n(velocity: float, model: F64) -> float:
+    """The nominal model's cylinder friction (N) at leg velocity ``velocity``
+    (m/s): the plant's law (plant.hydraulics.friction_force) on the
+    controller's own friction parameters. Fed forward on the reference's
+    leg velocity, which is smooth through zero (no chatter from noise)."""
+    return friction_force(
+        velocity, model[M_VISC], model[M_COUL], model[M_STRIB], model[M_VS], model[M_VEPS]
+    )

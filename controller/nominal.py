@@ -25,7 +25,10 @@ M_IM = 9  # 9
 M_FMIN = 18  # 4
 M_FMAX = 22  # 4
 M_LHOME = 26  # 4
-N_MODEL = 30
+# Nominal friction law (plant.hydraulics.friction_force): viscous, Coulomb,
+# Stribeck peak, Stribeck velocity, smoothing velocity.
+M_VISC, M_COUL, M_STRIB, M_VS, M_VEPS = 30, 31, 32, 33, 34
+N_MODEL = 35
 
 
 @dataclass(frozen=True)
@@ -54,6 +57,8 @@ class NominalModel:
         v[M_FMIN : M_FMIN + 4] = mid - half
         v[M_FMAX : M_FMAX + 4] = mid + half
         v[M_LHOME : M_LHOME + 4] = leg_lengths(cfg.geometry, np.zeros(3))
+        v[M_VISC], v[M_COUL], v[M_STRIB] = c.viscous_n_s_per_m, c.coulomb_n, c.stribeck_peak_n
+        v[M_VS], v[M_VEPS] = c.stribeck_velocity_m_per_s, c.friction_smoothing_m_per_s
         return cls(
             config=cfg,
             constants=v,

@@ -68,7 +68,7 @@ from controller.estimator import (
     derivative_filter_coefficient,
     estimate_into,
 )
-from controller.force_loop import force_command
+from controller.force_loop import force_command, nominal_friction_n
 from controller.nominal import M_AA, M_AB, M_COM, M_FMAX, M_FMIN, M_IM, M_LHOME, M_MG
 from plant.config import ParameterError, require_non_negative, require_positive
 from plant.kinematics import ik_into, matmul43_33_into, rate_map_into, rotation_into
@@ -82,7 +82,8 @@ Vec3 = tuple[float, float, float]
 G_LAMBDA, G_K, G_PHI, G_KD = 0, 3, 6, 9
 G_PRELOAD, G_KF, G_KFF, G_FILTER_A, G_PERIOD = 12, 13, 14, 15, 16
 G_LAMBDA_I, G_ILIM, G_KFF_REF = 17, 20, 21
-N_GAINS = 22
+G_FRICTION_FF, G_OBS_A, G_OBS_GAIN = 22, 23, 24
+N_GAINS = 25
 # Controller state layout: estimator, then mode, hold pose, rejoin blend
 # (remaining fraction, leg; at hold + 3, shared with the PD), integral of e,
 # reference return (offset 3, cycles left, cycles in all: see structure_reference),
@@ -92,7 +93,9 @@ CS_HOLD = E_SIZE + 1
 CS_INT = E_SIZE + 6
 CS_RETURN = E_SIZE + 9
 CS_SAT = E_SIZE + 14
-N_CSTATE = E_SIZE + 15
+CS_DOB = E_SIZE + 15  # disturbance observer (OBS_SIZE): see observe_disturbance
+OBS_SIZE = 10
+N_CSTATE = E_SIZE + 15 + OBS_SIZE
 REJOIN_S = 0.2
 """A drive that comes back takes over its share of the forces over this time."""
 RETURN_RATE_RAD_S = 0.05
@@ -106,11 +109,12 @@ one to the scenario's over |offset| / RETURN_RATE_RAD_S, within these bounds
 class ForceLoopGains:
     """Inner force loop (shared by VSC and the task-space PD baseline)."""
 
-    gain_per_kn: float = 0.012
-    """Spool command per kN of force error."""
+    gain_per_kn: float = 0.016
+    """Spool command per kN of force error (0.012 before the friction
+    feed-forward; 0.016 halves the 2 Hz run's error, see the README)."""
     feedforward: float = 1.0
     """Weight of the load-flow feed-forward A v / (K_v sqrt(dp))."""
-    feedforward_reference: float = 0.75
+    feedforward_reference: float = 0.5
     """Share of the feed-forward's leg velocity v taken from the reference
     (J E qdot_d), the rest from the estimate (J E qdot_est). The reference is
     free of the estimator's lag and noise (at 2 Hz the RMS error drops by a
@@ -118,6 +122,11 @@ class ForceLoopGains:
     nominal ones, all-reference feed-forward doubles the error; 0.75 keeps
     the mismatch case's error as it was, at more valve activity there (see
     the README's study)."""
+    friction_feedforward: float = 1.0
+    """Weight of the friction feed-forward: each leg's force target gets
+    this times the nominal friction law (the ``[nominal.cylinder]`` friction
+    parameters, plant.hydraulics.friction_force) at the leg's reference
+    velocity (J E qdot_d), smooth through zero. 0 turns it off."""
     preload_n: float = 5000.0
     """Target internal preload lambda along the null vector (N)."""
     force_margin: float = 0.9
@@ -127,6 +136,7 @@ class ForceLoopGains:
         "gain_per_kn": Range(1e-6, 10.0, "1/kN", "spool command per kN of force error"),
         "feedforward": Range(0.0, 2.0, "", "weight of the load-flow feed-forward"),
         "feedforward_reference": Range(0.0, 1.0, "", "share of reference velocity"),
+        "friction_feedforward": Range(0.0, 2.0, "", "weight of the friction feed-forward"),
         "preload_n": Range(0.0, 1e6, "N", "internal preload"),
         "force_margin": Range(0.01, 1.0, "", "fraction of the force range"),
     }
@@ -145,10 +155,13 @@ class VscGains:
 
     lambda_per_s: Vec3 = (60.0, 60.0, 60.0)
     """Sliding-surface slope Lambda (1/s)."""
-    switching_nm: Vec3 = (600.0, 600.0, 500.0)
+    switching_nm: Vec3 = (2400.0, 2400.0, 2000.0)
     """K, sized from the model-uncertainty bound (payload, friction), N m."""
-    boundary_layer_rad_s: Vec3 = (0.05, 0.05, 0.05)
-    """Phi: width of the boundary layer against chattering, rad/s."""
+    boundary_layer_rad_s: Vec3 = (0.2, 0.2, 0.2)
+    """Phi: width of the boundary layer against chattering, rad/s. With K
+    it sets the slope K / Phi inside the layer (12000/12000/10000 N m s/rad,
+    as with the former 600/600/500 N m and 0.05 rad/s); the wider layer keeps
+    s inside it at 2 Hz, where the former one saturated and lost gain."""
     damping_nm_s: Vec3 = (20000.0, 20000.0, 12000.0)
     """K_d, N m s/rad."""
     integral_per_s2: Vec3 = (900.0, 900.0, 900.0)
@@ -165,9 +178,16 @@ class VscGains:
     the integral only moves towards zero."""
     derivative_cutoff_hz: float = 60.0
     """Cut-off of the filtered derivative that estimates qdot."""
+    observer_cutoff_hz: float = 0.0
+    """Bandwidth of the disturbance (torque) observer's Q filter, Hz; 0 turns
+    the observer off (see :func:`observe_disturbance`)."""
+    observer_gain: float = 1.0
+    """Share of the observed disturbance subtracted from tau* (1: all of it)."""
     force_loop: ForceLoopGains = field(default_factory=ForceLoopGains)
 
     RANGES: ClassVar[dict[str, Range]] = {
+        "observer_cutoff_hz": Range(0.0, 500.0, "Hz", "below the Nyquist rate"),
+        "observer_gain": Range(0.0, 1.0, "", "share of the observed disturbance compensated"),
         "lambda_per_s": Range(0.01, 1e4, "1/s", "sliding-surface slope below the sampling rate"),
         "switching_nm": Range(0.0, 1e7, "N m", "switching gain"),
         "boundary_layer_rad_s": Range(1e-6, 100.0, "rad/s", "boundary layer width"),
@@ -204,7 +224,15 @@ def pack_gains(g: VscGains, period_s: float) -> F64:
     v[G_LAMBDA_I : G_LAMBDA_I + 3] = g.integral_per_s2
     v[G_ILIM] = g.integral_limit_rad_s
     v[G_KFF_REF] = g.force_loop.feedforward_reference
+    v[G_FRICTION_FF] = g.force_loop.friction_feedforward
+    v[G_OBS_A] = observer_coefficient(g.observer_cutoff_hz, period_s)
+    v[G_OBS_GAIN] = g.observer_gain if g.observer_cutoff_hz > 0.0 else 0.0
     return v
+
+
+def observer_coefficient(cutoff_hz: float, period_s: float) -> float:
+    """a = exp(-2 pi f_c T) of the observer's first-order Q filter (1.0: off)."""
+    return math.exp(-2.0 * math.pi * cutoff_hz * period_s) if cutoff_hz > 0.0 else 1.0
 
 
 @njit(cache=True)
@@ -314,13 +342,15 @@ def allocate_and_drive(
     state: F64, mode_index: int, hold_index: int, mode: int, je: F64, health: F64, tau: F64,
     qdot: F64, qdot_ref: F64, meas: F64, model: F64, preload_n: float, force_gain: float,
     feedforward: float, ff_reference_share: float, w33: F64, w3: F64, u_out: F64, diag: F64,
-    period_s: float,
+    period_s: float, friction_ff: float,
 ) -> int:  # fmt: skip
     """The task-space controllers' common tail: allocate tau onto the healthy
     legs (falling back to the safe hold when that is impossible), run the
     inner force loops, and fill the force/command/mode part of ``diag``.
     The force loops' feed-forward velocity blends ``qdot_ref`` (share
-    ``ff_reference_share``) with the estimate ``qdot``.
+    ``ff_reference_share``) with the estimate ``qdot``; each commanded leg's
+    force target (logged as D_FD: the hydraulic force the loop tracks) adds
+    ``friction_ff`` times the nominal friction at its reference velocity.
     Returns the (possibly changed) structure mode."""
     f_d = np.zeros(4)
     n = np.zeros(4)
@@ -371,6 +401,9 @@ def allocate_and_drive(
             u_out[i] = 0.0
         else:
             v = je[i, 0] * v0 + je[i, 1] * v1 + je[i, 2] * v2
+            if friction_ff != 0.0:
+                v_ref = je[i, 0] * qdot_ref[0] + je[i, 1] * qdot_ref[1] + je[i, 2] * qdot_ref[2]
+                f_d[i] += friction_ff * nominal_friction_n(v_ref, model)
             u_out[i] = force_command(f_d[i], pa, pb, v, force_gain, feedforward, model)
         diag[D_FD + i] = f_d[i]
         diag[D_U + i] = u_out[i]
@@ -469,6 +502,54 @@ def structure_reference(
 
 
 @njit(cache=True)
+def observe_disturbance(
+    state: F64, index: int, m: F64, h: F64, je: F64, qdot: F64, qdot_ref: F64, meas: F64,
+    health: F64, mode: int, model: F64, filter_a: float, q_a: float, friction_ff: float,
+    period_s: float,
+) -> None:  # fmt: skip
+    """Disturbance (torque) observer from the measured leg forces.
+
+    The legs' generalised force tau_l = (J E)^T (f_meas - w F_nom(v_ref)),
+    f_meas = p_A A_A - p_B A_B, w the friction feed-forward's weight on a
+    commanded leg (0 otherwise), is what the nominal model says moves the
+    platform: M qddot + h = tau_l + d. The observer's estimate of d is
+
+        d_hat = Q [ M (qdot_k - qdot_{k-1}) / T - F (tau_l - h) ],
+
+    with F the estimator's derivative filter (so the force term has the
+    velocity's lag) and Q a first-order low-pass (``q_a``). d gathers what the
+    nominal model misses: torque steps, payload and friction error. State at
+    ``index``: d_hat (3), F (tau_l - h) (3), the last qdot (3), initialised.
+    """
+    d_i, tf_i, qp_i, init_i = index, index + 3, index + 6, index + 9
+    tl0 = tl1 = tl2 = 0.0
+    for i in range(4):
+        f = meas[MEAS_PA + i] * model[M_AA] - meas[MEAS_PB + i] * model[M_AB]
+        if mode != MODE_HOLD and health[i] > 0.0 and friction_ff != 0.0:
+            v_ref = je[i, 0] * qdot_ref[0] + je[i, 1] * qdot_ref[1] + je[i, 2] * qdot_ref[2]
+            f -= friction_ff * nominal_friction_n(v_ref, model)
+        tl0 += je[i, 0] * f
+        tl1 += je[i, 1] * f
+        tl2 += je[i, 2] * f
+    tl = (tl0 - h[0], tl1 - h[1], tl2 - h[2])
+    if state[init_i] == 0.0:
+        for k in range(3):
+            state[tf_i + k] = tl[k]
+            state[qp_i + k] = qdot[k]
+            state[d_i + k] = 0.0
+        state[init_i] = 1.0
+        return
+    acc = np.empty(3)
+    for k in range(3):
+        state[tf_i + k] = filter_a * state[tf_i + k] + (1.0 - filter_a) * tl[k]
+        acc[k] = (qdot[k] - state[qp_i + k]) / period_s
+        state[qp_i + k] = qdot[k]
+    for k in range(3):
+        raw = m[k, 0] * acc[0] + m[k, 1] * acc[1] + m[k, 2] * acc[2] - state[tf_i + k]
+        state[d_i + k] = q_a * state[d_i + k] + (1.0 - q_a) * raw
+
+
+@njit(cache=True)
 def integrate_conditionally(
     integral: float, err: float, period_s: float, limit: float, saturated: bool
 ) -> float:
@@ -536,18 +617,24 @@ def vsc_cycle(
             )
         s[k] = edot + gains[G_LAMBDA + k] * err[k] + gains[G_LAMBDA_I + k] * state[CS_INT + k]
         w3[k] = ref[REF_QDD + k] - gains[G_LAMBDA + k] * edot - gains[G_LAMBDA_I + k] * err[k]
+    obs = gains[G_OBS_GAIN]
+    if obs > 0.0:
+        observe_disturbance(
+            state, CS_DOB, m, h, je, qdot, ref[REF_QD : REF_QD + 3], meas, health, mode, model,
+            gains[G_FILTER_A], gains[G_OBS_A], gains[G_FRICTION_FF], gains[G_PERIOD],
+        )  # fmt: skip
     for k in range(3):
         sat = s[k] / gains[G_PHI + k]
         sat = min(1.0, max(-1.0, sat))
         tau[k] = (
             m[k, 0] * w3[0] + m[k, 1] * w3[1] + m[k, 2] * w3[2] + h[k]
-            - gains[G_K + k] * sat - gains[G_KD + k] * s[k]
+            - gains[G_K + k] * sat - gains[G_KD + k] * s[k] - obs * state[CS_DOB + k]
         )  # fmt: skip
 
     mode = allocate_and_drive(
         state, CS_MODE, CS_HOLD, mode, je, health, tau, qdot, ref[REF_QD : REF_QD + 3], meas,
         model, gains[G_PRELOAD], gains[G_KF], gains[G_KFF], gains[G_KFF_REF], w33, w3b, u_out,
-        diag, gains[G_PERIOD],
+        diag, gains[G_PERIOD], gains[G_FRICTION_FF],
     )  # fmt: skip
     state[CS_SAT] = saturated(diag)
     for k in range(3):
