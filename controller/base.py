@@ -81,6 +81,8 @@ class CompiledController(SampledController):
     state_size: int = 0
     default_gains: Any = None
     cycle: Any = None
+    return_index: int = -1
+    """Where the state keeps the reference return (controller.vsc.structure_reference), or -1."""
 
     def __init__(self, model: Any, gains: Any = None, period_s: float = 1e-3) -> None:
         from plant.kinematics import make_scratch
@@ -102,6 +104,16 @@ class CompiledController(SampledController):
         if q0 is not None:
             st[E_Q : E_Q + 3] = q0
         return st
+
+    def join_reference(self, state: F64, offset: F64) -> bool:
+        """Start the reference ``offset`` (3,) rad off the scenario's and join it
+        smoothly (a bumpless start); False if this controller cannot."""
+        if self.return_index < 0:
+            return False
+        from controller.vsc import start_return
+
+        start_return(state, self.return_index, offset, self.period_s)
+        return True
 
     def kernel_args(self) -> tuple[F64, F64, F64, F64, Any]:
         """Model constants, hinge points, packed gains and scratch, as ``cycle`` takes them."""

@@ -227,6 +227,7 @@ class TaskPdController(CompiledController):
 
     name = "pd"
     state_size = N_PD_STATE
+    return_index = PD_RETURN
     default_gains = PdGains
     cycle = staticmethod(pd_cycle)
     gains: PdGains

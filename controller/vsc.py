@@ -444,6 +444,18 @@ def constrained_reference(
     return out
 
 
+def start_return(state: F64, return_index: int, offset: F64, period_s: float) -> None:
+    """Make the reference start ``offset`` (3,) rad away from the scenario's
+    and join it as after a locked phase (:func:`structure_reference`): a
+    bumpless start from a pose off the reference."""
+    largest = float(np.max(np.abs(offset)))
+    state[return_index : return_index + 3] = offset
+    t_return = min(RETURN_MAX_S, max(RETURN_MIN_S, largest / RETURN_RATE_RAD_S))
+    cycles = max(1.0, math.ceil(t_return / period_s - 1e-9))
+    state[return_index + 4] = cycles
+    state[return_index + 3] = cycles + 1.0  # the first cycle's reference: the start pose
+
+
 @njit(cache=True)
 def structure_reference(
     ref: F64, health: F64, meas: F64, model: F64, base: F64, plat: F64, mode: int,
@@ -554,6 +566,7 @@ class VariableStructureController(CompiledController):
 
     name = "vsc"
     state_size = N_CSTATE
+    return_index = CS_RETURN
     default_gains = VscGains
     cycle = staticmethod(vsc_cycle)
     gains: VscGains

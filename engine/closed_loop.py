@@ -101,7 +101,7 @@ class DirectLink:
     def read(self, x: F64, k: int, t: float, meas_out: F64, health_out: F64) -> None:
         self.plant.measure_into(x, self.noise[k], meas_out)
         health_out[:] = 1.0
-        j = self._faulted(t)
+        j = self.fault.diagnosed_leg(t) - 1  # known after the diagnosis delay
         if j >= 0:  # the drive reports its fail-safe: a blocked cylinder is a rigid link
             health_out[j] = -1.0 if self.fault.fail_safe() == "block" else 0.0
 
@@ -181,8 +181,13 @@ def run_closed_loop(
     n = scenario.n_cycles
     t, ref = reference_samples(scenario, base_dir)
     drive = link or DirectLink(plant, scenario, n)
-    x = initial_state(plant, ctl, ref[0, 0:3]) if x0 is None else np.array(x0, dtype=float)
-    state = ctl.initial_state(ref[0, 0:3])
+    q0 = ref[0, 0:3]
+    if scenario.initial_pose_deg is not None:  # off the reference: a bumpless start
+        q0 = np.radians(np.asarray(scenario.initial_pose_deg, dtype=float))
+    x = initial_state(plant, ctl, q0) if x0 is None else np.array(x0, dtype=float)
+    state = ctl.initial_state(q0)
+    if scenario.initial_pose_deg is not None and isinstance(ctl, CompiledController):
+        ctl.join_reference(state, q0 - ref[0, 0:3])
 
     rows = LogBlock(
         t=t,

@@ -72,9 +72,8 @@ def controller_kind(controller: Any) -> int:
 
 
 # Event parameters packed for the kernel (see pack_events).
-EV_FAULT_LEG, EV_FAULT_T, EV_FAULT_FLOAT, EV_DIST_T, EV_DIST_TAU, EV_DELAY, N_EV = (
-    0, 1, 2, 3, 4, 7, 8,
-)  # fmt: skip
+EV_FAULT_LEG, EV_FAULT_T, EV_FAULT_FLOAT, EV_DIST_T, EV_DIST_TAU, EV_DELAY = 0, 1, 2, 3, 4, 7
+EV_DIAG_T, N_EV = 8, 9  # when the controller learns of the fault (diagnosis delay)
 
 
 def pack_events(scenario: Any) -> F64:
@@ -89,6 +88,7 @@ def pack_events(scenario: Any) -> F64:
     ev[EV_DIST_T] = d.torque_step_time_s - EVENT_TOL_S
     ev[EV_DIST_TAU : EV_DIST_TAU + 3] = d.torque_step_nm
     ev[EV_DELAY] = 1.0 if scenario.computation_delay else 0.0
+    ev[EV_DIAG_T] = f.time_s + f.diagnosis_delay_s - EVENT_TOL_S
     return ev
 
 
@@ -133,7 +133,7 @@ def run_cycles(  # type: ignore[no-untyped-def,unused-ignore]
         measure_into(x, base, plat, home, sp, noise[k], pscr, meas)
         for i in range(4):
             health[i] = 1.0
-        if failed >= 0:  # as DirectLink.read: -1 reports a blocked (rigid) cylinder
+        if failed >= 0 and tk >= ev[EV_DIAG_T]:  # as DirectLink.read, once diagnosed
             health[failed] = ev[EV_FAULT_FLOAT] - 1.0
         c0: int = monotonic_ns()  # type: ignore[call-arg]
         _controller_cycle(

@@ -7,6 +7,7 @@ Top-level keys and tables (all optional; defaults in brackets):
     controller = "vsc"           "vsc" | "pid" | "pd" (``hvsc run --controller`` overrides)
     period_s = 1e-3              controller period (a multiple of the plant step)
     computation_delay = false    apply each command one cycle late
+    initial_pose_deg = [0, 0, 0] true pose at t = 0 (default: on the reference)
     [reference]                  controller.reference.ReferenceConfig
     [plant.*]                    the true machine (plant.params.PlantConfig tables)
     [nominal.*]                  the controller's model of it (same tables)
@@ -94,9 +95,15 @@ class FaultConfig:
     leg: int = 0
     time_s: float = 5.0
     valve: Literal["float", "block", "default"] = "default"
+    diagnosis_delay_s: float = 0.002
+    """How long after the fault the controller learns of it over the direct
+    link (health of the drive). A CAN master sees the status word or the
+    EMCY in the drive's next TPDO: one 500 Hz bus cycle (the default). Until
+    then the controller drives the faulted leg as a healthy one."""
 
     RANGES: ClassVar[dict[str, Range]] = {
         "time_s": Range(0.0, 3600.0, "s", "within the longest run"),
+        "diagnosis_delay_s": Range(0.0, 10.0, "s", "status on the bus to a slow watchdog"),
     }
 
     def __post_init__(self) -> None:
@@ -104,10 +111,16 @@ class FaultConfig:
         if self.leg not in (0, 1, 2, 3, 4):
             raise ParameterError("leg", f"must be 1-4 (or 0 for none), got {self.leg}")
         require_non_negative("time_s", self.time_s)
+        require_non_negative("diagnosis_delay_s", self.diagnosis_delay_s)
 
     def failed_leg(self, t: float) -> int:
         """The failed leg (1-4) at time t (s), or 0."""
         return self.leg if self.leg and t >= self.time_s - EVENT_TOL_S else 0
+
+    def diagnosed_leg(self, t: float) -> int:
+        """The failed leg (1-4) the controller knows of at time t (s), or 0."""
+        t_known = self.time_s + self.diagnosis_delay_s
+        return self.leg if self.leg and t >= t_known - EVENT_TOL_S else 0
 
     def fail_safe(self, leg: int | None = None) -> Literal["float", "block"]:
         """ "float" or "block": what drive ``leg`` (default: the failing one) does on a fault."""
@@ -156,6 +169,10 @@ class Scenario:
     controller: ControllerKind = "vsc"
     period_s: float = 1e-3
     computation_delay: bool = False
+    initial_pose_deg: Vec3 | None = None
+    """True pose (psi, theta, phi) at t = 0, deg, at rest; None: on the
+    reference. The controller starts from its measurement and joins the
+    reference along a quintic (controller.vsc.start_return)."""
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     plant: PlantConfig = field(default_factory=PlantConfig)
     nominal: PlantConfig = field(default_factory=PlantConfig)
@@ -171,6 +188,7 @@ class Scenario:
         "duration_s": Range(1e-3, 3600.0, "s", "one run: up to an hour"),
         "seed": Range(0, 2**63 - 1, "", "a non-negative 64-bit seed"),
         "period_s": Range(1e-4, 0.02, "s", "servo-hydraulic controllers run at 50 Hz to 10 kHz"),
+        "initial_pose_deg": Range(-30.0, 30.0, "deg", "within any workspace of such platforms"),
     }
 
     def __post_init__(self) -> None:
@@ -206,6 +224,15 @@ class Scenario:
                 "(hours of computing): use a longer step or a shorter run",
             )
         self._check_workspace_reference()
+        if self.initial_pose_deg is not None:
+            for k, axis in enumerate(("psi", "theta", "phi")):
+                lo, hi = self.plant.workspace.bounds_deg(axis)
+                if not lo <= self.initial_pose_deg[k] <= hi:
+                    raise ParameterError(
+                        f"initial_pose_deg[{k}]",
+                        f"{axis} = {self.initial_pose_deg[k]:g} deg is outside the workspace "
+                        f"[{lo:g}, {hi:g}] deg (plant.workspace.{axis}_deg)",
+                    )
 
     def _check_workspace_reference(self) -> None:
         """A reference outside the workspace cannot be tracked: say so at load time."""

@@ -10,7 +10,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from controller.base import D_MODE, MODE_FOUR_LEGS, MODE_HOLD, MODE_LOCKED, MODE_THREE_LEGS
+from controller.base import (
+    D_MODE,
+    MODE_FOUR_LEGS,
+    MODE_HOLD,
+    MODE_LOCKED,
+    MODE_TENSION,
+    MODE_THREE_LEGS,
+)
 from engine.hil_params import BusFault, HilParams
 from engine.scenario import FaultConfig
 from hil import protocol as p
@@ -63,13 +70,20 @@ def test_bus_off_for_a_period(hil_scenario):
     assert mode[-1] == MODE_FOUR_LEGS and err < 0.75 and chamber_min_mpa(r) > 0.5
 
 
-def test_losing_leg_4_on_the_bus_holds_safely(hil_scenario):
+def test_losing_leg_4_on_the_bus_locks_it_and_legs_1_to_3_go_on(hil_scenario):
     sc = hil_scenario
     r, s, mode, err = run(sc, BusFault(kind="silent", node=4, start_s=0.5))
-    assert np.all(mode[cycle(sc, 0.52) :] == MODE_HOLD)
-    assert np.all(r.run.rows.u[cycle(sc, 0.52) :, :3] == 0.0)  # commands of legs 1-3: centred
-    v = r.run.rows.x[-50:, 3:6]
-    assert np.abs(v).max() < 0.02  # the platform came to rest
+    lost = s["lost_at_s"]["4"]
+    # Passive for the watchdog time (legs 1-3 hold yaw by their common
+    # tension), then a locked leg: roll and pitch go on along its constraint.
+    assert np.all(mode[cycle(sc, lost) : cycle(sc, lost + WATCHDOG_S) - 1] == MODE_TENSION)
+    assert np.all(mode[cycle(sc, lost + WATCHDOG_S) + 1 :] == MODE_LOCKED)
+    assert np.any(r.run.rows.u[cycle(sc, 0.6) :, :3] != 0.0)  # legs 1-3 still driven
+    assert chamber_min_mpa(r) > 0.5
+    # Yaw stays where the locked leg holds it (so err, against the scenario's
+    # reference, is large); the platform stays in the workspace.
+    q = np.degrees(np.abs(r.run.rows.x[:, :3])).max(axis=0)
+    assert np.all(q < [3.0, 3.0, 5.0]), q
 
 
 def test_babbling_node_starves_the_bus_and_the_controller_holds(hil_scenario):
