@@ -22,6 +22,7 @@ from typing import Any
 
 from engine.log_encoding import load_kernel
 from engine.mcap_log import LogBlock, RunLogWriter
+from engine.scene import SceneSpec
 
 
 class LogWriterError(RuntimeError):
@@ -52,6 +53,8 @@ def _serve(
                 writer.add_metadata(item[1], item[2])
             elif kind == "channel":
                 writer.add_channel(item[1], item[2])
+            elif kind == "scene":
+                writer.add_scene(item[1])
             elif kind == "msgs":
                 for topic, t, msg in item[1]:
                     writer.write(topic, t, msg)
@@ -78,8 +81,8 @@ def _serve(
 
 
 class BackgroundRunLog:
-    """Same interface as RunLogWriter (add_metadata, add_channel, write_block,
-    write_messages, close); the work happens in a forked process."""
+    """Same interface as RunLogWriter (add_metadata, add_channel, add_scene,
+    write_block, write_messages, close); the work happens in a forked process."""
 
     def __init__(self, path: str | Path, chunk_size: int = 32768) -> None:
         self.path = Path(path)
@@ -122,6 +125,10 @@ class BackgroundRunLog:
 
     def add_channel(self, topic: str, schema: dict[str, Any]) -> None:
         self._send(("channel", topic, schema))
+
+    def add_scene(self, spec: SceneSpec) -> None:
+        """The 3D scene's channels (RunLogWriter.add_scene), built in the writer."""
+        self._send(("scene", spec))
 
     def write_block(
         self, block: LogBlock, extra: list[tuple[str, float, dict[str, Any]]] | None = None

@@ -8,6 +8,7 @@ that :func:`read_run` still reads up to its last complete chunk.
 
 from __future__ import annotations
 
+import heapq
 import json
 import os
 import struct
@@ -27,6 +28,7 @@ from numpy.typing import NDArray
 
 from engine.log_encoding import Channels, Template, encode_block, make_template, signature_of
 from engine.mcap_writer import ChunkedMcapWriter, message_record
+from engine.scene import SCENE_CHANNELS, Scene, SceneSpec
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -132,8 +134,10 @@ class RunLogWriter:
         self._writer = ChunkedMcapWriter(self._fh, chunk_size=chunk_size, compression="lz4")
         self._writer.start(profile="", library="hvsc")
         self._ids: dict[str, int] = {}
+        self._schema_ids: list[tuple[dict[str, Any], int]] = []
         self._seq: dict[int, int] = {}
         self._template: Template | None = None
+        self._scene: Scene | None = None
         # log_time is absolute (ns since the epoch): the wall-clock start of the
         # run plus the simulation time each message also carries in "t".
         self.epoch_ns = time.time_ns() if epoch_ns is None else epoch_ns
@@ -148,12 +152,23 @@ class RunLogWriter:
             self.add_channel(topic, json_schema(topic))
         self._closed = False
 
-    def add_channel(self, topic: str, schema: dict[str, Any]) -> int:
+    def add_channel(self, topic: str, schema: dict[str, Any], name: str | None = None) -> int:
+        """A JSON channel; its schema is named ``name`` (default: from the topic)."""
+        if name is None:
+            name = topic.strip("/").replace("/", ".")
+        known = {id(s): sid for s, sid in self._schema_ids}
+        if id(schema) in known:  # one schema record for channels that share it
+            sid = known[id(schema)]
+            cid = self._writer.register_channel(topic=topic, message_encoding="json",
+                                                schema_id=sid)  # fmt: skip
+            self._ids[topic] = cid
+            return cid
         sid = self._writer.register_schema(
-            name=topic.strip("/").replace("/", "."),
+            name=name,
             encoding="jsonschema",
             data=json.dumps(schema).encode(),
         )
+        self._schema_ids.append((schema, sid))
         cid = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
         self._ids[topic] = cid
         return cid
@@ -161,6 +176,13 @@ class RunLogWriter:
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._writer.add_metadata(name, data)
         self._fh.flush()
+
+    def add_scene(self, spec: SceneSpec) -> None:
+        """Register the 3D scene's channels (engine.scene); from now on every
+        block's rows also give its decimated scene messages."""
+        for topic, schema in SCENE_CHANNELS.items():
+            self.add_channel(topic, schema, schema["title"])
+        self._scene = Scene(spec)
 
     def write_messages(self, msgs: list[tuple[str, float, dict[str, Any]]]) -> None:
         for topic, t, msg in msgs:
@@ -203,6 +225,9 @@ class RunLogWriter:
         """
         channels = channels_of_rows(b)
         extra = extra or []
+        if self._scene is not None:
+            scene = self._scene.messages_of_block(self.epoch_ns, b)
+            extra = list(heapq.merge(extra, scene, key=lambda m: m[1]))
         if any(topic in channels for topic, _, _ in extra):
             self._write_in_segments(channels, b.t, extra)
         else:
@@ -297,6 +322,9 @@ class RunLog:
     truncated: bool = False
     message_count: int = 0
     notes: list[str] = field(default_factory=list)
+    scene: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    """Messages of channels with a Foxglove well-known schema (engine.scene),
+    per topic, as decoded JSON objects in log order."""
 
     def field(self, topic: str, name: str) -> np.ndarray:
         try:
@@ -389,6 +417,7 @@ def read_run(path: str | Path) -> RunLog:
     topics: dict[int, str] = {}
     schemas: dict[int, dict[str, Any]] = {}
     rows: dict[str, list[dict[str, Any]]] = {}
+    scene: dict[str, list[dict[str, Any]]] = {}
     metadata: dict[str, dict[str, str]] = {}
     channel_schema: dict[str, dict[str, Any]] = {}
     truncated = False
@@ -402,12 +431,15 @@ def read_run(path: str | Path) -> RunLog:
                 elif isinstance(rec, Channel):
                     topics[rec.id] = rec.topic
                     channel_schema[rec.topic] = schemas.get(rec.schema_id, {})
-                    rows.setdefault(rec.topic, [])
+                    if str(channel_schema[rec.topic].get("title", "")).startswith("foxglove."):
+                        scene.setdefault(rec.topic, [])
+                    else:
+                        rows.setdefault(rec.topic, [])
                 elif isinstance(rec, Message):
                     topic = topics.get(rec.channel_id)
                     if topic is None:
                         continue
-                    rows[topic].append(orjson.loads(rec.data))
+                    (scene[topic] if topic in scene else rows[topic]).append(orjson.loads(rec.data))
                     count += 1
                 elif isinstance(rec, Metadata):
                     metadata[rec.name] = dict(rec.metadata)
@@ -426,7 +458,7 @@ def read_run(path: str | Path) -> RunLog:
         channels[topic] = {k: np.array([m[k] for m in msgs]) for k in msgs[0]}
     if truncated:
         _trim_to_common_time(channels)
-    return RunLog(p, channels, metadata, channel_schema, truncated, count, notes)
+    return RunLog(p, channels, metadata, channel_schema, truncated, count, notes, scene)
 
 
 def _trim_to_common_time(channels: dict[str, dict[str, np.ndarray]]) -> None:

@@ -13,6 +13,7 @@ from typing import Any
 from engine.log_process import BackgroundRunLog, LogWriterError
 from engine.mcap_log import LogFormatError, read_run
 from engine.scenario import default_scenario_path, load_scenario
+from engine.scene import SceneSpec
 from engine.signals import RunStopped
 from hvsc.outputs import controller_choice, out_folder, prepare_out, write_text_atomic
 from hvsc.report import write_report
@@ -200,6 +201,7 @@ def run_hil(args: argparse.Namespace) -> int:
         for name, data in run_metadata(plan.scenario, plan.source, controller).items():
             log.add_metadata(name, data)
         log.add_metadata("hil", {"bus": args.bus, "mode": args.mode, "rate_hz": str(plan.rate_hz)})
+        log.add_scene(SceneSpec.from_scenario(plan.scenario))
         res = _run_on_bus(args, plan, log, out)
         if res.error is None:
             res.summary["candump_frames"] = write_candump(

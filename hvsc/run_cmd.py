@@ -14,6 +14,7 @@ from engine.log_process import BackgroundRunLog, LogWriterError
 from engine.mcap_log import LogFormatError, read_run, recover_run
 from engine.metrics import AXES
 from engine.scenario import Scenario, default_scenario_path, load_scenario
+from engine.scene import SceneSpec
 from engine.signals import RunStopped
 from hvsc import __version__
 from hvsc.outputs import controller_choice, out_folder, prepare_out
@@ -94,6 +95,7 @@ def execute(
     try:
         for name, data in run_metadata(scenario, source, controller).items():
             log.add_metadata(name, data)
+        log.add_scene(SceneSpec.from_scenario(scenario))
         run_closed_loop(
             scenario,
             controller,
