@@ -25,20 +25,83 @@ FRAMES_SCHEMA = {
 }
 
 
+BUS_TOPIC = "/can/bus"
+FUNCTIONS = ("nmt", "sync", "emcy", "tpdo", "rpdo", "sdo", "heartbeat", "other")
+"""CANopen function of a frame by its COB-ID (CiA 301 pre-defined connection set)."""
+FATES = ("ok", "dropped", "corrupted", "delayed", "other")
+BUS_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "can.bus",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number", "description": "end of the interval, s"},
+        "interval_s": {"type": "number", "description": "length of the interval, s"},
+        "load_pct": {"type": "number", "description": "bus time of the frames on the wire, %"},
+        "frames": {"type": "integer", "description": "frames recorded in the interval"},
+        **{f"{k}_frames": {"type": "integer", "description": f"{k} frames (by COB-ID)"}
+           for k in FUNCTIONS},
+        **{f"{k}_fate": {"type": "integer", "description": f"frames whose fate was {k}"}
+           for k in FATES},
+    },
+    "required": ["t", "interval_s", "load_pct", "frames"],
+}  # fmt: skip
+
+
+def function_of(cob_id: int) -> str:
+    """The CANopen function (FUNCTIONS) of an 11-bit COB-ID."""
+    code, node = cob_id >> 7, cob_id & 0x7F
+    if cob_id == 0:
+        return "nmt"
+    if code == 1:
+        return "sync" if node == 0 else "emcy"
+    if code in (3, 5, 7, 9):
+        return "tpdo"
+    if code in (4, 6, 8, 10):
+        return "rpdo"
+    if code in (11, 12):
+        return "sdo"
+    return "heartbeat" if code == 14 else "other"
+
+
+def bus_message(recs: list[FrameRecord], t0: float, t1: float) -> dict[str, Any]:
+    """The bus in [t0, t1): its load (bus time of the frames on the wire
+    over the interval) and the frames by CANopen function and by fate."""
+    span = max(t1 - t0, 1e-12)
+    busy = sum(r.t_end - r.t_start for r in recs if r.on_wire)
+    msg: dict[str, Any] = {"t": t1, "interval_s": span, "load_pct": 100.0 * busy / span,
+                           "frames": len(recs)}  # fmt: skip
+    msg.update({f"{k}_frames": 0 for k in FUNCTIONS})
+    msg.update({f"{k}_fate": 0 for k in FATES})
+    for r in recs:
+        msg[f"{'other' if r.extended else function_of(r.cob_id)}_frames"] += 1
+        fate = r.fate if r.fate in FATES else "other"
+        msg[f"{fate}_fate"] += 1
+    return msg
+
+
 class FrameLog:
-    """Wraps a run log: after each block, the frames recorded since go to /can/frames."""
+    """Wraps a run log: after each block, the frames recorded since go to
+    /can/frames, and the bus over the block to /can/bus."""
 
     def __init__(self, log: Any, records: list[FrameRecord]) -> None:
         self.log = log
         self.records = records
         self.sent = 0
         log.add_channel(FRAMES_TOPIC, FRAMES_SCHEMA)
+        log.add_channel(BUS_TOPIC, BUS_SCHEMA)
 
     def write_block(self, block: Any) -> None:
         """The block's rows with the frames recorded since, in time order."""
         recs = sorted(self.records[self.sent :], key=lambda r: r.t_end)
         self.sent += len(recs)
-        self.log.write_block(block, [(FRAMES_TOPIC, r.t_end, frame_message(r)) for r in recs])
+        msgs = [(FRAMES_TOPIC, r.t_end, frame_message(r)) for r in recs]
+        if len(block.t):
+            period = float(block.t[1] - block.t[0]) if len(block.t) > 1 else 0.0
+            t0, t1 = float(block.t[0]), float(block.t[-1]) + period
+            inside = [r for r in recs if t0 <= r.t_end < t1]
+            msgs.append((BUS_TOPIC, t1, bus_message(inside, t0, t1)))
+            msgs.sort(key=lambda m: m[1])  # stable: the file stays in time order
+        self.log.write_block(block, msgs)
 
     def flush_frames(self) -> None:
         recs = self.records[self.sent :]
