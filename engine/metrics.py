@@ -69,8 +69,9 @@ def compute_metrics(log: RunLog) -> dict[str, Any]:
     out: dict[str, Any] = {
         "controller": log.metadata.get("run", {}).get("controller", "?"),
         "log": {
-            "path": str(log.path), "truncated": log.truncated, "cycles": int(n),
+            "path": str(log.path), "cycles": int(n),
             "duration_s": float(t[-1] - t[0]) if n else 0.0,
+            **_coverage(t, sc.get("duration_s"), log.truncated),
             "messages": log.message_count, "notes": log.notes,
         },
     }  # fmt: skip
@@ -104,6 +105,25 @@ def compute_metrics(log: RunLog) -> dict[str, Any]:
     if sc.get("fault", {}).get("leg"):
         out["fault"] = _fault(sc["fault"])
     return out
+
+
+def _coverage(t: np.ndarray, scenario_s: Any, file_cut: bool) -> dict[str, Any]:
+    """How much of the scenario the log holds. ``truncated`` is true when the
+    log ends before the scenario does (a run stopped by a signal or a
+    diverged plant, whose log was finished cleanly) or the file itself was
+    cut (``file_cut``: read up to its last complete chunk; after
+    ``--recover`` the file is whole again but still short)."""
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    logged = float(t[-1] - t[0]) + dt if len(t) else 0.0
+    if not isinstance(scenario_s, int | float) or scenario_s <= 0:
+        return {"truncated": file_cut, "file_cut": file_cut, "scenario_duration_s": None,
+                "logged_s": logged, "coverage_pct": None}  # fmt: skip
+    complete = logged >= float(scenario_s) - 0.5 * dt
+    return {
+        "truncated": file_cut or not complete, "file_cut": file_cut,
+        "scenario_duration_s": float(scenario_s), "logged_s": logged,
+        "coverage_pct": min(100.0, 100.0 * logged / float(scenario_s)),
+    }  # fmt: skip
 
 
 def _fault(fault: dict[str, Any]) -> dict[str, Any]:

@@ -86,14 +86,17 @@ def run(args: argparse.Namespace) -> int:
         "A": sys.A.tolist(),
         "B": sys.B.tolist(),
     }
+    result["open_loop"] = open_loop(sys.A)
     write_text_atomic(out / "linearization.json", json.dumps(result, indent=2) + "\n")
     span = f"{f_plat.min():.1f}-{f_plat.max():.1f}" if len(f_plat) else ""
     marks = {f"platform modes {span} Hz ({k + 1})": float(f) for k, f in enumerate(f_plat)}
     spool = [p for p in result["poles"] if p["dominant_states"] == "spool"]
     if spool:
         marks[f"spool {spool[0]['frequency_hz']:.0f} Hz"] = float(spool[0]["frequency_hz"])
-    pngs = write_bode(sys, axis_input_directions(model, q), out, marks)
+    pngs = write_bode(sys, axis_input_directions(model, q), out, marks,
+                      result["open_loop"]["summary"])  # fmt: skip
     print(f"operating pose {tuple(args.pose)} deg; {sys.nstates} states")
+    print(result["open_loop"]["summary"])
     print("platform modes (linearised):  " + ", ".join(
         f"{f:.2f} Hz (zeta {z:.3f})" for f, z in zip(f_plat, z_plat, strict=True)))  # fmt: skip
     print("platform modes (closed form): " + ", ".join(
@@ -108,11 +111,44 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+ANGLES = ("psi", "theta", "phi")
+
+
+def open_loop(a: np.ndarray, rel_zero: float = 1e-9) -> dict[str, Any]:
+    """The open-loop plant's poles that need the controller: the unstable
+    ones (real part > 0) and the integrators (|s| below ``rel_zero`` of the
+    fastest pole: numerically zero), each with the angle its eigenvector
+    moves most (states 0-2 are psi, theta, phi)."""
+    w, v = np.linalg.eig(a)
+    zero = rel_zero * float(np.abs(w).max())
+    found: dict[str, list[dict[str, Any]]] = {"unstable": [], "integrators": []}
+    for k in np.argsort(-w.real):
+        if abs(w[k]) <= zero:
+            kind = "integrators"
+        elif w[k].real > zero:
+            kind = "unstable"
+        else:
+            continue
+        axis = ANGLES[int(np.argmax(np.abs(v[:3, k])))]
+        found[kind].append({"pole_rad_s": [float(w[k].real), float(w[k].imag)], "axis": axis})
+    un, integ = found["unstable"], found["integrators"]
+    summary = (
+        f"open loop (valves centred): {len(un)} unstable pole(s)"
+        + (f" at +{un[0]['pole_rad_s'][0]:.3g} rad/s ({', '.join(u['axis'] for u in un)}: "
+           "gravity, the centre of mass above O)" if un else "")
+        + f" and {len(integ)} integrator(s)"
+        + (f" ({', '.join(i['axis'] for i in integ)}: no restoring torque)" if integ else "")
+        + "; the controller must stabilise them"
+    )  # fmt: skip
+    return {**found, "summary": summary}
+
+
 def write_bode(
     sys: control.StateSpace,
     directions: np.ndarray,
     out: Path,
     marks: dict[str, float] | None = None,
+    stability: str = "",
 ) -> list[Path]:
     """bode_<axis>.png: magnitude and phase from an axis valve command to its
     own angle; bode_map.png: the full 3 x 3 magnitude map (axis command j to
@@ -151,7 +187,8 @@ def write_bode(
         mark(ax_m, True)
         mark(ax_p, False)
         pattern = ", ".join(f"{v:+.2f}" for v in directions[k])
-        ax_m.set_title(f"valve command (legs 1-4: {pattern}) to {name}")
+        ax_m.set_title(f"valve command (legs 1-4: {pattern}) to {name}"
+                       + (f"\n{stability}" if stability else ""), fontsize=9)  # fmt: skip
         path = out / f"bode_{name}.png"
         save_png(fig, path)
         paths.append(path)
@@ -175,6 +212,7 @@ def write_bode(
                 ax.set_ylabel(f"to {names[i]} [dB re 1 rad]")
     fig.suptitle(
         "Axis command to angle, all pairs (diagonal: the axis itself; off-diagonal: coupling)"
+        + (f"\n{stability}" if stability else "")
     )
     path = out / "bode_map.png"
     save_png(fig, path)

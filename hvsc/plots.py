@@ -83,29 +83,50 @@ def _fail_safe(fault: dict[str, Any]) -> str:
     return DEFAULT_FAIL_SAFE.get(int(fault["leg"]), "float") if valve == "default" else valve
 
 
-def _merged(events: list[Event], within_s: float = 0.01) -> list[Event]:
-    """Events at (nearly) the same time under one label, so that labels do not overlap."""
+def _merged(events: list[Event], within_s: float) -> list[Event]:
+    """Events closer than ``within_s`` under one label (the first, and how
+    many more), so that labels neither overlap nor grow longer than a panel."""
     out: list[Event] = []
+    more: list[int] = []
     for e in events:
         if out and e.t - out[-1].t <= within_s:
-            out[-1] = Event(out[-1].t, out[-1].kind, f"{out[-1].label}; {e.label}")
+            more[-1] += 1
         else:
             out.append(e)
-    return out
+            more.append(0)
+    return [Event(e.t, e.kind, e.label + (f" (+{m} more)" if m else ""))
+            for e, m in zip(out, more, strict=True)]  # fmt: skip
 
 
 def vline(ax: Any, x: float, label: str = "", colour: str = "k", fontsize: int = 8) -> None:
-    """A dotted vertical line at x with its label written upwards along it."""
+    """A dotted vertical line at x with its label written downwards from the
+    top inside the axes, clipped to them and left out of the layout (a long
+    label must not shrink the panels: constrained layout would collapse them)."""
     ax.axvline(x, color=colour, lw=0.9, ls=":", zorder=0)
     if label:
-        ax.annotate(label, (x, 1.0), xycoords=("data", "axes fraction"), rotation=90,
-                    va="top", ha="right", fontsize=fontsize, color=colour)  # fmt: skip
+        text = ax.annotate(label, (x, 0.98), xycoords=("data", "axes fraction"), rotation=90,
+                           va="top", ha="right", fontsize=fontsize, color=colour,
+                           annotation_clip=False, clip_on=True)  # fmt: skip
+        text.set_in_layout(False)
+
+
+def label_spacing(ax: Any, fontsize: float) -> float:
+    """The smallest distance in x data units between two upright labels of
+    ``fontsize`` points that keeps them apart (1.5 line heights)."""
+    fig = ax.get_figure()
+    width_in = fig.get_figwidth() * ax.get_position().width
+    lo, hi = ax.get_xlim()
+    return abs(hi - lo) * 1.5 * fontsize / 72.0 / max(width_in, 1e-6)
 
 
 def mark_events(axes: Any, events: list[Event], label_top: bool = True) -> None:
-    """Vertical lines at the events on every axis; labels on the first."""
+    """Vertical lines at the events on every axis; labels on the first, where
+    events too close to label apart share one."""
     axs = list(np.atleast_1d(axes).ravel())
-    for e in _merged(events)[:40]:  # a flapping drive would bury the plot
+    if not events:
+        return
+    within = label_spacing(axs[0], 7)
+    for e in _merged(events, within)[:40]:  # a flapping drive would bury the plot
         colour = EVENT_COLOURS.get(e.kind, "grey")
         for k, ax in enumerate(axs):
             vline(ax, e.t, e.label if label_top and k == 0 else "", colour, fontsize=7)
@@ -131,11 +152,15 @@ def figure(rows: int, height: float = 2.2, width: float = 9.0) -> tuple[Any, Any
     )
 
 
-def finish(fig: Any, axs: Any, title: str, path: Path, xlabel: str = "time [s]") -> Path:
+def finish(fig: Any, axs: Any, title: str, path: Path | None, xlabel: str = "time [s]") -> Any:
+    """Title, x label and grid; saved to ``path`` (returned) and closed, or
+    with ``path`` None the figure itself returned (for notebooks)."""
     axs = np.atleast_1d(axs).ravel()
     axs[0].set_title(title)
     axs[-1].set_xlabel(xlabel)
     for ax in axs:
         ax.grid(alpha=0.3)
+    if path is None:
+        return fig
     save_png(fig, path, dpi=100)
     return path

@@ -201,7 +201,28 @@ def targets(m: dict[str, Any]) -> list[list[str]]:
     if pmin is not None:
         ok = pmin >= MIN_PRESSURE_TARGET_PA / 1e6
         rows.append(["no chamber below 0.5 MPa", f"{pmin:.3f} MPa", "yes" if ok else "no"])
+    lg = m.get("log", {})
+    if lg.get("truncated"):  # a short log meets a target only on the part it holds
+        only = f"yes, on the first {lg.get('logged_s', 0.0):.3f} s only"
+        rows = [[r[0], r[1], only if r[2] == "yes" else r[2]] for r in rows]
+        rows.insert(0, ["the whole scenario logged", coverage_text(lg), "no"])
     return [["target", "value", "met"], *rows]
+
+
+def coverage_text(lg: dict[str, Any]) -> str:
+    """``7.000 of 60.000 s (11.7 %)``: how much of the scenario the log holds."""
+    if lg.get("scenario_duration_s") is None:
+        return f"{lg.get('logged_s', 0.0):.3f} s (scenario duration unknown)"
+    return (f"{lg['logged_s']:.3f} of {lg['scenario_duration_s']:.3f} s "
+            f"({lg['coverage_pct']:.1f} %)")  # fmt: skip
+
+
+def short_log_note(lg: dict[str, Any]) -> str:
+    """The report's warning for a log that does not hold the whole scenario."""
+    how = ("the file was cut; read up to its last complete chunk" if lg.get("file_cut")
+           else "the run was stopped or diverged")  # fmt: skip
+    return (f"The log ends early ({how}): it holds {coverage_text(lg)} of the scenario; "
+            "the metrics and targets cover that part only.")  # fmt: skip
 
 
 def comparison(labels: list[str], ms: list[dict[str, Any]]) -> list[list[str]]:
@@ -255,8 +276,8 @@ def write_report(logs: list[RunLog], out: Path) -> dict[str, Any]:
             f"<h2>{html.escape(head[3:])}</h2>",
             f"<p>log <code>{html.escape(str(log.path))}</code>, {html.escape(facts)}</p>",
         ]
-        if log.truncated:
-            note = "The log ends early (run interrupted): metrics cover the part that was written."
+        if m["log"].get("truncated"):
+            note = short_log_note(m["log"])
             md += [f"> {note}", ""]
             body.append(f"<p><b>{note}</b></p>")
         tg = targets(m)

@@ -1,7 +1,8 @@
 """The plots of one run, and the overlays of several, from their logs.
 
 Each plot function takes the log, the run's events and the output path and
-returns the path written (or None when the log lacks the channels).
+returns the path written (or None when the log lacks the channels); with
+the path None it returns the matplotlib figure instead (the Python API).
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ def _angles(log: RunLog) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     return st["t"][:n], np.degrees(st["q"][:n]), np.degrees(rf["q_d"][:n])
 
 
-def tracking(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path | None:
+def tracking(log: RunLog, ev: list[Event], path: Path | None, m: dict[str, Any]) -> Any:
     """Per axis: reference and response, and the error on a second axis."""
     a = _angles(log)
     if a is None:
@@ -63,7 +64,7 @@ def tracking(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Pat
     return finish(fig, axs[:, 0], "Tracking (error on the right axis)", path)
 
 
-def error(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path | None:
+def error(log: RunLog, ev: list[Event], path: Path | None, m: dict[str, Any]) -> Any:
     """Tracking error per axis with the RMS target band (RMS_TARGET_PCT of amplitude)."""
     a = _angles(log)
     if a is None:
@@ -85,7 +86,7 @@ def error(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path |
     return finish(fig, axs[:, 0], "Tracking error q - q_d", path)
 
 
-def forces(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path | None:
+def forces(log: RunLog, ev: list[Event], path: Path | None, m: dict[str, Any]) -> Any:
     """Desired and measured leg forces, and the force-loop error."""
     f = log.channels.get("/allocation/forces", {})
     if not f:
@@ -112,7 +113,7 @@ def forces(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path 
     return finish(fig, axs[:, 0], "Leg forces: allocation and force loop", path)
 
 
-def pressures(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path | None:
+def pressures(log: RunLog, ev: list[Event], path: Path | None, m: dict[str, Any]) -> Any:
     cyl = scenario_of(log).get("plant", {}).get("cylinder", {})
     fig, axs = figure(4, 1.9)
     drawn = False
@@ -135,7 +136,7 @@ def pressures(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Pa
     return finish(fig, axs[:, 0], "Chamber pressures", path)
 
 
-def sliding_surface(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path | None:
+def sliding_surface(log: RunLog, ev: list[Event], path: Path | None, m: dict[str, Any]) -> Any:
     s = log.channels.get("/controller/sliding_surface", {})
     if not s:
         return None
@@ -150,10 +151,31 @@ def sliding_surface(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any])
             ax.legend(loc="upper right", fontsize=8)
         ax.set_ylabel(f"s {AXES[i]} [rad/s]")
     mark_events(axs[:, 0], ev)
-    return finish(fig, axs[:, 0], "Sliding variable s = edot + Lambda e", path)
+    return finish(fig, axs[:, 0], surface_title(gains.get("gains", {})), path)
 
 
-def valves(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path | None:
+def surface_title(gains: dict[str, Any]) -> str:
+    """The sliding variable's definition with the run's slopes: the VSC's
+    surface is integral (Lambda_I int e, its integral clamped)."""
+    lam, lam_i = gains.get("lambda_per_s"), gains.get("integral_per_s2")
+    if lam_i is None:
+        return "Sliding variable s = edot + Lambda e" + (
+            f" (Lambda = {_vec(lam)} 1/s)" if lam else ""
+        )
+    clamp = gains.get("integral_limit_rad_s")
+    return (
+        "Sliding variable s = edot + Lambda e + Lambda_I int e\n"
+        f"(Lambda = {_vec(lam)} 1/s, Lambda_I = {_vec(lam_i)} 1/s^2"
+        + (f", |int e| <= {clamp:g} rad s" if clamp is not None else "")
+        + ")"
+    )
+
+
+def _vec(v: Any) -> str:
+    return ", ".join(f"{x:g}" for x in np.atleast_1d(v))
+
+
+def valves(log: RunLog, ev: list[Event], path: Path | None, m: dict[str, Any]) -> Any:
     """Valve command and spool position per leg."""
     fig, axs = figure(4, 1.7)
     drawn = False
@@ -174,7 +196,7 @@ def valves(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path 
     return finish(fig, axs[:, 0], "Valve commands and spool positions", path)
 
 
-def structure(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path | None:
+def structure(log: RunLog, ev: list[Event], path: Path | None, m: dict[str, Any]) -> Any:
     """Structure mode and each drive's health as a timeline."""
     s = log.channels.get("/controller/sliding_surface", {})
     if not s or "mode" not in s:
@@ -198,7 +220,7 @@ def structure(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Pa
     return finish(fig, axs[:, 0], "Structure mode and drive health", path)
 
 
-def cycle_time(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path | None:
+def cycle_time(log: RunLog, ev: list[Event], path: Path | None, m: dict[str, Any]) -> Any:
     import matplotlib.pyplot as plt
 
     s = log.channels.get("/controller/sliding_surface", {})
@@ -219,7 +241,7 @@ def cycle_time(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> P
     return finish(fig, np.array([ax]), "Controller cycle time", path, "controller cycle time [us]")
 
 
-RUN_PLOTS: dict[str, Callable[[RunLog, list[Event], Path, dict[str, Any]], Path | None]] = {
+RUN_PLOTS: dict[str, Callable[[RunLog, list[Event], Path | None, dict[str, Any]], Any]] = {
     "tracking": tracking,
     "error": error,
     "forces": forces,
@@ -245,7 +267,7 @@ def _frames(log: RunLog) -> dict[str, np.ndarray]:
     return log.channels.get("/can/frames", {})
 
 
-def bus_load(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path | None:
+def bus_load(log: RunLog, ev: list[Event], path: Path | None, m: dict[str, Any]) -> Any:
     """Bus load over time in 20 ms windows, from the frames on the wire."""
     import matplotlib.pyplot as plt
 
@@ -274,24 +296,42 @@ def bus_load(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Pat
     return finish(fig, np.array([ax]), "CAN bus load (20 ms windows, worst-case stuffing)", path)
 
 
-def latency(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path | None:
-    """SYNC-to-last-TPDO latency per cycle."""
-    import matplotlib.pyplot as plt
-
+def sync_to_tpdo_us(log: RunLog) -> np.ndarray:
+    """Per cycle, the time from the cycle's SYNC being issued to the last
+    drive TPDO of that cycle received (us, 0.1 us resolution), as hil.json
+    measures it. Lockstep logs stamp a frame at its end on the simulated
+    wire, so the reference is the cycle's start (the row whose time is the
+    last at or before the SYNC frame), not the SYNC frame's own end (which
+    would leave out the SYNC's ~50 us on the wire); real-time logs stamp
+    frames when sent or received and the SYNC is its own reference."""
     fr = _frames(log)
     if not fr:
-        return None
+        return np.zeros(0)
     t, cid = fr["t"], fr["id"].astype(int)
     base = cid & 0x780
     syncs = t[(cid == 0x080) & (t >= 0)]
     tpdo = t[((base == 0x180) | (base == 0x280)) & (cid & 0x7F >= 1) & (cid & 0x7F <= 4)]
     if syncs.size < 2 or tpdo.size == 0:
-        return None
+        return np.zeros(0)
+    issued = syncs
+    rows = log.channels.get("/platform/state", {}).get("t")
+    if log.metadata.get("hil", {}).get("mode") == "lockstep" and rows is not None and len(rows):
+        at = np.searchsorted(rows, syncs + 1e-12, side="right") - 1
+        issued = np.where(at >= 0, rows[np.maximum(at, 0)], syncs)
     k = np.searchsorted(syncs, tpdo, side="right") - 1
     ok = k >= 0
     lat = np.zeros(syncs.size)
-    np.maximum.at(lat, k[ok], tpdo[ok] - syncs[k[ok]])
-    lat = np.round(lat[lat > 0] * 1e6, 1)  # 0.1 us: below that it is float noise
+    np.maximum.at(lat, k[ok], tpdo[ok] - issued[k[ok]])
+    got = np.zeros(syncs.size, bool)
+    got[k[ok]] = True
+    return np.round(lat[got] * 1e6, 1)  # 0.1 us: below that it is float noise
+
+
+def latency(log: RunLog, ev: list[Event], path: Path | None, m: dict[str, Any]) -> Any:
+    """SYNC-to-last-TPDO latency per cycle (see :func:`sync_to_tpdo_us`)."""
+    import matplotlib.pyplot as plt
+
+    lat = sync_to_tpdo_us(log)
     if lat.size == 0:
         return None
     fig, ax = plt.subplots(figsize=(9, 3.2), constrained_layout=True)
@@ -304,10 +344,11 @@ def latency(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path
     ):
         vline(ax, v, f"{name} {v:.0f} us")
     ax.set_ylabel("cycles")
-    return finish(fig, np.array([ax]), "SYNC-to-TPDO latency", path, "SYNC to last TPDO [us]")
+    return finish(fig, np.array([ax]), "SYNC-to-TPDO latency (from the SYNC's issue, as hil.json)",
+                  path, "SYNC issued to last TPDO received [us]")  # fmt: skip
 
 
-def frame_classes(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -> Path | None:
+def frame_classes(log: RunLog, ev: list[Event], path: Path | None, m: dict[str, Any]) -> Any:
     """Frames the master received, by class (from the run's HIL summary)."""
     import matplotlib.pyplot as plt
 
@@ -319,19 +360,15 @@ def frame_classes(log: RunLog, ev: list[Event], path: Path, m: dict[str, Any]) -
     if not classes:
         return None
     fig, ax = plt.subplots(figsize=(9, 3.2), constrained_layout=True)
-    names, counts = list(classes), [classes[k] for k in classes]
-    bars = ax.bar(
-        names, np.maximum(counts, 0.8), color=["tab:green"] + ["tab:red"] * (len(names) - 1)
-    )
-    for b, c in zip(bars, counts, strict=True):
-        ax.annotate(
-            str(c),
-            (b.get_x() + b.get_width() / 2, b.get_height()),
-            ha="center",
-            va="bottom",
-            fontsize=8,
-        )
+    names, counts = list(classes), [int(classes[k]) for k in classes]
+    # a log axis has no zero: a class with no frames gets no bar, only its "0"
+    heights = [c if c > 0 else np.nan for c in counts]
+    bars = ax.bar(names, heights, color=["tab:green"] + ["tab:red"] * (len(names) - 1))
     ax.set_yscale("log")
+    ax.set_ylim(0.5, max(max(counts), 1) * 3.0)
+    for b, c in zip(bars, counts, strict=True):
+        ax.annotate(str(c), (b.get_x() + b.get_width() / 2, c if c > 0 else 0.5),
+                    ha="center", va="bottom", fontsize=8)  # fmt: skip
     ax.set_ylabel("frames")
     return finish(fig, np.array([ax]), "Frames received by the master, by class", path, "class")
 

@@ -4,6 +4,7 @@ problem and a defined exit status, and no run loses its log."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -127,6 +128,11 @@ def test_sigint_and_sigterm_finish_the_log_and_write_the_report(tmp_path, sig, s
     assert (out / "report.html").exists() and (out / "metrics.json").exists()
     n = run.channels["/platform/state"]["t"].size
     assert 100 < n < 120_000  # what was logged, not the whole run
+    # and the report says so: not "truncated": false with its targets met
+    lg = json.loads((out / "metrics.json").read_text())["log"]
+    assert lg["truncated"] and not lg["file_cut"] and lg["scenario_duration_s"] == 120.0
+    assert lg["coverage_pct"] == pytest.approx(100 * n * 1e-3 / 120.0, rel=1e-6)
+    assert "ends early" in (out / "report.md").read_text()
 
 
 @pytest.mark.slow

@@ -47,3 +47,22 @@ def test_every_pole_is_explained_and_the_map_is_three_by_three(tmp_path):
     for p in poles:  # a pole in the right half plane is the gravity mode, and only that
         assert (p["real"] > 0) == p["what"].startswith("unstable gravity mode")
     assert (tmp_path / "bode_map.png").exists()
+
+
+def test_the_open_loop_plant_has_two_unstable_gravity_poles_and_an_integrator(tmp_path, capsys):
+    """With the centre of mass above O (the default) roll and pitch are an
+    inverted pendulum (one positive real pole each) and yaw, with no
+    restoring torque, an integrator; the evidence that gravity is the cause:
+    with the centre of mass at O the unstable poles are gone."""
+    assert main(["linearize", "--out", str(tmp_path / "a")]) == 0
+    ol = json.loads((tmp_path / "a" / "linearization.json").read_text())["open_loop"]
+    assert sorted(u["axis"] for u in ol["unstable"]) == ["psi", "theta"]
+    assert [i["axis"] for i in ol["integrators"]] == ["phi"]
+    assert all(u["pole_rad_s"][0] > 0 and u["pole_rad_s"][1] == 0 for u in ol["unstable"])
+    printed = capsys.readouterr().out
+    assert "2 unstable pole(s)" in printed and "1 integrator(s) (phi" in printed
+    cfg = tmp_path / "centred.toml"
+    cfg.write_text("[payload]\ncom_m = [0.0, 0.0, 0.0]\n")
+    assert main(["linearize", "--config", str(cfg), "--out", str(tmp_path / "b")]) == 0
+    centred = json.loads((tmp_path / "b" / "linearization.json").read_text())["open_loop"]
+    assert centred["unstable"] == []

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import base64
 import io
+import itertools
+import json
 import shutil
 import subprocess
 from html.parser import HTMLParser
@@ -13,6 +15,8 @@ from html.parser import HTMLParser
 import matplotlib.image as mpimg
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from engine.mcap_log import read_run
 from hvsc.cli import main
@@ -101,6 +105,125 @@ def test_html_is_self_contained_images_decode_tables_hold_their_rows(fault_run):
     targets = by_head["target"]
     assert any(r[1].endswith(" %") for r in targets[1:])
     assert "`" not in "".join(page.text)  # no Markdown leaking into the page
+
+
+def test_a_short_log_says_how_much_of_the_scenario_it_holds(fault_run, tmp_path):
+    """A log cut at 60 % and recovered is a whole file again but holds only
+    part of the 2 s scenario: the report says how much and meets no target
+    on more than that; the whole run's log holds all of it."""
+    whole = json.loads((fault_run / "metrics.json").read_text())["log"]
+    assert not whole["truncated"] and whole["coverage_pct"] == pytest.approx(100.0)
+    cut = tmp_path / "cut.mcap"
+    data = (fault_run / "run.mcap").read_bytes()
+    cut.write_bytes(data[: int(0.6 * len(data))])
+    assert main(["report", "--recover", str(cut), "--out", str(tmp_path / "r")]) == 0
+    t = read_run(cut).field("/platform/state", "t")
+    lg = json.loads((tmp_path / "r" / "metrics.json").read_text())["log"]
+    assert lg["truncated"] and not lg["file_cut"]  # whole again, still short
+    assert lg["logged_s"] == pytest.approx(t[-1] + 1e-3) and t[-1] < 1.9
+    assert lg["coverage_pct"] == pytest.approx(100 * (t[-1] + 1e-3) / 2.0)
+    page = _Page()
+    page.feed((tmp_path / "r" / "report.html").read_text())
+    targets = next(t for t in page.tables if t and t[0] and t[0][0] == "target")
+    assert targets[1][0] == "the whole scenario logged" and targets[1][2] == "no"
+    assert f"of 2.000 s ({lg['coverage_pct']:.1f} %)" in targets[1][1]
+    assert all(
+        r[2] in ("no", f"yes, on the first {lg['logged_s']:.3f} s only") for r in targets[1:]
+    )
+    assert "ends early" in "".join(page.text)
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.floats(0.0, 2.0), st.sampled_from(["fault", "mode", "lost", "recovered"]),
+                  st.text("abcdefgh ", min_size=1, max_size=60)),
+        min_size=1, max_size=30,
+    )
+)  # fmt: skip
+def test_event_labels_neither_overlap_nor_collapse_the_panels(events):
+    """Any number of events, at any spacing, with labels of any length: the
+    panels keep their size (no "axes sizes collapsed to zero") and no two
+    drawn labels overlap."""
+    import warnings
+
+    import matplotlib.pyplot as plt
+
+    from hvsc.plots import Event, figure, mark_events
+
+    ev = sorted((Event(t, kind, label) for t, kind, label in events), key=lambda e: e.t)
+    fig, axs = figure(3, 1.7)
+    for ax in axs[:, 0]:
+        ax.plot([0.0, 2.0], [0.0, 1.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the layout's collapse warning fails the test
+        mark_events(axs[:, 0], ev)
+        fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
+    for ax in axs[:, 0]:
+        assert ax.get_window_extent().height > 100  # px at 100 dpi, of 170 asked
+    boxes = [t.get_window_extent(renderer) for t in axs[0, 0].texts]
+    assert boxes
+    for a, b in itertools.combinations(boxes, 2):
+        assert not a.overlaps(b)
+    plt.close(fig)
+
+
+def test_zero_counts_get_no_bar_on_the_log_axis(tmp_path):
+    from engine.mcap_log import RunLog
+    from hvsc.run_plots import frame_classes
+
+    classes = {"ok": 1200, "corrupted": 0, "late": 3, "unknown": 0}
+    summary = {"json": json.dumps({"frames_by_class": classes})}
+    log = RunLog(tmp_path / "x.mcap", channels={}, metadata={"hil_summary": summary}, schemas={})
+    fig = frame_classes(log, [], None, {})
+    ax = fig.axes[0]
+    heights = {
+        t.get_text(): p.get_height() for t, p in zip(ax.get_xticklabels(), ax.patches, strict=True)
+    }
+    assert heights["ok"] == 1200 and heights["late"] == 3
+    assert all(np.isnan(heights[k]) for k in ("corrupted", "unknown"))
+    assert sorted(t.get_text() for t in ax.texts) == ["0", "0", "1200", "3"]
+
+
+def test_the_sliding_surface_title_has_the_integral_term(fault_run):
+    from hvsc.run_plots import surface_title
+
+    gains = {"lambda_per_s": [60.0] * 3, "integral_per_s2": [900.0] * 3,
+             "integral_limit_rad_s": 1e-4}  # fmt: skip
+    title = surface_title(gains)
+    assert "s = edot + Lambda e + Lambda_I int e" in title and "Lambda_I = 900, 900, 900" in title
+    assert surface_title({"lambda_per_s": [5.0] * 3}).startswith(
+        "Sliding variable s = edot + Lambda e ("
+    )
+
+
+def test_the_latency_plot_measures_from_the_point_hil_json_does(tmp_path):
+    """The plot's per-cycle latencies (from the logged frames) and hil.json's
+    median / p99 / max (from the link's own clock) agree to their 0.1 us
+    rounding: both from the SYNC's issue at the cycle start."""
+    from hvsc.run_plots import sync_to_tpdo_us
+
+    out = tmp_path / "hil"
+    assert main(["hil", "--duration", "0.3", "--out", str(out), "--no-progress"]) == 0
+    lat = sync_to_tpdo_us(read_run(out / "run.mcap"))
+    hj = json.loads((out / "hil.json").read_text())
+    got = {k: v for k, v in _flat(hj).items() if k.endswith(("sync_to_tpdo_median_us",
+           "sync_to_tpdo_p99_us", "sync_to_tpdo_max_us"))}  # fmt: skip
+    assert len(got) == 3 and lat.size >= 140  # 0.3 s at the [hil] 500 Hz
+    for key, value in got.items():
+        mine = {"median": np.median(lat), "p99": np.percentile(lat, 99), "max": lat.max()}
+        assert mine[key.split("_")[-2]] == pytest.approx(value, abs=0.06), key
+
+
+def _flat(d, prefix=""):  # type: ignore[no-untyped-def]
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
 
 
 def test_two_logs_are_overlaid_one_colour_per_run(fault_run, tmp_path, capsys):
