@@ -1,7 +1,20 @@
-"""Generate the drive's EDS (CiA 306) and the cyclic frames' DBC from
+"""Generate the drive's EDS (CiA 306) and the bus's DBC from
 :mod:`hil.protocol`. The shipped files under ``hil/data/`` are these
 outputs; ``python -m hil.device_files`` writes them anew and a test checks
 that they are current.
+
+Both come from one table, :data:`PDOS`: each PDO's fields name the object
+they carry (index, sub-index, scale, unit); bit lengths and signedness are
+read from the protocol's packing structs, so the EDS mapping entries, the
+DBC signals and the packer cannot drift apart (a field list that does not
+match its struct is an error at generation).
+
+Pressure: CiA 408 has one pressure actual value, 0x6381, a record whose
+sub-index 1 is the value and sub-index 2 its SI unit (CiA 303-2 coding:
+prefix in byte 3, unit in byte 2, so kPa is 0x03220000). It carries port
+A's pressure. Where the profile puts a second port pressure was not found
+in the sources searched (CiA 408's public summaries, valve manuals), so
+port B's sits in the manufacturer range, 0x2381, with the same layout.
 
 The EDS is written here, not by canopen's ``export_eds`` (tried with
 canopen 2.4.1 on the same objects): it writes PDOMapping as ``0x0``/``0x1``
@@ -12,9 +25,12 @@ stamps the day it runs, so the shipped file could never be current.
 
 from __future__ import annotations
 
+import struct
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from engine.hil_params import HilParams
 from hil import protocol as p
 
 DATA_DIR = Path(__file__).parent / "data"
@@ -24,8 +40,98 @@ DBC_NAME = "cylinder_drives.dbc"
 BOOLEAN, INTEGER8, INTEGER16, INTEGER32 = 0x1, 0x2, 0x3, 0x4
 UNSIGNED8, UNSIGNED16, UNSIGNED32, VISIBLE_STRING = 0x5, 0x6, 0x7, 0x9
 MASTER_NODE_ID = 0x7F
+# CiA 306 dates (mm-dd-yyyy) and times (hh:mm AM/PM): fixed, so that the file
+# is reproducible; bump EDS_MODIFIED with a change of the object dictionary.
+EDS_CREATED = ("12-01-2026", "09:00AM")
+EDS_MODIFIED = ("12-17-2026", "09:00AM")
 
 _Var = tuple[str, int, str, str, bool]  # name, data type, access, default, PDO-mappable
+
+#: CiA 303-2 SI unit of the pressure values: prefix 10^3 (byte 3), pascal 0x22 (byte 2).
+SI_UNIT_KPA = 0x03220000
+PRESSURE_B_INDEX = 0x2381
+
+
+@dataclass(frozen=True)
+class Bits:
+    """Named bits of a word (DBC signals of their own, with value names)."""
+
+    name: str
+    start: int
+    length: int
+    choices: dict[int, str]
+
+
+@dataclass(frozen=True)
+class PdoField:
+    """One mapped object of a PDO: its DBC signal, its object, its scaling."""
+
+    signal: str
+    index: int
+    sub: int
+    scale: float = 1.0
+    """SI units per count."""
+    unit: str = ""
+    bits: tuple[Bits, ...] = ()
+    """A word is written as these bit fields instead of one number."""
+
+
+@dataclass(frozen=True)
+class Pdo:
+    name: str
+    cob_base: int
+    layout: struct.Struct
+    comm_index: int
+    map_index: int
+    to_drive: bool
+    fields: tuple[PdoField, ...] = field(default_factory=tuple)
+
+    def widths(self) -> list[tuple[int, bool]]:
+        """(bits, signed) of each packed field, read from the packing struct."""
+        codes = [c for c in self.layout.format if c.isalpha()]
+        out = [(8 * struct.calcsize("<" + c), c.islower()) for c in codes]
+        if len(out) != len(self.fields):
+            raise ValueError(
+                f"{self.name}: {len(self.fields)} mapped objects for the {len(out)} fields "
+                f"of its struct {self.layout.format!r} (hil/device_files.py PDOS)"
+            )
+        return out
+
+    def entries(self) -> list[int]:
+        """CiA 301 mapping entries: index << 16 | sub-index << 8 | bit length."""
+        return [f.index << 16 | f.sub << 8 | bits for f, (bits, _) in zip(
+            self.fields, self.widths(), strict=True)]  # fmt: skip
+
+
+def _bit(mask: int) -> int:
+    """Position of a one-bit mask."""
+    return mask.bit_length() - 1
+
+
+CONTROL_BITS = (
+    Bits("Enable", _bit(p.CW_ENABLE), 1, {0: "Off", 1: "Enable"}),
+    Bits("Active", _bit(p.CW_ACTIVE), 1, {0: "Hold", 1: "FollowSetpoint"}),
+    Bits("ResetFault", _bit(p.CW_RESET_FAULT), 1, {0: "No", 1: "ResetFault"}),
+)
+STATUS_BITS = (
+    Bits("DeviceState", 0, p.SW_STATE_MASK.bit_length(), dict(p.STATE_NAMES)),
+    Bits("SetpointTimeout", _bit(p.SW_SETPOINT_TIMEOUT), 1, {0: "No", 1: "TimedOut"}),
+)
+PDOS = (
+    Pdo("RPDO1", p.RPDO1_BASE, p.RPDO1, 0x1400, 0x1600, True, (
+        PdoField("ControlWord", 0x6040, 0, bits=CONTROL_BITS),
+        PdoField("SpoolSetpoint", 0x6300, 1, 1 / p.SPOOL_FULL_SCALE),
+    )),
+    Pdo("TPDO1", p.TPDO1_BASE, p.TPDO1, 0x1800, 0x1A00, False, (
+        PdoField("StatusWord", 0x6041, 0, bits=STATUS_BITS),
+        PdoField("PositionActual", 0x6601, 1, p.POSITION_UNIT_M, "m"),
+        PdoField("SpoolActual", 0x6301, 1, 1 / p.SPOOL_FULL_SCALE),
+    )),
+    Pdo("TPDO2", p.TPDO2_BASE, p.TPDO2, 0x1801, 0x1A01, False, (
+        PdoField("PressureA", 0x6381, 1, p.PRESSURE_UNIT_PA, "Pa"),
+        PdoField("PressureB", PRESSURE_B_INDEX, 1, p.PRESSURE_UNIT_PA, "Pa"),
+    )),
+)  # fmt: skip
 
 
 def _record(name: str, *values: tuple[str, int, str]) -> tuple[str, object]:
@@ -34,6 +140,34 @@ def _record(name: str, *values: tuple[str, int, str]) -> tuple[str, object]:
     for k, (sub_name, dtype, access) in enumerate(values, start=1):
         subs[k] = (sub_name, dtype, access, "0", True)
     return name, subs
+
+
+def _pressure_record(port: str) -> dict[int, _Var]:
+    """CiA 408's layout of 0x6381: the value (1 kPa), then its SI unit."""
+    return {
+        0: ("Highest sub-index supported", UNSIGNED8, "ro", "2", False),
+        1: (f"Actual value {port} (1 kPa)", INTEGER16, "ro", "0", True),
+        2: ("SI unit", UNSIGNED32, "const", f"0x{SI_UNIT_KPA:08X}", False),
+    }
+
+
+def _pdo_objects(pdo: Pdo) -> dict[int, tuple[str, object]]:
+    """A PDO's communication and mapping parameters, from the table."""
+    kind = "RPDO" if pdo.to_drive else "TPDO"
+    number = pdo.name.removeprefix(kind)
+    maps: dict[int, _Var] = {0: ("Number of mapped objects", UNSIGNED8, "rw",
+                                 str(len(pdo.fields)), False)}  # fmt: skip
+    for k, entry in enumerate(pdo.entries(), start=1):
+        maps[k] = (f"Mapped object {k}", UNSIGNED32, "rw", f"0x{entry:08X}", False)
+    comm = {
+        0: ("Highest sub-index supported", UNSIGNED8, "ro", "2", False),
+        1: (f"COB-ID used by {kind}", UNSIGNED32, "rw", f"$NODEID+0x{pdo.cob_base:X}", False),
+        2: ("Transmission type", UNSIGNED8, "rw", "1", False),
+    }
+    return {
+        pdo.comm_index: (f"{kind}{number} communication parameter", comm),
+        pdo.map_index: (f"{kind}{number} mapping parameter", maps),
+    }
 
 
 # index -> (name, object type, {sub: var} or var)
@@ -69,55 +203,6 @@ _OBJECTS: dict[int, tuple[str, object]] = {
             4: ("Serial number", UNSIGNED32, "ro", "0x00000000", False),
         },
     ),
-    0x1400: (
-        "RPDO1 communication parameter",
-        {
-            0: ("Highest sub-index supported", UNSIGNED8, "ro", "2", False),
-            1: ("COB-ID used by RPDO", UNSIGNED32, "rw", f"$NODEID+0x{p.RPDO1_BASE:X}", False),
-            2: ("Transmission type", UNSIGNED8, "rw", "1", False),
-        },
-    ),
-    0x1600: (
-        "RPDO1 mapping parameter",
-        {
-            0: ("Number of mapped objects", UNSIGNED8, "rw", "2", False),
-            1: ("Mapped object 1", UNSIGNED32, "rw", "0x60400010", False),
-            2: ("Mapped object 2", UNSIGNED32, "rw", "0x63000110", False),
-        },
-    ),
-    0x1800: (
-        "TPDO1 communication parameter",
-        {
-            0: ("Highest sub-index supported", UNSIGNED8, "ro", "2", False),
-            1: ("COB-ID used by TPDO", UNSIGNED32, "rw", f"$NODEID+0x{p.TPDO1_BASE:X}", False),
-            2: ("Transmission type", UNSIGNED8, "rw", "1", False),
-        },
-    ),
-    0x1801: (
-        "TPDO2 communication parameter",
-        {
-            0: ("Highest sub-index supported", UNSIGNED8, "ro", "2", False),
-            1: ("COB-ID used by TPDO", UNSIGNED32, "rw", f"$NODEID+0x{p.TPDO2_BASE:X}", False),
-            2: ("Transmission type", UNSIGNED8, "rw", "1", False),
-        },
-    ),
-    0x1A00: (
-        "TPDO1 mapping parameter",
-        {
-            0: ("Number of mapped objects", UNSIGNED8, "rw", "3", False),
-            1: ("Mapped object 1", UNSIGNED32, "rw", "0x60410010", False),
-            2: ("Mapped object 2", UNSIGNED32, "rw", "0x66010120", False),
-            3: ("Mapped object 3", UNSIGNED32, "rw", "0x63010110", False),
-        },
-    ),
-    0x1A01: (
-        "TPDO2 mapping parameter",
-        {
-            0: ("Number of mapped objects", UNSIGNED8, "rw", "2", False),
-            1: ("Mapped object 1", UNSIGNED32, "rw", "0x63810110", False),
-            2: ("Mapped object 2", UNSIGNED32, "rw", "0x63810210", False),
-        },
-    ),
     0x2000: ("Setpoint timeout ms", ("Setpoint timeout ms", UNSIGNED16, "rw", "20", False)),
     0x2001: (
         "Malformed frames received",
@@ -137,15 +222,14 @@ _OBJECTS: dict[int, tuple[str, object]] = {
     0x6301: _record(
         "Spool position actual value", ("Actual value (16384 is 100 %)", INTEGER16, "ro")
     ),
-    0x6381: _record(
-        "Pressure actual value",
-        ("Pressure A (1 kPa)", INTEGER16, "ro"),
-        ("Pressure B (1 kPa)", INTEGER16, "ro"),
-    ),
+    0x6381: ("Pressure actual value", _pressure_record("port A")),
+    PRESSURE_B_INDEX: ("Pressure B actual value", _pressure_record("port B")),
     0x6500: _record("Velocity setpoint", ("Setpoint (1 um/s)", INTEGER32, "rw")),
     0x6501: _record("Velocity actual value", ("Actual value (1 um/s)", INTEGER32, "ro")),
     0x6601: _record("Axis position actual value", ("Actual value (1 um)", INTEGER32, "ro")),
 }
+for _pdo in PDOS:
+    _OBJECTS.update(_pdo_objects(_pdo))
 
 
 def _var_lines(name: str, var: _Var) -> list[str]:
@@ -172,7 +256,12 @@ def eds_text() -> str:
         "FileRevision=0",
         "EDSVersion=4.0",
         "Description=hvsc emulated servo-valve cylinder drive (CiA 408 style)",
+        f"CreationTime={EDS_CREATED[1]}",
+        f"CreationDate={EDS_CREATED[0]}",
         "CreatedBy=hvsc",
+        f"ModificationTime={EDS_MODIFIED[1]}",
+        f"ModificationDate={EDS_MODIFIED[0]}",
+        "ModifiedBy=hvsc (hil/device_files.py)",
         "",
         "[DeviceInfo]",
         "VendorName=hvsc",
@@ -180,14 +269,16 @@ def eds_text() -> str:
         "ProductName=hvsc cylinder drive",
         "ProductNumber=0x00000408",
         "RevisionNumber=0x00010000",
-        "BaudRate_1000=1",
+        "OrderCode=hvsc-cylinder-drive",
+        # The emulated drive runs at any rate [hil] bitrate allows (10 kbit/s-1 Mbit/s).
+        *(f"BaudRate_{k}=1" for k in (10, 20, 50, 125, 250, 500, 800, 1000)),
         "SimpleBootUpSlave=1",
         "SimpleBootUpMaster=0",
         "Granularity=8",
         "DynamicChannelsSupported=0",
         "GroupMessaging=0",
-        "NrOfRXPDO=1",
-        "NrOfTXPDO=2",
+        f"NrOfRXPDO={sum(x.to_drive for x in PDOS)}",
+        f"NrOfTXPDO={sum(not x.to_drive for x in PDOS)}",
         "LSS_Supported=0",
         "",
         "[Comments]",
@@ -231,72 +322,89 @@ def eds_text() -> str:
 
 
 def _signal(name: str, start: int, length: int, scale: float = 1.0, **kw: Any) -> Any:
-    """A cantools signal with a linear scale (and value names, ``choices``)."""
+    """A cantools signal with a linear scale (and value names, ``choices``)
+    and the range its encoding can carry (minimum/maximum in physical units)."""
     from cantools.database.can import Signal
     from cantools.database.conversion import BaseConversion
 
     choices = kw.pop("choices", None)
+    signed = kw.get("is_signed", False)
+    lo, hi = (-(2 ** (length - 1)), 2 ** (length - 1) - 1) if signed else (0, 2**length - 1)
+    kw.setdefault("minimum", lo * scale)
+    kw.setdefault("maximum", hi * scale)
     conv = BaseConversion.factory(scale=scale, offset=0, choices=choices, is_float=False)
     return Signal(name, start, length, conversion=conv, **kw)
 
 
-def _rpdo1(n: int) -> Any:
-    """Controller -> drive n: control word and spool setpoint."""
+def _pdo_message(pdo: Pdo, n: int, cycle_ms: int) -> Any:
+    """Drive n's frame of ``pdo``: one signal per mapped object (a word as
+    its named bits), at the offsets the packing struct gives."""
     from cantools.database.can import Message
 
-    drive = [f"Drive{n}"]
-    spool = _signal("SpoolSetpoint", 16, 16, 1 / p.SPOOL_FULL_SCALE, is_signed=True,
-                    minimum=-2.0, maximum=2.0, receivers=drive)  # fmt: skip
-    control = _signal("ControlWord", 0, 16, is_signed=False, receivers=drive)
-    return Message(frame_id=p.RPDO1_BASE + n, name=f"RPDO1_Drive{n}", length=4,
-                   senders=["Controller"], signals=[control, spool])  # fmt: skip
+    drive = f"Drive{n}"
+    to = [drive] if pdo.to_drive else ["Controller"]
+    signals, offset = [], 0
+    for f, (bits, signed) in zip(pdo.fields, pdo.widths(), strict=True):
+        where = f"0x{f.index:04X}.{f.sub}"
+        if f.bits:
+            signals += [_signal(b.name, offset + b.start, b.length, choices=b.choices,
+                                receivers=to, comment=f"{f.signal} {where}")
+                        for b in f.bits]  # fmt: skip
+        else:
+            signals.append(_signal(f.signal, offset, bits, f.scale, is_signed=signed,
+                                   unit=f.unit, receivers=to, comment=where))  # fmt: skip
+        offset += bits
+    return Message(frame_id=pdo.cob_base + n, name=f"{pdo.name}_Drive{n}",
+                   length=pdo.layout.size, senders=["Controller" if pdo.to_drive else drive],
+                   signals=signals, cycle_time=cycle_ms)  # fmt: skip
 
 
-def _tpdo1(n: int) -> Any:
-    """Drive n -> controller: state, setpoint timeout, position, spool."""
+#: Command specifiers of the expedited SDO transfers this master and the
+#: drives use (CiA 301): byte 0 of a request (0x600 + n) or response (0x580 + n).
+SDO_REQUEST_NAMES = {
+    0x40: "Upload", 0x2F: "Download1Byte", 0x2B: "Download2Bytes", 0x27: "Download3Bytes",
+    0x23: "Download4Bytes", 0x80: "Abort",
+}  # fmt: skip
+SDO_RESPONSE_NAMES = {
+    0x4F: "Upload1Byte", 0x4B: "Upload2Bytes", 0x47: "Upload3Bytes", 0x43: "Upload4Bytes",
+    0x60: "DownloadDone", 0x80: "Abort",
+}  # fmt: skip
+
+
+def _sdo_messages(n: int) -> list[Any]:
+    """Drive n's SDO request and response: command, index, sub-index, data
+    (an abort's data is its abort code)."""
     from cantools.database.can import Message
 
-    to = ["Controller"]
-    signals = [
-        _signal("DeviceState", 0, 3, is_signed=False, choices=dict(p.STATE_NAMES), receivers=to),
-        _signal("SetpointTimeout", 4, 1, is_signed=False, receivers=to),
-        _signal(
-            "PositionActual", 16, 32, p.POSITION_UNIT_M, is_signed=True, unit="m", receivers=to
-        ),
-        _signal("SpoolActual", 48, 16, 1 / p.SPOOL_FULL_SCALE, is_signed=True, receivers=to),
-    ]
-    return Message(frame_id=p.TPDO1_BASE + n, name=f"TPDO1_Drive{n}", length=8,
-                   senders=[f"Drive{n}"], signals=signals)  # fmt: skip
-
-
-def _tpdo2(n: int) -> Any:
-    """Drive n -> controller: the two chamber pressures."""
-    from cantools.database.can import Message
-
-    signals = [
-        _signal(
-            f"Pressure{side}",
-            start,
-            16,
-            p.PRESSURE_UNIT_PA,
-            is_signed=True,
-            unit="Pa",
-            receivers=["Controller"],
-        )  # fmt: skip
-        for side, start in (("A", 0), ("B", 16))
-    ]
-    return Message(frame_id=p.TPDO2_BASE + n, name=f"TPDO2_Drive{n}", length=4,
-                   senders=[f"Drive{n}"], signals=signals)  # fmt: skip
+    drive = f"Drive{n}"
+    out = []
+    for base, name, sender, to, commands in (
+        (p.SDO_RX_BASE, f"SDO_Request_Drive{n}", "Controller", drive, SDO_REQUEST_NAMES),
+        (p.SDO_TX_BASE, f"SDO_Response_Drive{n}", drive, "Controller", SDO_RESPONSE_NAMES),
+    ):
+        signals = [
+            _signal("Command", 0, 8, choices=commands, receivers=[to]),
+            _signal("Index", 8, 16, receivers=[to]),
+            _signal("SubIndex", 24, 8, receivers=[to]),
+            _signal("Data", 32, 32, receivers=[to]),
+        ]
+        out.append(Message(frame_id=base + n, name=name, length=8, senders=[sender],
+                           signals=signals))  # fmt: skip
+    return out
 
 
 def dbc_text(n_nodes: int = 4) -> str:
-    """DBC of the cyclic frames, physical values in SI units."""
+    """DBC of every frame of the protocol, physical values in SI units; the
+    cyclic frames' GenMsgCycleTime is [hil] rate_hz's default period."""
     import cantools.database as cdb
     from cantools.database.can import Message
 
-    msgs = [Message(frame_id=p.SYNC_ID, name="SYNC", length=0, signals=[], senders=["Controller"])]
+    cycle_ms = round(1000.0 / HilParams().rate_hz)
+    msgs = [Message(frame_id=p.SYNC_ID, name="SYNC", length=0, signals=[],
+                    senders=["Controller"], cycle_time=cycle_ms)]  # fmt: skip
     for n in range(1, n_nodes + 1):
-        msgs += [_rpdo1(n), _tpdo1(n), _tpdo2(n)]
+        msgs += [_pdo_message(pdo, n, cycle_ms) for pdo in PDOS]
+        msgs += _sdo_messages(n)
     msgs += _nmt_frames(Message, _signal, n_nodes)
     nodes = [cdb.can.Node("Controller")] + [
         cdb.can.Node(f"Drive{n}") for n in range(1, n_nodes + 1)
@@ -343,6 +451,7 @@ def _nmt_frames(message: Any, signal: Any, n_nodes: int) -> list[Any]:
                 name=f"Heartbeat_Drive{n}",
                 length=1,
                 senders=[drive],
+                cycle_time=p.HEARTBEAT_MS,
                 signals=[
                     signal(
                         "NmtState",
