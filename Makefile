@@ -26,9 +26,13 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
-test: lint
-	$(BIN)/python -m pytest -n auto -m "not socketcan"
-	$(BIN)/python -m hil.vm socketcan-tests -q
+# Three phases, each timed (tools/phases.py): lint, the host tests, the
+# SocketCAN tests (natively where vcan0 exists, else in the VM: hvsc/vm/).
+test: $(STAMP)
+	$(BIN)/python tools/phases.py \
+		"lint=$(MAKE) --no-print-directory lint" \
+		"host=$(BIN)/python -m pytest -n auto -m 'not socketcan'" \
+		"vm=$(BIN)/python -m hvsc.vm socketcan-tests -q"
 
 # Line coverage of the host tests (the SocketCAN tests run in the VM).
 coverage: $(STAMP)

@@ -1,4 +1,4 @@
-"""`hvsc vcan`: run a command inside the QEMU VM where vcan0 is up (hil.vm)."""
+"""`hvsc vcan`: run a command inside the QEMU VM where vcan0 is up (hvsc.vm)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run_vcan(args: argparse.Namespace) -> int:
-    from hil.vm import VmError, run_in_vm
+    from hvsc.vm.run import VmError, run_in_vm
 
     cmd = list(args.command)
     if cmd and cmd[0] == "--":

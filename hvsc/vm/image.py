@@ -1,4 +1,4 @@
-"""The VM's boot image for `hvsc vcan` (see hil.vm): the tools it needs,
+"""The VM's boot image for `hvsc vcan` (see hvsc.vm.run): the tools it needs,
 Debian's kernel unpacked from its .deb into a cache folder (not installed),
 and a tiny busybox initramfs that loads the CAN, vcan, virtio, 9p and
 overlay modules in dependency order and hands over to the job (INIT).
@@ -18,7 +18,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-PROJECT = Path(__file__).resolve().parents[1]
+PROJECT = Path(__file__).resolve().parents[2]
 CACHE = Path(os.environ.get("HVSC_VCAN_CACHE", PROJECT / ".cache" / "vcan"))
 WANTED_MODULES = (
     "virtio_ring",

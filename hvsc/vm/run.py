@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from hil.vm_image import (
+from hvsc.vm.image import (
     BEGIN,
     CACHE,
     END,
@@ -33,6 +33,7 @@ from hil.vm_image import (
     ensure_kernel,
     ensure_tools,
 )  # fmt: skip
+from hvsc.vm.kernels import VM_NUMBA_ENV, compile_for_vm, index_stamps, vm_cache_folder
 from plant import source_fingerprint
 
 __all__ = ["VmError", "run_in_vm", "socketcan_tests"]
@@ -48,9 +49,11 @@ def _job_script(cmd: list[str], workdir: Path) -> Path:
         "#!/bin/sh\n"
         + env
         # The VM's compiled kernels persist in a share: one folder per source
-        # fingerprint, so an edit never runs stale code there (see plant/__init__).
+        # fingerprint, so an edit never runs stale code there (see plant/__init__),
+        # compiled for numba's portable target (hvsc.vm.kernels).
         + "export HOME=/tmp HVSC_IN_VM=1 "
-        f"NUMBA_CACHE_DIR=/var/cache/hvsc-numba/{source_fingerprint(PROJECT)}\n"
+        + "".join(f"{k}={shlex.quote(v)} " for k, v in VM_NUMBA_ENV.items())
+        + f"NUMBA_CACHE_DIR=/var/cache/hvsc-numba/{source_fingerprint(PROJECT)}\n"
         f"cd {shlex.quote(str(workdir))} || exit 97\n" + shlex.join(cmd) + "\n"
     )
     return job
@@ -63,8 +66,8 @@ def run_in_vm(cmd: list[str], memory: str = "1024M", timeout_s: float = 1800.0) 
     initrd = build_initramfs(moddir)
     job = _job_script(cmd, Path.cwd())
     # Compiled kernels for the VM's CPU differ from the host's: keep them in
-    # a writable share so that only the first VM run compiles them.
-    numba_cache = CACHE / "numba-vm"
+    # a writable share (hvsc.vm.kernels fills it on the host).
+    numba_cache = vm_cache_folder().parent
     numba_cache.mkdir(parents=True, exist_ok=True)
     qemu = [
         "qemu-system-x86_64",
@@ -153,13 +156,12 @@ def socketcan_tests(extra: list[str] | None = None) -> int:
     if Path("/sys/class/net/vcan0").exists():
         return subprocess.call(args)
     print("no vcan0 on this kernel: running the socketcan tests inside the VM", flush=True)
-    return run_in_vm(args)
-
-
-if __name__ == "__main__":
-    if sys.argv[1:2] != ["socketcan-tests"]:
-        raise SystemExit("usage: python -m hil.vm socketcan-tests [PYTEST ARGS]")
-    try:
-        sys.exit(socketcan_tests(sys.argv[2:]))
-    except VmError as exc:
-        raise SystemExit(f"hvsc vcan: {exc}") from None
+    ensure_tools()
+    folder = compile_for_vm()
+    before = index_stamps(folder)
+    rc = run_in_vm(args)
+    changed = sorted(k for k, t in index_stamps(folder).items() if before.get(k) != t)
+    if changed:  # the host's workloads missed them: a slow VM run, still correct
+        print(f"hvsc vcan: note: {len(changed)} kernel file(s) compiled inside the VM: "
+              + ", ".join(Path(c).name for c in changed[:8]), file=sys.stderr)  # fmt: skip
+    return rc

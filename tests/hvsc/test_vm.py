@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.vm_image import _cpio_newc, load_order
+from hvsc.vm.image import _cpio_newc, load_order
 
 
 @st.composite
@@ -87,7 +87,7 @@ def test_initramfs_archive_extracts_to_the_same_tree(tmp_path):
 def test_module_order_runs_depmod_on_an_unpacked_kernel_tree(tmp_path):
     """An unpacked package has lib/modules/<version>/ without modules.dep:
     depmod writes it there (no modules in this tree, so nothing to load)."""
-    from hil.vm_image import module_order
+    from hvsc.vm.image import module_order
 
     moddir = tmp_path / "kernel" / "lib" / "modules" / "6.1.0-test-amd64"
     (moddir / "kernel").mkdir(parents=True)
@@ -101,10 +101,78 @@ def test_a_vm_that_cannot_be_prepared_is_one_line_not_a_traceback(tmp_path):
     import sys
 
     env = {**os.environ, "HVSC_VCAN_CACHE": str(tmp_path / "cache"), "PATH": str(tmp_path)}
-    r = subprocess.run([sys.executable, "-m", "hil.vm", "socketcan-tests"], env=env,
+    r = subprocess.run([sys.executable, "-m", "hvsc.vm", "socketcan-tests"], env=env,
                        capture_output=True, text=True, timeout=120)  # fmt: skip
     if "running the socketcan tests inside the VM" not in r.stdout:
         pytest.skip("vcan0 exists here: the tests run natively")
     assert r.returncode != 0
     assert "Traceback" not in r.stderr
     assert r.stderr.strip().startswith("hvsc vcan:") and len(r.stderr.strip().splitlines()) == 1
+
+
+KERNEL = """
+from numba import njit
+
+@njit(cache=True)
+def f(x):
+    return 2.0 * x + 1.0
+
+f(1.0)
+print(f.stats.cache_hits and 1 or 0, len(f.stats.cache_misses))
+"""
+
+
+def _kernel_run(tmp_path, env_extra):
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
+    env.update(NUMBA_CACHE_DIR=str(tmp_path / "cache"), PYTHONPATH=str(tmp_path), **env_extra)
+    r = subprocess.run([sys.executable, "-c", "import kern"], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=300, check=True)  # fmt: skip
+    hits, misses = map(int, r.stdout.split())
+    return hits, misses
+
+
+def test_kernels_compiled_for_the_portable_cpu_are_what_the_vm_loads(tmp_path):
+    """The host compiles with the VM's numba environment; a process with the
+    same environment (the VM's) loads the entry instead of compiling, and a
+    process compiling for the host's own CPU does not take it (numba keys
+    its cache by CPU name and features)."""
+    from hvsc.vm.kernels import VM_NUMBA_ENV
+
+    (tmp_path / "kern.py").write_text(KERNEL)
+    assert _kernel_run(tmp_path, VM_NUMBA_ENV) == (0, 1)  # compiled
+    assert _kernel_run(tmp_path, VM_NUMBA_ENV) == (1, 0)  # loaded from the cache
+    assert _kernel_run(tmp_path, {}) == (0, 1)  # the host's CPU: its own entry
+
+
+def test_the_vm_job_runs_with_the_portable_cpu_and_a_cache_per_source_fingerprint():
+    from hvsc.vm.image import PROJECT
+    from hvsc.vm.kernels import VM_NUMBA_ENV, vm_cache_folder
+    from hvsc.vm.run import _job_script
+    from plant import source_fingerprint
+
+    job = _job_script(["true"], PROJECT)
+    try:
+        text = job.read_text()
+    finally:
+        job.unlink()
+    fp = source_fingerprint(PROJECT)
+    assert f"NUMBA_CACHE_DIR=/var/cache/hvsc-numba/{fp}" in text
+    assert all(f"{k}={v}" in text for k, v in VM_NUMBA_ENV.items())
+    assert vm_cache_folder().name == fp and vm_cache_folder().parent.name == "numba-vm"
+
+
+def test_an_edit_to_a_kernel_source_moves_the_vm_cache_folder(tmp_path):
+    """Stale kernels are never reused: the folder is named by the sources."""
+    import shutil
+
+    from hvsc.vm.image import PROJECT
+    from hvsc.vm.kernels import vm_cache_folder
+
+    for pkg in ("plant", "controller", "engine"):
+        shutil.copytree(PROJECT / pkg, tmp_path / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    before = vm_cache_folder(tmp_path)
+    path = tmp_path / "controller" / "vsc.py"
+    path.write_text(path.read_text() + "\n# an edit\n")
+    assert vm_cache_folder(tmp_path) != before
