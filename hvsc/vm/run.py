@@ -20,6 +20,7 @@ import os
 import shlex
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -99,6 +100,7 @@ def run_in_vm(cmd: list[str], memory: str = "1024M", timeout_s: float = 1800.0) 
     ]
     rc: int | None = None
     inside = False
+    expired = threading.Event()
     errors = []
     try:
         proc = subprocess.Popen(
@@ -110,23 +112,28 @@ def run_in_vm(cmd: list[str], memory: str = "1024M", timeout_s: float = 1800.0) 
             errors="replace",
         )
         assert proc.stdout is not None
-        deadline = time.monotonic() + timeout_s
-        for line in proc.stdout:
-            if time.monotonic() > deadline:
-                proc.kill()
-                raise VmError(f"the VM did not finish within {timeout_s:g} s")
-            text = line.rstrip("\r\n")
-            if "@@HVSC-ERROR" in text:
-                errors.append(text)
-            if BEGIN in text:
-                inside = True
-                continue
-            if END in text:
-                rc = int(text.split(END, 1)[1].split("@@")[0])
-                inside = False
-                continue
-            if inside:
-                print(text, flush=True)
+        # A silent VM (a hung boot, a test waiting forever) must not hang the
+        # caller: a timer kills QEMU at the deadline, which ends the read.
+        timer = threading.Timer(timeout_s, lambda: (expired.set(), proc.kill()))
+        timer.start()
+        try:
+            for line in proc.stdout:
+                text = line.rstrip("\r\n")
+                if "@@HVSC-ERROR" in text:
+                    errors.append(text)
+                if BEGIN in text:
+                    inside = True
+                    continue
+                if END in text:
+                    rc = int(text.split(END, 1)[1].split("@@")[0])
+                    inside = False
+                    continue
+                if inside:
+                    print(text, flush=True)
+        finally:
+            timer.cancel()
+        if expired.is_set():
+            raise VmError(f"the VM did not finish within {timeout_s:g} s")
         proc.wait(timeout=60)
     finally:
         job.unlink(missing_ok=True)

@@ -176,3 +176,19 @@ def test_an_edit_to_a_kernel_source_moves_the_vm_cache_folder(tmp_path):
     path = tmp_path / "controller" / "vsc.py"
     path.write_text(path.read_text() + "\n# an edit\n")
     assert vm_cache_folder(tmp_path) != before
+
+
+def test_a_silent_vm_is_killed_at_its_deadline_not_waited_for(tmp_path, monkeypatch):
+    """A QEMU that prints nothing (a hung boot) still ends at the timeout."""
+    import hvsc.vm.run as vm_run
+    from hvsc.vm.image import VmError
+
+    fake = tmp_path / "qemu-system-x86_64"
+    fake.write_text("#!/bin/sh\nexec sleep 120\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{tmp_path}:{os.environ['PATH']}")
+    monkeypatch.setattr(vm_run, "ensure_tools", lambda: None)
+    monkeypatch.setattr(vm_run, "ensure_kernel", lambda: (tmp_path / "vmlinuz", tmp_path))
+    monkeypatch.setattr(vm_run, "build_initramfs", lambda moddir: tmp_path / "initrd")
+    with pytest.raises(VmError, match="did not finish within 0.5 s"):
+        vm_run.run_in_vm(["true"], timeout_s=0.5)
