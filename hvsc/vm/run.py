@@ -20,10 +20,11 @@ import os
 import shlex
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
-from hil.vm_image import (
+from hvsc.vm.image import (
     BEGIN,
     CACHE,
     END,
@@ -33,6 +34,7 @@ from hil.vm_image import (
     ensure_kernel,
     ensure_tools,
 )  # fmt: skip
+from hvsc.vm.kernels import VM_NUMBA_ENV, compile_for_vm, index_stamps, vm_cache_folder
 from plant import source_fingerprint
 
 __all__ = ["VmError", "run_in_vm", "socketcan_tests"]
@@ -48,9 +50,11 @@ def _job_script(cmd: list[str], workdir: Path) -> Path:
         "#!/bin/sh\n"
         + env
         # The VM's compiled kernels persist in a share: one folder per source
-        # fingerprint, so an edit never runs stale code there (see plant/__init__).
+        # fingerprint, so an edit never runs stale code there (see plant/__init__),
+        # compiled for numba's portable target (hvsc.vm.kernels).
         + "export HOME=/tmp HVSC_IN_VM=1 "
-        f"NUMBA_CACHE_DIR=/var/cache/hvsc-numba/{source_fingerprint(PROJECT)}\n"
+        + "".join(f"{k}={shlex.quote(v)} " for k, v in VM_NUMBA_ENV.items())
+        + f"NUMBA_CACHE_DIR=/var/cache/hvsc-numba/{source_fingerprint(PROJECT)}\n"
         f"cd {shlex.quote(str(workdir))} || exit 97\n" + shlex.join(cmd) + "\n"
     )
     return job
@@ -63,8 +67,8 @@ def run_in_vm(cmd: list[str], memory: str = "1024M", timeout_s: float = 1800.0) 
     initrd = build_initramfs(moddir)
     job = _job_script(cmd, Path.cwd())
     # Compiled kernels for the VM's CPU differ from the host's: keep them in
-    # a writable share so that only the first VM run compiles them.
-    numba_cache = CACHE / "numba-vm"
+    # a writable share (hvsc.vm.kernels fills it on the host).
+    numba_cache = vm_cache_folder().parent
     numba_cache.mkdir(parents=True, exist_ok=True)
     qemu = [
         "qemu-system-x86_64",
@@ -96,6 +100,7 @@ def run_in_vm(cmd: list[str], memory: str = "1024M", timeout_s: float = 1800.0) 
     ]
     rc: int | None = None
     inside = False
+    expired = threading.Event()
     errors = []
     try:
         proc = subprocess.Popen(
@@ -107,23 +112,28 @@ def run_in_vm(cmd: list[str], memory: str = "1024M", timeout_s: float = 1800.0) 
             errors="replace",
         )
         assert proc.stdout is not None
-        deadline = time.monotonic() + timeout_s
-        for line in proc.stdout:
-            if time.monotonic() > deadline:
-                proc.kill()
-                raise VmError(f"the VM did not finish within {timeout_s:g} s")
-            text = line.rstrip("\r\n")
-            if "@@HVSC-ERROR" in text:
-                errors.append(text)
-            if BEGIN in text:
-                inside = True
-                continue
-            if END in text:
-                rc = int(text.split(END, 1)[1].split("@@")[0])
-                inside = False
-                continue
-            if inside:
-                print(text, flush=True)
+        # A silent VM (a hung boot, a test waiting forever) must not hang the
+        # caller: a timer kills QEMU at the deadline, which ends the read.
+        timer = threading.Timer(timeout_s, lambda: (expired.set(), proc.kill()))
+        timer.start()
+        try:
+            for line in proc.stdout:
+                text = line.rstrip("\r\n")
+                if "@@HVSC-ERROR" in text:
+                    errors.append(text)
+                if BEGIN in text:
+                    inside = True
+                    continue
+                if END in text:
+                    rc = int(text.split(END, 1)[1].split("@@")[0])
+                    inside = False
+                    continue
+                if inside:
+                    print(text, flush=True)
+        finally:
+            timer.cancel()
+        if expired.is_set():
+            raise VmError(f"the VM did not finish within {timeout_s:g} s")
         proc.wait(timeout=60)
     finally:
         job.unlink(missing_ok=True)
@@ -153,13 +163,12 @@ def socketcan_tests(extra: list[str] | None = None) -> int:
     if Path("/sys/class/net/vcan0").exists():
         return subprocess.call(args)
     print("no vcan0 on this kernel: running the socketcan tests inside the VM", flush=True)
-    return run_in_vm(args)
-
-
-if __name__ == "__main__":
-    if sys.argv[1:2] != ["socketcan-tests"]:
-        raise SystemExit("usage: python -m hil.vm socketcan-tests [PYTEST ARGS]")
-    try:
-        sys.exit(socketcan_tests(sys.argv[2:]))
-    except VmError as exc:
-        raise SystemExit(f"hvsc vcan: {exc}") from None
+    ensure_tools()
+    folder = compile_for_vm()
+    before = index_stamps(folder)
+    rc = run_in_vm(args)
+    changed = sorted(k for k, t in index_stamps(folder).items() if before.get(k) != t)
+    if changed:  # the host's workloads missed them: a slow VM run, still correct
+        print(f"hvsc vcan: note: {len(changed)} kernel file(s) compiled inside the VM: "
+              + ", ".join(Path(c).name for c in changed[:8]), file=sys.stderr)  # fmt: skip
+    return rc
