@@ -79,8 +79,8 @@ _OBJECTS: dict[int, tuple[str, object]] = {
         "RPDO1 mapping parameter",
         {
             0: ("Number of mapped objects", UNSIGNED8, "rw", "2", False),
-            1: ("Mapped object 1", UNSIGNED32, "rw", "0x60400010", False),
-            2: ("Mapped object 2", UNSIGNED32, "rw", "0x63000110", False),
+            1: ("Mapped object 1", UNSIGNED32, "rw", f"0x{p.RPDO1_MAPPING[0]:08X}", False),
+            2: ("Mapped object 2", UNSIGNED32, "rw", f"0x{p.RPDO1_MAPPING[1]:08X}", False),
         },
     ),
     0x1800: (
@@ -103,17 +103,17 @@ _OBJECTS: dict[int, tuple[str, object]] = {
         "TPDO1 mapping parameter",
         {
             0: ("Number of mapped objects", UNSIGNED8, "rw", "3", False),
-            1: ("Mapped object 1", UNSIGNED32, "rw", "0x60410010", False),
-            2: ("Mapped object 2", UNSIGNED32, "rw", "0x66010120", False),
-            3: ("Mapped object 3", UNSIGNED32, "rw", "0x63010110", False),
+            1: ("Mapped object 1", UNSIGNED32, "rw", f"0x{p.TPDO1_MAPPING[0]:08X}", False),
+            2: ("Mapped object 2", UNSIGNED32, "rw", f"0x{p.TPDO1_MAPPING[1]:08X}", False),
+            3: ("Mapped object 3", UNSIGNED32, "rw", f"0x{p.TPDO1_MAPPING[2]:08X}", False),
         },
     ),
     0x1A01: (
         "TPDO2 mapping parameter",
         {
             0: ("Number of mapped objects", UNSIGNED8, "rw", "2", False),
-            1: ("Mapped object 1", UNSIGNED32, "rw", "0x63810110", False),
-            2: ("Mapped object 2", UNSIGNED32, "rw", "0x63810210", False),
+            1: ("Mapped object 1", UNSIGNED32, "rw", f"0x{p.TPDO2_MAPPING[0]:08X}", False),
+            2: ("Mapped object 2", UNSIGNED32, "rw", f"0x{p.TPDO2_MAPPING[1]:08X}", False),
         },
     ),
     0x2000: ("Setpoint timeout ms", ("Setpoint timeout ms", UNSIGNED16, "rw", "20", False)),

@@ -130,12 +130,14 @@ class NodeWatch:
 
 
 def configured_objects(
-    heartbeat_ms: int, setpoint_timeout_ms: int
+    node_id: int, heartbeat_ms: int, setpoint_timeout_ms: int
 ) -> dict[tuple[int, int], tuple[int, int]]:
     """(index, subindex) -> (value, size in bytes) of every object the master
-    writes in a drive, reads back and audits: the heartbeat it produces, its
-    setpoint watchdog, and its watch of the master's heartbeat."""
+    writes in a drive, reads back and audits: its PDO communication and
+    mapping parameters, the heartbeat it produces, its setpoint watchdog and
+    its watch of the master's heartbeat."""
     return {
+        **p.pdo_configuration(node_id),
         (0x1017, 0): (heartbeat_ms, 2),
         (0x2000, 0): (setpoint_timeout_ms, 2),
         (0x1016, 1): (
@@ -199,8 +201,10 @@ class CanDriveLink:
         self.setpoint_timeout_ms = setpoint_timeout_ms
         self.miss_limit = miss_limit
         self.sdo = SdoClient(send, timeout_s=sdo_timeout_s)
-        self.config_objects = configured_objects(heartbeat_ms, setpoint_timeout_ms)
-        """(index, subindex) -> (value, size in bytes) the master writes in every drive."""
+        self.config_objects = {
+            n: configured_objects(n, heartbeat_ms, setpoint_timeout_ms) for n in node_ids
+        }
+        """Per drive: (index, subindex) -> (value, size in bytes) the master writes."""
         self._next_master_heartbeat = 0.0
         self.stats = LinkStats()
         self.nodes = {n: NodeWatch() for n in node_ids}
@@ -272,7 +276,7 @@ class CanDriveLink:
         nid = cob_id - p.SDO_RX_BASE
         self.stats.count("foreign_sdo")
         mux = is_download_request(data)
-        if mux is not None and mux in self.config_objects and self.nodes[nid].phase == "up":
+        if mux is not None and mux in self.config_objects[nid] and self.nodes[nid].phase == "up":
             self.event(nid, f"SDO write to 0x{mux[0]:04X} by another node: restoring")
             self.stats.count("config_tampered")
             self._write_config(nid, then_start=False)
@@ -401,7 +405,6 @@ class CanDriveLink:
 
         self.sdo.upload(nid, 0x1000, 0, check)
         self.sdo.upload(nid, 0x1008, 0, check)
-        self.sdo.upload(nid, 0x1800, 1, check)
         self.sdo.upload(nid, p.FAULT_REACTION_INDEX, 0, check)
         self._write_config(nid, then_start=True)
 
@@ -409,7 +412,8 @@ class CanDriveLink:
         """Write every configured object, then read each back; the drive is
         started when the last read-back matches."""
         w = self.nodes[nid]
-        objects = list(self.config_objects.items())
+        wanted = self.config_objects[nid]
+        objects = list(wanted.items())
         last = objects[-1][0]
 
         def verify(job: SdoJob) -> None:
@@ -417,7 +421,7 @@ class CanDriveLink:
                 self._config_failed(nid, job.error)
                 return
             key = (job.index, job.subindex)
-            want = self.config_objects[key][0]
+            want = wanted[key][0]
             w.config[_config_name(*key)] = job.value
             if job.value != want:
                 why = f"{_config_name(*key)} reads {job.value}, wrote {want}"
@@ -455,10 +459,6 @@ class CanDriveLink:
 
     def _started(self, nid: int) -> None:
         w = self.nodes[nid]
-        tpdo = w.config.get("0x1800.1")
-        if tpdo is not None and int.from_bytes(tpdo, "little") & 0x7FF != p.TPDO1_BASE + nid:
-            self._config_failed(nid, f"TPDO1 identifier 0x{int.from_bytes(tpdo, 'little'):X}")
-            return
         self._send(p.NMT_ID, bytes([p.NMT_START, nid]))
         w.phase = "up"
         w.misses = 0
@@ -676,13 +676,13 @@ class CanDriveLink:
             if w.phase != "up" or self.now < w.audit_next or self.sdo.busy(nid):
                 continue
             w.audit_next = self.now + p.AUDIT_HEARTBEATS * self.heartbeat_ms / 1000.0
-            keys = list(self.config_objects)
+            keys = list(self.config_objects[nid])
             index, sub = keys[w.audit_k % len(keys)]
             w.audit_k += 1
 
             def audited(job: SdoJob, nid: int = nid, second: bool = False) -> None:
                 key = (job.index, job.subindex)
-                if job.error is not None or job.value == self.config_objects[key][0]:
+                if job.error is not None or job.value == self.config_objects[nid][key][0]:
                     return
                 if not second:  # read again: one disturbed response is no tampering
                     self.sdo.upload(nid, *key, lambda j: audited(j, nid, True))

@@ -69,6 +69,33 @@ NMT_RESET_NODE, NMT_RESET_COMMUNICATION = 0x81, 0x82
 NMT_BOOTUP, NMT_STOPPED, NMT_OPERATIONAL, NMT_PREOP_STATE = 0x00, 0x04, 0x05, 0x7F
 NMT_STATE_NAMES = {0x00: "BOOTUP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
 
+#: PDO mapping entries (CiA 301: index << 16 | subindex << 8 | bit length) of
+#: the frames above, in frame order; the EDS defaults and what the master writes.
+RPDO1_MAPPING = (0x60400010, 0x63000110)
+TPDO1_MAPPING = (0x60410010, 0x66010120, 0x63010110)
+TPDO2_MAPPING = (0x63810110, 0x63810210)
+SYNCHRONOUS = 1
+"""PDO transmission type: acyclic synchronous, every SYNC (0x1400/0x18xx sub 2)."""
+
+
+def pdo_configuration(node_id: int) -> dict[tuple[int, int], tuple[int, int]]:
+    """(index, subindex) -> (value, size in bytes) of a drive's PDO
+    communication and mapping parameters, as the master writes them."""
+    out: dict[tuple[int, int], tuple[int, int]] = {}
+    pdos = (
+        (0x1400, 0x1600, RPDO1_BASE, RPDO1_MAPPING),
+        (0x1800, 0x1A00, TPDO1_BASE, TPDO1_MAPPING),
+        (0x1801, 0x1A01, TPDO2_BASE, TPDO2_MAPPING),
+    )
+    for comm, mapping, base, entries in pdos:
+        out[(comm, 1)] = (base + node_id, 4)
+        out[(comm, 2)] = (SYNCHRONOUS, 1)
+        out[(mapping, 0)] = (len(entries), 1)
+        for k, entry in enumerate(entries, start=1):
+            out[(mapping, k)] = (entry, 4)
+    return out
+
+
 RPDO1 = struct.Struct("<Hh")
 TPDO1 = struct.Struct("<Hih")
 TPDO2 = struct.Struct("<hh")

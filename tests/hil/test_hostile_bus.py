@@ -121,7 +121,8 @@ def test_a_reset_drive_boots_and_is_reconfigured(hil_scenario, command):
     sc = hil_scenario
     r, s, rows = run(sc, BusFault(kind="nmt", command=command, target=3, start_s=0.5))
     back = s["recovered_at_s"]["3"]
-    assert 0.5 < back < 0.6
+    # Some twenty objects written and read back, one SDO transfer per cycle.
+    assert 0.5 < back < 0.65
     # The reset restored the EDS default heartbeat (100 ms); the master wrote 50 ms again.
     assert r.segment.drives[2].node.sdo[0x1017].raw == p.HEARTBEAT_MS
     assert any(e["what"] == "boot-up" and e["node"] == 3 for e in s["events"])
@@ -138,16 +139,28 @@ def test_broadcast_nmt_stop_holds_the_platform_where_it_is(hil_scenario):
     assert drift < 0.5 and angles_deg(rows) < WORKSPACE_DEG
     lo, hi = pressures_mpa(rows)
     assert lo > 0.5 and hi < 23.0
+    for n in (1, 2, 3, 4):  # each drive lost once and back once, logged once each
+        ev = [e["what"] for e in s["events"] if e["node"] == n]
+        assert ev.count("lost") == ev.count("recovered") == 1
 
 
-@pytest.mark.parametrize("index", [0x2000, 0x1017])
+@pytest.mark.parametrize("index", [0x2000, 0x1017, 0x1016, 0x1800])
 def test_sdo_writes_by_another_node_are_undone(hil_scenario, index):
     sc = hil_scenario
-    r, s, rows = run(sc, BusFault(kind="sdo_write", target=1, index=index, value=0, start_s=0.5))
+    sub = 1 if index in (0x1016, 0x1800) else 0
+    size = 4 if sub else 2
+    r, s, rows = run(sc, BusFault(kind="sdo_write", target=1, index=index, subindex=sub,
+                                  size=size, value=0, start_s=0.5))  # fmt: skip
     assert s["master_counters"]["config_tampered"] >= 1
     drive = r.segment.drives[0]
+    # Everything the master configures is as it wrote it (a CiA 301 master's
+    # values, checked here against the drive's object dictionary).
+    for (idx, si), (value, _) in r.segment.link.config_objects[1].items():
+        var = drive.node.sdo[idx] if idx in (0x1017, 0x2000) else drive.node.sdo[idx][si]
+        assert var.raw == value
     assert drive.node.sdo[0x2000].raw == p.SETPOINT_TIMEOUT_MS
     assert drive.node.sdo[0x1017].raw == p.HEARTBEAT_MS
+    assert drive.node.sdo[0x1800][1].raw == p.TPDO1_BASE + 1
     restored = [e["t"] for e in s["events"] if "restoring" in e["what"]]
     assert restored and restored[0] - 0.5 <= p.HEARTBEAT_MS / 1000
 
@@ -289,12 +302,19 @@ def test_a_slowly_growing_offset_is_caught_by_the_sensor_parity(hil_scenario):
     crossing = 0.5 + 0.05 * (np.ceil(threshold_offset / 2e-4 - 1e-9) - 1)
     assert t_hold is not None and crossing <= t_hold <= crossing + 0.05 + 2 * sc.period_s
     assert rows.diag[-1, D_MODE] == MODE_HOLD
+    # The hold is the master's, no drive was lost: none "recovers" (before:
+    # "recovered" was logged for every drive in every cycle after the hold).
+    assert not [e for e in s["events"] if e["what"] in ("lost", "recovered")]
     assert angles_deg(rows) < WORKSPACE_DEG
 
 
-def test_fuzz_20000_random_frames_are_each_counted_once_and_the_platform_stays_safe(hil_scenario):
+def test_fuzz_15000_random_frames_are_each_counted_once_and_the_drives_come_back(hil_scenario):
     """Random identifiers (the protocol's among them), DLC 0-8, extended,
-    remote and FD frames from an outside node, ten per cycle."""
+    remote and FD frames from an outside node, ten per cycle for 3 s (the
+    bus overloaded). Each frame is counted once, the platform stays safe,
+    and once the traffic stops every drive is back within the longest
+    restart back-off and one configuration (before: restarts were capped at
+    five and random traffic lost all four drives for good)."""
     from hil.busmodel import OUTSIDE_NODE, Arbiter
 
     rng = np.random.default_rng(8)
@@ -302,7 +322,7 @@ def test_fuzz_20000_random_frames_are_each_counted_once_and_the_platform_stays_s
 
     def inject_random(self, now, until):
         inject(self, now, until)
-        for _ in range(10):
+        for _ in range(10 if now < 3.0 - 1e-9 else 0):
             kind = rng.integers(0, 5)
             cid = int(
                 rng.choice(
@@ -338,10 +358,16 @@ def test_fuzz_20000_random_frames_are_each_counted_once_and_the_platform_stays_s
     outside = [x for x in records if x.node == OUTSIDE_NODE and x.on_wire]
     heard = sum(1 for x in records if x.node != 0 and x.on_wire)
     assert (
-        len(outside) >= 20000 * 0.5 and sum(1 for x in records if x.node == OUTSIDE_NODE) >= 20000
+        len(outside) >= 15000 * 0.5 and sum(1 for x in records if x.node == OUTSIDE_NODE) >= 15000
     )
     assert sum(s["frames_by_class"].values()) == heard  # each frame in exactly one class
     assert angles_deg(rows) < WORKSPACE_DEG + 0.5
+    from hil.link import RESTART_BACKOFF_MAX_S
+
+    back_by = 3.0 + RESTART_BACKOFF_MAX_S + 0.15  # the longest back-off, then ~80 ms configuration
+    assert s["unrecovered_drives"] == []
+    k = int(round(back_by / sc.period_s))
+    assert np.all(rows.health[k:] == 1.0)
 
 
 @pytest.mark.parametrize("lost_side", ["master", "drives"])
@@ -464,3 +490,18 @@ def test_setpoints_from_another_node_are_not_followed(hil_scenario):
     assert np.all(rows.diag[k1 + 5 :, D_MODE] == MODE_FOUR_LEGS)  # followed again after it
     assert angles_deg(rows) < WORKSPACE_DEG
     assert pressures_mpa(rows)[0] > 0.5
+
+
+def test_every_attack_example_loads_and_attacks_from_1_s():
+    """examples/hil_attack_*.toml are the bench's attacks (bench/can_attacks.py)."""
+    from pathlib import Path
+
+    from engine.scenario import load_scenario
+
+    files = sorted((Path(__file__).parents[2] / "examples").glob("hil_attack_*.toml"))
+    assert len(files) >= 10
+    for f in files:
+        sc = load_scenario(f)[0]
+        first = min(x.start_s for x in sc.hil.faults)
+        assert first == pytest.approx(1.0, abs=2e-3)
+        assert sc.duration_s == 3.0
