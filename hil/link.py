@@ -111,6 +111,9 @@ class NodeWatch:
     step_bad_at: float = -1.0
     step_rejects: int = 0
     sensor_fault: bool = False
+    frozen: int = 0
+    """Cycles in a row whose readings repeated the previous ones bit for bit."""
+    last_readings: tuple[Any, Any] = (None, None)
     blocks_on_fault: bool = False
     """The drive's fault reaction (0x2002, read at configuration): in FAULT its
     spool centres (the cylinder is locked) instead of opening the bypass."""
@@ -587,6 +590,8 @@ class CanDriveLink:
             else:
                 w.spool_bad = 0
         if ok:
+            ok = not self._frozen(nid, w)
+        if ok:
             assert w.tpdo1 is not None and w.tpdo2 is not None
             w.misses = w.step_rejects = 0
             w.x_accepted, w.t_accepted = w.tpdo1.position_m, self.now
@@ -599,6 +604,24 @@ class CanDriveLink:
                 w.x_accepted = None  # silent for long: the next reading is the new reference
         w.tpdo1 = w.tpdo2 = None
         return ok
+
+    def _frozen(self, nid: int, w: NodeWatch) -> bool:
+        """Readings bit-identical for ``limits.frozen_cycles`` cycles: a
+        stuck drive, or another node replaying its frames (a drive's noisy
+        sensors never repeat so). The leg is dropped as a sensor fault: the
+        master no longer knows what it does, and a dropped live drive gets
+        centred setpoints (locked)."""
+        limit = self.limits.frozen_cycles
+        readings = (w.tpdo1, w.tpdo2)
+        w.frozen = w.frozen + 1 if readings == w.last_readings else 0
+        w.last_readings = readings
+        if not limit or w.frozen < limit:
+            return False
+        if not w.sensor_fault:
+            w.sensor_fault = True
+            self.stats.count("readings_frozen")
+            self.event(nid, f"readings identical for {limit} cycles (stuck or replayed): dropped")
+        return True
 
     def _judge_status(self, nid: int, w: NodeWatch, status_word: int) -> None:
         state = status_word & p.SW_STATE_MASK

@@ -27,6 +27,7 @@ from plant.kinematics import fk_into, jacobian_rates, leg_lengths, make_scratch
 from plant.sensors import SensorParams
 
 F64 = NDArray[np.float64]
+FROZEN_CYCLES = 3
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,12 @@ class PlausibilityLimits:
     step_margin_m: float
     spool_tolerance: float
     """How far the spool may overshoot the span of its recent setpoints."""
+    frozen_cycles: int = 0
+    """Cycles in a row with bit-identical readings after which a drive's
+    readings are taken as stuck or replayed (0: not checked). With pressure
+    noise of ten 1 kPa counts, two pressures and the spool repeat exactly in
+    one cycle about once in 10^5 cycles, three cycles in a row practically
+    never; without noise above the TPDO quantum a drive at rest repeats."""
 
     @classmethod
     def for_cylinder(cls, cyl: CylinderParams, sensors: SensorParams) -> PlausibilityLimits:
@@ -62,6 +69,7 @@ class PlausibilityLimits:
             velocity_max_m_per_s=1.5 * q_max / cyl.area_b_m2,
             step_margin_m=20 * sensors.position_resolution_m + 6 * sensors.position_noise_m + 1e-4,
             spool_tolerance=0.2 + 6 * sensors.spool_noise,
+            frozen_cycles=FROZEN_CYCLES if sensors.pressure_noise_pa >= 3e3 else 0,
         )
 
     def position_ok(self, x_m: float) -> bool:
