@@ -4,6 +4,8 @@ confirmation."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import can
 import numpy as np
 import pytest
@@ -17,8 +19,11 @@ CFG = PlantConfig()
 LIMITS = PlausibilityLimits.for_cylinder(CFG.cylinder, CFG.sensors)
 
 
-def master() -> CanDriveLink:
-    link = CanDriveLink(lambda cob, data: None, LIMITS, ParityCheck(CFG.geometry, 5e-4))
+def master(limits: PlausibilityLimits | None = None) -> CanDriveLink:
+    # These frames repeat bit for bit: the frozen-readings check is off but
+    # where it is the subject (test_readings_that_repeat_bit_for_bit_...).
+    limits = limits or dataclasses.replace(LIMITS, frozen_cycles=0)
+    link = CanDriveLink(lambda cob, data: None, limits, ParityCheck(CFG.geometry, 5e-4))
     for w in link.nodes.values():
         w.phase = "up"
     return link
@@ -88,3 +93,20 @@ def test_a_fault_needs_two_indications_and_then_latches():
     assert h[1] == 0.0
     _, h = cycle(link, 0.010)
     assert h[1] == 0.0 and link.nodes[2].fault == "confirmed"
+
+
+def test_readings_that_repeat_bit_for_bit_drop_the_drive_as_locked():
+    """Noisy sensors (10 kPa, ten TPDO counts) never repeat exactly: three
+    identical cycles are a stuck drive or a replay; varying readings are kept."""
+    assert LIMITS.frozen_cycles == 3
+    link = master(LIMITS)
+    cycle(link, 0.0, hb=True)
+    for k in range(1, 6):  # varying pressures: kept
+        _, h = cycle(link, 0.002 * k, pa=8e6 + 1e3 * k)
+    assert np.all(h == 1.0) and "readings_frozen" not in link.stats.counters
+    health = [cycle(link, 0.002 * k)[1] for k in range(6, 10)]  # the same frames from now
+    assert np.all(health[1] == 1.0) and np.all(health[2] == 1.0)  # repeated once, twice
+    assert np.all(health[3] == -1.0)  # three times: dropped, a locked leg
+    assert link.stats.counters["readings_frozen"] == 4
+    noiseless = dataclasses.replace(CFG.sensors, pressure_noise_pa=1e3)
+    assert PlausibilityLimits.for_cylinder(CFG.cylinder, noiseless).frozen_cycles == 0
