@@ -429,7 +429,8 @@ NMT_COMMAND_NAMES = {
 
 
 def _nmt_frames(message: Any, signal: Any, n_nodes: int) -> list[Any]:
-    """NMT (0x000), and per drive its heartbeat (0x700 + n) and EMCY (0x080 + n)."""
+    """NMT (0x000), the master's heartbeat (0x77F), and per drive its heartbeat
+    (0x700 + n) and EMCY (0x080 + n)."""
     msgs = [
         message(
             frame_id=p.NMT_ID,
@@ -440,7 +441,17 @@ def _nmt_frames(message: Any, signal: Any, n_nodes: int) -> list[Any]:
                 signal("Command", 0, 8, is_signed=False, choices=NMT_COMMAND_NAMES),
                 signal("NodeId", 8, 8, is_signed=False, choices={0: "AllNodes"}),
             ],
-        )
+        ),
+        message(
+            frame_id=p.HEARTBEAT_BASE + p.MASTER_NODE_ID,
+            name="Heartbeat_Controller",
+            length=1,
+            senders=["Controller"],
+            cycle_time=p.MASTER_HEARTBEAT_MS,
+            signals=[
+                signal("NmtState", 0, 7, is_signed=False, choices=dict(p.NMT_STATE_NAMES)),
+            ],
+        ),
     ]
     for n in range(1, n_nodes + 1):
         drive = f"Drive{n}"

@@ -11,7 +11,7 @@ Cyclic frames per control cycle (node id n = 1..4):
                                   position actual 0x6601.1 INTEGER32, 1 um
                                   spool actual  0x6301.1 INTEGER16, 16384 = 100 %
     TPDO2   0x280 + n    4 bytes  pressure A    0x6381.1 INTEGER16, 1 kPa
-                                  pressure B    0x6381.2 INTEGER16, 1 kPa
+                                  pressure B    0x2381.1 INTEGER16, 1 kPa
 
 RPDO1 is synchronous (transmission type 1): the drive applies the last
 setpoint it received at the next SYNC, then samples its sensors and sends
@@ -68,6 +68,35 @@ NMT_START, NMT_STOP, NMT_PRE_OPERATIONAL = 0x01, 0x02, 0x80
 NMT_RESET_NODE, NMT_RESET_COMMUNICATION = 0x81, 0x82
 NMT_BOOTUP, NMT_STOPPED, NMT_OPERATIONAL, NMT_PREOP_STATE = 0x00, 0x04, 0x05, 0x7F
 NMT_STATE_NAMES = {0x00: "BOOTUP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
+
+#: PDO mapping entries (CiA 301: index << 16 | subindex << 8 | bit length) of
+#: the frames above, in frame order; the EDS defaults and what the master writes.
+RPDO1_MAPPING = (0x60400010, 0x63000110)
+TPDO1_MAPPING = (0x60410010, 0x66010120, 0x63010110)
+# Pressure B is the manufacturer object 0x2381.1 (0x6381 sub 2 is the SI unit
+# in CiA 408); hil.device_files.PDOS is the table these entries must equal.
+TPDO2_MAPPING = (0x63810110, 0x23810110)
+SYNCHRONOUS = 1
+"""PDO transmission type: acyclic synchronous, every SYNC (0x1400/0x18xx sub 2)."""
+
+
+def pdo_configuration(node_id: int) -> dict[tuple[int, int], tuple[int, int]]:
+    """(index, subindex) -> (value, size in bytes) of a drive's PDO
+    communication and mapping parameters, as the master writes them."""
+    out: dict[tuple[int, int], tuple[int, int]] = {}
+    pdos = (
+        (0x1400, 0x1600, RPDO1_BASE, RPDO1_MAPPING),
+        (0x1800, 0x1A00, TPDO1_BASE, TPDO1_MAPPING),
+        (0x1801, 0x1A01, TPDO2_BASE, TPDO2_MAPPING),
+    )
+    for comm, mapping, base, entries in pdos:
+        out[(comm, 1)] = (base + node_id, 4)
+        out[(comm, 2)] = (SYNCHRONOUS, 1)
+        out[(mapping, 0)] = (len(entries), 1)
+        for k, entry in enumerate(entries, start=1):
+            out[(mapping, k)] = (entry, 4)
+    return out
+
 
 RPDO1 = struct.Struct("<Hh")
 TPDO1 = struct.Struct("<Hih")

@@ -229,3 +229,14 @@ def test_every_frame_of_a_hil_run_decodes_sdo_included(tmp_path):
             assert d["Index"] == int.from_bytes(m.data[1:3], "little")
             sdo_index.add(d["Index"])
     assert {0x1000, 0x1017, 0x2000} <= sdo_index
+
+
+def test_the_masters_mapping_entries_are_the_device_files_table():
+    """The master writes and audits protocol.*_MAPPING; the EDS and DBC come
+    from device_files.PDOS: one table, so the two must agree entry by entry."""
+    from hil import device_files, protocol
+
+    by_name = {pdo.name: pdo.entries() for pdo in device_files.PDOS}
+    assert by_name["RPDO1"] == list(protocol.RPDO1_MAPPING)
+    assert by_name["TPDO1"] == list(protocol.TPDO1_MAPPING)
+    assert by_name["TPDO2"] == list(protocol.TPDO2_MAPPING)
