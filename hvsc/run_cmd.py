@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from engine.closed_loop import make_controller, run_closed_loop
+from engine.envelope import scenario_envelope_warnings
 from engine.log_process import BackgroundRunLog, LogWriterError
 from engine.mcap_log import LogFormatError, read_run, recover_run
 from engine.metrics import AXES
@@ -116,7 +117,7 @@ def execute(
 
 def run(args: argparse.Namespace) -> int:
     scenario, base_dir = load_scenario(args.scenario)
-    for warning in scenario.warnings():
+    for warning in scenario.warnings() + scenario_envelope_warnings(scenario, str(base_dir)):
         print(f"hvsc run: warning: {warning}", file=sys.stderr)
     source = args.scenario or default_scenario_path()
     out = prepare_out(args.out)
