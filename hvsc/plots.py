@@ -22,7 +22,7 @@ from engine.mcap_log import RunLog  # noqa: E402
 from engine.metrics import scenario_of  # noqa: E402
 from hvsc.outputs import save_png  # noqa: E402
 
-MODE_LABELS = {0: "four legs", 1: "three legs", 2: "safe hold", 3: "locked leg"}
+MODE_LABELS = {0: "four legs", 1: "three legs", 2: "safe hold", 3: "locked leg", 4: "tension"}
 EVENT_COLOURS = {
     "disturbance": "tab:purple",
     "fault": "tab:red",
