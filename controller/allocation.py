@@ -276,6 +276,38 @@ def allocate_tension_into(
     return status
 
 
+LOCKED_MIN_FORCE_N = 1000.0
+"""Compression (N) a locked leg is kept at when the internal force can load
+it: its cross-piston leakage equalises its chambers at p = f / (A_A - A_B),
+so a locked leg without load drains towards vapour (1 kN: about 1 MPa)."""
+LOCKED_PRELOAD_SHIFT_N = 15000.0
+"""Largest shift of the internal preload from its target that loading a
+locked leg may ask for (a locked leg 4 has a lever only as the platform yaws)."""
+
+
+@njit(cache=True)
+def load_locked_leg(
+    je: F64, health: F64, tau: F64, f_min: F64, f_max: F64, preload_n: float, status: int,
+    lam: float, f_out: F64, n_out: F64, work33: F64, work3: F64,
+) -> tuple[int, float]:  # fmt: skip
+    """Re-allocate with the preload that keeps the locked leg (health < 0) in
+    LOCKED_MIN_FORCE_N of compression, if its share f_out is below that and
+    the null vector reaches it; the preload moves by at most
+    LOCKED_PRELOAD_SHIFT_N and stays in the feasible interval. Returns the
+    (status, lambda) of the allocation in ``f_out``."""
+    j = -1
+    for i in range(4):
+        if health[i] < 0.0:
+            j = i
+    if j < 0 or f_out[j] >= LOCKED_MIN_FORCE_N or abs(n_out[j]) < 1e-6:
+        return status, lam
+    target = lam + (LOCKED_MIN_FORCE_N - f_out[j]) / n_out[j]
+    target = min(preload_n + LOCKED_PRELOAD_SHIFT_N,
+                 max(preload_n - LOCKED_PRELOAD_SHIFT_N, target))  # fmt: skip
+    ones = np.ones(4)
+    return allocate_into(je, ones, tau, f_min, f_max, target, f_out, n_out, work33, work3)
+
+
 def allocate(
     je: F64, tau: F64, f_min: F64, f_max: F64, preload_n: float = 0.0, weights: F64 | None = None
 ) -> tuple[F64, F64, int, float]:

@@ -33,10 +33,12 @@ from numba import njit
 from numpy.typing import NDArray
 
 from controller.allocation import (
+    ALLOC_OK,
     ALLOC_RANK_DEFICIENT,
     FLOAT_TENSION_N,
     allocate_into,
     allocate_tension_into,
+    load_locked_leg,
     tension_rank_ok,
     three_leg_rank_ok,
 )
@@ -353,6 +355,11 @@ def allocate_and_drive(
             je, weights, tau, model[M_FMIN : M_FMIN + 4], model[M_FMAX : M_FMAX + 4], preload_n,
             f_d, n, w33, w3,
         )  # fmt: skip
+        if mode == MODE_LOCKED and status == ALLOC_OK:
+            status, lam = load_locked_leg(
+                je, health, tau, model[M_FMIN : M_FMIN + 4], model[M_FMAX : M_FMAX + 4],
+                preload_n, status, lam, f_d, n, w33, w3,
+            )  # fmt: skip
         if status == ALLOC_RANK_DEFICIENT:
             mode = MODE_HOLD
             state[mode_index] = MODE_HOLD

@@ -121,3 +121,31 @@ def test_tension_allocation_carries_roll_pitch_and_the_tension(rng, geometry):
         np.testing.assert_allclose(f[:3], want, rtol=1e-9, atol=1e-6)
         assert f[3] == 0.0
         np.testing.assert_allclose((je.T @ f)[:2], tau[:2], atol=1e-6)
+
+
+@pytest.mark.parametrize("locked", [0, 3])
+def test_a_locked_leg_is_loaded_into_compression_by_the_preload(rng, geometry, locked):
+    # Leg 1 locked anywhere, leg 4 locked with the platform yawed (its only
+    # lever on the internal force): the preload moves so that the locked
+    # leg's share is the 1 kN minimum, tau still exact, every force in range.
+    from controller.allocation import LOCKED_MIN_FORCE_N, load_locked_leg
+
+    health = np.ones(4)
+    health[locked] = -1.0
+    checked = 0
+    for q in poses(rng, 40):
+        if locked == 3:
+            q[2] = np.radians(rng.choice([-4.0, 4.0]))
+        je = jacobian_rates(geometry, q)
+        tau = rng.normal(0, 1000, 3)
+        f, n, status, lam = allocate(je, tau, LO, HI, preload_n=5000.0)
+        f = f.copy()
+        status2, lam2 = load_locked_leg(
+            je, health, tau, LO, HI, 5000.0, status, lam, f, n, np.empty((3, 3)), np.empty(3)
+        )
+        np.testing.assert_allclose(je.T @ f, tau, atol=1e-6)
+        assert np.all(f >= LO - 1e-6) and np.all(f <= HI + 1e-6)
+        if abs(lam2 - 5000.0) < 15000.0 - 1e-6 and status2 == ALLOC_OK:
+            assert f[locked] >= LOCKED_MIN_FORCE_N - 1e-6
+            checked += 1
+    assert checked > 10
