@@ -112,7 +112,7 @@ def envelope_warnings(demands: list[LegDemand]) -> list[str]:
             out.append(
                 f"reference: leg {d.leg} needs {d.flow_needed_l_per_min:.1f} L/min at "
                 f"t = {d.time_s:.3f} s (driven by {d.axis}), its open valve passes "
-                f"{d.flow_available_l_per_min:.1f} L/min there (margin {d.flow_margin:.2f}, "
+                f"{d.flow_available_l_per_min:.1f} L/min there (margin {d.flow_margin:.3f}, "
                 f"below {FLOW_HEADROOM:g}): expect valve saturation and chambers towards "
                 "vapour pressure"
             )
