@@ -19,7 +19,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -71,7 +71,105 @@ def make_controller(scenario: Scenario, kind: str | None = None) -> SampledContr
 class RunLog(Protocol):
     """Where rows go: engine.mcap_log.RunLogWriter or engine.log_process.BackgroundRunLog."""
 
-    def write_block(self, block: LogBlock) -> None: ...
+    def write_block(
+        self, block: LogBlock, extra: list[tuple[str, float, dict[str, Any]]] | None = None
+    ) -> None: ...
+
+    def add_channel(self, topic: str, schema: dict[str, Any]) -> Any: ...
+
+
+class LiveHook(Protocol):
+    """A live view of the run (hvsc.live): called between blocks of cycles."""
+
+    block_cycles: int
+    """Cycles per block while live (a short block: the view lags by one)."""
+
+    def after_block(self, rows: LogBlock, a: int, b: int, control: LiveControl) -> None:
+        """Rows a .. b-1 are done: publish them, pace, apply pending changes."""
+        ...
+
+    def take_events(self, t_end: float) -> list[tuple[str, float, dict[str, Any]]]:
+        """Event messages (topic, t, message) of changes made before ``t_end``."""
+        ...
+
+
+EVENTS_TOPIC = "/live/events"
+EVENTS_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": "live.events",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number", "description": "simulation time the change took effect, s"},
+        "kind": {"type": "string", "description": "parameter, drive_fault, torque_step, nmt"},
+        "detail": {"type": "string", "description": "what changed, as JSON"},
+        "source": {"type": "string", "description": "who asked (the live client)"},
+    },
+    "required": ["t", "kind", "detail", "source"],
+}
+
+
+class LiveControl:
+    """What a live view may change in a running loop, between two blocks:
+    gains the controller declares safe to change live, a drive fault and a
+    torque step from now on. Each method applies the change to the arrays the
+    loop (compiled or Python) reads, and returns a one-line error or None."""
+
+    def __init__(self, ctl: SampledController, scenario: Scenario, events: F64 | None,
+                 drive: DriveLink, torque: list[F64]) -> None:  # fmt: skip
+        self.ctl, self.scenario, self.events, self.drive = ctl, scenario, events, drive
+        self._torque = torque  # [tau (3,) N m, t_on s] the Python loop reads
+        self.t = 0.0
+        """Simulation time of the next cycle (s): when a change takes effect."""
+
+    def set_gains(self, name: str, value: Any) -> str | None:
+        """Replace one field of the controller's gains (checked by its strict
+        dataclass: a value outside its range is refused)."""
+        from plant.config import ParameterError
+
+        gains = getattr(self.ctl, "gains", None)
+        if gains is None or not hasattr(self.ctl, "pack_gains"):
+            return f"controller {self.ctl.name} has no live gains"
+        try:
+            new = replace(gains, **{name: type(getattr(gains, name))(value)})
+        except ParameterError as exc:
+            return f"{name}: {exc.message}"
+        except (TypeError, ValueError) as exc:
+            return f"{name}: {exc}"
+        ctl: Any = self.ctl  # a CompiledController: its packed gains are what the loop reads
+        ctl.gains = new
+        ctl._gains[:] = ctl.pack_gains()
+        return None
+
+    def drive_fault(self, leg: int, fail_safe: str) -> str | None:
+        """Drive ``leg`` (1-4) fails from now on to ``fail_safe`` (float, block)."""
+        from engine.compiled_loop import EV_FAULT_FLOAT, EV_FAULT_LEG, EV_FAULT_T
+        from engine.scenario import FaultConfig
+
+        if not (isinstance(leg, int) and 1 <= leg <= 4) or fail_safe not in ("float", "block"):
+            return "drive_fault: leg 1-4 and fail_safe float or block"
+        fault = FaultConfig(leg=leg, time_s=self.t, valve=fail_safe)  # type: ignore[arg-type,unused-ignore]
+        if isinstance(self.drive, DirectLink):
+            self.drive.fault = fault
+        else:
+            return "drive_fault: only for the direct link (over CAN, a drive fails on its bus)"
+        if self.events is not None:
+            self.events[EV_FAULT_LEG], self.events[EV_FAULT_T] = leg, self.t - 1e-9
+            self.events[EV_FAULT_FLOAT] = 1.0 if fail_safe == "float" else 0.0
+        return None
+
+    def torque_step(self, tau_nm: list[float]) -> str | None:
+        """The external torque (fixed frame, N m, 3) from now on."""
+        from engine.compiled_loop import EV_DIST_T, EV_DIST_TAU
+
+        tau = np.asarray(tau_nm, dtype=float)
+        if tau.shape != (3,) or not np.all(np.isfinite(tau)) or np.abs(tau).max() > 1e6:
+            return "torque_step: tau_nm must be 3 finite values within 1e6 N m"
+        self._torque[0][:] = tau
+        self._torque[1][0] = self.t
+        if self.events is not None:
+            self.events[EV_DIST_T] = self.t - 1e-9
+            self.events[EV_DIST_TAU : EV_DIST_TAU + 3] = tau
+        return None
 
 
 class DriveLink(Protocol):
@@ -167,6 +265,7 @@ def run_closed_loop(
     show_progress: bool = True,
     compiled: bool = True,
     x0: F64 | None = None,
+    live: LiveHook | None = None,
 ) -> RunResult:
     """Run one scenario; returns every cycle's row and logs them if ``log`` is given.
 
@@ -174,6 +273,8 @@ def run_closed_loop(
     compiled kernel (engine.compiled_loop, the same result to the bit);
     ``compiled=False`` forces the Python loop (the reference it is checked
     against). ``x0`` replaces the initial plant state of :func:`initial_state`.
+    ``live`` (hvsc.live) runs the cycles in its short blocks and is called
+    after each; the log still gets the same blocks of rows.
     """
     ctl = controller or make_controller(scenario)
     plant = Plant(scenario.plant)
@@ -210,28 +311,54 @@ def run_closed_loop(
     u_cmd[:] = 0.0
     buffers = u_cmd, u_prev, u_in, meas, health, diag
     kind = controller_kind(ctl) if link is None and compiled else -1
-    if kind >= 0:
+    torque = [np.zeros(3), np.array([np.inf])]  # a live torque step: tau, from t
+    events = pack_events(scenario) if kind >= 0 else None
+    if events is not None:
         blocks = _compiled_blocks(
-            plant, ctl, kind, state, scenario, drive, t, x, ref, rows, buffers
+            plant, ctl, kind, state, scenario, drive, t, x, ref, rows, buffers, events
         )
     else:
-        blocks = _python_blocks(plant, ctl, state, scenario, drive, t, x, ref, rows, buffers)
+        blocks = _python_blocks(
+            plant, ctl, state, scenario, drive, t, x, ref, rows, buffers, torque
+        )
     flush = scenario.log.flush_every_cycles if log is not None else max(1000, n // 100)
-    last = 0
+    step = flush if live is None else max(1, min(flush, live.block_cycles))
+    control = LiveControl(ctl, scenario, events, drive, torque) if live is not None else None
+    if live is not None and log is not None:
+        log.add_channel(EVENTS_TOPIC, EVENTS_SCHEMA)
+    last = logged = 0
     bar = progress_bar(n, desc=f"run {ctl.name}") if show_progress else None
+
+    def write_log(a: int, z: int) -> None:
+        if log is None or z <= a:
+            return
+        extra = live.take_events(t[z - 1] + 0.5 * scenario.period_s) if live else []
+        if extra:
+            log.write_block(_slice(rows, a, z), extra)
+        else:
+            log.write_block(_slice(rows, a, z))
+
+    if live is not None and control is not None:
+        live.after_block(rows, 0, 0, control)  # changes asked for before the start apply at t = 0
     try:
         while last < n:
             if STOP.requested:
                 STOP.check()
-            end = min(n, last + flush)
+            end = min(n, last + step)
             try:
                 blocks(last, end)
             except SimulationError as exc:
-                if log is not None and exc.cycle > last:
-                    log.write_block(_slice(rows, last, exc.cycle + 1))
+                # The rows up to the diverged cycle (its row too, unless it
+                # is the block's first), then the error.
+                write_log(logged, exc.cycle + 1 if exc.cycle > last else last)
+                logged = n
                 raise
-            if log is not None:
-                log.write_block(_slice(rows, last, end))
+            if live is not None and control is not None:
+                control.t = float(t[end]) if end < n else float(t[-1] + scenario.period_s)
+                live.after_block(rows, last, end, control)
+            if end - logged >= flush or end == n:
+                write_log(logged, end)
+                logged = end
             if bar is not None:
                 bar.update(end - last)
             last = end
@@ -272,8 +399,11 @@ def _python_blocks(
     ref: F64,
     rows: LogBlock,
     buffers: Buffers,
+    torque: list[F64],
 ) -> Callable[[int, int], None]:
-    """Cycles k0 .. k1-1 through the link, one Python call per component."""
+    """Cycles k0 .. k1-1 through the link, one Python call per component;
+    ``torque`` = [tau (3,), from t (1,)]: a live torque step replaces the
+    scenario's disturbance from that time."""
     u_cmd, u_prev, u_in, meas, health, diag = buffers
     valve, bypass = u_in[0:4], u_in[7:11]
     steps = scenario.steps_per_cycle
@@ -302,7 +432,7 @@ def _python_blocks(
             u_prev[:] = u_cmd
         else:
             drive.write(u_cmd, tk, valve, bypass)
-        u_in[4:7] = dist.torque_nm(tk)
+        u_in[4:7] = torque[0] if tk >= torque[1][0] else dist.torque_nm(tk)
         rows.meas[k] = meas
         rows.diag[k] = diag
         rows.u[k] = valve
@@ -326,8 +456,10 @@ def _compiled_blocks(
     ref: F64,
     rows: LogBlock,
     buffers: Buffers,
+    events: F64,
 ) -> Callable[[int, int], None]:
-    """Cycles k0 .. k1-1 in one compiled kernel (engine.compiled_loop)."""
+    """Cycles k0 .. k1-1 in one compiled kernel (engine.compiled_loop); a
+    live view may change ``events`` (a fault, a torque step) between blocks."""
     assert isinstance(ctl, CompiledController) and isinstance(drive, DirectLink)
     plant_args = plant.kernel_args(scenario.steps_per_cycle)
     ctl_args = (kind, state, *ctl.kernel_args())
@@ -335,7 +467,6 @@ def _compiled_blocks(
         rows.x, rows.meas, rows.diag, rows.u, rows.tau_ext, rows.bypass, rows.health, rows.legs,
         rows.cycle_time_us,
     )  # fmt: skip
-    events = pack_events(scenario)
 
     def blocks(k0: int, k1: int) -> None:
         k, bad, step = run_cycles(

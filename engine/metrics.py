@@ -103,6 +103,13 @@ def compute_metrics(log: RunLog) -> dict[str, Any]:
     out["safety"] = _safety(log, sc, q, out["pressures"])
     if sc.get("fault", {}).get("leg"):
         out["fault"] = _fault(sc["fault"])
+    live = log.channels.get("/live/events", {})
+    if len(live.get("t", [])):
+        out["live_events"] = [
+            {"t_s": float(t), "kind": str(k), "detail": json.loads(str(d)), "source": str(s)}
+            for t, k, d, s in zip(live["t"], live["kind"], live["detail"], live["source"],
+                                  strict=True)
+        ]  # fmt: skip
     return out
 
 

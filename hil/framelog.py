@@ -90,17 +90,21 @@ class FrameLog:
         log.add_channel(FRAMES_TOPIC, FRAMES_SCHEMA)
         log.add_channel(BUS_TOPIC, BUS_SCHEMA)
 
-    def write_block(self, block: Any) -> None:
-        """The block's rows with the frames recorded since, in time order."""
+    def add_channel(self, topic: str, schema: dict[str, Any]) -> Any:
+        return self.log.add_channel(topic, schema)
+
+    def write_block(self, block: Any, extra: list[tuple[str, float, Any]] | None = None) -> None:
+        """The block's rows with the frames recorded since (and ``extra``
+        messages), in time order."""
         recs = sorted(self.records[self.sent :], key=lambda r: r.t_end)
         self.sent += len(recs)
-        msgs = [(FRAMES_TOPIC, r.t_end, frame_message(r)) for r in recs]
+        msgs = [(FRAMES_TOPIC, r.t_end, frame_message(r)) for r in recs] + list(extra or [])
         if len(block.t):
             period = float(block.t[1] - block.t[0]) if len(block.t) > 1 else 0.0
             t0, t1 = float(block.t[0]), float(block.t[-1]) + period
             inside = [r for r in recs if t0 <= r.t_end < t1]
             msgs.append((BUS_TOPIC, t1, bus_message(inside, t0, t1)))
-            msgs.sort(key=lambda m: m[1])  # stable: the file stays in time order
+        msgs.sort(key=lambda m: m[1])  # stable: the file stays in time order
         self.log.write_block(block, msgs)
 
     def flush_frames(self) -> None:

@@ -79,8 +79,10 @@ def run_lockstep(
     log: Any = None,
     base_dir: str | None = None,
     show_progress: bool = True,
+    live: Any = None,
 ) -> HilResult:
-    """The scenario's closed loop with every exchange over CAN in simulation time."""
+    """The scenario's closed loop with every exchange over CAN in simulation
+    time; ``live`` (hvsc.live) serves it live."""
     controller = make_controller(scenario, kind)
     machine = Machine.for_scenario(scenario, base_dir, kind)
     if not bus_spec.startswith("virtual"):
@@ -105,6 +107,7 @@ def run_lockstep(
             link=seg,
             base_dir=base_dir,
             show_progress=show_progress,
+            live=live,
         )
         if log is not None:
             log.flush_frames()

@@ -15,6 +15,7 @@ from engine.mcap_log import LogFormatError, read_run
 from engine.scenario import default_scenario_path, load_scenario
 from engine.scene import SceneSpec
 from engine.signals import RunStopped
+from hvsc.live import LiveError, add_live_arguments, start_live
 from hvsc.outputs import controller_choice, out_folder, prepare_out, write_text_atomic
 from hvsc.report import write_report
 from hvsc.run_cmd import print_summary, run_metadata
@@ -48,6 +49,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="run even when the cyclic traffic exceeds what the bus can carry",
     )
+    add_live_arguments(h)
     h.set_defaults(func=run_hil)
 
 
@@ -86,6 +88,8 @@ def _plan(args: argparse.Namespace) -> _HilPlan | int:
             hil = dataclasses.replace(hil, rate_hz=rate)
         except ParameterError as exc:
             return _fail(f"--rate {args.rate:g}: {exc.message}")
+    if args.live is not None and args.mode != "lockstep":
+        return _fail("--live works with --mode lockstep (the real-time run logs at its end)")
     if args.duration is not None and not (0 < args.duration <= 3600):
         return _fail(f"--duration {args.duration:g}: must be in (0, 3600] s")
     try:
@@ -132,11 +136,14 @@ def _run_on_bus(args: argparse.Namespace, plan: _HilPlan, log: Any, out: Path) -
     from hil.run import run_lockstep
 
     res = _HilOutcome()
+    view = None
     try:
         if args.mode == "lockstep":
+            view = start_live(args.live, plan.scenario, log, args.live_fast, "hvsc hil")
             lock = run_lockstep(plan.scenario, plan.hil, args.bus, kind=args.controller, log=log,
                                 base_dir=str(plan.base_dir),
-                                show_progress=not args.no_progress)  # fmt: skip
+                                show_progress=not args.no_progress and view is None,
+                                live=view)  # fmt: skip
             res.summary, res.records = lock.summary(), lock.segment.arbiter.records
             res.final_mode = int(lock.run.rows.diag[-1, D_MODE])
         else:
@@ -146,10 +153,13 @@ def _run_on_bus(args: argparse.Namespace, plan: _HilPlan, log: Any, out: Path) -
                               base_dir=str(plan.base_dir), out_dir=out,
                               scenario_file=plan.source)  # fmt: skip
             res.summary, res.records, res.final_mode = rt.summary(), rt.records, rt.final_mode
-    except (SimulationError, StartupError, LogWriterError) as exc:
+    except (SimulationError, StartupError, LogWriterError, LiveError) as exc:
         res.error = str(exc)
     except RunStopped as exc:
         res.stop, res.error = exc, str(exc)
+    finally:
+        if view is not None:
+            view.close()
     return res
 
 

@@ -61,7 +61,15 @@ def sections(m: dict[str, Any]) -> list[Section]:
         out.append(_safety(m))
     out.append(_cylinders(m))
     out.append(_effort_and_allocation(m))
+    if m.get("live_events"):
+        out.append(_live_events(m["live_events"]))
     return out
+
+
+def _live_events(events: list[dict[str, Any]]) -> Section:
+    """Every change a live client made (hvsc.live), when it took effect."""
+    rows = [[f"{e['t_s']:.3f}", e["kind"], json.dumps(e["detail"]), e["source"]] for e in events]
+    return "Live changes", _table(["t [s]", "change", "detail", "from"], rows)
 
 
 def _tracking(m: dict[str, Any]) -> Section:

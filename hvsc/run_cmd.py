@@ -17,6 +17,7 @@ from engine.scenario import Scenario, default_scenario_path, load_scenario
 from engine.scene import SceneSpec
 from engine.signals import RunStopped
 from hvsc import __version__
+from hvsc.live import LiveError, add_live_arguments, start_live
 from hvsc.outputs import controller_choice, out_folder, prepare_out
 from hvsc.report import write_report
 from plant.model import SimulationError
@@ -39,6 +40,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", type=out_folder, default=Path("out/run"), help="output folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_live_arguments(p)
     p.set_defaults(func=run)
 
     r = sub.add_parser(
@@ -83,32 +85,40 @@ def execute(
     out: Path,
     kind: str | None,
     show_progress: bool = True,
+    live: tuple[str, int] | None = None,
+    live_fast: bool = False,
 ) -> tuple[Path, str | None, RunStopped | None]:
     """Run and log one scenario; returns the log path, an error message if
     the run stopped early (the log then holds everything up to that point),
-    and the SIGINT/SIGTERM exception that stopped it, if one did."""
+    and the SIGINT/SIGTERM exception that stopped it, if one did. ``live``
+    (host, port) serves it live (hvsc.live)."""
     controller = make_controller(scenario, kind)
     path = out / "run.mcap"
     log = BackgroundRunLog(path, scenario.log.chunk_size_bytes)
     error = None
     stop: RunStopped | None = None
+    view = None
     try:
         for name, data in run_metadata(scenario, source, controller).items():
             log.add_metadata(name, data)
         log.add_scene(SceneSpec.from_scenario(scenario))
+        view = start_live(live, scenario, log, live_fast, "hvsc run")
         run_closed_loop(
             scenario,
             controller,
             log=log,
             base_dir=str(base_dir),
-            show_progress=show_progress,
+            show_progress=show_progress and view is None,
+            live=view,
         )
-    except (SimulationError, LogWriterError) as exc:
+    except (SimulationError, LogWriterError, LiveError) as exc:
         error = str(exc)
     except RunStopped as exc:
         error = str(exc)
         stop = exc
     finally:
+        if view is not None:
+            view.close()
         try:
             log.close()
         except LogWriterError as exc:
@@ -123,8 +133,9 @@ def run(args: argparse.Namespace) -> int:
     source = args.scenario or default_scenario_path()
     out = prepare_out(args.out)
     path, error, stop = execute(
-        scenario, source, base_dir, out, args.controller, not args.no_progress
-    )
+        scenario, source, base_dir, out, args.controller, not args.no_progress,
+        args.live, args.live_fast,
+    )  # fmt: skip
     try:
         metrics = write_report([read_run(path)], args.out)
     except (LogFormatError, OSError) as exc:

@@ -1,0 +1,352 @@
+"""A live Foxglove view of a running simulation or HIL run (``--live``).
+
+The run serves the channels of its log (the rows' JSON channels and the 3D
+scene, engine.scene) over the Foxglove WebSocket protocol (foxglove-sdk's
+server) while it goes. Between two blocks of cycles (10 ms of simulation
+time by default) the loop hands its rows to :meth:`LiveView.after_block`,
+which
+
+* publishes them decimated to ``rate_hz`` (50 Hz: every channel's row at
+  the scene's instants, each message as it is in the log: same topic, same
+  JSON, log time as timestamp),
+* sleeps until the wall clock has caught up with the simulation time
+  (paced to real time; ``pace=False``: as fast as possible, decimated),
+* applies the changes clients asked for since the last block: the gains
+  declared safe to change live (``vsc.lambda_per_s``,
+  ``vsc.boundary_layer_rad_s``, each within its range, as Foxglove
+  parameters) and the services ``drive_fault`` (``{"leg": 2,
+  "fail_safe": "float"}``) and ``torque_step`` (``{"tau_nm": [500, 0,
+  0]}``). Each change takes effect at the next cycle and is logged as an
+  event (``/live/events`` in the MCAP, the report's "Live changes").
+
+The server sends from its own threads and drops the oldest data messages
+of a client whose queue is full (the SDK's message backlog), so a slow or
+vanished client never blocks the loop: publishing is a non-blocking call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import threading
+import time
+from dataclasses import replace
+from typing import Any
+
+import orjson
+
+from engine.closed_loop import EVENTS_SCHEMA, EVENTS_TOPIC, LiveControl
+from engine.mcap_log import CHANNELS, LogBlock, channels_of_rows, json_schema
+from engine.scene import SCENE_CHANNELS, SCENE_RATE_HZ, Scene, SceneSpec, scene_rows
+
+LIVE_GAINS = ("lambda_per_s", "boundary_layer_rad_s")
+"""VSC gains safe to change while the platform moves (within their ranges)."""
+BLOCK_S = 0.010
+"""Simulation time between two live updates (s): the view lags by about one."""
+
+
+def live_address(text: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` (argparse type); the host defaults to 127.0.0.1."""
+    host, _, port = text.rpartition(":")
+    try:
+        number = int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected [HOST:]PORT") from None
+    if not 0 <= number <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: port must be in 0..65535")
+    return host or "127.0.0.1", number
+
+
+def add_live_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--live", type=live_address, metavar="[HOST:]PORT",
+                   help="serve the run live over the Foxglove WebSocket protocol, paced to "
+                   "real time (open ws://HOST:PORT in Foxglove)")  # fmt: skip
+    p.add_argument("--live-fast", action="store_true",
+                   help="with --live: do not pace; run as fast as possible, decimated")  # fmt: skip
+
+
+def _schema(name: str, schema: dict[str, Any]) -> Any:
+    import foxglove
+
+    return foxglove.Schema(name=name, encoding="jsonschema", data=json.dumps(schema).encode())
+
+
+class LiveView:
+    """The live hook of :func:`engine.closed_loop.run_closed_loop` (see module doc).
+
+    Parameters
+    ----------
+    host, port : where the server listens (port 0: any free port, see ``port``).
+    scenario : the run's scenario (its machine for the scene, its period).
+    epoch_ns : absolute time of t = 0 (the log's ``start_epoch_ns``).
+    pace : sleep to real time between blocks (False: as fast as possible).
+    rate_hz : messages per channel per second of simulation time.
+    record : keep (topic, log time ns, wall time ns) of every message sent,
+        for the latency benchmark.
+    """
+
+    def __init__(self, host: str, port: int, scenario: Any, epoch_ns: int, *, pace: bool = True,
+                 rate_hz: float = SCENE_RATE_HZ, record: bool = False,
+                 services: bool = True) -> None:  # fmt: skip
+        import foxglove
+        from foxglove.websocket import Capability
+
+        self.scenario, self.epoch_ns, self.pace, self.rate_hz = scenario, epoch_ns, pace, rate_hz
+        self.block_cycles = max(1, int(round(BLOCK_S / scenario.period_s)))
+        self.scene = Scene(SceneSpec(scenario.plant, scenario.period_s, rate_hz))
+        self.requests: queue.SimpleQueue[tuple[str, dict[str, Any], str]] = queue.SimpleQueue()
+        self.events: list[tuple[str, float, dict[str, Any]]] = []
+        self.published: list[tuple[str, int, int]] = []
+        self._record = record
+        self._wall0: float | None = None
+        self._vsc = scenario.vsc if scenario.controller == "vsc" else None
+        self._lock = threading.Lock()
+        self.subscriptions = 0
+        """Channel subscriptions made so far (by every client)."""
+        self.subscribed = threading.Condition()
+        self.context = foxglove.Context()
+        self.channels: dict[str, Any] = {}
+        for topic in CHANNELS:
+            name = topic.strip("/").replace("/", ".")
+            self._channel(topic, name, json_schema(topic))
+        for topic, schema in SCENE_CHANNELS.items():
+            self._channel(topic, schema["title"], schema)
+        self._channel(EVENTS_TOPIC, "live.events", EVENTS_SCHEMA)
+        svc = self._services() if services else []
+        caps = [Capability.Parameters] + ([Capability.Services] if svc else [])
+        self.server = foxglove.start_server(
+            name="hvsc", host=host, port=port, context=self.context, capabilities=caps,
+            server_listener=_Listener(self),
+            services=svc, supported_encodings=["json"],
+        )  # fmt: skip
+
+    def wait_for_subscriptions(self, count: int, timeout_s: float) -> bool:
+        """Block until ``count`` channel subscriptions were made (or the
+        timeout passed); whether they were."""
+        with self.subscribed:
+            return self.subscribed.wait_for(lambda: self.subscriptions >= count, timeout_s)
+
+    @property
+    def port(self) -> int:
+        return int(self.server.port)
+
+    def _channel(self, topic: str, name: str, schema: dict[str, Any]) -> None:
+        import foxglove
+
+        self.channels[topic] = foxglove.Channel(
+            topic, schema=_schema(name, schema), message_encoding="json", context=self.context
+        )
+
+    # ---------------------------------------------------------- the loop side
+
+    def after_block(self, rows: LogBlock, a: int, b: int, control: LiveControl) -> None:
+        """Publish rows a .. b-1 decimated, pace, then apply pending changes."""
+        self._publish(rows, a, b)
+        if self.pace:
+            t_end = float(control.t)
+            now = time.perf_counter()
+            if self._wall0 is None:
+                self._wall0 = now - t_end
+            ahead = self._wall0 + t_end - now
+            if ahead > 0:
+                time.sleep(ahead)
+        while True:
+            try:
+                kind, args, source = self.requests.get_nowait()
+            except queue.Empty:
+                break
+            self._apply(kind, args, source, control)
+
+    def _publish(self, rows: LogBlock, a: int, b: int) -> None:
+        t = rows.t[a:b]
+        pick = scene_rows(t, self.scenario.period_s, self.rate_hz)
+        if len(pick) == 0:
+            return
+        idx = a + pick
+        block = LogBlock(**{k: v[idx] for k, v in vars(rows).items()})
+        out: list[tuple[str, float, bytes]] = []
+        chans = channels_of_rows(block)
+        for j in range(len(idx)):
+            tj = float(block.t[j])
+            for topic, fields in chans.items():
+                msg = {k: v[j] for k, v in fields.items()}
+                out.append((topic, tj, orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY)))
+        # The scene of exactly these rows (every picked row is a scene row).
+        spec_rows = self.scene.messages_of_block(self.epoch_ns, block)
+        out += [
+            (topic, tj, orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY))
+            for topic, tj, msg in spec_rows
+        ]
+        out.sort(key=lambda m: m[1])
+        for topic, tj, data in out:
+            ns = self.epoch_ns + int(round(tj * 1e9))
+            self.channels[topic].log(data, log_time=ns)
+            if self._record:
+                self.published.append((topic, ns, time.time_ns()))
+
+    def _apply(self, kind: str, args: dict[str, Any], source: str, control: LiveControl) -> None:
+        if kind == "parameter":
+            error = control.set_gains(args["name"], args["value"])
+        elif kind == "drive_fault":
+            error = control.drive_fault(args["leg"], args["fail_safe"])
+        else:
+            error = control.torque_step(args["tau_nm"])
+        detail = dict(args, **({"refused": error} if error else {}))
+        msg = {"t": control.t, "kind": kind, "detail": json.dumps(detail), "source": source}
+        with self._lock:
+            self.events.append((EVENTS_TOPIC, control.t, msg))
+        ns = self.epoch_ns + int(round(control.t * 1e9))
+        self.channels[EVENTS_TOPIC].log(orjson.dumps(msg), log_time=ns)
+        if kind == "parameter" and not error:
+            self.server.publish_parameter_values(self.parameters())
+
+    def take_events(self, t_end: float) -> list[tuple[str, float, dict[str, Any]]]:
+        with self._lock:
+            done = [e for e in self.events if e[1] < t_end]
+            self.events = [e for e in self.events if e[1] >= t_end]
+        return done
+
+    def close(self) -> None:
+        self.server.stop()
+
+    # -------------------------------------------------------- the client side
+
+    def parameters(self) -> list[Any]:
+        import foxglove
+        from foxglove import ParameterType
+
+        if self._vsc is None:
+            return []
+        vsc = self._vsc
+        return [foxglove.Parameter(f"vsc.{name}", value=[float(v) for v in getattr(vsc, name)],
+                                   type=ParameterType.Float64Array)
+                for name in LIVE_GAINS]  # fmt: skip
+
+    def request_parameter(self, name: str, value: Any, source: str) -> str | None:
+        """Check a parameter change now (its range), apply it at the next block."""
+        from plant.config import ParameterError
+
+        field = name.removeprefix("vsc.")
+        if self._vsc is None or field not in LIVE_GAINS:
+            return f"{name}: not a live parameter (live: vsc.{', vsc.'.join(LIVE_GAINS)})"
+        try:
+            values = tuple(float(v) for v in value)
+            new = replace(self._vsc, **{field: values})
+        except ParameterError as exc:
+            return f"{name}: {exc.message}"
+        except (TypeError, ValueError):
+            return f"{name}: expected 3 numbers"
+        if len(values) != 3:
+            return f"{name}: expected 3 numbers"
+        self._vsc = new
+        self.requests.put(("parameter", {"name": field, "value": values}, source))
+        return None
+
+    def _services(self) -> list[Any]:
+        import foxglove
+
+        def service(name: str, handler: Any, request: dict[str, Any]) -> Any:
+            schema = foxglove.ServiceSchema(
+                name=f"hvsc.{name}",
+                request=foxglove.MessageSchema(encoding="json",
+                                               schema=_schema(f"hvsc.{name}.request", request)),
+                response=foxglove.MessageSchema(encoding="json", schema=_schema(
+                    f"hvsc.{name}.response", {"type": "object", "properties": {
+                        "accepted": {"type": "boolean"}, "applies": {"type": "string"}}})),
+            )  # fmt: skip
+            return foxglove.Service(f"/{name}", schema=schema, handler=handler)
+
+        def handle(kind: str, check: Any) -> Any:
+            def handler(req: Any) -> bytes:
+                args = json.loads(req.payload or b"{}")
+                error = check(args)
+                if error:
+                    raise ValueError(error)  # the SDK answers the call with this message
+                self.requests.put((kind, args, f"client {req.client_id}"))
+                return json.dumps({"accepted": True, "applies": "at the next cycle"}).encode()
+
+            return handler
+
+        def fault_ok(a: dict[str, Any]) -> str | None:
+            if a.get("leg") not in (1, 2, 3, 4) or a.get("fail_safe") not in ("float", "block"):
+                return 'expected {"leg": 1..4, "fail_safe": "float" | "block"}'
+            return None
+
+        def torque_ok(a: dict[str, Any]) -> str | None:
+            tau = a.get("tau_nm")
+            ok = isinstance(tau, list) and len(tau) == 3
+            if not ok or not all(isinstance(v, (int, float)) and abs(v) <= 1e6 for v in tau or []):
+                return 'expected {"tau_nm": [x, y, z]} within 1e6 N m'
+            return None
+
+        return [
+            service("drive_fault", handle("drive_fault", fault_ok), {"type": "object",
+                "properties": {"leg": {"type": "integer", "minimum": 1, "maximum": 4},
+                               "fail_safe": {"type": "string", "enum": ["float", "block"]}}}),
+            service("torque_step", handle("torque_step", torque_ok), {"type": "object",
+                "properties": {"tau_nm": {"type": "array", "items": {"type": "number"},
+                                          "minItems": 3, "maxItems": 3}}}),
+        ]  # fmt: skip
+
+
+def _listener_base() -> Any:
+    from foxglove.websocket import ServerListener
+
+    return ServerListener
+
+
+class _Listener(_listener_base()):  # type: ignore[misc]
+    """foxglove's ServerListener: subscriptions and parameters (its calls
+    come on the server's threads)."""
+
+    def __init__(self, view: LiveView) -> None:
+        self.view = view
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        with self.view.subscribed:
+            self.view.subscriptions += 1
+            self.view.subscribed.notify_all()
+
+    def on_get_parameters(self, client: Any, param_names: list[str],
+                          request_id: str | None = None) -> list[Any]:  # fmt: skip
+        params = self.view.parameters()
+        return [p for p in params if not param_names or p.name in param_names]
+
+    def on_set_parameters(self, client: Any, parameters: list[Any],
+                          request_id: str | None = None) -> list[Any]:  # fmt: skip
+        for p in parameters:
+            error = self.view.request_parameter(p.name, p.get_value(), f"client {client.id}")
+            if error:
+                self.view.server.publish_status(error, _warning())
+        return self.view.parameters()
+
+
+def _warning() -> Any:
+    from foxglove import StatusLevel
+
+    return StatusLevel.Warning
+
+
+def start_live(address: tuple[str, int] | None, scenario: Any, log: Any, fast: bool,
+               prog: str) -> LiveView | None:  # fmt: skip
+    """The live view a ``--live`` flag asks for (None without it); says where
+    it listens on stderr and records it in the log's ``live`` metadata."""
+    import sys
+
+    if address is None:
+        return None
+    try:
+        view = LiveView(address[0], address[1], scenario, log.epoch_ns, pace=not fast)
+    except Exception as exc:  # the SDK raises its own error type for a taken port
+        raise LiveError(f"--live {address[0]}:{address[1]}: cannot serve: {exc}") from None
+    mode = "as fast as possible, decimated" if fast else "paced to real time"
+    print(f"{prog}: live on ws://{address[0]}:{view.port} ({mode}, {view.rate_hz:g} Hz per "
+          "channel): open it in Foxglove (Open connection)", file=sys.stderr)  # fmt: skip
+    log.add_metadata("live", {"address": f"{address[0]}:{view.port}", "paced": str(not fast),
+                              "rate_hz": str(view.rate_hz)})  # fmt: skip
+    return view
+
+
+class LiveError(RuntimeError):
+    """The live server could not start (one line naming the flag)."""

@@ -1,0 +1,194 @@
+"""The live view (hvsc.live) through a real Foxglove WebSocket client.
+
+The waits below are guards against a hung server (generous, never a speed
+assertion); what is asserted is what the client received against the log.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import threading
+
+import numpy as np
+import orjson
+import pytest
+from mcap.reader import make_reader
+
+from engine.closed_loop import EVENTS_TOPIC, run_closed_loop
+from engine.mcap_log import CHANNELS, RunLogWriter, read_run
+from engine.metrics import compute_metrics
+from engine.scenario import DisturbanceConfig
+from engine.scene import ENTITIES, PLATFORM_TF, SCENE_CHANNELS, SceneSpec
+from hvsc.live import LiveView, live_address
+from plant.kinematics import leg_lengths
+
+from .foxglove_client import FoxgloveClient
+
+GUARD_S = 120.0
+EPOCH_NS = 1_800_000_000_000_000_000
+TAU = [300.0, -200.0, 100.0]
+
+
+def _scenario(default_scenario, duration_s=1.2):
+    # No scenario torque step inside the run: the live one is the only one.
+    return dataclasses.replace(default_scenario, duration_s=duration_s)
+
+
+@pytest.fixture(scope="module")
+def live_run(tmp_path_factory, default_scenario):
+    sc = _scenario(default_scenario)
+    path = tmp_path_factory.mktemp("live") / "run.mcap"
+    view = LiveView("127.0.0.1", 0, sc, EPOCH_NS)
+    url = f"ws://127.0.0.1:{view.port}"
+    n_channels = len(view.channels)
+    main = FoxgloveClient(url).start()
+    slow = FoxgloveClient(url, read=False).start()
+    gone = FoxgloveClient(url).start()
+    assert view.wait_for_subscriptions(3 * n_channels, GUARD_S)
+    gone.ws.close()  # a client that leaves before the run starts sending
+    main.set_parameter("vsc.boundary_layer_rad_s", [0.08, 0.08, 0.08])
+    main.set_parameter("vsc.lambda_per_s", [1e9, 60.0, 60.0])  # out of range: refused
+    assert main.subscribed.wait(GUARD_S)
+    main.call("/drive_fault", {"leg": 9, "fail_safe": "melt"}, call_id=8)  # refused at once
+
+    def step_later():  # while the run goes: after 20 states (0.4 s)
+        if _wait(lambda: sum(m.topic == "/platform/state" for m in main.messages) >= 20, GUARD_S):
+            main.call("/torque_step", {"tau_nm": TAU}, call_id=7)
+
+    stepper = threading.Thread(target=step_later, daemon=True)
+    stepper.start()
+    try:
+        with RunLogWriter(path, epoch_ns=EPOCH_NS) as log:
+            log.add_scene(SceneSpec.from_scenario(sc))
+            result = run_closed_loop(sc, log=log, live=view, show_progress=False)
+        complete = _wait(lambda: len(main.messages) >= _expected(path), GUARD_S)
+        _wait(lambda: 7 in main.responses, GUARD_S)
+    finally:
+        view.close()
+        for c in (main, slow):
+            c.close()
+    return sc, path, result, main, complete
+
+
+def _wait(cond, timeout_s):
+    import time
+
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
+
+
+def _expected(path):
+    """Messages the live view sends for a log: every channel at 50 Hz."""
+    log = read_run(path)
+    n = len(log.scene[ENTITIES])
+    return (
+        n * (len(CHANNELS) + 3)
+        + len(log.scene.get("/scene/structure", []))
+        + len(log.channels.get(EVENTS_TOPIC, {}).get("t", []))
+    )
+
+
+def _raw(path):
+    out = {}
+    with open(path, "rb") as fh:
+        for _, ch, m in make_reader(fh).iter_messages(log_time_order=False):
+            out[(ch.topic, m.log_time)] = m.data
+    return out
+
+
+def test_client_receives_the_logged_messages(live_run):
+    sc, path, _, client, complete = live_run
+    assert complete, "the client did not receive every message"
+    logged = _raw(path)
+    topics = {m.topic for m in client.messages}
+    assert topics >= set(CHANNELS) | set(SCENE_CHANNELS) | {EVENTS_TOPIC}
+    for m in client.messages:
+        assert orjson.loads(m.data) == orjson.loads(logged[(m.topic, m.log_time)]), m.topic
+    # 50 Hz of every row channel over 1.2 s.
+    assert sum(m.topic == "/platform/state" for m in client.messages) == 60
+    schemas = {c["topic"]: c for c in client.channels.values()}
+    assert schemas[ENTITIES]["schemaName"] == "foxglove.SceneUpdate"
+    assert schemas[PLATFORM_TF]["schemaName"] == "foxglove.FrameTransform"
+    assert all(c["encoding"] == "json" for c in schemas.values())
+
+
+def test_live_scene_matches_the_live_state(live_run):
+    sc, _, _, client, _ = live_run
+    state = {m.log_time: orjson.loads(m.data) for m in client.messages
+             if m.topic == "/platform/state"}  # fmt: skip
+    scenes = [m for m in client.messages if m.topic == ENTITIES]
+    assert len(scenes) == len(state)
+    for m in scenes:
+        (legs,) = orjson.loads(m.data)["entities"]
+        ends = np.array([[[p["x"], p["y"], p["z"]] for p in ln["points"]] for ln in legs["lines"]])
+        lengths = np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1)
+        q = state[m.log_time]["q"]
+        np.testing.assert_allclose(lengths, leg_lengths(sc.plant.geometry, q), atol=2e-5)
+
+
+def test_live_changes_are_logged_applied_and_refused_out_of_range(live_run, default_scenario):
+    sc, path, result, client, _ = live_run
+    log = read_run(path)
+    ev = log.channels[EVENTS_TOPIC]
+    details = [json.loads(d) for d in ev["detail"]]
+    kinds = list(ev["kind"])
+    assert kinds.count("parameter") == 1  # the out-of-range Lambda never reached the loop
+    assert kinds.count("torque_step") == 1 and "drive_fault" not in kinds
+    assert not any("refused" in d for d in details)
+    assert 8 not in client.responses and 7 in client.responses  # the bad fault call failed
+    failures = [t for t in client.texts if t["op"] == "serviceCallFailure"]
+    assert [f["callId"] for f in failures] == [8]
+    values = [t for t in client.texts if t["op"] == "parameterValues"]
+    assert any(p["name"] == "vsc.boundary_layer_rad_s" and p["value"] == [0.08] * 3
+               for v in values for p in v["parameters"])  # fmt: skip
+    # The boundary layer was set before the start (it applies at t = 0); the
+    # torque step came while the run went and took effect at its logged
+    # time: the run is the offline run of a scenario with both, to the bit.
+    t_step = float(ev["t"][kinds.index("torque_step")])
+    assert float(ev["t"][kinds.index("parameter")]) == 0.0
+    assert 0.3 < t_step < sc.duration_s
+    t = log.field("/controller/torque", "t")
+    tau_ext = log.field("/controller/torque", "tau_ext")
+    on = t >= t_step - 1e-9
+    np.testing.assert_array_equal(tau_ext[on], np.tile(TAU, (on.sum(), 1)))
+    assert not tau_ext[~on].any()
+    offline = dataclasses.replace(
+        sc, disturbance=DisturbanceConfig(torque_step_time_s=t_step, torque_step_nm=tuple(TAU)),
+        vsc=dataclasses.replace(sc.vsc, boundary_layer_rad_s=(0.08, 0.08, 0.08)),
+    )  # fmt: skip
+    rows = run_closed_loop(offline, show_progress=False).rows
+    np.testing.assert_array_equal(result.rows.x, rows.x)
+    # ... and the report lists the changes.
+    events = compute_metrics(log)["live_events"]
+    assert [e["kind"] for e in events] == kinds
+    assert events[0]["detail"] == {"name": "boundary_layer_rad_s", "value": [0.08] * 3}
+
+
+def test_live_view_without_changes_leaves_the_run_unchanged(default_scenario):
+    sc = _scenario(default_scenario, 0.3)
+    view = LiveView("127.0.0.1", 0, sc, EPOCH_NS, pace=False)
+    try:
+        live = run_closed_loop(sc, live=view, show_progress=False).rows
+    finally:
+        view.close()
+    plain = run_closed_loop(sc, show_progress=False).rows
+    np.testing.assert_array_equal(live.x, plain.x)
+    np.testing.assert_array_equal(live.u, plain.u)
+
+
+@pytest.mark.parametrize("text", ["", "host:", "x:99999", ":-1", "a:b"])
+def test_bad_live_addresses_are_refused(text):
+    import argparse
+
+    with pytest.raises(argparse.ArgumentTypeError):
+        live_address(text)
+
+
+def test_live_address_defaults_to_loopback():
+    assert live_address("8765") == ("127.0.0.1", 8765)
+    assert live_address("0.0.0.0:9000") == ("0.0.0.0", 9000)
