@@ -100,6 +100,8 @@ class LiveView:
         self.published: list[tuple[str, int, int]] = []
         self._record = record
         self._wall0: float | None = None
+        self.wall0_ns = 0
+        """Wall clock (ns since the epoch) of simulation time 0 when paced."""
         self._vsc = scenario.vsc if scenario.controller == "vsc" else None
         self._lock = threading.Lock()
         self.subscriptions = 0
@@ -148,6 +150,7 @@ class LiveView:
             now = time.perf_counter()
             if self._wall0 is None:
                 self._wall0 = now - t_end
+                self.wall0_ns = time.time_ns() - int(t_end * 1e9)
             ahead = self._wall0 + t_end - now
             if ahead > 0:
                 time.sleep(ahead)

@@ -23,7 +23,8 @@ LINE = re.compile(r"^[a-z0-9_.]+: [-+0-9.eE]+( \S+)?$")
     [("indices.py", ["--loop-poses", "200", "--repeats", "1"]),
      ("plant.py", ["--duration", "0.02", "--repeats", "1"]),
      ("can_fuzz.py", []),
-     ("hostile_inputs.py", ["--cases", "40"])],
+     ("hostile_inputs.py", ["--cases", "40"]),
+     ("live.py", ["--duration", "0.3", "--repeats", "1"])],
 )  # fmt: skip
 def test_benchmark_prints_figures(script, args):
     proc = subprocess.run(

@@ -35,11 +35,24 @@ def _scenario(default_scenario, duration_s=1.2):
     return dataclasses.replace(default_scenario, duration_s=duration_s)
 
 
+class _WaitingView(LiveView):
+    """At 0.4 s the loop waits until the client's torque step has reached
+    the server: a loaded machine cannot let the run end before it."""
+
+    waited = False
+
+    def after_block(self, rows, a, b, control):
+        if not self.waited and control.t >= 0.4:
+            self.waited = True
+            _wait(lambda: not self.requests.empty(), GUARD_S)
+        super().after_block(rows, a, b, control)
+
+
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory, default_scenario):
     sc = _scenario(default_scenario)
     path = tmp_path_factory.mktemp("live") / "run.mcap"
-    view = LiveView("127.0.0.1", 0, sc, EPOCH_NS)
+    view = _WaitingView("127.0.0.1", 0, sc, EPOCH_NS)
     url = f"ws://127.0.0.1:{view.port}"
     n_channels = len(view.channels)
     main = FoxgloveClient(url).start()
@@ -192,3 +205,18 @@ def test_bad_live_addresses_are_refused(text):
 def test_live_address_defaults_to_loopback():
     assert live_address("8765") == ("127.0.0.1", 8765)
     assert live_address("0.0.0.0:9000") == ("0.0.0.0", 9000)
+
+
+def test_cli_runs_live_and_refuses_live_realtime_hil(tmp_path, capsys):
+    from hvsc.cli import main
+
+    scen = tmp_path / "short.toml"
+    scen.write_text("duration_s = 0.2\n")
+    out = tmp_path / "run"
+    assert main(["run", str(scen), "--out", str(out), "--live", "127.0.0.1:0", "--live-fast"]) == 0
+    err = capsys.readouterr().err
+    assert "live on ws://127.0.0.1:" in err and "as fast as possible" in err
+    log = read_run(out / "run.mcap")
+    assert log.metadata["live"]["paced"] == "False"
+    assert main(["hil", "--mode", "realtime", "--live", "9", "--out", str(tmp_path / "h")]) == 2
+    assert "--live works with --mode lockstep" in capsys.readouterr().err

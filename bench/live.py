@@ -1,0 +1,98 @@
+"""Benchmark: the live view (hvsc.live) at 1 kHz.
+
+* Latency: a paced run (real time) with one subscribed Foxglove WebSocket
+  client (tests/hvsc/foxglove_client.py, in this process): per message,
+  the wall time from the server's publish call to the client's receipt
+  (p50 / p99 / max), and from the instant the row's simulation time was
+  reached on the paced clock to its receipt (it includes the 10 ms block
+  the loop runs before it publishes).
+* Loop cost: the run as fast as possible with its MCAP log, with a live
+  view publishing to one subscribed client (``--live-fast``) and without;
+  wall time, best of ``--repeats``; and the paced run's wall time over its
+  simulated time.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
+sys.path.insert(0, os.path.dirname(_HERE))  # the repository: tests.hvsc.foxglove_client
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from engine.closed_loop import run_closed_loop  # noqa: E402
+from engine.log_process import BackgroundRunLog  # noqa: E402
+from engine.scenario import load_scenario  # noqa: E402
+from engine.scene import SceneSpec  # noqa: E402
+from hvsc.live import LiveView  # noqa: E402
+from tests.hvsc.foxglove_client import FoxgloveClient  # noqa: E402
+
+
+def _run(sc, tmp: Path, live: bool, pace: bool):  # type: ignore[no-untyped-def]
+    with BackgroundRunLog(tmp / "run.mcap", sc.log.chunk_size_bytes) as log:
+        log.add_scene(SceneSpec.from_scenario(sc))
+        view = client = None
+        if live:
+            view = LiveView("127.0.0.1", 0, sc, log.epoch_ns, pace=pace, record=True)
+            client = FoxgloveClient(f"ws://127.0.0.1:{view.port}").start()
+            if not view.wait_for_subscriptions(len(view.channels), 60):
+                raise SystemExit("live: the client did not subscribe")
+        t0 = time.perf_counter()
+        try:
+            run_closed_loop(sc, log=log, live=view, show_progress=False)
+            wall = time.perf_counter() - t0
+            if view is not None and client is not None:
+                end = time.monotonic() + 30
+                while len(client.messages) < len(view.published) and time.monotonic() < end:
+                    time.sleep(0.01)
+        finally:
+            if view is not None:
+                view.close()
+            if client is not None:
+                client.close()
+    return wall, view, client
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--duration", type=float, default=5.0, help="simulated seconds (1 kHz)")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    sc = dataclasses.replace(load_scenario(None)[0], duration_s=args.duration)
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        _run(dataclasses.replace(sc, duration_s=0.05), tmp, True, False)  # warm-up
+        wall, view, client = _run(sc, tmp, True, True)
+        assert view is not None and client is not None
+        sent = {(topic, ns): wall_ns for topic, ns, wall_ns in view.published}
+        got = [(m.wall_ns - sent[(m.topic, m.log_time)],
+                m.wall_ns - (view.wall0_ns + (m.log_time - view.epoch_ns)))
+               for m in client.messages if (m.topic, m.log_time) in sent]  # fmt: skip
+        transport = np.array([g[0] for g in got]) * 1e-6
+        from_sim = np.array([g[1] for g in got]) * 1e-6
+        print(f"live_messages_sent: {len(sent)}")
+        print(f"live_messages_received: {len(got)}")
+        print(f"live_paced_wall_over_simulated: {wall / sc.duration_s:.3f}")
+        for name, a in (("publish_to_client", transport), ("sim_time_to_client", from_sim)):
+            for q in (50, 99):
+                print(f"live_latency_{name}_p{q}: {np.percentile(a, q):.2f} ms")
+            print(f"live_latency_{name}_max: {a.max():.2f} ms")
+        off = min(_run(sc, tmp, False, False)[0] for _ in range(args.repeats))
+        on = min(_run(sc, tmp, True, False)[0] for _ in range(args.repeats))
+        print(f"run_wall_live_off: {off:.3f} s")
+        print(f"run_wall_live_on: {on:.3f} s")
+        print(f"live_loop_cost: {100 * (on / off - 1):.1f} %")
+
+
+if __name__ == "__main__":
+    main()
