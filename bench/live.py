@@ -1,13 +1,14 @@
 """Benchmark: the live view (hvsc.live) at 1 kHz.
 
 * Latency: a paced run (real time) with one subscribed Foxglove WebSocket
-  client (tests/hvsc/foxglove_client.py, in this process): per message,
+  client (tests/hvsc/foxglove_client.py, in its own process): per message,
   the wall time from the server's publish call to the client's receipt
   (p50 / p99 / max), and from the instant the row's simulation time was
   reached on the paced clock to its receipt (it includes the 10 ms block
   the loop runs before it publishes).
 * Loop cost: the run as fast as possible with its MCAP log, with a live
-  view publishing to one subscribed client (``--live-fast``) and without;
+  view publishing to one subscribed client (``--live-fast``; the client in
+  its own process) and without;
   wall time, best of ``--repeats``; and the paced run's wall time over its
   simulated time.
 """
@@ -38,29 +39,40 @@ from hvsc.live import LiveView  # noqa: E402
 from tests.hvsc.foxglove_client import FoxgloveClient  # noqa: E402
 
 
+def _client(url: str, out) -> None:  # type: ignore[no-untyped-def]
+    """In its own process (its cost is not the loop's): receive until the
+    server closes, then send back (topic, log time, receipt wall time)."""
+    client = FoxgloveClient(url).start()
+    client.closed.wait()
+    out.send([(m.topic, m.log_time, m.wall_ns) for m in client.messages])
+
+
 def _run(sc, tmp: Path, live: bool, pace: bool):  # type: ignore[no-untyped-def]
+    import multiprocessing as mp
+
     with BackgroundRunLog(tmp / "run.mcap", sc.log.chunk_size_bytes) as log:
         log.add_scene(SceneSpec.from_scenario(sc))
-        view = client = None
+        view = proc = None
         if live:
             view = LiveView("127.0.0.1", 0, sc, log.epoch_ns, pace=pace, record=True)
-            client = FoxgloveClient(f"ws://127.0.0.1:{view.port}").start()
-            if not view.wait_for_subscriptions(len(view.channels), 60):
+            ctx = mp.get_context("spawn")  # no fork of the server's threads
+            mine, theirs = ctx.Pipe()
+            proc = ctx.Process(target=_client, args=(f"ws://127.0.0.1:{view.port}", theirs))
+            proc.start()
+            if not view.wait_for_subscriptions(len(view.channels), 120):
                 raise SystemExit("live: the client did not subscribe")
         t0 = time.perf_counter()
+        received = []
         try:
             run_closed_loop(sc, log=log, live=view, show_progress=False)
             wall = time.perf_counter() - t0
-            if view is not None and client is not None:
-                end = time.monotonic() + 30
-                while len(client.messages) < len(view.published) and time.monotonic() < end:
-                    time.sleep(0.01)
         finally:
-            if view is not None:
+            if view is not None and proc is not None:
+                time.sleep(1.0)  # let the last messages arrive
                 view.close()
-            if client is not None:
-                client.close()
-    return wall, view, client
+                received = mine.recv() if mine.poll(60) else []
+                proc.join(30)
+    return wall, view, received
 
 
 def main() -> None:
@@ -72,12 +84,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         _run(dataclasses.replace(sc, duration_s=0.05), tmp, True, False)  # warm-up
-        wall, view, client = _run(sc, tmp, True, True)
-        assert view is not None and client is not None
+        wall, view, received = _run(sc, tmp, True, True)
+        assert view is not None
         sent = {(topic, ns): wall_ns for topic, ns, wall_ns in view.published}
-        got = [(m.wall_ns - sent[(m.topic, m.log_time)],
-                m.wall_ns - (view.wall0_ns + (m.log_time - view.epoch_ns)))
-               for m in client.messages if (m.topic, m.log_time) in sent]  # fmt: skip
+        got = [(w - sent[(topic, ns)], w - (view.wall0_ns + (ns - view.epoch_ns)))
+               for topic, ns, w in received if (topic, ns) in sent]  # fmt: skip
         transport = np.array([g[0] for g in got]) * 1e-6
         from_sim = np.array([g[1] for g in got]) * 1e-6
         print(f"live_messages_sent: {len(sent)}")

@@ -209,7 +209,7 @@ def quaternion_of(r: F64) -> F64:
 
 def pressure_color(p_pa: float, tank_pa: float, supply_pa: float, alpha: float = 1.0) -> dict:
     """Blue at tank pressure to red at supply pressure (clipped), as foxglove.Color."""
-    f = round(min(1.0, max(0.0, (p_pa - tank_pa) / (supply_pa - tank_pa))), 3)
+    f = round(min(1.0, max(0.0, (float(p_pa) - tank_pa) / (supply_pa - tank_pa))), 3)
     return {"r": f, "g": round(0.25 * (1.0 - abs(2.0 * f - 1.0)), 3), "b": round(1.0 - f, 3),
             "a": alpha}  # fmt: skip
 
@@ -223,12 +223,13 @@ _ORIGIN = {"x": 0.0, "y": 0.0, "z": 0.0}
 
 
 def _vec(p: F64) -> dict[str, float]:
-    return {"x": round(float(p[0]), _MM100), "y": round(float(p[1]), _MM100),
-            "z": round(float(p[2]), _MM100)}  # fmt: skip
+    x, y, z = p.tolist()  # Python floats: round() on numpy scalars costs 10x more
+    return {"x": round(x, _MM100), "y": round(y, _MM100), "z": round(z, _MM100)}
 
 
 def _quat(q: F64) -> dict[str, float]:
-    return {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]), "w": float(q[3])}
+    x, y, z, w = q.tolist()
+    return {"x": x, "y": y, "z": z, "w": w}
 
 
 def _stamp(ns: int) -> dict[str, int]:
@@ -264,11 +265,12 @@ def _circle(radius: float, z: float) -> F64:
 
 def _z_to(u: F64) -> F64:
     """Quaternion (x, y, z, w) turning +z onto the unit vector ``u``."""
-    w = 1.0 + u[2]
+    ux, uy, uz = u.tolist()
+    w = 1.0 + uz
     if w < 1e-9:  # u = -z: half a turn about x
         return np.array([1.0, 0.0, 0.0, 0.0])
-    q = np.array([-u[1], u[0], 0.0, w])
-    return q / np.linalg.norm(q)
+    n = math.sqrt(ux * ux + uy * uy + w * w)
+    return np.array([-uy / n, ux / n, 0.0, w / n])
 
 
 def _cylinder(start: F64, u: F64, length: float, diameter: float, color: dict) -> dict:
