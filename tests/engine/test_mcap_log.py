@@ -150,7 +150,8 @@ def test_recover_rewrites_a_cut_log_as_a_complete_indexed_file(logged_run, tmp_p
 
 def test_hil_log_is_in_time_order_with_absolute_times_and_sequences(tmp_path):
     """Streaming readers see time only go forward (frames interleaved with
-    the rows); log_time = start_epoch_ns + t; per-channel sequences count up."""
+    the rows); log_time = start_epoch_ns + t (the scene's messages: their
+    timestamp); per-channel sequences count up."""
     from mcap.reader import make_reader
 
     from hvsc.cli import main
@@ -166,8 +167,13 @@ def test_hil_log_is_in_time_order_with_absolute_times_and_sequences(tmp_path):
         for _, channel, msg in reader.iter_messages(log_time_order=False):
             assert msg.log_time >= last
             last = msg.log_time
-            t = json.loads(msg.data)["t"]
-            assert abs(msg.log_time - (start + round(t * 1e9))) <= 1
+            data = json.loads(msg.data)
+            if "t" in data:
+                stamp = start + round(data["t"] * 1e9)
+            else:  # the 3D scene's Foxglove messages carry their own (absolute) stamp
+                ts = data.get("timestamp") or data["entities"][0]["timestamp"]
+                stamp = ts["sec"] * 10**9 + ts["nsec"]
+            assert abs(msg.log_time - stamp) <= 1
             assert msg.sequence == seqs.get(channel.id, 0) + 1
             seqs[channel.id] = msg.sequence
             n += 1

@@ -220,3 +220,15 @@ def test_cli_runs_live_and_refuses_live_realtime_hil(tmp_path, capsys):
     assert log.metadata["live"]["paced"] == "False"
     assert main(["hil", "--mode", "realtime", "--live", "9", "--out", str(tmp_path / "h")]) == 2
     assert "--live works with --mode lockstep" in capsys.readouterr().err
+
+
+def test_hil_lockstep_runs_live(tmp_path, capsys):
+    from hvsc.cli import main
+
+    out = tmp_path / "hil"
+    args = ["hil", "--duration", "0.2", "--out", str(out), "--no-progress"]
+    assert main([*args, "--live", "127.0.0.1:0", "--live-fast"]) == 0
+    assert "hvsc hil: live on ws://127.0.0.1:" in capsys.readouterr().err
+    log = read_run(out / "run.mcap")
+    assert log.metadata["live"]["paced"] == "False"
+    assert len(log.channels["/can/frames"]["t"]) > 0 and log.scene[ENTITIES]
