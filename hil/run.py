@@ -81,10 +81,11 @@ def run_lockstep(
     log: Any = None,
     base_dir: str | None = None,
     show_progress: bool = True,
+    live: Any = None,
 ) -> HilResult:
     """The scenario's closed loop with every exchange over CAN in simulation
     time, at ``hil.rate_hz`` (a command line's ``--rate`` is applied to
-    ``hil`` before, in hvsc.hil_cmd)."""
+    ``hil`` before, in hvsc.hil_cmd); ``live`` (hvsc.live) serves it live."""
     scenario = with_rate(scenario, hil.rate_hz)
     controller = make_controller(scenario, kind)
     machine = Machine.for_scenario(scenario, base_dir, kind)
@@ -110,6 +111,7 @@ def run_lockstep(
             link=seg,
             base_dir=base_dir,
             show_progress=show_progress,
+            live=live,
         )
         if log is not None:
             log.flush_frames()
