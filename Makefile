@@ -9,7 +9,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out/default
 
-.PHONY: run test lint bench coverage mutants clean
+.PHONY: run test lint browser bench coverage mutants clean
 
 $(STAMP): pyproject.toml
 	@test -n "$(PYTHON)" || { echo "make: no Python 3.11 or newer found (set PYTHON=...)"; exit 1; }
@@ -26,7 +26,18 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
 
-test: lint
+# The report test's headless Chromium (Debian's package), installed as the
+# SocketCAN VM's tools are: apt-get as root (CI). Without root or network the
+# browser test is skipped, and says why.
+browser:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ]; then \
+	    { DEBIAN_FRONTEND=noninteractive apt-get update -qq && \
+	      DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; } || \
+	    echo "make: apt-get could not install chromium: the browser test will be skipped"; \
+	  else echo "make: chromium missing and not root: the browser test will be skipped"; fi; }
+
+test: lint browser
 	$(BIN)/python -m pytest -n auto -m "not socketcan"
 	$(BIN)/python -m hil.vm socketcan-tests -q
 

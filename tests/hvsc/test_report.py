@@ -9,7 +9,6 @@ import io
 import itertools
 import json
 import shutil
-import subprocess
 from html.parser import HTMLParser
 
 import matplotlib.image as mpimg
@@ -21,6 +20,8 @@ from hypothesis import strategies as st
 from engine.mcap_log import read_run
 from hvsc.cli import main
 from hvsc.plots import run_events
+
+from .chromium import Browser, chromium
 
 SCENARIO = """duration_s = 2.0
 [disturbance]
@@ -250,27 +251,45 @@ def test_two_logs_are_overlaid_one_colour_per_run(fault_run, tmp_path, capsys):
     assert len(run_rows) == 2 and all("vsc / fault" in r[0] for r in run_rows)
 
 
-@pytest.mark.skipif(shutil.which("chromium") is None, reason="headless Chromium not installed")
-def test_chromium_renders_the_report(fault_run, tmp_path):
-    shot = tmp_path / "shot.png"
-    subprocess.run(
-        [
-            "chromium",
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
-            "--no-first-run",
-            f"--user-data-dir={tmp_path / 'profile'}",
-            f"--screenshot={shot}",
-            "--window-size=1200,3000",
-            (fault_run / "report.html").as_uri(),
-        ],
-        check=True,
-        capture_output=True,
-        timeout=120,
-    )
-    img = mpimg.imread(shot)
-    assert img.shape[0] >= 3000 and np.ptp(img) > 0
+PAGE_FACTS = """JSON.stringify({
+  images: [...document.images].map(i => ({ok: i.complete && i.naturalWidth > 0,
+    width: i.getBoundingClientRect().width, natural: i.naturalWidth})),
+  page: document.documentElement.scrollWidth, view: document.documentElement.clientWidth,
+  tables: [...document.querySelectorAll("table")].map(t => t.getBoundingClientRect().right),
+  font: Math.min(...[...document.querySelectorAll("td, th, p")].map(
+    e => parseFloat(getComputedStyle(e).fontSize))),
+})"""
+
+
+def _facts(browser, page):  # type: ignore[no-untyped-def]
+    browser.events.clear()
+    browser.open(page.as_uri())
+    return json.loads(browser.evaluate(PAGE_FACTS)), browser.errors()
+
+
+@pytest.mark.skipif(
+    chromium() is None, reason="headless Chromium not installed (make test installs it)"
+)
+def test_chromium_shows_every_image_without_errors_at_laptop_width(fault_run, tmp_path):
+    """report.html (one run) and a comparison of two runs, in a real
+    browser at 1366 x 768: every image decoded and shown, no console error,
+    nothing wider than the window, text at 12 px or more. A page with a
+    broken image and a console error shows that the checks can fail."""
+    assert main(["report", str(fault_run / "run.mcap"), str(fault_run / "run.mcap"),
+                 "--out", str(tmp_path / "cmp")]) == 0  # fmt: skip
+    bad = tmp_path / "bad.html"
+    bad.write_text("<img src='missing.png'><script>console.error('boom')</script>")
+    browser = Browser(tmp_path / "profile", 1366, 768)
+    try:
+        facts, errors = _facts(browser, bad)
+        assert not facts["images"][0]["ok"] and any("boom" in e for e in errors)
+        for page in (fault_run / "report.html", tmp_path / "cmp" / "report.html"):
+            facts, errors = _facts(browser, page)
+            assert errors == [], page
+            assert len(facts["images"]) >= 8 and all(i["ok"] for i in facts["images"]), page
+            assert all(0 < i["width"] <= facts["view"] for i in facts["images"]), page
+            assert facts["page"] <= facts["view"], page  # no sideways scrolling
+            assert facts["tables"] and max(facts["tables"]) <= facts["view"], page
+            assert facts["font"] >= 12, page
+    finally:
+        browser.close()
