@@ -32,6 +32,19 @@ def test_run_examples(tmp_path, name):
         assert m["allocation"]["mode_changes"]  # the structure switched at the fault
 
 
+@pytest.mark.parametrize("name", ["eval_2hz", "eval_mismatch"])
+def test_evaluation_examples_load_and_run_shortened(tmp_path, name):
+    """The evaluation scenarios run in full in bench/controllers.py; here
+    their first 0.5 s, through the file's own include and tables."""
+    import hvsc
+
+    r = hvsc.run(EXAMPLES / f"{name}.toml", out=tmp_path, duration_s=0.5)
+    assert r.status == 0 and r.metrics["log"]["cycles"] == 500
+    scenario = json.loads(r.log.metadata["scenario"]["json"])
+    if name == "eval_2hz":
+        assert scenario["reference"]["frequency_hz"] == [2.0, 2.0, 2.0]
+
+
 def test_hil_bus_faults_example_reallocates_and_recovers(tmp_path):
     assert main(["hil", str(EXAMPLES / "hil_bus_faults.toml"), "--out", str(tmp_path),
                  "--no-progress"]) == 0  # fmt: skip
