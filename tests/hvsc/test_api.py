@@ -70,3 +70,18 @@ def test_changes_reach_a_hil_run_through_an_included_file(tmp_path):
     text = (tmp_path / "scenario.toml").read_text()
     assert text.startswith("include = ") and "[disturbance]" in text
     assert "disturbance" not in h.metrics  # the step is gone
+
+
+@pytest.mark.slow
+def test_sweep_gives_the_runs_table_and_summary_the_command_writes(tmp_path):
+    import pyarrow.parquet as pq
+
+    s = hvsc.sweep(ROOT / "examples" / "sweep_payload.toml", out=tmp_path, samples=2, workers=1)
+    assert s.status == 0 and s.table.num_rows == 2
+    written = pq.read_table(tmp_path / "runs.parquet")
+    assert s.table.column_names == written.column_names
+    assert (
+        s.table["error_pct_worst_axis"].to_pylist() == written["error_pct_worst_axis"].to_pylist()
+    )
+    assert s.summary == json.loads((tmp_path / "summary.json").read_text())
+    assert sum(s.summary["status"].values()) == 2
