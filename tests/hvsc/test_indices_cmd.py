@@ -44,7 +44,7 @@ def test_indices_puts_the_papers_tables_beside_ours_within_half_a_percent(tmp_pa
     drive x 20^3), and the difference; the model reproduces the paper's
     Tables 1-3 to within 0.5 % (0.34 % at worst at the 0.25 deg step)."""
     out = tmp_path / "ind"
-    assert main(["indices", "--step", "0.5", "--out", str(out)]) == 0
+    assert main(["indices", "--out", str(out)]) == 0  # the default step, as the README quotes
     with (out / "tables.csv").open() as fh:
         ours = {(r["fixed_axis"], float(r["fixed_deg"])): r for r in csv.DictReader(fh)}
     printed = [line.split(",") for line in PAPER_CSV.read_text().splitlines()
@@ -68,6 +68,10 @@ def test_indices_puts_the_papers_tables_beside_ours_within_half_a_percent(tmp_pa
             diff = 100 * (float(row[f"{name}_ours"]) - float(value)) / float(value)
             assert float(row[f"{name}_diff_pct"]) == pytest.approx(diff, abs=0.006)
             assert abs(diff) < 0.5, (axis, deg, name)
+    worst = max(abs(float(r[f"{n}_diff_pct"])) for r in got for n in
+                ("load_min", "load_max", "drive_min", "drive_max"))  # fmt: skip
+    readme = (PAPER_CSV.parents[2] / "README.md").read_text()
+    assert f"every one of the 36 figures is within {worst:.2f} %" in readme
     md = (out / "tables_vs_paper.md").read_text()
     assert md.count("\n| ") == 9 and "8000 sqrt(det J^T J)" in md
 

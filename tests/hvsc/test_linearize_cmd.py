@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -61,6 +62,8 @@ def test_the_open_loop_plant_has_two_unstable_gravity_poles_and_an_integrator(tm
     assert all(u["pole_rad_s"][0] > 0 and u["pole_rad_s"][1] == 0 for u in ol["unstable"])
     printed = capsys.readouterr().out
     assert "2 unstable pole(s)" in printed and "1 integrator(s) (phi" in printed
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    assert f"(+{ol['unstable'][0]['pole_rad_s'][0]:.2g} rad/s, damping -1" in readme
     cfg = tmp_path / "centred.toml"
     cfg.write_text("[payload]\ncom_m = [0.0, 0.0, 0.0]\n")
     assert main(["linearize", "--config", str(cfg), "--out", str(tmp_path / "b")]) == 0
