@@ -82,8 +82,8 @@ Vec3 = tuple[float, float, float]
 G_LAMBDA, G_K, G_PHI, G_KD = 0, 3, 6, 9
 G_PRELOAD, G_KF, G_KFF, G_FILTER_A, G_PERIOD = 12, 13, 14, 15, 16
 G_LAMBDA_I, G_ILIM, G_KFF_REF = 17, 20, 21
-G_FRICTION_FF, G_OBS_A, G_OBS_GAIN = 22, 23, 24
-N_GAINS = 25
+G_FRICTION_FF, G_OBS_A, G_OBS_GAIN, G_ACC_FF, G_LATENCY = 22, 23, 24, 25, 26
+N_GAINS = 27
 # Controller state layout: estimator, then mode, hold pose, rejoin blend
 # (remaining fraction, leg; at hold + 3, shared with the PD), integral of e,
 # reference return (offset 3, cycles left, cycles in all: see structure_reference),
@@ -183,11 +183,21 @@ class VscGains:
     the observer off (see :func:`observe_disturbance`)."""
     observer_gain: float = 1.0
     """Share of the observed disturbance subtracted from tau* (1: all of it)."""
+    acceleration_feedforward: float = 1.0
+    """Weight of the model term M(q) (qddot_d - Lambda edot - Lambda_I e) in
+    tau*. 0 leaves tau* = h - K sat(s / Phi) - K_d s: with K = 0 a PD + I on
+    the nominal model's h (the ablation's linear core, bench/controllers.py)."""
+    latency_compensation_s: float = 0.0
+    """The sensor latency the controller predicts its estimate over, s: the
+    law uses q + L qdot + L^2 qddot_d / 2 and qdot + L qddot_d (set it to
+    ``[plant.sensors] latency_s`` of the machine; 0: no prediction)."""
     force_loop: ForceLoopGains = field(default_factory=ForceLoopGains)
 
     RANGES: ClassVar[dict[str, Range]] = {
         "observer_cutoff_hz": Range(0.0, 500.0, "Hz", "below the Nyquist rate"),
         "observer_gain": Range(0.0, 1.0, "", "share of the observed disturbance compensated"),
+        "acceleration_feedforward": Range(0.0, 2.0, "", "weight of the model term M w"),
+        "latency_compensation_s": Range(0.0, 0.1, "s", "sensor latency of a servo loop"),
         "lambda_per_s": Range(0.01, 1e4, "1/s", "sliding-surface slope below the sampling rate"),
         "switching_nm": Range(0.0, 1e7, "N m", "switching gain"),
         "boundary_layer_rad_s": Range(1e-6, 100.0, "rad/s", "boundary layer width"),
@@ -227,6 +237,8 @@ def pack_gains(g: VscGains, period_s: float) -> F64:
     v[G_FRICTION_FF] = g.force_loop.friction_feedforward
     v[G_OBS_A] = observer_coefficient(g.observer_cutoff_hz, period_s)
     v[G_OBS_GAIN] = g.observer_gain if g.observer_cutoff_hz > 0.0 else 0.0
+    v[G_ACC_FF] = g.acceleration_feedforward
+    v[G_LATENCY] = g.latency_compensation_s
     return v
 
 
@@ -550,6 +562,21 @@ def observe_disturbance(
 
 
 @njit(cache=True)
+def predict(state: F64, ref: F64, latency_s: float) -> tuple[F64, F64]:
+    """The estimate (q, qdot) carried over the sensor latency ``latency_s``
+    with the reference's acceleration (copies; the estimator's own state stays
+    as measured)."""
+    q = state[E_Q : E_Q + 3].copy()
+    qdot = state[E_QDOT : E_QDOT + 3].copy()
+    if latency_s > 0.0:
+        for k in range(3):
+            a = ref[REF_QDD + k]
+            q[k] += latency_s * qdot[k] + 0.5 * latency_s * latency_s * a
+            qdot[k] += latency_s * a
+    return q, qdot
+
+
+@njit(cache=True)
 def integrate_conditionally(
     integral: float, err: float, period_s: float, limit: float, saturated: bool
 ) -> float:
@@ -596,10 +623,9 @@ def vsc_cycle(
         state, meas, health, model, base, plat, gains[G_PERIOD], gains[G_FILTER_A], scratch,
         CS_MODE, CS_HOLD,
     )  # fmt: skip
-    q = state[E_Q : E_Q + 3]
-    qdot = state[E_QDOT : E_QDOT + 3]
     ref = structure_reference(ref, health, meas, model, base, plat, mode, state, CS_RETURN,
                               gains[G_PERIOD])  # fmt: skip
+    q, qdot = predict(state, ref, gains[G_LATENCY])
 
     err = np.empty(3)
     s = np.empty(3)
@@ -627,7 +653,7 @@ def vsc_cycle(
         sat = s[k] / gains[G_PHI + k]
         sat = min(1.0, max(-1.0, sat))
         tau[k] = (
-            m[k, 0] * w3[0] + m[k, 1] * w3[1] + m[k, 2] * w3[2] + h[k]
+            gains[G_ACC_FF] * (m[k, 0] * w3[0] + m[k, 1] * w3[1] + m[k, 2] * w3[2]) + h[k]
             - gains[G_K + k] * sat - gains[G_KD + k] * s[k] - obs * state[CS_DOB + k]
         )  # fmt: skip
 

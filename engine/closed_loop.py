@@ -2,8 +2,9 @@
 
 Per control cycle k at t_k = k T:
 
-1. the link reads the drives: sensor readings of the plant state at t_k and
-   each drive's health (a faulted or lost drive reads 0);
+1. the link reads the drives: sensor readings of the plant state at t_k
+   (at t_k - ``[plant.sensors] latency_s`` with a sensor latency; the
+   direct link only) and each drive's health (a faulted or lost drive reads 0);
 2. the controller computes four valve commands (timed on the wall clock);
 3. the link delivers them (optionally one cycle late: computation delay);
    a faulted drive ignores commands and goes to its fail-safe (float:
@@ -94,12 +95,16 @@ class DirectLink:
         self.plant = plant
         self.fault = scenario.fault
         self.noise = plant.sensor_noise(scenario.seed, n_cycles)
+        self.latency = scenario.latency_cycles
+        #: the last latency + 1 samples (slot k mod size: sample k), see sample_into
+        self.history = np.zeros((self.latency + 1, N_MEASUREMENTS))
 
     def _faulted(self, t: float) -> int:
         return self.fault.failed_leg(t) - 1
 
     def read(self, x: F64, k: int, t: float, meas_out: F64, health_out: F64) -> None:
-        self.plant.measure_into(x, self.noise[k], meas_out)
+        self.plant.measure_into(x, self.noise[k], self.history[k % self.history.shape[0]])
+        meas_out[:] = self.history[max(k - self.latency, 0) % self.history.shape[0]]
         health_out[:] = 1.0
         j = self._faulted(t)
         if j >= 0:  # the drive reports its fail-safe: a blocked cylinder is a rigid link
@@ -339,8 +344,9 @@ def _compiled_blocks(
 
     def blocks(k0: int, k1: int) -> None:
         k, bad, step = run_cycles(
-            k0, k1, t, x, plant_args, ctl_args, events, drive.noise, ref, *buffers, row_args
-        )
+            k0, k1, t, x, plant_args, ctl_args, events, drive.noise, drive.history, ref,
+            *buffers, row_args,
+        )  # fmt: skip
         if bad >= 0:
             try:
                 plant._raise(bad, t[k] + step * plant.step_s, x)

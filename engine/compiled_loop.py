@@ -72,8 +72,8 @@ def controller_kind(controller: Any) -> int:
 
 
 # Event parameters packed for the kernel (see pack_events).
-EV_FAULT_LEG, EV_FAULT_T, EV_FAULT_FLOAT, EV_DIST_T, EV_DIST_TAU, EV_DELAY, N_EV = (
-    0, 1, 2, 3, 4, 7, 8,
+EV_FAULT_LEG, EV_FAULT_T, EV_FAULT_FLOAT, EV_DIST_T, EV_DIST_TAU, EV_DELAY, EV_LATENCY, N_EV = (
+    0, 1, 2, 3, 4, 7, 8, 9,
 )  # fmt: skip
 
 
@@ -89,6 +89,7 @@ def pack_events(scenario: Any) -> F64:
     ev[EV_DIST_T] = d.torque_step_time_s - EVENT_TOL_S
     ev[EV_DIST_TAU : EV_DIST_TAU + 3] = d.torque_step_nm
     ev[EV_DELAY] = 1.0 if scenario.computation_delay else 0.0
+    ev[EV_LATENCY] = scenario.latency_cycles
     return ev
 
 
@@ -111,14 +112,15 @@ def _put(rows: F64, k: int, src: F64, start: int, n: int) -> None:
 
 @njit(cache=True)
 def run_cycles(  # type: ignore[no-untyped-def,unused-ignore]
-    k0, k1, t, x, plant, ctl, ev, noise, ref, u_cmd, u_prev, u_in, meas, health, diag, rows
+    k0, k1, t, x, plant, ctl, ev, noise, hist, ref, u_cmd, u_prev, u_in, meas, health, diag, rows
 ):
     """Cycles k0 .. k1-1 of the closed loop (engine.closed_loop's steps 1-5).
 
     ``plant`` = (constants, base, plat, home lengths, sensor params, step h,
     steps per cycle, RK4 work, scratch); ``ctl`` = (kind, state, model
     constants, base, plat, packed gains, scratch); ``rows`` = (x, meas, diag,
-    u, tau_ext, bypass, health, legs, cycle_time_us), each (N, ...).
+    u, tau_ext, bypass, health, legs, cycle_time_us), each (N, ...); ``hist``
+    (latency + 1, 16) the sensor samples the latency holds (DirectLink.history).
     Returns (k, bad state index, RK4 step) of a diverged step, or (k1, -1, 0).
     """
     p, base, plat, home, sp, h, steps, work, pscr = plant
@@ -130,7 +132,11 @@ def run_cycles(  # type: ignore[no-untyped-def,unused-ignore]
         failed = fault_leg - 1 if fault_leg > 0 and tk >= ev[EV_FAULT_T] else -1
         _put(rx, k, x, 0, x.size)
         _leg_motion_into(x, base, plat, home, pscr, rlegs[k])
-        measure_into(x, base, plat, home, sp, noise[k], pscr, meas)
+        nh = hist.shape[0]
+        measure_into(x, base, plat, home, sp, noise[k], pscr, hist[k % nh])
+        late = hist[max(k - int(ev[EV_LATENCY]), 0) % nh]
+        for i in range(meas.size):
+            meas[i] = late[i]
         for i in range(4):
             health[i] = 1.0
         if failed >= 0:  # as DirectLink.read: -1 reports a blocked (rigid) cylinder

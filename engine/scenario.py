@@ -182,6 +182,13 @@ class Scenario:
                 f"{self.period_s} s must be a whole multiple of the plant step {step} s",
             )
 
+        lat = self.plant.sensors.latency_s / self.period_s
+        if not math.isclose(lat, round(lat), rel_tol=0, abs_tol=1e-6):
+            raise ParameterError(
+                "plant.sensors.latency_s",
+                f"{self.plant.sensors.latency_s:g} s must be a whole number of control periods "
+                f"({self.period_s:g} s)",
+            )
         n = self.n_cycles
         if n < 10:
             raise ParameterError(
@@ -241,6 +248,11 @@ class Scenario:
     @property
     def n_cycles(self) -> int:
         return int(round(self.duration_s / self.period_s))
+
+    @property
+    def latency_cycles(self) -> int:
+        """Control cycles between a sensor sample and the controller's reading."""
+        return int(round(self.plant.sensors.latency_s / self.period_s))
 
     @property
     def steps_per_cycle(self) -> int:

@@ -28,6 +28,10 @@ class SensorParams:
     pressure_b_offset_pa: Vec4 = (0.0, 0.0, 0.0, 0.0)
     spool_noise: float = 1e-3
     """Standard deviation of the normalised spool position reading."""
+    latency_s: float = 0.0
+    """Sensor latency: the controller reads positions, pressures and spools
+    sampled this long before (a whole number of control periods; the
+    closed loop, engine.closed_loop / engine.compiled_loop, holds them)."""
 
     RANGES: ClassVar[dict[str, Range]] = {
         "position_resolution_m": Range(
@@ -40,6 +44,7 @@ class SensorParams:
         "pressure_a_offset_pa": Range(-5e6, 5e6, "Pa", "transducer offsets"),
         "pressure_b_offset_pa": Range(-5e6, 5e6, "Pa", "transducer offsets"),
         "spool_noise": Range(0.0, 0.1, "", "normalised spool position noise"),
+        "latency_s": Range(0.0, 0.1, "s", "sensor-to-controller latency of a servo loop"),
     }
 
     def __post_init__(self) -> None:
@@ -48,6 +53,7 @@ class SensorParams:
         require_non_negative("position_noise_m", self.position_noise_m)
         require_non_negative("pressure_noise_pa", self.pressure_noise_pa)
         require_non_negative("spool_noise", self.spool_noise)
+        require_non_negative("latency_s", self.latency_s)
         for name in ("pressure_a_offset_pa", "pressure_b_offset_pa"):
             for i, v in enumerate(getattr(self, name)):
                 require_finite(f"{name}[{i}]", v)
