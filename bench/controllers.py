@@ -1,15 +1,34 @@
-"""Benchmark: the controllers compared at equal effort on the evaluation scenarios.
+"""Benchmark: the VSC taken apart (an ablation), and the tuned baselines.
 
-Every controller's gains were tuned by ``hvsc tune`` with the same procedure,
-objective, limits and budget (600 runs) on the tuning scenario
-(engine/data/tuning.toml), which is none of the evaluation scenarios; the
-tuned gains are examples/tuned/*.toml. Evaluation: the default scenario,
-its sines at 2 Hz (examples/eval_2hz.toml) and a hydraulic mismatch
-(examples/eval_mismatch.toml). Prints per scenario and controller the RMS
-tracking error per axis (% of amplitude), the chattering index, the
-valve-command RMS and the status; then the tuned VSC's advantage over the
-tuned PD per scenario (ratio of the worst-axis errors), the last line the
-default scenario's.
+Ablation, per scenario: every variant runs on the VSC's kernel with the
+default gains, adding one part at a time:
+
+* ``linear_core``: tau* = h(q, qdot) - K_d' s with s = edot + Lambda e and
+  K_d' = K_d + K / Phi, the small-signal gain of the VSC inside its boundary
+  layer, no switching, no integral, no model feed-forward, no friction
+  feed-forward. It is a task-space PD (K_p = K_d' Lambda, K_d = K_d') with
+  the nominal model's gravity and velocity terms, the same allocation and
+  force loops (with their load-flow feed-forward);
+* ``switching``: + K sat(s / Phi) with K_d (same slope inside the layer);
+* ``integral``: + the integral surface Lambda_I int e;
+* ``accel_ff``: + the model term M(q) (qddot_d - Lambda edot - Lambda_I e);
+* ``friction_ff``: + the nominal friction law on the reference leg
+  velocity: the default VSC;
+* ``linear_full``: the default VSC with K = 0 and K_d' (PD + I + every
+  feed-forward: the linear core of the full law).
+
+``switching_advantage_over_linear_core_<scenario>`` is linear_full's
+worst-axis RMS error over the default VSC's (above 1: switching helps).
+Scenarios: the default run, its sines at 2 Hz, the hydraulic mismatch
+(examples/), the default run with a 5 kN m (X) + 2 kN m (Z) step at 6 s,
+soft oil (0.6 GPa), +60 % payload with its centre of mass 10 cm off-axis,
+and the supply at 14 MPa (21 nominal). Each line: RMS error per axis
+(% of amplitude), chattering index, valve-command RMS, ok|unsafe (the
+tuner's limits are valve RMS 0.08, chattering 1e-6: hvsc/tuning.py).
+
+Then the tuned baselines as before (examples/tuned/*.toml, tuned by
+``hvsc tune`` at 600 runs): the tuned VSC, PD and joint PID on the three
+evaluation scenarios, and the tuned VSC's advantage over the tuned PD.
 """
 
 from __future__ import annotations
@@ -23,48 +42,94 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 from engine.batch import headline_error_pct, run_metrics  # noqa: E402
 from engine.scenario import (  # noqa: E402
     Scenario,
     default_scenario_path,
     merge_data,
-    read_scenario_data,  # noqa: E402
+    read_scenario_data,
 )
 from plant.config import build  # noqa: E402
 
 EXAMPLES = Path(_REPO) / "examples"
-SCENARIOS = {
-    "default": default_scenario_path(),
-    "2hz": EXAMPLES / "eval_2hz.toml",
-    "mismatch": EXAMPLES / "eval_mismatch.toml",
-}
-RUNS = (("vsc_default", "vsc", None), ("vsc_tuned", "vsc", "vsc"), ("pd_tuned", "pd", "pd"),
-        ("pid_tuned", "pid", "pid"))  # fmt: skip
+_PAYLOAD_60 = {"mass_kg": 2400.0, "com_m": [0.1, 0.0, 0.3],
+               "inertia_kg_m2": [480.0, 480.0, 320.0, 0.0, 0.0, 0.0]}  # fmt: skip
+#: name: (scenario file, overrides laid over it)
+SCENARIOS: dict[str, tuple[Path, dict[str, Any]]] = {
+    "default": (default_scenario_path(), {}),
+    "2hz": (EXAMPLES / "eval_2hz.toml", {}),
+    "mismatch": (EXAMPLES / "eval_mismatch.toml", {}),
+    "large_disturbance": (default_scenario_path(),
+                          {"disturbance": {"torque_step_nm": [5000.0, 0.0, 2000.0]}}),
+    "soft_oil": (default_scenario_path(), {"plant": {"cylinder": {"bulk_modulus_pa": 0.6e9}}}),
+    "payload_60": (default_scenario_path(), {"plant": {"payload": _PAYLOAD_60}}),
+    "supply_14mpa": (default_scenario_path(),
+                     {"plant": {"cylinder": {"supply_pressure_pa": 14e6}}}),
+}  # fmt: skip
+TUNED_SCENARIOS = ("default", "2hz", "mismatch")
 
 
-def scenario(path: Path, tuned: str | None) -> Scenario:
-    data = read_scenario_data(path)
+def variants(vsc: Any) -> dict[str, dict[str, Any]]:
+    """The ablation's [vsc] overrides, from the default gains ``vsc``."""
+    axes = zip(vsc.damping_nm_s, vsc.switching_nm, vsc.boundary_layer_rad_s, strict=True)
+    slope = [kd + k / phi for kd, k, phi in axes]
+    linear = {"switching_nm": [0.0] * 3, "damping_nm_s": slope}
+    bare = {"integral_per_s2": [0.0] * 3, "acceleration_feedforward": 0.0,
+            "force_loop": {"friction_feedforward": 0.0}}  # fmt: skip
+    no_acc = {"acceleration_feedforward": 0.0, "force_loop": {"friction_feedforward": 0.0}}
+    return {
+        "linear_core": {**bare, **linear},
+        "switching": bare,
+        "integral": no_acc,
+        "accel_ff": {"force_loop": {"friction_feedforward": 0.0}},
+        "friction_ff": {},
+        "linear_full": linear,
+    }
+
+
+def scenario(name: str, over: dict[str, Any] | None = None, tuned: str | None = None) -> Scenario:
+    path, extra = SCENARIOS[name]
+    data = merge_data(read_scenario_data(path), extra)
     if tuned:
         data = merge_data(data, read_scenario_data(EXAMPLES / "tuned" / f"{tuned}.toml"))
+    if over:
+        data = merge_data(data, {"vsc": over})
     return build(Scenario, data, str(path))
 
 
+def line(name: str, status: str, m: dict[str, Any]) -> str:
+    if not m:
+        return f"{name}_rms_pct: nan % {status}"
+    rms = "/".join(f"{m[a]['rms_error_pct_of_amplitude']:.3f}" for a in ("psi", "theta", "phi"))
+    e = m["effort"]
+    return (f"{name}_rms_pct: {rms} % chattering {e['chattering_index_mean']:.2e} "
+            f"command_rms {e['command_rms_mean']:.3f} {status}")  # fmt: skip
+
+
 def main() -> None:
+    base = scenario("default").vsc
     advantage = {}
-    for name, path in SCENARIOS.items():
+    for name in SCENARIOS:
         worst = {}
-        for label, kind, tuned in RUNS:
-            status, _, m = run_metrics(scenario(path, tuned), kind)
-            rms = "/".join(f"{m[a]['rms_error_pct_of_amplitude']:.3f}" for a in
-                           ("psi", "theta", "phi"))  # fmt: skip
-            worst[label] = headline_error_pct(m)
-            print(f"{name}_{label}_rms_pct: {rms} % chattering "
-                  f"{m['effort']['chattering_index_mean']:.2e} command_rms "
-                  f"{m['effort']['command_rms_mean']:.3f} {status}")  # fmt: skip
-        advantage[name] = worst["pd_tuned"] / worst["vsc_tuned"]
-    for name in ("2hz", "mismatch", "default"):
-        print(f"tuned_vsc_advantage_over_tuned_pd_{name}: {advantage[name]:.1f} x")
+        for label, over in variants(base).items():
+            status, _, m = run_metrics(scenario(name, over))
+            worst[label] = headline_error_pct(m) if m else float("nan")
+            print(line(f"{name}_{label}", status, m))
+        advantage[name] = worst["linear_full"] / worst["friction_ff"]
+    tuned_adv = {}
+    for name in TUNED_SCENARIOS:
+        worst = {}
+        for kind in ("vsc", "pd", "pid"):
+            status, _, m = run_metrics(scenario(name, tuned=kind), kind)
+            worst[kind] = headline_error_pct(m) if m else float("nan")
+            print(line(f"{name}_{kind}_tuned", status, m))
+        tuned_adv[name] = worst["pd"] / worst["vsc"]
+    for name, x in tuned_adv.items():
+        print(f"tuned_vsc_advantage_over_tuned_pd_{name}: {x:.1f} x")
+    for name in [n for n in SCENARIOS if n != "default"] + ["default"]:
+        print(f"switching_advantage_over_linear_core_{name}: {advantage[name]:.2f} x")
 
 
 if __name__ == "__main__":
