@@ -15,7 +15,10 @@ default gains, adding one part at a time:
 * ``friction_ff``: + the nominal friction law on the reference leg
   velocity: the default VSC;
 * ``linear_full``: the default VSC with K = 0 and K_d' (PD + I + every
-  feed-forward: the linear core of the full law).
+  feed-forward: the linear core of the full law);
+* ``pd_ff_i``: the task-space PD baseline with the same options, K_p =
+  K_d' Lambda, K_d = K_d', K_i = K_d' Lambda_I, M qddot_d and the friction
+  feed-forward (linear_full less the model's M (-Lambda edot - Lambda_I e)).
 
 ``switching_advantage_over_linear_core_<scenario>`` is linear_full's
 worst-axis RMS error over the default VSC's (above 1: switching helps).
@@ -89,13 +92,32 @@ def variants(vsc: Any) -> dict[str, dict[str, Any]]:
     }
 
 
-def scenario(name: str, over: dict[str, Any] | None = None, tuned: str | None = None) -> Scenario:
+def pd_like_for_like(vsc: Any) -> dict[str, Any]:
+    """[pd] overrides giving the PD the VSC's linear gains and options."""
+    axes = zip(vsc.damping_nm_s, vsc.switching_nm, vsc.boundary_layer_rad_s, strict=True)
+    slope = [kd + k / phi for kd, k, phi in axes]
+    return {
+        "kp_nm_per_rad": [d * lam for d, lam in zip(slope, vsc.lambda_per_s, strict=True)],
+        "kd_nm_s_per_rad": slope,
+        "ki_nm_per_rad_s": [d * li for d, li in zip(slope, vsc.integral_per_s2, strict=True)],
+        "acceleration_feedforward": 1.0,
+        "derivative_cutoff_hz": vsc.derivative_cutoff_hz,
+        "force_loop": {
+            "gain_per_kn": vsc.force_loop.gain_per_kn,
+            "feedforward_reference": vsc.force_loop.feedforward_reference,
+        },
+    }
+
+
+def scenario(
+    name: str, over: dict[str, Any] | None = None, tuned: str | None = None, table: str = "vsc"
+) -> Scenario:
     path, extra = SCENARIOS[name]
     data = merge_data(read_scenario_data(path), extra)
     if tuned:
         data = merge_data(data, read_scenario_data(EXAMPLES / "tuned" / f"{tuned}.toml"))
     if over:
-        data = merge_data(data, {"vsc": over})
+        data = merge_data(data, {table: over})
     return build(Scenario, data, str(path))
 
 
@@ -117,6 +139,8 @@ def main() -> None:
             status, _, m = run_metrics(scenario(name, over))
             worst[label] = headline_error_pct(m) if m else float("nan")
             print(line(f"{name}_{label}", status, m))
+        status, _, m = run_metrics(scenario(name, pd_like_for_like(base), table="pd"), "pd")
+        print(line(f"{name}_pd_ff_i", status, m))
         advantage[name] = worst["linear_full"] / worst["friction_ff"]
     tuned_adv = {}
     for name in TUNED_SCENARIOS:

@@ -35,8 +35,10 @@ from controller.base import (
     D_U,
     MEAS_PA,
     MEAS_PB,
+    MODE_HOLD,
     REF_Q,
     REF_QD,
+    REF_QDD,
     CompiledController,
 )  # fmt: skip
 from controller.estimator import (
@@ -51,8 +53,10 @@ from controller.nominal import M_AA, M_AB, M_LHOME
 from controller.vsc import (
     ForceLoopGains,
     allocate_and_drive,
+    integrate_conditionally,
     nominal_dynamics_into,
     observe_into,
+    saturated,
     structure_reference,
 )
 from plant.config import require_non_negative, require_positive
@@ -167,12 +171,24 @@ class PdGains:
 
     kp_nm_per_rad: Vec3 = (3.0e5, 3.0e5, 2.0e5)
     kd_nm_s_per_rad: Vec3 = (1.3e4, 1.3e4, 9.0e3)
+    ki_nm_per_rad_s: Vec3 = (0.0, 0.0, 0.0)
+    """Integral gain on int e (the VSC's anti-windup: conditional integration
+    within ``integral_limit_rad_s``); 0: the plain PD."""
+    integral_limit_rad_s: float = 5e-3
+    """Hard bound on |int e|, rad s."""
+    acceleration_feedforward: float = 0.0
+    """Weight of the nominal model's M(q) qddot_d in tau (the VSC's model
+    feed-forward); with ki and the force loop's friction feed-forward the PD
+    has every feed-forward and integral option the VSC has."""
     derivative_cutoff_hz: float = 60.0
     force_loop: ForceLoopGains = field(default_factory=ForceLoopGains)
 
     RANGES: ClassVar[dict[str, Range]] = {
         "kp_nm_per_rad": Range(0.0, 1e9, "N m/rad", "stiffness gain"),
         "kd_nm_s_per_rad": Range(0.0, 1e8, "N m s/rad", "damping gain"),
+        "ki_nm_per_rad_s": Range(0.0, 1e11, "N m/(rad s)", "integral gain"),
+        "integral_limit_rad_s": Range(0.0, 1.0, "rad s", "integral bound"),
+        "acceleration_feedforward": Range(0.0, 2.0, "", "weight of M qddot_d"),
         "derivative_cutoff_hz": Range(
             0.1, 5000.0, "Hz", "below the Nyquist rate of the fastest controller"
         ),
@@ -180,7 +196,7 @@ class PdGains:
 
     def __post_init__(self) -> None:
         check_ranges(self)
-        for name in ("kp_nm_per_rad", "kd_nm_s_per_rad"):
+        for name in ("kp_nm_per_rad", "kd_nm_s_per_rad", "ki_nm_per_rad_s"):
             for i, v in enumerate(getattr(self, name)):
                 require_non_negative(f"{name}[{i}]", v)
         require_positive("derivative_cutoff_hz", self.derivative_cutoff_hz)
@@ -188,7 +204,8 @@ class PdGains:
 
 PD_MODE, PD_HOLD = E_SIZE, E_SIZE + 1  # then the rejoin blend at PD_HOLD + 3 (controller.vsc)
 PD_RETURN = E_SIZE + 6  # the reference return (controller.vsc.structure_reference)
-N_PD_STATE = E_SIZE + 11
+PD_INT, PD_SAT = E_SIZE + 11, E_SIZE + 14  # int e (3), last cycle saturated
+N_PD_STATE = E_SIZE + 15
 
 
 @njit(cache=True)
@@ -208,12 +225,24 @@ def pd_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u_out,
     err = np.empty(3)
     for k in range(3):
         err[k] = q[k] - ref[REF_Q + k]
-        tau[k] = -gains[k] * err[k] - gains[3 + k] * (qdot[k] - ref[REF_QD + k]) + h[k]
+        if mode != MODE_HOLD:
+            state[PD_INT + k] = integrate_conditionally(
+                state[PD_INT + k], err[k], gains[9], gains[17], state[PD_SAT] != 0.0
+            )
+    acc = gains[16]
+    for k in range(3):
+        tau[k] = (
+            -gains[k] * err[k] - gains[3 + k] * (qdot[k] - ref[REF_QD + k])
+            - gains[13 + k] * state[PD_INT + k] + h[k]
+            + acc * (m[k, 0] * ref[REF_QDD] + m[k, 1] * ref[REF_QDD + 1]
+                     + m[k, 2] * ref[REF_QDD + 2])
+        )  # fmt: skip
     allocate_and_drive(
         state, PD_MODE, PD_HOLD, mode, je, health, tau, qdot, ref[REF_QD : REF_QD + 3], meas,
         model, gains[10], gains[7], gains[8], gains[11], w33, w3b, u_out, diag, gains[9],
         gains[12],
     )  # fmt: skip
+    state[PD_SAT] = saturated(diag)
     for k in range(3):
         diag[D_Q + k] = q[k]
         diag[D_QDOT + k] = qdot[k]
@@ -239,5 +268,6 @@ class TaskPdController(CompiledController):
              derivative_filter_coefficient(g.derivative_cutoff_hz, self.period_s),
              g.force_loop.gain_per_kn / 1000.0, g.force_loop.feedforward, self.period_s,
              g.force_loop.preload_n, g.force_loop.feedforward_reference,
-             g.force_loop.friction_feedforward]
+             g.force_loop.friction_feedforward, *g.ki_nm_per_rad_s, g.acceleration_feedforward,
+             g.integral_limit_rad_s]
         )  # fmt: skip

@@ -47,3 +47,25 @@ def test_large_torque_step_leaves_no_offset():
         assert max(np.abs(paired_residual_offset_deg(capped))) > 0.05
     except SimulationError:  # pragma: no cover - a diverged capped run tells them apart too
         pass
+
+
+def test_pd_with_the_vscs_integral_option_rejects_the_step_too():
+    # The PD baseline gets the same integral (and anti-windup): with K_i it
+    # leaves no offset after the large step; without it, K_p alone leaves
+    # tau / K_p (5 kN m over 1.9e6 N m/rad: ~0.15 deg).
+    sc, _ = load_scenario(None)
+    sc = dataclasses.replace(
+        sc, controller="pd",
+        disturbance=DisturbanceConfig(torque_step_time_s=6.0,
+                                      torque_step_nm=(5000.0, 0.0, 2000.0)),
+    )  # fmt: skip
+    slope = (32000.0, 32000.0, 22000.0)
+    pd = dataclasses.replace(
+        sc.pd, kp_nm_per_rad=tuple(60.0 * d for d in slope), kd_nm_s_per_rad=slope,
+        acceleration_feedforward=1.0,
+    )  # fmt: skip
+    with_i = dataclasses.replace(pd, ki_nm_per_rad_s=tuple(900.0 * d for d in slope))
+    plain = paired_residual_offset_deg(dataclasses.replace(sc, pd=pd), "pd")
+    integral = paired_residual_offset_deg(dataclasses.replace(sc, pd=with_i), "pd")
+    assert abs(plain[0]) > 0.05, plain
+    assert np.all(np.abs(integral) <= 0.005), integral
