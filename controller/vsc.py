@@ -109,9 +109,11 @@ one to the scenario's over |offset| / RETURN_RATE_RAD_S, within these bounds
 class ForceLoopGains:
     """Inner force loop (shared by VSC and the task-space PD baseline)."""
 
-    gain_per_kn: float = 0.016
+    gain_per_kn: float = 0.014
     """Spool command per kN of force error (0.012 before the friction
-    feed-forward; 0.016 halves the 2 Hz run's error, see the README)."""
+    feed-forward). 0.016 halves the 2 Hz run's error at 1 kHz but, at the
+    CAN loop's 2 ms with its cycle of delay, quadruples the error (near a
+    limit cycle); 0.014 keeps that loop as it was (see the README)."""
     feedforward: float = 1.0
     """Weight of the load-flow feed-forward A v / (K_v sqrt(dp))."""
     feedforward_reference: float = 0.5

@@ -29,9 +29,12 @@ def test_lockstep_tracking_equals_direct_link_up_to_can_quantisation(hil_scenari
     rms_dir = np.sqrt(np.mean(e_dir**2, axis=0))
     np.testing.assert_allclose(rms_can, rms_dir, rtol=0.02)
     # Pointwise the two differ only by what 1 kPa pressure and 1/16384 spool
-    # counts change: far below the tracking error itself (measured: 11 % of
-    # its peak with the force loops' reference feed-forward, 2.4 % without).
-    assert np.abs(e_can - e_dir).max() < 0.15 * np.abs(e_dir).max()
+    # counts change: measured 1.8e-5 rad (0.001 deg) with and without the
+    # friction feed-forward; relative to the peak error it is 11 % without
+    # and 27 % with it, because the feed-forward removes the error's spikes
+    # at the velocity reversals (peak 1.7e-4 -> 6.6e-5 rad), not because the
+    # two links part. Bound it in absolute terms.
+    assert np.abs(e_can - e_dir).max() < 2.5e-5
     # The positions the controller saw over CAN are the true ones to within
     # the sensor's 1 um quantisation: the TPDO's 1 um unit adds nothing.
     rows = can_run.run.rows
