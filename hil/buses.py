@@ -92,9 +92,10 @@ class ScreenCounts:
         return sum(self.counts.values())
 
 
-def screen(net: canopen.Network, msg: can.Message, counts: ScreenCounts) -> bool:
+def screen(net: canopen.Network, msg: Any, counts: ScreenCounts) -> bool:
     """Hand one frame to the drives' canopen network if it is a classic
-    11-bit data frame of a length the protocol allows for its identifier;
+    11-bit data frame of a length the protocol allows for its identifier
+    (``msg``: a ``can.Message`` or anything with its frame attributes);
     count it otherwise. A handler that fails on odd content is counted too.
     Never raises; returns whether the frame was handed on."""
     if not p.is_classic_data_frame(msg):

@@ -29,6 +29,7 @@ a frame reaches the other side only when the arbiter flushes (at once with
 
 from __future__ import annotations
 
+import heapq
 import random
 from dataclasses import dataclass, field
 from typing import Any
@@ -58,7 +59,7 @@ class BusParams:
             raise ValueError("tx_queue_frames must be at least 1")
 
 
-@dataclass
+@dataclass(slots=True)
 class FrameRecord:
     """One frame as it crossed (or failed to cross) the bus."""
 
@@ -133,20 +134,77 @@ def arbitration_key(msg: can.Message) -> tuple[int, int, int, int]:
     return cid, 0, 0, int(msg.is_remote_frame)
 
 
-@dataclass
-class _Pending:
-    ready: float
-    cob_id: int
-    prio: tuple[int, int, int, int]
-    seq: int
-    msg: can.Message
-    target: Any
-    node: int
-    fate: str
+def _key_int(cid: int, extended: bool, remote: bool) -> int:
+    """:func:`arbitration_key` packed into one integer (same order)."""
+    if extended:
+        return (cid >> 18) << 20 | 1 << 19 | (cid & 0x3FFFF) << 1 | remote
+    return cid << 20 | remote
+
+
+_CLASSIC_BITS = tuple(p.frame_bits(n) for n in range(9))
+
+
+class WireFrame:
+    """A frame waiting for or crossing the wire: the attributes of a
+    ``can.Message`` that the receivers read (so it is handed to them as one),
+    plus the arbiter's own. Frames of the segment's nodes are built as these
+    directly, without a ``can.Message``; ``msg`` keeps the Message of a frame
+    submitted as one (the arbiter's copy)."""
+
+    __slots__ = (
+        "arbitration_id", "data", "dlc", "is_extended_id", "is_remote_frame", "is_fd",
+        "is_error_frame", "bitrate_switch", "timestamp", "ready", "key", "seq", "node",
+        "fate", "target", "dur", "msg",
+    )  # fmt: skip
+
+    def __init__(self, cob_id: int, data: bytes, node: int, target: Any, ready: float) -> None:
+        self.arbitration_id = cob_id
+        self.data = data
+        self.dlc = len(data)
+        self.is_extended_id = self.is_remote_frame = self.is_fd = False
+        self.is_error_frame = self.bitrate_switch = False
+        self.timestamp = ready
+        self.ready = ready
+        self.key = cob_id << 20
+        self.seq = 0
+        self.node = node
+        self.fate = "ok"
+        self.target = target
+        self.dur = 0.0
+        self.msg: can.Message | None = None
+
+    @classmethod
+    def of_message(cls, msg: can.Message, node: int, target: Any, ready: float) -> WireFrame:
+        f = cls(msg.arbitration_id, bytes(msg.data), node, target, ready)
+        f.dlc = msg.dlc
+        f.is_extended_id, f.is_remote_frame = msg.is_extended_id, msg.is_remote_frame
+        f.is_fd, f.is_error_frame = msg.is_fd, msg.is_error_frame
+        f.bitrate_switch = msg.bitrate_switch
+        f.key = _key_int(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame)
+        f.msg = msg
+        return f
+
+    def message(self) -> can.Message:
+        """The frame as a python-can Message (stamped with its time)."""
+        if self.msg is not None:
+            self.msg.timestamp = self.timestamp
+            return self.msg
+        return _WireMessage(
+            timestamp=self.timestamp, arbitration_id=self.arbitration_id, data=self.data,
+            is_extended_id=False, check=False,
+        )  # fmt: skip
 
 
 class Arbiter:
-    """Shared wire of one simulated bus segment (single process)."""
+    """Shared wire of one simulated bus segment (single process).
+
+    Frames wait in two heaps: those ready by the time the bus falls idle,
+    ordered by arbitration priority, and those submitted for a later time,
+    ordered by that time (then priority). :meth:`step` puts the next frame
+    on the wire; :meth:`flush` steps and delivers through the senders'
+    buses (a :class:`ModeledBus`), and a lockstep segment steps and hands
+    each frame to its receivers itself.
+    """
 
     def __init__(self, params: BusParams | None = None, immediate: bool = False) -> None:
         self.params = params or BusParams()
@@ -155,7 +213,8 @@ class Arbiter:
         self.bus_free_s = 0.0
         self.busy_s = 0.0
         self.t0: float | None = None
-        self._pending: list[_Pending] = []
+        self._ready: list[tuple[int, int, WireFrame]] = []
+        self._future: list[tuple[float, int, int, WireFrame]] = []
         self._queued: dict[int, int] = {}
         self._seq = 0
         self.records: list[FrameRecord] = []
@@ -167,17 +226,20 @@ class Arbiter:
         self._next_inject: dict[int, float] = {}
         self._fired: set[int] = set()
         self._last_payload: dict[int, bytes] = {}
+        self._track_payload = any(f.kind == "spoof" and f.period_s > 0 for f in self.params.faults)
+        rate = self.params.bitrate
+        self._classic_s = tuple(b / rate for b in _CLASSIC_BITS)
 
     def _count(self, what: str) -> None:
         self.counts[what] = self.counts.get(what, 0) + 1
 
-    def _record_lost(self, now: float, msg: can.Message, node: int, fate: str) -> None:
+    def _record_lost(self, now: float, msg: Any, node: int, fate: str) -> None:
         self.records.append(self._make_record(now, now, now, msg, node, fate))
         self._count(fate)
 
     @staticmethod
     def _make_record(
-        t_submit: float, start: float, end: float, msg: can.Message, node: int, fate: str
+        t_submit: float, start: float, end: float, msg: Any, node: int, fate: str
     ) -> FrameRecord:
         return FrameRecord(
             t_submit, start, end, msg.arbitration_id, bytes(msg.data), node, fate,
@@ -186,7 +248,21 @@ class Arbiter:
 
     @property
     def pending(self) -> int:
-        return len(self._pending)
+        return len(self._ready) + len(self._future)
+
+    def submit_frame(self, target: Any, cob_id: int, data: bytes, now: float, node: int) -> None:
+        """Queue a classic 11-bit data frame of node ``node`` without a
+        ``can.Message`` (the segment's own frames); the same as :meth:`submit`."""
+        if self.params.faults or self.passthrough:
+            msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False, check=False)
+            self.submit(target, msg, now, node)
+            return
+        if self._queued.get(node, 0) >= self.params.tx_queue_frames:
+            self._record_lost(now, WireFrame(cob_id, data, node, target, now), node, "overrun")
+            return
+        f = WireFrame(cob_id, data, node, target, now)
+        f.dur = self._classic_s[len(data)] if len(data) <= 8 else 0.0
+        self._enqueue(f)
 
     def submit(self, target: Any, msg: can.Message, now: float, node: int | None = None) -> None:
         """Queue a frame of ``target``'s node (``target`` None: the outside node)."""
@@ -231,13 +307,19 @@ class Arbiter:
         if self._queued.get(node, 0) >= self.params.tx_queue_frames:
             self._record_lost(now, msg, node, "overrun")
             return
-        self._queued[node] = self._queued.get(node, 0) + 1
+        wf = WireFrame.of_message(msg, node, target, ready)
+        wf.fate = fate
+        wf.dur = p.message_time_s(msg, self.params.bitrate, self.params.data_bitrate)
+        self._enqueue(wf)
+
+    def _enqueue(self, f: WireFrame) -> None:
+        self._queued[f.node] = self._queued.get(f.node, 0) + 1
         self._seq += 1
-        self._pending.append(
-            _Pending(
-                ready, msg.arbitration_id, arbitration_key(msg), self._seq, msg, target, node, fate
-            )
-        )
+        f.seq = self._seq
+        if f.ready <= self.bus_free_s:
+            heapq.heappush(self._ready, (f.key, f.seq, f))
+        else:
+            heapq.heappush(self._future, (f.ready, f.key, f.seq, f))
         if self.immediate:
             self.flush()
 
@@ -309,42 +391,65 @@ class Arbiter:
         self.records.append(FrameRecord(now, now, t, f.babble_id, bytes(8), f.node, f"babble x{n}"))
 
     # -- the wire -----------------------------------------------------------
+    def step(self, until: float | None = None) -> WireFrame | None:
+        """Put the next frame on the wire: among the frames ready when the bus
+        falls idle the one that wins arbitration, else the first to become
+        ready. Returns it (stamped with the end of its transmission, and
+        recorded), or None when nothing is pending or it would end after
+        ``until``; it stays pending then."""
+        free = self.bus_free_s
+        ready, future = self._ready, self._future
+        while future and future[0][0] <= free:
+            e = heapq.heappop(future)[3]
+            heapq.heappush(ready, (e.key, e.seq, e))
+        if ready:
+            f = ready[0][2]
+            start = free
+        elif future:
+            f = future[0][3]
+            start = f.ready
+        else:
+            return None
+        end = start + f.dur
+        if until is not None and end > until + 1e-12:
+            return None
+        if ready:
+            heapq.heappop(ready)
+        else:
+            heapq.heappop(future)
+        self._queued[f.node] -= 1
+        self.bus_free_s = end
+        self.busy_s += end - start
+        if self.t0 is None:
+            self.t0 = start
+        f.timestamp = end
+        if self._track_payload and f.node != OUTSIDE_NODE:
+            self._last_payload[f.arbitration_id] = f.data
+        self.records.append(
+            FrameRecord(
+                f.ready, start, end, f.arbitration_id, f.data, f.node, f.fate,
+                f.is_extended_id, f.is_remote_frame, f.is_fd,
+            )
+        )  # fmt: skip
+        return f
+
     def flush(self, until: float | None = None, stop_after: Any = None) -> list[FrameRecord]:
-        """Put pending frames on the wire in arbitration order; deliver those
-        whose transmission ends by ``until`` (all if None). With ``stop_after``
-        (a predicate on a record) return right after delivering a frame it
-        accepts, so that the frames sent in reaction can compete."""
+        """Put pending frames on the wire in arbitration order and send each
+        out through its sender's bus; deliver those whose transmission ends
+        by ``until`` (all if None). With ``stop_after`` (a predicate on a
+        record) return right after delivering a frame it accepts, so that the
+        frames sent in reaction can compete."""
         delivered: list[FrameRecord] = []
-        params = self.params
-        while self._pending and not (delivered and stop_after and stop_after(delivered[-1])):
-            # Among frames ready when the bus is free, the lowest identifier wins.
-            free = self.bus_free_s
-            ready = [e for e in self._pending if e.ready <= free]
-            if ready:
-                entry = min(ready, key=lambda e: (e.prio, e.seq))
-            else:
-                entry = min(self._pending, key=lambda e: (e.ready, e.prio, e.seq))
-            start = max(free, entry.ready)
-            end = start + p.message_time_s(entry.msg, params.bitrate, params.data_bitrate)
-            if until is not None and end > until + 1e-12:
+        while not (delivered and stop_after and stop_after(delivered[-1])):
+            f = self.step(until)
+            if f is None:
                 break
-            self._pending.remove(entry)
-            self._queued[entry.node] -= 1
-            self.bus_free_s = end
-            self.busy_s += end - start
-            if self.t0 is None:
-                self.t0 = start
-            # The pending message is the arbiter's own copy (taken in submit):
-            # stamp it and send it, no second copy.
-            wire = entry.msg
-            wire.timestamp = end
+            # The message is the arbiter's own copy (taken in submit): stamp
+            # it and send it, no second copy.
+            wire = f.message()
             wire.__class__ = _WireMessage
-            self._send_out(entry.target, wire)
-            if entry.node != OUTSIDE_NODE:
-                self._last_payload[entry.cob_id] = bytes(entry.msg.data)
-            rec = self._make_record(entry.ready, start, end, entry.msg, entry.node, entry.fate)
-            self.records.append(rec)
-            delivered.append(rec)
+            self._send_out(f.target, wire)
+            delivered.append(self.records[-1])
         return delivered
 
     def rebase(self, t: float) -> None:
@@ -354,9 +459,14 @@ class Arbiter:
             r.t_submit -= t
             r.t_start -= t
             r.t_end -= t
-        for e in self._pending:
-            e.ready -= t
+        pending = [e[2] for e in self._ready] + [e[3] for e in self._future]
+        for f in pending:
+            f.ready -= t
         self.bus_free_s = max(0.0, self.bus_free_s - t)
+        self._ready = [(f.key, f.seq, f) for f in pending if f.ready <= self.bus_free_s]
+        self._future = [(f.ready, f.key, f.seq, f) for f in pending if f.ready > self.bus_free_s]
+        heapq.heapify(self._ready)
+        heapq.heapify(self._future)
         self.busy_s = 0.0
         self.t0 = None
 

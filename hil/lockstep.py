@@ -1,12 +1,25 @@
 """The lockstep bus segment: master, drives and machine on one bus, stepped
 by simulation time (implements the DriveLink protocol of the closed loop).
 
-Determinism comes from the arbiter: it knows every frame it put on the
-wire, so each side is pumped until it has received exactly those (plus
-whatever other nodes on a real bus sent in between, which is handled as it
-arrives but never awaited). No wall-clock timeout decides anything; over a
-real SocketCAN channel a frame the kernel has not delivered within a second
-is an error of the machine, not of the run.
+The arbiter puts one frame on the wire at a time, and every node that hears
+it has handled it before the next is arbitrated: a frame sent in reaction
+(a drive's TPDOs after SYNC, an SDO response, the master's NMT after a
+boot-up) is queued at the end of the frame it answers and competes from
+then on, and the master's setpoints are queued when the master really
+sends them: once this cycle's TPDOs are in (or at its collect deadline),
+before any later frame of another node has gone on the wire. So frames
+cross the modelled wire in the order a real bus would carry them.
+
+Over the python-can ``virtual`` bus the segment hands each frame to its
+receivers in the process (``in_process``): no python-can queue, thread
+lock or Message copy per frame; a tap on the channel hears other
+python-can nodes there and lets them hear the segment. Over a real
+SocketCAN channel every frame goes through the kernel, and each side is
+pumped until it has received exactly the frame the arbiter put on the wire
+(plus whatever other nodes sent in between, which is handled as it arrives
+but never awaited). No wall-clock timeout decides anything; over SocketCAN
+a frame the kernel has not delivered within a second is an error of the
+machine, not of the run.
 """
 
 from __future__ import annotations
@@ -24,7 +37,7 @@ from engine.hil_params import HilParams
 from engine.scenario import FaultConfig
 from hil import protocol as p
 from hil.buses import ScreenCounts, open_bus, screen
-from hil.busmodel import OUTSIDE_NODE, Arbiter, BusParams, FrameRecord, ModeledBus
+from hil.busmodel import OUTSIDE_NODE, Arbiter, BusParams, WireFrame
 from hil.drive import drive_emulators
 from hil.link import CanDriveLink, StartupError
 from hil.machine import Machine
@@ -35,21 +48,37 @@ F64 = NDArray[np.float64]
 STARTUP_S = 1.0
 """The start-up runs in [-STARTUP_S, 0) of bus time."""
 STARTUP_POLL_S = 1e-3
+NODES = (1, 2, 3, 4)
 
 
-def _provokes_reply(rec: FrameRecord) -> bool:
-    """Frames another node answers at once: SYNC (the drives' TPDOs), NMT
-    (boot-up), SDO requests and responses (the next segment, the next job)."""
-    cob = rec.cob_id
-    return cob in (p.SYNC_ID, p.NMT_ID) or cob & 0x780 in (p.SDO_RX_BASE, p.SDO_TX_BASE)
-
-
-def _key(msg: can.Message) -> tuple[int, bytes, bool]:
+def _key(msg: Any) -> tuple[int, bytes, bool]:
     return msg.arbitration_id, bytes(msg.data), msg.is_extended_id
 
 
 MAX_FOREIGN_PER_PUMP = 256
 """Frames a pump reads once it has everything it waits for (see LockstepSegment._pump)."""
+
+
+def collect_window_s(period_s: float, bitrate: float, n_nodes: int = len(NODES)) -> float:
+    """How long after SYNC the master waits at most for the cycle's TPDOs:
+    the latest time from which its setpoints (one RPDO per drive) still end
+    before the next SYNC, even behind a longest classic frame already on
+    the wire (CAN does not pre-empt)."""
+    tail_bits = n_nodes * p.frame_bits(p.RPDO1.size) + p.frame_bits(8)
+    return period_s - tail_bits / bitrate
+
+
+class _DriveNetwork(canopen.Network):
+    """The drives' canopen network: what the emulators send goes to the
+    segment's arbiter (as one of its nodes' frames), not to a python-can bus."""
+
+    def __init__(self, segment: LockstepSegment) -> None:
+        super().__init__(None)
+        self._segment = segment
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        seg = self._segment
+        seg.arbiter.submit_frame("drives", can_id, bytes(data), seg.clock_t, can_id & 0x7F)
 
 
 class LockstepSegment:
@@ -64,6 +93,7 @@ class LockstepSegment:
         seed: int = 0,
         fault: FaultConfig | None = None,
         period_s: float = 1e-3,
+        in_process: bool | None = None,
     ) -> None:
         self.period_s = period_s
         self.arbiter = Arbiter(
@@ -74,19 +104,24 @@ class LockstepSegment:
                 tx_queue_frames=hil.tx_queue_frames,
             )
         )
+        self.arbiter.passthrough = False
+        self.collect_s = collect_window_s(period_s, hil.bitrate)
         self.clock_t = -STARTUP_S
+        self.in_process = bus_spec.startswith("virtual") if in_process is None else in_process
         self.wait_s = 0.0 if bus_spec.startswith("virtual") else 1.0
-        self._raw_master = open_bus(bus_spec)
-        self._raw_drives = open_bus(bus_spec)
+        self._raw_master: can.BusABC | None = None
+        self._raw_drives: can.BusABC | None = None
         self._raw_outside: can.BusABC | None = None
-        if any(f.kind in ("foreign", "nmt", "sdo_write") or (f.kind == "spoof" and f.period_s > 0)
-               for f in hil.faults):  # fmt: skip
-            self._raw_outside = open_bus(bus_spec)
-            self.arbiter.outside = self._raw_outside
-        clock = lambda: self.clock_t  # noqa: E731
-        self.master_bus = ModeledBus(self._raw_master, self.arbiter, True, clock)
-        self.drive_bus = ModeledBus(self._raw_drives, self.arbiter, False, clock)
-        self.drive_net = canopen.Network(self.drive_bus)
+        self._raw_tap: can.BusABC | None = None
+        if self.in_process:
+            self._raw_tap = open_bus(bus_spec)
+        else:
+            self._raw_master = open_bus(bus_spec)
+            self._raw_drives = open_bus(bus_spec)
+            outside = ("foreign", "nmt", "sdo_write")
+            if any(f.kind in outside or (f.kind == "spoof" and f.period_s > 0) for f in hil.faults):
+                self._raw_outside = open_bus(bus_spec)
+        self.drive_net = _DriveNetwork(self)
         self.machine = machine
         self.drive_net.subscribe(p.SYNC_ID, self._machine_sync)
         self.drives = drive_emulators(
@@ -99,7 +134,7 @@ class LockstepSegment:
         )
         self.fault = fault or FaultConfig()
         self.drive_screen = ScreenCounts()
-        # Frames each side still has to receive: key -> their times on the wire.
+        # Frames each side still has to receive (SocketCAN): key -> their times on the wire.
         self._expect: dict[str, dict[tuple[int, bytes, bool], deque[float]]] = {
             "master": {},
             "drives": {},
@@ -107,9 +142,17 @@ class LockstepSegment:
         self._waiting = {"master": 0, "drives": 0}
         self._sent_at = 0.0  # wall time the frames waited for went on a real wire
         self.k = 0
+        # The cycle's TPDOs by identifier, as the master waits for them.
+        self._tpdo_bit = {b + n: 1 << (2 * i + j) for i, n in enumerate(NODES)
+                          for j, b in enumerate((p.TPDO1_BASE, p.TPDO2_BASE))}  # fmt: skip
+        self._tpdo_all = (1 << 2 * len(NODES)) - 1
+        self._tpdo_seen = 0
+        self._tpdo_end: float | None = None
+        self._send_at = 0.0
+        self._hear = self._hear_in_process if self.in_process else self._hear_socket
 
     def _send_from_master(self, cob_id: int, data: bytes) -> None:
-        self.master_bus.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
+        self.arbiter.submit_frame("master", cob_id, bytes(data), self.clock_t, 0)
 
     def _machine_sync(self, can_id: int, data: bytearray, ts: float) -> None:
         self.machine.sample(self.k)
@@ -117,7 +160,6 @@ class LockstepSegment:
     # -- start-up ----------------------------------------------------------
     def start(self) -> dict[int, dict[str, Any]]:
         """Boot and configure the drives in bus time before t = 0."""
-        self.arbiter.passthrough = False
         self.arbiter.bus_free_s = self.clock_t
         for d in self.drives:
             d.boot(self.clock_t)
@@ -147,30 +189,73 @@ class LockstepSegment:
             d.tick(self.clock_t)
         self.link.now = self.clock_t
         self.link.sdo.poll(self.clock_t)
-        self._deliver(self.clock_t)
+        self._run_wire(self.clock_t)
         return self.clock_t
 
     # -- the wire ------------------------------------------------------------
-    def _deliver(self, until: float) -> list[FrameRecord]:
-        """Put pending frames on the wire until ``until`` and hand each to the
-        sides that hear it before the next one is arbitrated, so that frames
-        sent in reaction compete for the bus from the moment they are sent."""
-        out: list[FrameRecord] = []
+    def _run_wire(self, until: float, collecting: bool = False) -> None:
+        """Put pending frames on the wire, one at a time, until ``until``;
+        each is handled by every node that hears it before the next is
+        arbitrated. ``collecting``: stop as soon as the master has every
+        TPDO of the cycle (it computes and sends its setpoints then)."""
+        if self._raw_tap is not None:
+            self._hear_others()
+        step, hear = self.arbiter.step, self._hear
         while True:
-            recs = self.arbiter.flush(until, stop_after=_provokes_reply)
-            if not recs:
-                return out
-            out += recs
-            for r in recs:
-                key = (r.cob_id, r.data, r.extended)
-                for side in ("master", "drives"):
-                    if (side == "master") != (r.node == 0) or r.node == OUTSIDE_NODE:
-                        self._expect[side].setdefault(key, deque()).append(r.t_end)
-                        self._waiting[side] += 1
-            self._sent_at = time.time()  # the clock of SocketCAN's receive timestamps
-            self._pump(self._raw_drives, "drives")
-            self._pump(self._raw_master, "master")
-            self._drain_outside()
+            f = step(until)
+            if f is None:
+                return
+            hear(f)
+            if collecting and self._tpdo_seen == self._tpdo_all:
+                return
+
+    def _to_master(self, f: Any) -> None:
+        bit = self._tpdo_bit.get(f.arbitration_id)
+        if bit is not None and p.is_classic_data_frame(f):
+            self._tpdo_seen |= bit
+            if f.node != OUTSIDE_NODE:
+                self._tpdo_end = f.timestamp
+        self.link.receive(f)
+
+    def _hear_in_process(self, f: WireFrame) -> None:
+        node = f.node
+        if f.timestamp > self.clock_t:
+            self.clock_t = f.timestamp
+        if node == 0 or node == OUTSIDE_NODE:
+            screen(self.drive_net, f, self.drive_screen)
+        if node != 0:
+            self._to_master(f)
+        tap = self._raw_tap
+        if tap is not None and len(getattr(tap, "channel", ())) > 1:
+            tap.send(f.message())  # other python-can nodes on the channel hear the bus
+
+    def _hear_others(self) -> None:
+        """Frames of other python-can nodes on the channel (not modelled: they
+        arrive when read), handed to both sides."""
+        tap = self._raw_tap
+        assert tap is not None
+        q = getattr(tap, "queue", None)
+        if q is not None and not q.queue:
+            return  # python-can's virtual bus: nothing waiting
+        for _ in range(MAX_FOREIGN_PER_PUMP):
+            msg = tap.recv(0.0)
+            if msg is None:
+                return
+            screen(self.drive_net, msg, self.drive_screen)
+            self._to_master(msg)
+
+    def _hear_socket(self, f: WireFrame) -> None:
+        key = (f.arbitration_id, f.data, f.is_extended_id)
+        for side in ("master", "drives"):
+            if (side == "master") != (f.node == 0) or f.node == OUTSIDE_NODE:
+                self._expect[side].setdefault(key, deque()).append(f.timestamp)
+                self._waiting[side] += 1
+        raw = {"master": self._raw_master, "drives": self._raw_drives}.get(f.target)
+        (raw or self._raw_outside).send(f.message())  # type: ignore[union-attr]
+        self._sent_at = time.time()  # the clock of SocketCAN's receive timestamps
+        self._pump(self._raw_drives, "drives")  # type: ignore[arg-type]
+        self._pump(self._raw_master, "master")  # type: ignore[arg-type]
+        self._drain_outside()
 
     def _pump(self, raw: can.BusABC, side: str) -> None:
         expect = self._expect[side]
@@ -212,7 +297,7 @@ class LockstepSegment:
                 if not times:
                     del expect[_key(msg)]
             if side == "master":
-                self.link.receive(msg)
+                self._to_master(msg)
             else:
                 screen(self.drive_net, msg, self.drive_screen)
 
@@ -232,28 +317,27 @@ class LockstepSegment:
         for d in self.drives:
             d.tick(t)
         self.link.begin_cycle(t)
+        self._tpdo_seen, self._tpdo_end = 0, None
         self.link.sync()
         self.arbiter.inject(t, t + self.period_s)
-        recs = self._deliver(until=t + self.period_s)
-        tpdo_ends = [
-            r.t_end
-            for r in recs
-            if r.cob_id & 0x780 in (p.TPDO1_BASE, p.TPDO2_BASE) and 1 <= r.cob_id & 0x7F <= 4
-            and r.node != OUTSIDE_NODE
-        ]  # fmt: skip
-        if tpdo_ends:
-            self.link.stats.sync_to_tpdo_s.append(max(tpdo_ends) - t)
+        deadline = t + self.collect_s
+        self._run_wire(deadline, collecting=True)
+        # The master computes and sends once it has the cycle's TPDOs, at the
+        # latest at its deadline.
+        self._send_at = self.clock_t if self._tpdo_seen == self._tpdo_all else deadline
+        if self._tpdo_end is not None:
+            self.link.stats.sync_to_tpdo_s.append(self._tpdo_end - t)
         self.link.collect(meas_out, health_out)
 
     def write(self, u_cmd: F64, t: float, valve_out: F64, bypass_out: F64) -> None:
-        self.clock_t = max(self.arbiter.bus_free_s, t)
+        self.clock_t = self._send_at
         self.link.send_setpoints(u_cmd)
-        self._deliver(until=t + self.period_s)
+        self._run_wire(t + self.period_s)
         # The drives applied their previous setpoints at this cycle's SYNC.
         valve_out[:] = self.machine.inputs[0:4]
         bypass_out[:] = self.machine.inputs[7:11]
 
     def shutdown(self) -> None:
-        for b in (self.master_bus, self.drive_bus, self._raw_outside):
+        for b in (self._raw_master, self._raw_drives, self._raw_outside, self._raw_tap):
             if b is not None:
                 b.shutdown()

@@ -80,3 +80,40 @@ def test_bad_fault_parameters_are_named():
         BusFault(probability=1.5)
     with pytest.raises(ParameterError, match="cob_id"):
         BusFault(cob_id=0x800)
+
+
+def _reference_order(frames, bitrate):
+    """The wire order by the rule itself, brute force: whenever the bus falls
+    idle, of the frames submitted by then the lowest identifier goes; if none
+    is, the first to come (ties: lowest identifier, then submission order)."""
+    pending = list(enumerate(frames))
+    free, out = 0.0, []
+    while pending:
+        ready = [e for e in pending if e[1][0] <= free]
+        i, (t, cob, n) = min(ready or pending, key=lambda e: (
+            0.0 if ready else e[1][0], e[1][1], e[0]))  # fmt: skip
+        start = max(free, t)
+        free = start + frame_bits(n) / bitrate
+        out.append((cob, start, free))
+        pending.remove((i, (t, cob, n)))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_wire_order_matches_the_arbitration_rule_on_generated_traffic(seed):
+    import random
+
+    rng = random.Random(seed)
+    frames = [(rng.choice([0.0, rng.uniform(0, 2e-3)]), rng.randrange(0x800), rng.randrange(9))
+              for _ in range(rng.randrange(1, 40))]  # fmt: skip
+    arb = Arbiter(BusParams(tx_queue_frames=64))
+    arb.passthrough = False
+    for t, cob, n in frames:
+        arb.submit_frame(None, cob, bytes(n), t, 1)
+    got = []
+    while (f := arb.step()) is not None:
+        r = arb.records[-1]
+        got.append((f.arbitration_id, r.t_start, r.t_end))
+    want = _reference_order(frames, 1e6)
+    assert [g[0] for g in got] == [w[0] for w in want]
+    assert [t for g in got for t in g[1:]] == pytest.approx([t for w in want for t in w[1:]])

@@ -358,7 +358,12 @@ def test_a_lost_frame_under_a_flood_ends_in_a_named_error_not_a_hang(hil_scenari
 
     sc = hil_scenario
     seg = LockstepSegment(
-        "virtual:overflow", Machine.for_scenario(sc), sc.plant, HilParams(), period_s=sc.period_s
+        "virtual:overflow",
+        Machine.for_scenario(sc),
+        sc.plant,
+        HilParams(),
+        period_s=sc.period_s,
+        in_process=False,  # the socket path, as over SocketCAN
     )
     seg.wait_s = 1.0  # as over SocketCAN
     raw = seg._raw_master if lost_side == "master" else seg._raw_drives
@@ -413,7 +418,12 @@ def test_foreign_frames_stamped_within_the_wait_do_not_count_as_a_loss(hil_scena
 
     sc = hil_scenario
     seg = LockstepSegment(
-        "virtual:backlog", Machine.for_scenario(sc), sc.plant, HilParams(), period_s=sc.period_s
+        "virtual:backlog",
+        Machine.for_scenario(sc),
+        sc.plant,
+        HilParams(),
+        period_s=sc.period_s,
+        in_process=False,  # the socket path, as over SocketCAN
     )
     seg.wait_s = 1.0
     real_recv, served = seg._raw_master.recv, [0]

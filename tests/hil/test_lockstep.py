@@ -94,3 +94,87 @@ def test_a_faulted_drive_is_reported_by_its_fault_reaction_as_the_direct_link_do
     assert np.all(can_rows.health[late, leg - 1] == want)
     assert np.all(direct.health[late, leg - 1] == want)
     assert np.array_equal(can_rows.diag[late, D_MODE], direct.diag[late, D_MODE])
+
+
+# -- frames on the modelled wire in their true order ------------------------------
+
+SHORT_S = 0.3
+
+
+@pytest.fixture(scope="module")
+def short_clean(hil_scenario):
+    sc = dataclasses.replace(hil_scenario, duration_s=SHORT_S)
+    return sc, run_lockstep(sc, HilParams(), show_progress=False)
+
+
+def _with_foreign(sc, **fault):
+    from engine.hil_params import BusFault
+
+    f = BusFault(kind="foreign", payload="0102030405060708", **fault)
+    return run_lockstep(sc, HilParams(faults=(f,)), show_progress=False)
+
+
+def _assert_setpoints_before_next_sync(r, period):
+    """The master sends its setpoints once the cycle's TPDOs are in, and all
+    four end before the next SYNC goes on the wire."""
+    recs = [x for x in r.segment.arbiter.records if x.t_end >= 0 and x.node != 255]
+    syncs = [x.t_start for x in recs if x.cob_id == p.SYNC_ID]
+    for k, t_sync in enumerate(syncs[:-1]):
+        cyc = [x for x in recs if t_sync <= x.t_submit < syncs[k + 1]]
+        tpdo = [x.t_end for x in cyc if x.cob_id & 0x780 in (p.TPDO1_BASE, p.TPDO2_BASE)]
+        rpdo = [x for x in cyc if x.cob_id & 0x780 == p.RPDO1_BASE]
+        assert len(rpdo) == 4 and len(tpdo) == 8
+        assert all(x.t_submit == max(tpdo) for x in rpdo)
+        assert max(x.t_end for x in rpdo) <= syncs[k + 1]
+
+
+@pytest.mark.parametrize("cob_id", [0x7F0, 0x010], ids=["low-priority", "high-priority"])
+def test_a_foreign_frame_at_every_phase_of_the_cycle_leaves_the_run_as_it_was(short_clean, cob_id):
+    """One 8-byte frame of another node per cycle, its phase moving on by
+    50 us a cycle (period 2.05 ms), so that it comes at every phase of the
+    2 ms cycle in 50 us steps: it takes its place on the wire when its
+    sender sends it and delays nobody's frames beyond their deadlines, so
+    the run is bit-identical to the clean one (before frames were ordered
+    by their true send times, one at 1.8 ms pushed three setpoints past the
+    next SYNC: chambers at 0.01 MPa)."""
+    sc, clean = short_clean
+    r = _with_foreign(sc, cob_id=cob_id, period_s=sc.period_s + 50e-6, start_s=0.05)
+    sent = [x for x in r.segment.arbiter.records if x.node == 255 and x.on_wire]
+    phases = {round((x.t_submit % sc.period_s) / 50e-6) % 40 for x in sent}
+    assert phases == set(range(40))
+    # Its frames never went on the wire before their time, and waited for
+    # higher-priority frames at most within the cycle (the bus is not overloaded).
+    assert all(0 <= x.t_start - x.t_submit < sc.period_s for x in sent)
+    if cob_id < p.SYNC_ID:  # it wins every arbitration: only a frame in progress delays it
+        assert all(x.t_start - x.t_submit <= 136e-6 for x in sent)
+    assert np.array_equal(r.run.rows.x, clean.run.rows.x)
+    assert np.array_equal(r.run.rows.meas, clean.run.rows.meas)
+    assert np.array_equal(r.run.rows.u, clean.run.rows.u)
+    _assert_setpoints_before_next_sync(r, sc.period_s)
+
+
+@pytest.mark.parametrize("phase_us", [975, 1800, 1950])
+def test_a_foreign_frame_at_a_fixed_phase_every_cycle_changes_nothing(short_clean, phase_us):
+    """At the master's send time, at 1.8 ms (the case of issue 20) and
+    straddling the next SYNC, in every cycle."""
+    sc, clean = short_clean
+    r = _with_foreign(sc, cob_id=0x7F0, period_s=sc.period_s, start_s=0.05 + phase_us * 1e-6)
+    assert np.array_equal(r.run.rows.x, clean.run.rows.x)
+    assert np.array_equal(r.run.rows.meas, clean.run.rows.meas)
+    _assert_setpoints_before_next_sync(r, sc.period_s)
+
+
+@pytest.mark.parametrize("period_ms", [2.3, 4.9, 10.1])
+def test_a_free_running_foreign_node_drifting_through_the_cycle_changes_nothing(
+    short_clean, period_ms
+):
+    """Periods that are no multiple of the cycle walk the foreign frames
+    through the phases of it."""
+    sc, clean = short_clean
+    r = _with_foreign(sc, cob_id=0x7F0, period_s=period_ms * 1e-3, start_s=0.0123)
+    phases = {round(x.t_submit % sc.period_s, 4) for x in r.segment.arbiter.records
+              if x.node == 255}  # fmt: skip
+    assert len(phases) >= min(15, int(SHORT_S / (period_ms * 1e-3)) - 2)
+    assert np.array_equal(r.run.rows.x, clean.run.rows.x)
+    assert np.array_equal(r.run.rows.meas, clean.run.rows.meas)
+    _assert_setpoints_before_next_sync(r, sc.period_s)
