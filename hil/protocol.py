@@ -68,16 +68,9 @@ TPDO1 = struct.Struct("<Hih")
 TPDO2 = struct.Struct("<hh")
 
 
-def expected_dlc(cob_id: int) -> int | None:
-    """Payload length the protocol defines for an identifier (None: any/unknown)."""
-    if cob_id == SYNC_ID:
-        return 0
-    if cob_id == NMT_ID:
-        return 2
-    base, node = cob_id & 0x780, cob_id & 0x7F
-    if not 1 <= node <= 127:
-        return None
-    return {
+def _dlc_table() -> dict[int, int]:
+    table = {SYNC_ID: 0, NMT_ID: 2}
+    sizes = {
         EMCY_BASE: 8,
         TPDO1_BASE: TPDO1.size,
         RPDO1_BASE: RPDO1.size,
@@ -85,7 +78,20 @@ def expected_dlc(cob_id: int) -> int | None:
         SDO_TX_BASE: 8,
         SDO_RX_BASE: 8,
         HEARTBEAT_BASE: 1,
-    }.get(base)
+    }
+    for base, size in sizes.items():
+        for node in range(1, 128):
+            table.setdefault(base + node, size)
+    return table
+
+
+_EXPECTED_DLC = _dlc_table()
+
+
+def expected_dlc(cob_id: int) -> int | None:
+    """Payload length the protocol defines for an identifier (None: any/unknown);
+    a table lookup (every received frame is checked against it)."""
+    return _EXPECTED_DLC.get(cob_id)
 
 
 def clamp_int(v: float, lo: int, hi: int) -> int:
