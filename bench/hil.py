@@ -1,7 +1,10 @@
 """Benchmark: HIL over CAN.
 
 * lockstep: the default scenario (500 Hz over the modelled 1 Mbit/s bus,
-  python-can virtual bus, frames and run logged) against real time;
+  python-can virtual bus, frames and run logged) against real time, beside
+  the direct closed loop of the same scenario with its full log in the same
+  run, and the ratio of the two (wall clock, and the main process's CPU
+  time, which a shared machine disturbs less);
 * real time: controller and drive emulators as threads on the virtual bus
   at 500 Hz on the wall clock for --realtime-s seconds (default 30): cycle
   jitter, SYNC-to-TPDO latency and overruns; side by side, the same
@@ -25,6 +28,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from engine.closed_loop import run_closed_loop  # noqa: E402
 from engine.hil_params import HilParams  # noqa: E402
 from engine.log_process import BackgroundRunLog  # noqa: E402
 from engine.scenario import load_scenario  # noqa: E402
@@ -45,7 +49,7 @@ def timer_baseline(period: float, seconds: float) -> np.ndarray:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--realtime-s", type=float, default=30.0)
+    ap.add_argument("--realtime-s", type=float, default=30.0, help="0: lockstep only")
     ap.add_argument("--duration", type=float, default=None, help="lockstep run length override")
     args = ap.parse_args()
     sc, _ = load_scenario(None)
@@ -53,11 +57,16 @@ def main() -> None:
     if args.duration:
         sc = dataclasses.replace(sc, duration_s=args.duration)
     run_lockstep(dataclasses.replace(sc, duration_s=0.05), HilParams(), show_progress=False)
+    run_closed_loop(dataclasses.replace(sc, duration_s=0.05), show_progress=False)
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
+        with BackgroundRunLog(Path(tmp) / "direct.mcap") as log:
+            run_closed_loop(sc, log=log, show_progress=False)
+        wall_direct, cpu_direct = time.perf_counter() - t0, time.process_time() - c0
+        t0, c0 = time.perf_counter(), time.process_time()
         with BackgroundRunLog(Path(tmp) / "run.mcap") as log:
             res = run_lockstep(sc, HilParams(), log=log, show_progress=False)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     s = res.summary()
     e = res.run.rows.x[:, :3] - res.run.rows.ref[:, :3]
     rms = np.degrees(np.sqrt(np.mean(e**2, axis=0)))
@@ -66,7 +75,15 @@ def main() -> None:
     print(f"lockstep_sync_to_tpdo_median: {s['sync_to_tpdo_median_us']:.0f} us")
     print(f"lockstep_frames: {s['frames']} frames")
     print(f"lockstep_wall_time: {wall:.2f} s")
+    print(f"direct_full_log_real_time_factor: {sc.duration_s / wall_direct:.1f} x")
     print(f"lockstep_real_time_factor: {sc.duration_s / wall:.1f} x")
+    print(f"lockstep_over_direct_wall: {wall / wall_direct:.2f} x")
+    print(f"direct_full_log_cpu_real_time_factor: {sc.duration_s / cpu_direct:.1f} x")
+    print(f"lockstep_cpu_real_time_factor: {sc.duration_s / cpu:.1f} x")
+    print(f"lockstep_over_direct_cpu: {cpu / cpu_direct:.2f} x")
+    if args.realtime_s <= 0:
+        print(f"lockstep_real_time_factor: {sc.duration_s / wall:.1f} x")
+        return
 
     rt_sc = dataclasses.replace(sc, duration_s=args.realtime_s)
     base = timer_baseline(rt_sc.period_s, min(args.realtime_s, 10.0))

@@ -227,6 +227,8 @@ class Arbiter:
         self._fired: set[int] = set()
         self._last_payload: dict[int, bytes] = {}
         self._track_payload = any(f.kind == "spoof" and f.period_s > 0 for f in self.params.faults)
+        self._faulty = bool(self.params.faults)
+        self._tx_queue = self.params.tx_queue_frames
         rate = self.params.bitrate
         self._classic_s = tuple(b / rate for b in _CLASSIC_BITS)
 
@@ -253,16 +255,25 @@ class Arbiter:
     def submit_frame(self, target: Any, cob_id: int, data: bytes, now: float, node: int) -> None:
         """Queue a classic 11-bit data frame of node ``node`` without a
         ``can.Message`` (the segment's own frames); the same as :meth:`submit`."""
-        if self.params.faults or self.passthrough:
+        if self._faulty or self.passthrough:
             msg = can.Message(arbitration_id=cob_id, data=data, is_extended_id=False, check=False)
             self.submit(target, msg, now, node)
             return
-        if self._queued.get(node, 0) >= self.params.tx_queue_frames:
-            self._record_lost(now, WireFrame(cob_id, data, node, target, now), node, "overrun")
-            return
         f = WireFrame(cob_id, data, node, target, now)
+        queued = self._queued.get(node, 0)
+        if queued >= self._tx_queue:
+            self._record_lost(now, f, node, "overrun")
+            return
+        self._queued[node] = queued + 1
         f.dur = self._classic_s[len(data)] if len(data) <= 8 else 0.0
-        self._enqueue(f)
+        self._seq += 1
+        f.seq = seq = self._seq
+        if now <= self.bus_free_s:
+            heapq.heappush(self._ready, (f.key, seq, f))
+        else:
+            heapq.heappush(self._future, (now, f.key, seq, f))
+        if self.immediate:
+            self.flush()
 
     def submit(self, target: Any, msg: can.Message, now: float, node: int | None = None) -> None:
         """Queue a frame of ``target``'s node (``target`` None: the outside node)."""

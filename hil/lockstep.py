@@ -150,6 +150,8 @@ class LockstepSegment:
         self._tpdo_end: float | None = None
         self._send_at = 0.0
         self._hear = self._hear_in_process if self.in_process else self._hear_socket
+        # The receive queues of a python-can virtual channel (ours among them).
+        self._tap_peers: list[Any] = getattr(self._raw_tap, "channel", None) or []
 
     def _send_from_master(self, cob_id: int, data: bytes) -> None:
         self.arbiter.submit_frame("master", cob_id, bytes(data), self.clock_t, 0)
@@ -213,8 +215,6 @@ class LockstepSegment:
         bit = self._tpdo_bit.get(f.arbitration_id)
         if bit is not None and p.is_classic_data_frame(f):
             self._tpdo_seen |= bit
-            if f.node != OUTSIDE_NODE:
-                self._tpdo_end = f.timestamp
         self.link.receive(f)
 
     def _hear_in_process(self, f: WireFrame) -> None:
@@ -224,10 +224,11 @@ class LockstepSegment:
         if node == 0 or node == OUTSIDE_NODE:
             screen(self.drive_net, f, self.drive_screen)
         if node != 0:
+            if node != OUTSIDE_NODE and f.arbitration_id in self._tpdo_bit:
+                self._tpdo_end = f.timestamp  # a drive's TPDO: the SYNC-to-TPDO latency
             self._to_master(f)
-        tap = self._raw_tap
-        if tap is not None and len(getattr(tap, "channel", ())) > 1:
-            tap.send(f.message())  # other python-can nodes on the channel hear the bus
+        if len(self._tap_peers) > 1:  # other python-can nodes on the channel hear the bus
+            self._raw_tap.send(f.message())  # type: ignore[union-attr]
 
     def _hear_others(self) -> None:
         """Frames of other python-can nodes on the channel (not modelled: they
@@ -245,6 +246,8 @@ class LockstepSegment:
             self._to_master(msg)
 
     def _hear_socket(self, f: WireFrame) -> None:
+        if f.node not in (0, OUTSIDE_NODE) and f.arbitration_id in self._tpdo_bit:
+            self._tpdo_end = f.timestamp
         key = (f.arbitration_id, f.data, f.is_extended_id)
         for side in ("master", "drives"):
             if (side == "master") != (f.node == 0) or f.node == OUTSIDE_NODE:

@@ -79,8 +79,10 @@ def run_lockstep(
     log: Any = None,
     base_dir: str | None = None,
     show_progress: bool = True,
+    in_process: bool | None = None,
 ) -> HilResult:
-    """The scenario's closed loop with every exchange over CAN in simulation time."""
+    """The scenario's closed loop with every exchange over CAN in simulation time
+    (``in_process``: see hil.lockstep; default: over ``virtual``)."""
     controller = make_controller(scenario, kind)
     machine = Machine.for_scenario(scenario, base_dir, kind)
     if not bus_spec.startswith("virtual"):
@@ -93,6 +95,7 @@ def run_lockstep(
         seed=scenario.seed,
         fault=scenario.fault,
         period_s=scenario.period_s,
+        in_process=in_process,
     )
     try:
         info = seg.start()

@@ -178,3 +178,22 @@ def test_a_free_running_foreign_node_drifting_through_the_cycle_changes_nothing(
     assert np.array_equal(r.run.rows.x, clean.run.rows.x)
     assert np.array_equal(r.run.rows.meas, clean.run.rows.meas)
     _assert_setpoints_before_next_sync(r, sc.period_s)
+
+
+def test_the_in_process_bus_path_is_bit_identical_to_the_python_can_path(hil_scenario):
+    """The frames handed to the nodes in the process against the same run
+    through python-can's virtual bus (a queue and a Message copy per frame
+    and receiver, each side pumped until it has the frame, as over
+    SocketCAN): the same rows and the same frames at the same times."""
+    from engine.hil_params import BusFault
+
+    sc = dataclasses.replace(hil_scenario, duration_s=0.4)
+    hil = HilParams(faults=(BusFault(kind="foreign", cob_id=0x7F0, period_s=2.3e-3,
+                                     payload="01"),))  # fmt: skip
+    fast = run_lockstep(sc, hil, show_progress=False)
+    ref = run_lockstep(sc, hil, "virtual:reference", show_progress=False, in_process=False)
+    assert fast.segment.in_process and not ref.segment.in_process
+    for name in ("x", "meas", "u", "health", "diag"):
+        assert np.array_equal(getattr(fast.run.rows, name), getattr(ref.run.rows, name)), name
+    assert fast.segment.arbiter.records == ref.segment.arbiter.records
+    assert fast.summary() == ref.summary()
