@@ -32,6 +32,10 @@ from hil.device_files import DATA_DIR, EDS_NAME
 from hil.machine import Machine
 
 OVER_PRESSURE_PA = 22.5e6
+SDO_BLOCK_DOWNLOAD = 0xC0
+"""Client command specifier (bits 5-7 of byte 0) of an SDO block download (CiA 301)."""
+SDO_ABORT_COMMAND_SPECIFIER = 0x05040001
+"""CiA 301 abort code: client/server command specifier not valid or unknown."""
 
 
 class _SimTimeNmtSlave(NmtSlave):
@@ -167,6 +171,15 @@ class DriveEmulator:
 
     def _on_sdo_request(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self.node.nmt._state == p.NMT_STOPPED:
+            return
+        if len(data) == 8 and data[0] & 0xE0 == SDO_BLOCK_DOWNLOAD:
+            # Not supported (as canopen's server), answered on the bus with an
+            # abort for the object named; canopen would also log an error line
+            # for each, which another node's traffic turns into console noise.
+            server = self.node.sdo
+            server._index = int.from_bytes(bytes(data[1:3]), "little")
+            server._subindex = data[3]
+            server.abort(SDO_ABORT_COMMAND_SPECIFIER)
             return
         self.node.sdo.on_request(can_id, data, timestamp)
 
