@@ -136,7 +136,12 @@ class SdoClient:
         if job is None or len(data) != 8:
             return False
         cs = data[0]
+        mux = job.index.to_bytes(2, "little") + bytes([job.subindex])
         if cs == _ABORT:
+            # An abort names the object of the transfer it ends: one for another
+            # object answers another client's request (a shared bus), not ours.
+            if data[1:4] != mux:
+                return False
             self.aborts += 1
             code = int.from_bytes(data[4:8], "little")
             self._finish(job, f"SDO abort 0x{code:08X} from node {node}")
@@ -156,7 +161,7 @@ class SdoClient:
                     p.SDO_RX_BASE + node, bytes([_UPLOAD_SEGMENT | (job._toggle << 4)]) + bytes(7)
                 )
             return True
-        if data[1:4] != job.index.to_bytes(2, "little") + bytes([job.subindex]):
+        if data[1:4] != mux:
             return False
         if job.write is not None:
             if cs != _DOWNLOAD_INIT_RESPONSE:

@@ -197,3 +197,97 @@ def test_the_in_process_bus_path_is_bit_identical_to_the_python_can_path(hil_sce
         assert np.array_equal(getattr(fast.run.rows, name), getattr(ref.run.rows, name)), name
     assert fast.segment.arbiter.records == ref.segment.arbiter.records
     assert fast.summary() == ref.summary()
+
+
+# -- start-up on a shared bus: other clients' SDO traffic ---------------------------
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_an_abort_for_another_object_is_not_the_answer_to_a_request(seed):
+    """The SDO client takes an abort only when it names the object of its own
+    request; aborts of other transfers (generated) are left to their client."""
+    import random
+
+    from hil.sdo import SdoClient
+
+    rng = random.Random(seed)
+    sent = []
+    client = SdoClient(lambda cob, data: sent.append((cob, data)))
+    index, sub = rng.randrange(0x1000, 0x3000), rng.randrange(8)
+    job = client.upload(2, index, sub)
+    client.poll(0.0)
+    assert sent[0][1][1:4] == index.to_bytes(2, "little") + bytes([sub])
+    for _ in range(50):
+        other = (rng.randrange(0x1000, 0x3000), rng.randrange(256))
+        if other == (index, sub):
+            continue
+        abort = bytes([0x80]) + other[0].to_bytes(2, "little") + bytes([other[1]])
+        assert not client.on_response(2, abort + (0x05040001).to_bytes(4, "little"), 0.0)
+    assert client.expects(2) and job.error is None and client.aborts == 0
+    mine = bytes([0x80]) + index.to_bytes(2, "little") + bytes([sub, 0, 0, 2, 6])
+    assert client.on_response(2, mine, 0.0)
+    assert job.error == "SDO abort 0x06020000 from node 2" and client.aborts == 1
+
+
+def _random_sdo_request(rng):
+    """A request another SDO client could send a drive that writes nothing:
+    uploads of any object, block download and upload initiations, aborts,
+    and command specifiers no server knows. (Not segment requests: one
+    inside the master's segmented transfer ends that transfer with an abort
+    for the master's object, rightly taken as its answer; the master does
+    not retry it yet, issue 20 item 3.)"""
+    cs = rng.choice([0x40, 0xC0, 0xC4, 0xC6, 0xA0, 0xA4, 0x80, 0xE0])
+    return (
+        bytes([cs])
+        + rng.randrange(0x1000, 0x3000).to_bytes(2, "little")
+        + bytes(rng.randrange(256) for _ in range(5))
+    )
+
+
+def test_other_sdo_clients_during_start_up_and_run_change_nothing(hil_scenario, caplog):
+    """Another SDO client on the bus (like ``cangen -g 2`` on the drives' SDO
+    identifiers) from before the NMT reset to the end of the run: the drives
+    answer it on the bus (block downloads with an abort, not a console line),
+    and the master takes none of those answers for its own: start-up, the
+    audits and the run are those of a clean bus."""
+    import logging
+    import random
+
+    from hil.busmodel import OUTSIDE_NODE
+    from hil.lockstep import LockstepSegment
+
+    sc = dataclasses.replace(hil_scenario, duration_s=0.4)
+    clean = run_lockstep(sc, HilParams(), show_progress=False)
+    rng = random.Random(3)
+    poll = LockstepSegment._poll
+    read = LockstepSegment.read
+
+    def other_client(seg, t):
+        node = rng.randrange(1, 5)
+        msg = can.Message(arbitration_id=p.SDO_RX_BASE + node, data=_random_sdo_request(rng),
+                          is_extended_id=False)  # fmt: skip
+        seg.arbiter.submit(None, msg, t, OUTSIDE_NODE)
+
+    def poll_beside_other(self):
+        other_client(self, self.clock_t)
+        return poll(self)
+
+    def read_beside_other(self, x, k, t, meas, health):
+        other_client(self, t + 0.3e-3 + 1.2e-3 * rng.random())
+        return read(self, x, k, t, meas, health)
+
+    import can
+
+    with pytest.MonkeyPatch.context() as mp, caplog.at_level(logging.INFO, logger="canopen"):
+        mp.setattr(LockstepSegment, "_poll", poll_beside_other)
+        mp.setattr(LockstepSegment, "read", read_beside_other)
+        r = run_lockstep(sc, HilParams(), show_progress=False)
+    s = r.summary()
+    sent = [x for x in r.segment.arbiter.records if x.node == OUTSIDE_NODE and x.on_wire]
+    blocks = sum(1 for x in sent if x.data[0] & 0xE0 == 0xC0)
+    assert len(sent) > 1000 and blocks > 100
+    assert not [e for e in s["events"] if "failed" in e["what"]]
+    assert s["sdo_aborts"] == 0 and s["unrecovered_drives"] == []
+    assert not [rec for rec in caplog.records if rec.levelno >= logging.WARNING]
+    assert np.array_equal(r.run.rows.x, clean.run.rows.x)
+    assert np.array_equal(r.run.rows.meas, clean.run.rows.meas)
