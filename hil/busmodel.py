@@ -41,6 +41,17 @@ from hil import protocol as p
 
 #: Node number of frames injected from outside the protocol's nodes.
 OUTSIDE_NODE = 255
+#: Node number of frames another node on a real bus sent (heard, not modelled).
+OTHER_NODE = 254
+
+
+def heard_record(msg: Any, t: float) -> FrameRecord:
+    """The record of a frame another node put on a real bus, heard at bus time ``t``."""
+    return FrameRecord(
+        t, t, t, msg.arbitration_id, bytes(msg.data), OTHER_NODE, "heard",
+        msg.is_extended_id, msg.is_remote_frame, msg.is_fd, msg.is_error_frame,
+        msg.dlc if msg.is_remote_frame else -1,
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -73,6 +84,14 @@ class FrameRecord:
     extended: bool = False
     remote: bool = False
     fd: bool = False
+    error: bool = False
+    dlc: int = -1
+    """The frame's DLC field: a remote frame's requested length (it carries
+    no data); -1: the length of ``data``."""
+
+    @property
+    def length_code(self) -> int:
+        return len(self.data) if self.dlc < 0 else self.dlc
 
     @property
     def on_wire(self) -> bool:
@@ -245,7 +264,8 @@ class Arbiter:
     ) -> FrameRecord:
         return FrameRecord(
             t_submit, start, end, msg.arbitration_id, bytes(msg.data), node, fate,
-            msg.is_extended_id, msg.is_remote_frame, msg.is_fd,
+            msg.is_extended_id, msg.is_remote_frame, msg.is_fd, msg.is_error_frame,
+            msg.dlc if msg.is_remote_frame else -1,
         )  # fmt: skip
 
     @property
@@ -439,7 +459,8 @@ class Arbiter:
         self.records.append(
             FrameRecord(
                 f.ready, start, end, f.arbitration_id, f.data, f.node, f.fate,
-                f.is_extended_id, f.is_remote_frame, f.is_fd,
+                f.is_extended_id, f.is_remote_frame, f.is_fd, f.is_error_frame,
+                f.dlc if f.is_remote_frame else -1,
             )
         )  # fmt: skip
         return f

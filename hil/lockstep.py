@@ -37,7 +37,7 @@ from engine.hil_params import HilParams
 from engine.scenario import FaultConfig
 from hil import protocol as p
 from hil.buses import ScreenCounts, open_bus, screen
-from hil.busmodel import OUTSIDE_NODE, Arbiter, BusParams, WireFrame
+from hil.busmodel import OUTSIDE_NODE, Arbiter, BusParams, WireFrame, heard_record
 from hil.drive import drive_emulators
 from hil.link import CanDriveLink, StartupError
 from hil.machine import Machine
@@ -242,6 +242,7 @@ class LockstepSegment:
             msg = tap.recv(0.0)
             if msg is None:
                 return
+            self.arbiter.records.append(heard_record(msg, self.clock_t))
             screen(self.drive_net, msg, self.drive_screen)
             self._to_master(msg)
 
@@ -293,13 +294,16 @@ class LockstepSegment:
                     f"the bus lost {waiting} frame(s) to the {side}: other nodes' traffic "
                     "overflowed the socket's receive queue"
                 )
-            if times:
+            own = bool(times)
+            if own:
                 # One of the segment's own frames: it arrives at its wire time.
                 self.clock_t = max(self.clock_t, times.popleft())
                 self._waiting[side] -= 1
                 if not times:
                     del expect[_key(msg)]
             if side == "master":
+                if not own:  # another node's frame (both sides hear it: record it once)
+                    self.arbiter.records.append(heard_record(msg, self.clock_t))
                 self._to_master(msg)
             else:
                 screen(self.drive_net, msg, self.drive_screen)

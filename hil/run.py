@@ -22,6 +22,7 @@ from engine.closed_loop import (
 )
 from engine.hil_params import HilParams
 from engine.scenario import Scenario
+from engine.signals import RunStopped
 from hil import protocol as p
 from hil.framelog import FrameLog
 from hil.lockstep import LockstepSegment
@@ -39,30 +40,35 @@ class HilResult:
     info: dict[int, dict[str, Any]]
 
     def summary(self) -> dict[str, Any]:
-        seg = self.segment
-        lat = (
-            np.array(seg.link.stats.sync_to_tpdo_s)
-            if seg.link.stats.sync_to_tpdo_s
-            else np.zeros(1)
-        )
-        out: dict[str, Any] = {
-            "bus_load_configured_pct": 100 * self.bus_load_config,
-            "bus_load_measured_pct": 100 * self.bus_load_measured,
-            "overloaded": self.bus_load_config > 1.0 or "overrun" in seg.arbiter.counts,
-            "sync_to_tpdo_median_us": float(np.median(lat) * 1e6),
-            "sync_to_tpdo_p99_us": float(np.percentile(lat, 99) * 1e6),
-            "sync_to_tpdo_max_us": float(lat.max() * 1e6),
-            "frames": len(seg.arbiter.records),
-            "fault_counts": dict(seg.arbiter.counts),
-            "malformed_at_controller": seg.link.stats.malformed_frames,
-            "implausible_at_controller": seg.link.stats.implausible_frames,
-            "unknown_at_controller": seg.link.stats.unknown_frames,
-            "screened_at_drives": dict(seg.drive_screen.counts),
-            "malformed_at_drives": seg.drive_screen.counts.get("malformed", 0)
-            + sum(d.malformed for d in seg.drives),
-        }
-        out.update(seg.link.summary())
-        return out
+        return segment_summary(self.segment, self.bus_load_config, self.bus_load_measured)
+
+
+def segment_summary(
+    seg: LockstepSegment, load_config: float, load_measured: float
+) -> dict[str, Any]:
+    """hil.json of a lockstep run (also of one stopped early)."""
+    # No TPDO came back (every drive silent): no latency, not 0 us.
+    lat = np.array(seg.link.stats.sync_to_tpdo_s) * 1e6
+    none = lat.size == 0
+    out: dict[str, Any] = {
+        "bus_load_configured_pct": 100 * load_config,
+        "bus_load_measured_pct": 100 * load_measured,
+        "overloaded": load_config > 1.0 or "overrun" in seg.arbiter.counts,
+        "sync_to_tpdo_median_us": None if none else float(np.median(lat)),
+        "sync_to_tpdo_p99_us": None if none else float(np.percentile(lat, 99)),
+        "sync_to_tpdo_max_us": None if none else float(lat.max()),
+        "cycles_with_tpdo": int(lat.size),
+        "frames": len(seg.arbiter.records),
+        "fault_counts": dict(seg.arbiter.counts),
+        "malformed_at_controller": seg.link.stats.malformed_frames,
+        "implausible_at_controller": seg.link.stats.implausible_frames,
+        "unknown_at_controller": seg.link.stats.unknown_frames,
+        "screened_at_drives": dict(seg.drive_screen.counts),
+        "malformed_at_drives": seg.drive_screen.counts.get("malformed", 0)
+        + sum(d.malformed for d in seg.drives),
+    }
+    out.update(seg.link.summary())
+    return out
 
 
 def with_rate(scenario: Scenario, rate_hz: float) -> Scenario:
@@ -97,6 +103,8 @@ def run_lockstep(
         period_s=scenario.period_s,
         in_process=in_process,
     )
+    load_cfg = p.bus_load(1.0 / scenario.period_s, hil.bitrate)
+    info: dict[int, dict[str, Any]] = {}
     try:
         info = seg.start()
         if log is not None:
@@ -111,7 +119,15 @@ def run_lockstep(
         )
         if log is not None:
             log.flush_frames()
+    except RunStopped as exc:
+        # The frames so far are the run's too: into the log, and with the
+        # exception to whoever writes frames.log and hil.json.
+        if isinstance(log, FrameLog):
+            log.flush_frames()
+        summary = segment_summary(seg, load_cfg, seg.arbiter.load(seg.clock_t))
+        summary["stopped_at_s"] = seg.clock_t
+        exc.hil_summary, exc.hil_records = summary, seg.arbiter.records  # type: ignore[attr-defined]
+        raise
     finally:
         seg.shutdown()
-    load_cfg = p.bus_load(1.0 / scenario.period_s, hil.bitrate)
     return HilResult(result, seg, load_cfg, seg.arbiter.load(scenario.duration_s), info)

@@ -124,6 +124,22 @@ class _HilOutcome:
     stop: RunStopped | None = None
 
 
+def _note_final_hold(summary: dict[str, Any], mode: Any, period_s: float) -> None:
+    """An event for the safe hold the run ends in (the exit message names it):
+    when the controller entered it for good, whatever the reason."""
+    import numpy as np
+
+    from controller.base import MODE_HOLD
+
+    if len(mode) == 0 or mode[-1] != MODE_HOLD:
+        return
+    other = np.flatnonzero(mode != MODE_HOLD)
+    k = int(other[-1]) + 1 if other.size else 0
+    summary.setdefault("events", []).append(
+        {"t": k * period_s, "node": 0, "what": "controller in safe hold to the end of the run"}
+    )
+
+
 def _run_on_bus(args: argparse.Namespace, plan: _HilPlan, log: Any, out: Path) -> _HilOutcome:
     """The lockstep or real-time run; a failed or stopped run is an outcome."""
     from controller.base import D_MODE
@@ -137,7 +153,9 @@ def _run_on_bus(args: argparse.Namespace, plan: _HilPlan, log: Any, out: Path) -
                                 base_dir=str(plan.base_dir),
                                 show_progress=not args.no_progress)  # fmt: skip
             res.summary, res.records = lock.summary(), lock.segment.arbiter.records
-            res.final_mode = int(lock.run.rows.diag[-1, D_MODE])
+            mode = lock.run.rows.diag[:, D_MODE]
+            res.final_mode = int(mode[-1])
+            _note_final_hold(res.summary, mode, plan.scenario.period_s)
         else:
             from hil.realtime import run_realtime
 
@@ -149,6 +167,9 @@ def _run_on_bus(args: argparse.Namespace, plan: _HilPlan, log: Any, out: Path) -
         res.error = str(exc)
     except RunStopped as exc:
         res.stop, res.error = exc, str(exc)
+        # A lockstep run hands over its frames and figures so far.
+        res.summary = getattr(exc, "hil_summary", res.summary)
+        res.records = getattr(exc, "hil_records", res.records)
     return res
 
 
@@ -161,7 +182,8 @@ SUMMARY_FIGURES = (
 def _print_bus_summary(summary: dict[str, Any]) -> None:
     for key in SUMMARY_FIGURES:
         if key in summary:
-            print(f"  {key}: {float(summary[key]):.1f}")
+            value = summary[key]  # None: nothing to measure (no TPDO came back)
+            print(f"  {key}: {'none' if value is None else f'{float(value):.1f}'}")
     if "frames_by_class" in summary:
         listed = ", ".join(f"{k} {v}" for k, v in summary["frames_by_class"].items())
         print(f"  frames received by the master: {listed}")
@@ -201,7 +223,7 @@ def run_hil(args: argparse.Namespace) -> int:
             log.add_metadata(name, data)
         log.add_metadata("hil", {"bus": args.bus, "mode": args.mode, "rate_hz": str(plan.rate_hz)})
         res = _run_on_bus(args, plan, log, out)
-        if res.error is None:
+        if res.error is None or res.records:
             res.summary["candump_frames"] = write_candump(
                 res.records, out / "frames.log", channel, log.epoch_ns / 1e9
             )
@@ -219,8 +241,7 @@ def run_hil(args: argparse.Namespace) -> int:
         return _fail(f"{res.error or ''} {exc}".strip(), 1)
     print_summary(metrics)
     _print_bus_summary(res.summary)
-    print(
-        f"wrote {out / 'run.mcap'}, {out / 'frames.log'}, {out / 'hil.json'}, "
-        f"{out / 'report.md'} and plots in {out}/"
-    )
+    frames = f"{out / 'frames.log'}, " if "candump_frames" in res.summary else ""
+    report = f"{out / 'hil.json'}, {out / 'report.md'} and plots in {out}/"
+    print(f"wrote {out / 'run.mcap'}, {frames}{report}")
     return _exit_status(res)

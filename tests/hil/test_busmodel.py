@@ -117,3 +117,32 @@ def test_wire_order_matches_the_arbitration_rule_on_generated_traffic(seed):
     want = _reference_order(frames, 1e6)
     assert [g[0] for g in got] == [w[0] for w in want]
     assert [t for g in got for t in g[1:]] == pytest.approx([t for w in want for t in w[1:]])
+
+
+def test_candump_lines_read_back_by_python_can_as_the_frames_they_were(tmp_path):
+    """frames.log as candump -L writes it, read by python-can's candump log
+    reader: error frames keep CAN_ERR_FLAG (not a data frame on the same
+    identifier), remote frames their DLC, 29-bit and FD frames their kind."""
+    from hil.busmodel import FrameRecord
+    from hil.framelog import candump_line, write_candump
+
+    recs = [
+        FrameRecord(0, 0, 1e-3, 0x080, b"", 255, "ok", error=True),  # CAN_ERR_BUSERROR
+        FrameRecord(0, 0, 2e-3, 0x123, b"", 255, "ok", remote=True, dlc=4),
+        FrameRecord(0, 0, 3e-3, 0x7FF, b"", 255, "ok", remote=True, dlc=0),
+        FrameRecord(0, 0, 4e-3, 0x1ABCDE12, b"\x01\x02", 255, "ok", extended=True),
+        FrameRecord(0, 0, 5e-3, 0x281, bytes(range(12)), 255, "ok", fd=True),
+        FrameRecord(0, 0, 6e-3, 0x181, bytes(8), 1, "ok"),
+    ]
+    path = tmp_path / "frames.log"
+    assert write_candump(recs, path, "vcan0", epoch_s=1000.0) == len(recs)
+    got = list(can.CanutilsLogReader(path))
+    assert [m.is_error_frame for m in got] == [True] + [False] * 5
+    assert [m.is_remote_frame for m in got] == [False, True, True, False, False, False]
+    assert [m.dlc for m in got[1:3]] == [4, 0]
+    assert got[3].is_extended_id and got[3].arbitration_id == 0x1ABCDE12
+    assert got[4].is_fd and bytes(got[4].data) == bytes(range(12))
+    assert [round(m.timestamp - 1000.0, 6) for m in got] == [r.t_end for r in recs]
+    # The error frame candump printed in the VM (issue 26): flag, class bits, 8 bytes.
+    line = candump_line(FrameRecord(0, 0, 0.5, 0x126, b"", 255, "ok", error=True), 0, "vcan0")
+    assert line == "(0000000000.500000) vcan0 20000126#0000000000000000\n"

@@ -291,3 +291,110 @@ def test_other_sdo_clients_during_start_up_and_run_change_nothing(hil_scenario, 
     assert not [rec for rec in caplog.records if rec.levelno >= logging.WARNING]
     assert np.array_equal(r.run.rows.x, clean.run.rows.x)
     assert np.array_equal(r.run.rows.meas, clean.run.rows.meas)
+
+
+# -- logs that are the bus ----------------------------------------------------------
+
+
+def test_other_nodes_frames_are_in_the_frame_log(hil_scenario, tmp_path):
+    """Frames another python-can node put on the channel are recorded as
+    heard (node 254) and written to frames.log with the segment's own."""
+    import can
+
+    from hil.busmodel import OTHER_NODE
+    from hil.framelog import write_candump
+
+    sc = dataclasses.replace(hil_scenario, duration_s=0.05)
+    from hil.lockstep import LockstepSegment
+
+    other = can.Bus(interface="virtual", channel="heard", preserve_timestamps=True)
+    start = LockstepSegment.start
+
+    def start_beside_other(self):
+        for k in range(40):
+            other.send(can.Message(arbitration_id=0x123, data=bytes([k]), is_extended_id=False))
+        other.send(can.Message(arbitration_id=0x321, is_remote_frame=True, dlc=3,
+                               is_extended_id=False))  # fmt: skip
+        return start(self)
+
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(LockstepSegment, "start", start_beside_other)
+            r = run_lockstep(sc, HilParams(), "virtual:heard", show_progress=False)
+        heard_by_other = 0
+        while other.recv(0.0) is not None:
+            heard_by_other += 1
+    finally:
+        other.shutdown()
+    heard = [x for x in r.segment.arbiter.records if x.node == OTHER_NODE]
+    assert [x.data[0] for x in heard if x.cob_id == 0x123] == list(range(40))
+    assert [(x.remote, x.length_code) for x in heard if x.cob_id == 0x321] == [(True, 3)]
+    assert r.summary()["frames_by_class"]["unknown"] == 40
+    # The other node heard the segment's frames too.
+    assert heard_by_other == sum(1 for x in r.segment.arbiter.records if x.node != OTHER_NODE)
+    write_candump(r.segment.arbiter.records, tmp_path / "f.log", "vcan0")
+    text = (tmp_path / "f.log").read_text()
+    assert text.count(" vcan0 123#") == 40 and text.count(" vcan0 321#R3") == 1
+
+
+def test_no_tpdo_back_is_no_latency_not_zero(hil_scenario):
+    """Every drive silent for the whole run: hil.json reports no SYNC-to-TPDO
+    latency (None) and 0 cycles with a TPDO, not 0 us."""
+    from engine.hil_params import BusFault
+
+    sc = dataclasses.replace(hil_scenario, duration_s=0.04)
+    quiet = tuple(BusFault(kind="silent", node=n, start_s=0.0) for n in (1, 2, 3, 4))
+    s = run_lockstep(sc, HilParams(faults=quiet), show_progress=False).summary()
+    assert s["cycles_with_tpdo"] == 0
+    assert s["sync_to_tpdo_median_us"] is None and s["sync_to_tpdo_max_us"] is None
+
+
+def test_an_interrupted_hvsc_hil_writes_the_frames_it_has(tmp_path, monkeypatch):
+    """SIGINT halfway (the stop request the signal handler notes): the exit
+    status is 130 and frames.log, the MCAP's /can/frames and hil.json hold
+    the frames of the run so far, the same ones."""
+    import json
+
+    from engine.mcap_log import read_run
+    from engine.signals import STOP
+    from hil.lockstep import LockstepSegment
+    from hvsc.cli import main
+
+    read = LockstepSegment.read
+
+    def read_then_interrupt(self, x, k, t, meas, health):
+        if k == 100:
+            STOP.signal_name = "SIGINT"
+        return read(self, x, k, t, meas, health)
+
+    monkeypatch.setattr(LockstepSegment, "read", read_then_interrupt)
+    try:
+        status = main(["hil", "--duration", "3", "--out", str(tmp_path), "--no-progress"])
+    finally:
+        STOP.signal_name = None
+    assert status == 130
+    summary = json.loads((tmp_path / "hil.json").read_text())
+    lines = (tmp_path / "frames.log").read_text().splitlines()
+    # The loop stops at its next block of cycles (the log's flush interval).
+    assert 0.2 <= summary["stopped_at_s"] < 2.9 and summary["frames"] > 1000
+    assert summary["candump_frames"] == len(lines) == summary["frames"]
+    frames = read_run(tmp_path / "run.mcap").channels["/can/frames"]
+    assert len(frames["id"]) == summary["frames"]
+
+
+def test_a_run_ending_in_safe_hold_has_an_event_for_it(tmp_path):
+    """Drive 4 falls silent: the controller holds (leg 4 cannot be spared),
+    hvsc hil exits 1 naming the safe hold, and hil.json's events say since
+    when (the cycle the mode went to hold for good)."""
+    import json
+
+    from hvsc.cli import main
+
+    sc = tmp_path / "silent4.toml"
+    sc.write_text('[[hil.faults]]\nkind = "silent"\nnode = 4\nstart_s = 0.2\n')
+    out = tmp_path / "out"
+    status = main(["hil", str(sc), "--duration", "0.5", "--out", str(out), "--no-progress"])
+    assert status == 1
+    events = json.loads((out / "hil.json").read_text())["events"]
+    hold = [e for e in events if "safe hold" in e["what"]]
+    assert len(hold) == 1 and 0.2 < hold[0]["t"] < 0.3
