@@ -294,8 +294,8 @@ class LockstepSegment:
                     f"the bus lost {waiting} frame(s) to the {side}: other nodes' traffic "
                     "overflowed the socket's receive queue"
                 )
-            own = bool(times)
-            if own:
+            own = times is not None and len(times) > 0
+            if times:
                 # One of the segment's own frames: it arrives at its wire time.
                 self.clock_t = max(self.clock_t, times.popleft())
                 self._waiting[side] -= 1

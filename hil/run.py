@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import dataclasses
+import gc
 from dataclasses import dataclass
 from typing import Any
 
@@ -107,6 +108,11 @@ def run_lockstep(
     info: dict[int, dict[str, Any]] = {}
     try:
         info = seg.start()
+        # What start-up built (four object dictionaries, the plant, the
+        # controller) lives as long as the run: out of the cyclic collector's
+        # sight, so that its full collections walk only what the run makes
+        # (measured: 15-25 % of a lockstep run's CPU time).
+        gc.freeze()
         if log is not None:
             log = FrameLog(log, seg.arbiter.records)
         result = run_closed_loop(
@@ -129,5 +135,6 @@ def run_lockstep(
         exc.hil_summary, exc.hil_records = summary, seg.arbiter.records  # type: ignore[attr-defined]
         raise
     finally:
+        gc.unfreeze()
         seg.shutdown()
     return HilResult(result, seg, load_cfg, seg.arbiter.load(scenario.duration_s), info)
