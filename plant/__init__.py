@@ -20,7 +20,15 @@ import sys
 from pathlib import Path
 
 COMPILED_PACKAGES = ("plant", "controller", "engine")
-KEEP_CACHES = 4
+KEEP_CACHES = 16
+"""At most this many fingerprint folders stay, beyond those in recent use."""
+IN_USE_S = 24 * 3600.0
+"""A folder imported within this time may belong to another checkout or a
+running process (each import touches its folder) and is never pruned: with
+several checkouts on one machine, pruning by count alone deleted kernels
+other running processes were writing (numba's FileNotFoundError)."""
+STALE_S = 7 * 24 * 3600.0
+"""A folder not imported for this long is dropped whatever the count."""
 
 
 def source_fingerprint(root: Path) -> str:
@@ -33,15 +41,28 @@ def source_fingerprint(root: Path) -> str:
     return h.hexdigest()[:16]
 
 
+def folders_to_prune(ages_s: dict[str, float]) -> list[str]:
+    """Which fingerprint folders to drop, given each one's age since last use (s).
+
+    Stale ones always; of the rest, the oldest beyond KEEP_CACHES, except
+    those used within IN_USE_S.
+    """
+    by_age = sorted(ages_s, key=lambda name: ages_s[name])
+    drop = [name for name in by_age if ages_s[name] > STALE_S]
+    fresh = [name for name in by_age if ages_s[name] <= STALE_S]
+    drop += [name for name in fresh[KEEP_CACHES:] if ages_s[name] > IN_USE_S]
+    return drop
+
+
 def _prune(base: Path, keep: Path) -> None:
-    """Drop all but the newest KEEP_CACHES fingerprint folders."""
+    """Drop fingerprint folders that no checkout has used lately."""
+    import time
+
     try:
-        folders = sorted(
-            (p for p in base.iterdir() if p.is_dir() and p != keep),
-            key=lambda p: p.stat().st_mtime,
-        )
-        for old in folders[: max(0, len(folders) - (KEEP_CACHES - 1))]:
-            shutil.rmtree(old, ignore_errors=True)
+        now = time.time()
+        ages = {p.name: now - p.stat().st_mtime for p in base.iterdir() if p.is_dir() and p != keep}
+        for name in folders_to_prune(ages):
+            shutil.rmtree(base / name, ignore_errors=True)
     except OSError:
         pass
 

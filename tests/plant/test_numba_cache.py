@@ -6,9 +6,12 @@ from __future__ import annotations
 
 import os
 import shutil
+import time
 from pathlib import Path
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 import plant
 
@@ -41,15 +44,30 @@ def test_the_cache_folder_is_named_by_the_fingerprint_under_the_user_cache(monke
     monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     base = tmp_path / "hvsc" / "numba"
-    for k in range(6):  # older folders of earlier sources
-        (base / f"old{k}").mkdir(parents=True)
-        os.utime(base / f"old{k}", (k, k))
+    now = time.time()
+    ages = {"stale": 8 * 86400.0, "week_old": 6 * 86400.0, "other_checkout": 600.0}
+    for name, age in ages.items():
+        (base / name).mkdir(parents=True)
+        os.utime(base / name, (now - age, now - age))
     plant._choose_numba_cache()
     folder = Path(os.environ["NUMBA_CACHE_DIR"])
     assert folder == base / plant.source_fingerprint(ROOT) and folder.is_dir()
-    left = sorted(p.name for p in base.iterdir())
-    assert len(left) == plant.KEEP_CACHES and folder.name in left
-    assert {"old5", "old4", "old3"} <= set(left)  # the newest of the old ones stay
+    left = {p.name for p in base.iterdir()}
+    assert left == {folder.name, "week_old", "other_checkout"}
+
+
+@given(st.lists(st.floats(0.0, 30 * 86400.0), max_size=40))
+def test_pruning_never_drops_a_folder_in_use_and_bounds_the_rest(ages_list):
+    ages = {f"f{k}": age for k, age in enumerate(ages_list)}
+    drop = set(plant.folders_to_prune(ages))
+    kept = set(ages) - drop
+    assert all(ages[n] > plant.IN_USE_S for n in drop)  # another checkout's live kernels stay
+    assert all(ages[n] <= plant.STALE_S for n in kept)
+    beyond = [n for n in kept if ages[n] > plant.IN_USE_S]
+    assert len(kept) <= plant.KEEP_CACHES or not beyond
+    # what goes is never newer than what stays (among the droppable ones)
+    if drop and beyond:
+        assert min(ages[n] for n in drop) >= max(ages[n] for n in beyond)
 
 
 def test_an_explicit_cache_folder_wins(monkeypatch, tmp_path):
