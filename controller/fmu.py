@@ -69,6 +69,8 @@ INPUTS: dict[str, tuple[str, int]] = {
     **{f"{a}_ddot_d": ("ref", 6 + k) for k, a in enumerate(AXES)},
 }
 OUTPUTS = tuple(f"u_{i}" for i in range(1, 5))
+LIBRARY_LOADED = False
+"""Whether this process has loaded an FMU's binary (hvsc.cli then exits past its teardown)."""
 
 
 class ControllerStepError(SimulationError):
@@ -148,6 +150,8 @@ class FmuController(SampledController):
         from fmpy import extract
 
         extract(str(self.path), self._unzipped)
+        global LIBRARY_LOADED
+        LIBRARY_LOADED = True
         cs = self._md.coSimulation
         fmu = FMU2Slave(guid=self._md.guid, unzipDirectory=self._unzipped,
                         modelIdentifier=cs.modelIdentifier, instanceName="controller")  # fmt: skip

@@ -10,13 +10,14 @@ A traceback only with ``--debug``.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
 
 from engine.signals import graceful_stop
 from hvsc import __version__
-from hvsc.outputs import OutputError
+from hvsc.outputs import OutputError, WriteError
 from plant.config import ConfigError, ParameterError
 
 
@@ -60,6 +61,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    code = _main(argv)
+    if argv is None and getattr(sys.modules.get("controller.fmu"), "LIBRARY_LOADED", False):
+        # pythonfmu 0.7.0's library teardown at interpreter exit aborts now and then
+        # ("corrupted double-linked list", 6 of 8 runs for its simplest FMU), which
+        # would turn this exit status into 134: leave without running it.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -68,6 +81,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         with graceful_stop():
             return int(args.func(args))
+    except WriteError as exc:  # a full disk during a run: the run failed, not its input
+        print(f"hvsc: error: {exc}", file=sys.stderr)
+        return 1
     except (ConfigError, ParameterError, OutputError) as exc:
         print(f"hvsc: error: {exc}", file=sys.stderr)
         return 2

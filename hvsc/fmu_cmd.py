@@ -12,8 +12,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "fmu",
         help="export the plant as an FMI 2.0 co-simulation FMU",
         description="FMI 2.0 co-simulation. 'hvsc fmu export' writes the platform with its "
-        "four cylinders as an FMU (pythonfmu; it runs hvsc's plant in the importing tool's "
-        "Python, which needs hvsc installed) and checks it with fmpy. Controller FMUs run "
+        "four cylinders as an FMU (pythonfmu; it carries hvsc's plant code and runs it in the "
+        "importing tool's Python, which needs numpy and numba) and checks it with fmpy. "
+        "Controller FMUs run "
         "in the loop with 'hvsc run --controller fmu:PATH'.",
     )
     fsub = p.add_subparsers(title="actions", metavar="ACTION", required=True)

@@ -11,14 +11,27 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import tempfile
+import typing
 import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
+from hvsc.outputs import WriteError
 from plant.params import PlantConfig
 
 SCRIPT = Path(__file__).with_name("platform_plant.py")
+PLANT_PACKAGE = Path(__file__).resolve().parents[2] / "plant"
+
+#: SI base-unit exponents (and factor) of every unit the FMU uses (FMI 2.0 BaseUnit).
+BASE_UNITS: dict[str, dict[str, str]] = {
+    "rad": {"rad": "1"}, "rad/s": {"rad": "1", "s": "-1"}, "m": {"m": "1"},
+    "Pa": {"kg": "1", "m": "-1", "s": "-2"}, "N.m": {"kg": "1", "m": "2", "s": "-2"},
+    "N": {"kg": "1", "m": "1", "s": "-2"}, "N.s/m": {"kg": "1", "s": "-1"}, "kg": {"kg": "1"},
+    "s": {"s": "1"}, "Hz": {"s": "-1"},
+    "l/min": {"m": "3", "s": "-1", "factor": f"{1e-3 / 60:.17g}"},
+}  # fmt: skip
 
 
 class FmuExportError(RuntimeError):
@@ -34,10 +47,14 @@ def export_plant_fmu(config: PlantConfig, dest: Path) -> list[str]:
     with tempfile.TemporaryDirectory(prefix="hvsc-fmu-") as tmp:
         cfg = Path(tmp) / "plant_config.json"
         cfg.write_text(json.dumps(dataclasses.asdict(config), indent=1))
+        code = Path(tmp) / "code" / "plant"  # the FMU carries the plant it runs
+        code.mkdir(parents=True)
+        for src in PLANT_PACKAGE.glob("*.py"):
+            shutil.copy2(src, code / src.name)
         old = os.environ.get(CONFIG_ENV)
         os.environ[CONFIG_ENV] = str(cfg)
         try:
-            built = FmuBuilder.build_FMU(SCRIPT, dest=tmp, project_files=[cfg])
+            built = FmuBuilder.build_FMU(SCRIPT, dest=tmp, project_files=[cfg, code])
         finally:
             if old is None:
                 os.environ.pop(CONFIG_ENV, None)
@@ -59,16 +76,21 @@ def _add_units(src: Path, dest: Path, units: dict[str, str], step_s: float) -> N
         names = sorted(set(units.values()))
         defs = ET.Element("UnitDefinitions")
         for n in names:
-            ET.SubElement(defs, "Unit", {"name": n})
+            ET.SubElement(ET.SubElement(defs, "Unit", {"name": n}), "BaseUnit", BASE_UNITS[n])
         children = list(root)
         at = next(i for i, c in enumerate(children) if c.tag == "CoSimulation") + 1
         root.insert(at, defs)
         _add_initial_unknowns(root)
+        limits = _limits()
         for var in root.iter("ScalarVariable"):
             unit = units.get(var.get("name", ""))
             real = var.find("Real")
             if unit and real is not None:
                 real.set("unit", unit)
+            lo_hi = limits.get(var.get("name", ""))
+            if lo_hi and real is not None:
+                real.set("min", f"{lo_hi[0]:.17g}")
+                real.set("max", f"{lo_hi[1]:.17g}")
         exp = root.find("DefaultExperiment")
         if exp is None:  # the schema's place: before VendorAnnotations / ModelVariables
             exp = ET.Element("DefaultExperiment")
@@ -78,24 +100,72 @@ def _add_units(src: Path, dest: Path, units: dict[str, str], step_s: float) -> N
         exp.set("stepSize", f"{max(step_s, 1e-3):.16g}")
         xml = ET.tostring(root, encoding="utf-8", xml_declaration=True)
         tmp = dest.with_name(f".{dest.name}.tmp")
-        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zout:
-            for item in zin.infolist():
-                data = xml if item.filename == "modelDescription.xml" else zin.read(item)
-                zout.writestr(item, data)
-    os.replace(tmp, dest)
+        try:
+            with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zout:
+                for item in zin.infolist():
+                    data = xml if item.filename == "modelDescription.xml" else zin.read(item)
+                    zout.writestr(item, data)
+            os.replace(tmp, dest)
+        except OSError as exc:  # a full disk: no half-written FMU under either name
+            tmp.unlink(missing_ok=True)
+            raise WriteError(f"{dest}: cannot write ({exc.strerror or exc})") from None
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+
+
+def _limits() -> dict[str, tuple[float, float]]:
+    """min/max of the inputs and of each parameter (its field's physical Range)."""
+    from hvsc.fmu.platform_plant import INPUT_RANGES, PARAMETERS
+
+    classes = {f.name: f.type for f in dataclasses.fields(PlantConfig)}
+    out = dict(INPUT_RANGES)
+    for name, keys, _index, _unit, _why in PARAMETERS:
+        cls = typing.get_type_hints(PlantConfig)[keys[0]] if keys[0] in classes else None
+        r = getattr(cls, "RANGES", {}).get(keys[1])
+        if r is not None:
+            out[name] = (float(r.lo), float(r.hi))
+    return out
+
+
+#: What each output depends on at initialisation: the pose it starts at holds the payload,
+#: so angles and pistons follow the initial angles, and pressures also the payload and
+#: hydraulics (Plant.equilibrium). Angular velocities start at zero (no dependency).
+INIT_DEPENDS = {
+    "piston": ("psi_0", "theta_0", "phi_0"),
+    "pressure": ("psi_0", "theta_0", "phi_0", "payload_mass_kg", "payload_com_x_m",
+                 "payload_com_y_m", "payload_com_z_m", "supply_pressure_pa",
+                 "rated_flow_l_per_min"),
+}  # fmt: skip
+
+
+def _init_dependencies(name: str) -> tuple[str, ...]:
+    if name in ("psi", "theta", "phi"):
+        return (f"{name}_0",)
+    if name.startswith("x_"):
+        return INIT_DEPENDS["piston"]
+    if name.startswith("p_"):
+        return INIT_DEPENDS["pressure"]
+    return ()
 
 
 def _add_initial_unknowns(root: ET.Element) -> None:
     """Outputs computed at initialisation (initial="calculated") are initial
-    unknowns (FMI 2.0 section 2.2.8); pythonfmu does not list them."""
+    unknowns (FMI 2.0 section 2.2.8), with the parameters they follow from;
+    pythonfmu lists none."""
     variables = list(root.iter("ScalarVariable"))
-    outputs = [i + 1 for i, v in enumerate(variables) if v.get("causality") == "output"]
+    index = {v.get("name"): i + 1 for i, v in enumerate(variables)}
+    outputs = [v.get("name", "") for v in variables if v.get("causality") == "output"]
     structure = root.find("ModelStructure")
-    if structure is None or not outputs or structure.find("InitialUnknowns") is not None:
+    if structure is None or not outputs:
         return
+    old = structure.find("InitialUnknowns")
+    if old is not None:
+        structure.remove(old)
     unknowns = ET.Element("InitialUnknowns")
-    for index in outputs:
-        ET.SubElement(unknowns, "Unknown", {"index": str(index), "dependencies": ""})
+    for name in outputs:
+        deps = " ".join(str(i) for i in sorted(index[d] for d in _init_dependencies(name)))
+        ET.SubElement(unknowns, "Unknown", {"index": str(index[name]), "dependencies": deps})
     tags = [c.tag for c in structure]
     structure.insert(tags.index("Derivatives") + 1 if "Derivatives" in tags else
                      tags.index("Outputs") + 1 if "Outputs" in tags else 0, unknowns)  # fmt: skip

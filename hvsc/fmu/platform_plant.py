@@ -2,11 +2,15 @@
 co-simulation slave (built into an FMU by ``hvsc fmu export`` with pythonfmu).
 
 This file is the FMU's model script: pythonfmu copies it into the FMU and
-its binary runs it in the importing tool's Python, which must have hvsc
-installed (``pip install hvsc``: it imports hvsc's plant, the same compiled
-kernels ``hvsc run`` uses). The plant configuration the FMU was exported
-with is ``resources/plant_config.json``; the parameters below override
-parts of it before initialisation.
+its binary runs it in the importing tool's Python. The FMU carries the code
+it runs (hvsc's ``plant`` package, the same kernels ``hvsc run`` uses, and
+pythonfmu's runtime, in ``resources/``); the importing Python needs only
+numpy and numba, and says so in one fmi2Error log line when they are
+missing. The plant configuration the FMU was exported with is
+``resources/plant_config.json``; the parameters below override parts of it
+before initialisation. A bad parameter or input is logged at fmi2Error
+status and refused: never an exception, which pythonfmu would turn into
+fmi2Fatal and a freed instance under the importer.
 
 Inputs: valve commands u_1..u_4 (fraction of full spool, -1..1) and the
 external torque tau_x, tau_y, tau_z (N m, fixed frame), held over a step.
@@ -64,6 +68,24 @@ UNITS = {**{a: "rad" for a in AXES}, **{f"omega_{a}": "rad/s" for a in "xyz"},
          **{p[0]: p[3] for p in PARAMETERS}}  # fmt: skip
 
 
+#: Input ranges: valve commands are a fraction of full spool; torques as DisturbanceConfig.
+INPUT_RANGES = {**{f"u_{i}": (-1.0, 1.0) for i in range(1, 5)},
+                **{f"tau_{a}": (-1e6, 1e6) for a in "xyz"}}  # fmt: skip
+DESCRIPTIONS = {
+    **{f"u_{i}": f"valve command of leg {i} (fraction of full spool, held over the step)"
+       for i in range(1, 5)},
+    **{f"tau_{a}": f"external torque about {a} (fixed frame, N m, held over the step)"
+       for a in "xyz"},
+    **{a: f"platform angle {a} (rad)" for a in AXES},
+    **{f"omega_{a}": f"angular velocity about {a} (fixed frame, rad/s)" for a in "xyz"},
+    **{f"x_{i}": f"piston {i} position from mid-stroke (m)" for i in range(1, 5)},
+    **{f"p_{c}_{i}": f"{'cap' if c == 'A' else 'rod'}-side chamber pressure of leg {i} (Pa)"
+       for c in "AB" for i in range(1, 5)},
+}  # fmt: skip
+NEEDS = "numpy and numba"
+"""What the importing Python must have besides this FMU's own resources (plant code, pythonfmu)."""
+
+
 def _default_config() -> dict:
     from plant.params import PlantConfig
 
@@ -71,15 +93,21 @@ def _default_config() -> dict:
 
 
 class PlatformPlant(Fmi2Slave):
+    """Every callback catches its own errors: pythonfmu turns a Python exception into
+    fmi2Fatal and frees the instance under the importer (which then crashes), so a
+    failure is logged at fmi2Error status and the instance refuses to step
+    (doStep returns false: fmi2Discard, pythonfmu has no fmi2Error for Python)."""
+
     author = "hvsc"
     description = "4-SPS/S hydraulic platform: rigid body, four valve-controlled cylinders"
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
+        self._error = ""
         self._config = self._read_config()
         self.values = {name: 0.0 for name in INPUTS + OUTPUTS + INITIAL}
         for name, keys, index, _unit, _why in PARAMETERS:
-            v = self._config[keys[0]][keys[1]]
+            v = self._config.get(keys[0], {}).get(keys[1], 0.0)
             self.values[name] = float(v[index] if index is not None else v)
         self._plant: Any = None
         self._x: Any = None
@@ -89,9 +117,19 @@ class PlatformPlant(Fmi2Slave):
             self._register(name, Fmi2Causality.parameter, Fmi2Variability.fixed,
                            f"initial {name[:-2]} (rad), at rest holding the payload")  # fmt: skip
         for name in INPUTS:
-            self._register(name, Fmi2Causality.input, Fmi2Variability.continuous, "")
+            self._register(name, Fmi2Causality.input, Fmi2Variability.continuous,
+                           DESCRIPTIONS[name])  # fmt: skip
         for name in OUTPUTS:
-            self._register(name, Fmi2Causality.output, Fmi2Variability.continuous, "")
+            self._register(name, Fmi2Causality.output, Fmi2Variability.continuous,
+                           DESCRIPTIONS[name])  # fmt: skip
+
+    def _fail(self, message: str) -> bool:
+        """Log ``message`` at fmi2Error status (one line) and refuse to step from now on."""
+        from pythonfmu.enums import Fmi2Status
+
+        self._error = self._error or message
+        self.log(f"hvsc plant FMU: {message}", Fmi2Status.error)
+        return False
 
     def _read_config(self) -> dict:
         # In the FMU: resources/plant_config.json. While pythonfmu builds the
@@ -100,9 +138,13 @@ class PlatformPlant(Fmi2Slave):
 
         where = Path(self.resources) if self.resources else None
         path = where / "plant_config.json" if where else os.environ.get(CONFIG_ENV)
-        if path and Path(path).is_file():
-            return json.loads(Path(path).read_text())
-        return _default_config()
+        try:
+            if path and Path(path).is_file():
+                return json.loads(Path(path).read_text())
+            return _default_config()
+        except Exception as exc:  # noqa: BLE001 - an exception here is fmi2Fatal
+            self._fail(f"cannot read the plant configuration {path}: {exc}")
+            return {}
 
     def _register(self, name, causality, variability, description):
         def get(n=name):
@@ -119,9 +161,20 @@ class PlatformPlant(Fmi2Slave):
         )  # fmt: skip
 
     def exit_initialization_mode(self):
+        try:
+            self._initialise()
+        except ImportError as exc:
+            self._fail(f"needs {NEEDS} in the importing Python (pip install numpy numba): "
+                       f"{exc}")  # fmt: skip
+        except Exception as exc:  # noqa: BLE001 - an exception here is fmi2Fatal
+            self._fail(f"initialisation failed: {' '.join(str(exc).split())}")
+
+    def _initialise(self):
+        if self._error:
+            return
         import numpy as np
 
-        from plant.config import build
+        from plant.config import ConfigError, build
         from plant.model import Plant
         from plant.params import PlantConfig
 
@@ -131,36 +184,81 @@ class PlatformPlant(Fmi2Slave):
                 data[keys[0]][keys[1]] = self.values[name]
             else:
                 data[keys[0]][keys[1]][index] = self.values[name]
-        config = build(PlantConfig, data, "FMU parameters")
-        self._plant = Plant(config)
+        try:
+            config = build(PlantConfig, data, "FMU parameters")
+        except ConfigError as exc:
+            names = {".".join(k) + ("" if i is None else f"[{i}]"): n
+                     for n, k, i, _u, _w in PARAMETERS}  # fmt: skip
+            if exc.field in names:
+                self._fail(f"parameter {names[exc.field]}: {exc.message}")
+            else:  # a consistency check between fields: name the ones the importer set
+                changed = [
+                    n
+                    for n, k, i, _u, _w in PARAMETERS
+                    if self.values[n]
+                    != (self._config[k[0]][k[1]] if i is None else self._config[k[0]][k[1]][i])
+                ]
+                self._fail(f"parameters {', '.join(changed) or '(as exported)'}: "
+                           f"{exc.field}: {exc.message}")  # fmt: skip
+            return
         q0 = np.array([self.values[n] for n in INITIAL])
-        self._x = self._plant.equilibrium(q0)
+        ws = config.workspace
+        for name, axis, q in zip(INITIAL, AXES, q0, strict=True):
+            lo, hi = ws.bounds_deg(axis)
+            if not (math.isfinite(q) and lo <= math.degrees(q) <= hi):
+                self._fail(f"parameter {name} = {q!r} rad is outside the workspace "
+                           f"[{lo:g}, {hi:g}] deg")  # fmt: skip
+                return
+        plant = Plant(config)
+        x = plant.equilibrium(q0)
+        if not np.all(np.isfinite(x)):
+            self._fail("no equilibrium holds the payload at the initial pose")
+            return
+        self._plant, self._x = plant, x
         self._u = np.zeros(11)
         self._legs = np.empty(8)
         self._publish()
 
     def do_step(self, current_time, step_size):
+        try:
+            return self._step(current_time, step_size)
+        except Exception as exc:  # noqa: BLE001 - an exception here is fmi2Fatal
+            return self._fail(f"step at t = {current_time!r} s failed: {exc}")
+
+    def _step(self, current_time, step_size):
+        from pythonfmu.enums import Fmi2Status
+
         from plant.model import SimulationError
 
+        if self._error or self._plant is None:
+            return self._fail(self._error or "not initialised (call exitInitializationMode)")
         plant = self._plant
         if not math.isfinite(step_size) or step_size <= 0.0:
-            self.log(f"communication step {step_size} s: must be a positive number")
-            return False
+            return self._fail(f"communication step {step_size!r} s: must be a positive number")
         if step_size > MAX_INTERNAL_STEPS * plant.step_s:
-            self.log(f"communication step {step_size:g} s is more than {MAX_INTERNAL_STEPS} "
-                     f"internal steps of {plant.step_s:g} s")  # fmt: skip
-            return False
+            return self._fail(
+                f"communication step {step_size:g} s is more than {MAX_INTERNAL_STEPS} "
+                f"internal steps of {plant.step_s:g} s"
+            )
         n = round(step_size / plant.step_s)
         if n < 1 or abs(n * plant.step_s - step_size) > 1e-9 * max(step_size, 1e-12):
-            self.log(f"step {step_size} s is not a multiple of the internal step {plant.step_s} s")
+            # refused, not a failure of the instance: another step size is fine
+            self.log(f"hvsc plant FMU: communication step {step_size} s is not a multiple of "
+                     f"the internal step {plant.step_s} s (parameter step_s)",
+                     Fmi2Status.error)  # fmt: skip
             return False
         for i, name in enumerate(INPUTS):
-            self._u[i] = self.values[name]
+            v = self.values[name]
+            lo, hi = INPUT_RANGES[name]
+            if not (math.isfinite(v) and lo <= v <= hi):  # refused; the instance stays usable
+                self.log(f"hvsc plant FMU: input {name} = {v!r} is outside [{lo:g}, {hi:g}]",
+                         Fmi2Status.error)  # fmt: skip
+                return False
+            self._u[i] = v
         try:
             plant.advance_in_place(self._x, self._u, n, current_time)
         except SimulationError as exc:
-            self.log(str(exc))
-            return False
+            return self._fail(str(exc))
         self._publish()
         return True
 

@@ -117,3 +117,98 @@ def test_export_options_are_checked(tmp_path, capsys):
     assert main(["fmu", "export", "--config", str(bad), "--out", str(tmp_path / "x.fmu")]) == 2
     err = capsys.readouterr().err
     assert "ends in .fmu" in err and "mass_kg" in err
+
+
+def _natively_valid(settings: dict[str, float]) -> bool:
+    """Whether hvsc's own loader and plant accept these FMU parameters (the oracle)."""
+    import dataclasses
+    import json
+    import math
+
+    from hvsc.fmu.platform_plant import INITIAL, PARAMETERS
+    from plant.config import ConfigError, build
+
+    data = json.loads(json.dumps(dataclasses.asdict(PlantConfig())))  # vectors as lists
+    q0 = np.zeros(3)
+    for name, v in settings.items():
+        if name in INITIAL:
+            q0[INITIAL.index(name)] = v
+            continue
+        _, keys, index, _, _ = next(p for p in PARAMETERS if p[0] == name)
+        if index is None:
+            data[keys[0]][keys[1]] = v
+        else:
+            data[keys[0]][keys[1]][index] = v
+    try:
+        cfg = build(PlantConfig, data, "oracle")
+    except ConfigError:
+        return False
+    for k, axis in enumerate(("psi", "theta", "phi")):
+        lo, hi = cfg.workspace.bounds_deg(axis)
+        if not (math.isfinite(q0[k]) and lo <= math.degrees(q0[k]) <= hi):
+            return False
+    step_s = cfg.simulation.step_s  # the test steps 1 ms: a whole number of RK4 steps?
+    n = round(1e-3 / step_s)
+    if n < 1 or abs(n * step_s - 1e-3) > 1e-12:
+        return False
+    return bool(np.all(np.isfinite(Plant(cfg).equilibrium(q0))))
+
+
+def test_the_fmu_survives_hostile_parameters_in_one_process(fmu, tmp_path):
+    """56 parameter cases (NaN, -1, 0, 1e308 for each of 14), 100 random draws and
+    hostile steps and inputs in one importing process: never fmi2Fatal (which
+    frees pythonfmu's instance under the importer), a bad value is refused with
+    one fmi2Error log line naming it and the instance steps no further, a good
+    one steps (the oracle: hvsc's own loader and plant), and the process lives
+    to report it."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    child = Path(__file__).with_name("fmu_hostile_child.py")
+    env = {k: v for k, v in __import__("os").environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.run([sys.executable, str(child), str(fmu), "7"], capture_output=True,
+                          text=True, cwd=tmp_path, env=env, timeout=None)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    cases = json.loads(proc.stdout)
+    assert len(cases) == 56 + 100 + 5
+    for c in cases:
+        assert "fatal" not in c["statuses"], c
+        init_ok = c["statuses"][:5] == ["ok"] * 5
+        valid = _natively_valid(c["settings"]) and c["step"] == 1e-3 and not c["inputs"]
+        if valid:
+            assert c["statuses"] == ["ok"] * 7 and not c["logs"], c
+        else:
+            assert init_ok and c["statuses"][5:] == ["discard", "discard"], c
+            errors = [m for s, m in c["logs"] if s == "error"]
+            assert errors and all("\n" not in m for m in errors), c
+            named = list(c["settings"]) + list(c["inputs"]) + ["communication step"]
+            assert any(n in errors[0] for n in named), c
+    assert cases[-1]["statuses"] == ["ok"] * 7  # and the process still steps a good one
+
+
+def test_the_fmu_carries_its_code_and_names_what_it_needs(fmu, tmp_path):
+    """Unpacked where no hvsc is importable, it runs from its own resources; the
+    model description declares base units, input limits and descriptions, and
+    initial unknowns with their dependencies (fmpy validation passes)."""
+    with zipfile.ZipFile(fmu) as z:
+        names = z.namelist()
+        root = ET.fromstring(z.read("modelDescription.xml"))
+    assert "resources/plant/model.py" in names and "resources/plant_config.json" in names
+    for unit in root.iter("Unit"):
+        assert unit.find("BaseUnit") is not None, unit.get("name")
+    inputs = [v for v in root.iter("ScalarVariable") if v.get("causality") == "input"]
+    assert len(inputs) == 7
+    for v in inputs:
+        real = v.find("Real")
+        assert v.get("description") and real.get("min") and real.get("max"), v.get("name")
+    variables = list(root.iter("ScalarVariable"))
+    index = {v.get("name"): i + 1 for i, v in enumerate(variables)}
+    initial = root.find("ModelStructure/InitialUnknowns")
+    deps = {
+        variables[int(u.get("index")) - 1].get("name"): u.get("dependencies").split()
+        for u in initial.iter("Unknown")
+    }
+    assert deps["psi"] == [str(index["psi_0"])] and deps["omega_x"] == []
+    assert str(index["payload_mass_kg"]) in deps["p_A_1"]
