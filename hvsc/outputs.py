@@ -14,6 +14,11 @@ class OutputError(OSError):
     """An output folder or file cannot be written; the message says which and why."""
 
 
+class WriteError(OutputError):
+    """A file could not be written during a run (a full disk, a file-size limit): the
+    run failed (exit 1), not its input; the message names the file."""
+
+
 def out_folder(text: str) -> Path:
     """argparse type of ``--out``: an empty value is an error, not the current folder."""
     import argparse
@@ -68,6 +73,9 @@ def write_atomic(path: Path, write: Callable[[Path], object]) -> None:
     try:
         write(tmp)
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise WriteError(f"{path}: cannot write ({exc.strerror or exc})") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

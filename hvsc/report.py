@@ -231,6 +231,10 @@ def write_report(logs: list[RunLog], out: Path) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     ms = [compute_metrics(log) for log in logs]
     labels = [run_label(log, m) for log, m in zip(logs, ms, strict=True)]
+    metrics: dict[str, Any] = (
+        ms[0] if len(ms) == 1 else {"runs": dict(zip(labels, ms, strict=True))}
+    )  # written first: on a full disk the numbers are what must survive
+    write_text_atomic(out / "metrics.json", json.dumps(_clean(metrics), indent=2) + "\n")
     md = ["# Tracking-error report", ""]
     body = ["<h1>Tracking-error report</h1>"]
     if len(logs) > 1:
@@ -269,10 +273,6 @@ def write_report(logs: list[RunLog], out: Path) -> dict[str, Any]:
         body += [img(p) for p in plots]
     write_text_atomic(out / "report.md", "\n".join(md))
     write_text_atomic(out / "report.html", html_page("hvsc report", body))
-    metrics: dict[str, Any] = (
-        ms[0] if len(ms) == 1 else {"runs": dict(zip(labels, ms, strict=True))}
-    )
-    write_text_atomic(out / "metrics.json", json.dumps(_clean(metrics), indent=2) + "\n")
     return metrics
 
 

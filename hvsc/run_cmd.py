@@ -125,8 +125,9 @@ def run(args: argparse.Namespace) -> int:
     )
     try:
         metrics = write_report([read_run(path)], args.out)
-    except (LogFormatError, OSError) as exc:
-        print(f"hvsc run: error: {error or ''} {exc}".strip(), file=sys.stderr)
+    except (LogFormatError, OSError) as exc:  # a full disk: metrics.json was written first
+        why = "; ".join(dict.fromkeys(m for m in (error, str(exc)) if m))  # each once
+        print(f"hvsc run: error: {why}", file=sys.stderr)
         return 1
     print_summary(metrics)
     print(
