@@ -9,7 +9,15 @@ physical ranges of docs/parameters.md, the oracle here), or accepted and
 sane. Prints ``category.outcome: count`` lines, the total of bad outcomes
 last. Runs against older checkouts too (it finds the loader where it was).
 
-Run: python bench/hostile_inputs.py [--cases N]
+With ``--abuse`` it also runs the resource, exit-status, named-error and
+plant-FMU categories (issue 24) through ``hvsc`` in subprocesses (1 GiB
+address space, 60 s each), classified as clean_error, catch_all (the
+"run with --debug" line), traceback, hang_or_oom, exit0_nonsense (exit 0
+on an input that is invalid or a run its own metrics call unsafe) or, for the
+FMU, fmi2Fatal statuses and importer aborts; ``--before TREE`` runs the same
+cases against another checkout first and prints both.
+
+Run: python bench/hostile_inputs.py [--cases N] [--abuse [--before /path/to/old/tree]]
 """
 
 from __future__ import annotations
@@ -145,11 +153,299 @@ def cli(args: list[str], timeout: float = 120) -> str:
     return "clean_error"
 
 
+ABUSE_LIMIT_S = 60
+ABUSE_MEMORY = 2**30
+
+
+def _hvsc(tree: str, args: list[str], cwd: Path, timeout: float = ABUSE_LIMIT_S) -> tuple:
+    """(exit status, stderr) of ``hvsc ARGS`` run from TREE, or (None, why)."""
+    code = (
+        "import resource, sys; resource.setrlimit(resource.RLIMIT_AS, "
+        f"({ABUSE_MEMORY}, {ABUSE_MEMORY})); from hvsc.cli import main; sys.exit(main())"
+    )
+    env = {**os.environ, "PYTHONPATH": tree}
+    try:
+        proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True,
+                              text=True, timeout=timeout, cwd=cwd, env=env)  # fmt: skip
+    except subprocess.TimeoutExpired:
+        return None, f"no answer in {timeout:.0f} s"
+    return proc.returncode, proc.stderr
+
+
+def _outcome(status: int | None, err: str, must_fail: bool) -> str:
+    lines = [x for x in err.splitlines() if x.strip() and "warning" not in x]
+    if status is None or status in (-9, 137) or "MemoryError" in err:
+        return "hang_or_oom"
+    if "--debug" in err:
+        return "catch_all"
+    if "Traceback" in err or status < 0 or status > 143:
+        return "traceback"
+    if status == 0:
+        return "exit0_nonsense" if must_fail else "accepted"
+    return "clean_error" if len(lines) == 1 else "traceback"
+
+
+def _zip_bomb(path: Path, member: str, size: int) -> None:
+    """An FMU-looking archive whose ``member`` inflates to ``size`` zero bytes."""
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        with z.open(member, "w", force_zip64=True) as fh:
+            block = b"\0" * 2**24
+            for _ in range(size // len(block)):
+                fh.write(block)
+
+
+def abuse_cases(tmp: Path, tree: str) -> dict[str, list[tuple[list[str], bool]]]:
+    """Category -> [(hvsc arguments, whether exit 0 would be nonsense)], files under tmp."""
+    out = str(tmp / "o")
+
+    def w(name: str, text: str) -> str:
+        (tmp / name).write_text(text)
+        return str(tmp / name)
+
+    grid = '[vary."plant.payload.mass_kg"]\nstart = 100.0\nstop = 200.0\nnum = {n}\n'
+    faults = '[[hil.faults]]\nkind = "drop"\nnode = 1\nprobability = 0.0\n' * 50_000
+    bomb = tmp / "bomb.fmu"
+    if not bomb.exists():
+        _zip_bomb(bomb, "modelDescription.xml", 3 * 2**30 // 2)
+    rows = "\n".join(f"{k * 1e-6:.6f},{(k % 7) * 0.5:g},0,0" for k in range(200_000))
+    w("dense.csv", rows + "\n")
+    for k in range(1100):
+        w(f"inc{k}.toml", f'include = "inc{k + 1}.toml"\n')
+    w("inc1100.toml", "duration_s = 0.2\n")
+    pd = tmp / "PdController.fmu"
+    if not pd.exists():
+        subprocess.run([sys.executable, "-m", "pythonfmu", "build", "-f",
+                        str(Path(tree) / "examples" / "fmu" / "pd_controller.py"), "--dest",
+                        str(tmp)], capture_output=True, check=False)  # fmt: skip
+    steps = "".join(f"[[reference.steps]]\ntime_s = {k * 0.001:g}\ntarget_deg = [{k % 3}.0, 0.0, "
+                    "0.0]\nduration_s = 0.5\n" for k in range(3000))  # fmt: skip
+    return {
+        "resources": [
+            (["sweep", w("g9.toml", grid.format(n=10**9)), "--out", out], True),
+            (["sweep", w("g6.toml", grid.format(n=10**6)), "--out", out], True),
+            (
+                [
+                    "hil",
+                    w("faults.toml", "duration_s = 0.5\n" + faults),
+                    "--out",
+                    out,
+                    "--no-progress",
+                ],
+                True,
+            ),  # fmt: skip
+            (["run", "--controller", f"fmu:{bomb}", "--out", out, "--no-progress"], True),
+        ],
+        "exit_status": [
+            (
+                [
+                    "run",
+                    w(
+                        "dense.toml",
+                        'duration_s = 0.5\n[reference]\nkind = "csv"\npath = "dense.csv"\n',
+                    ),
+                    "--out",
+                    out,
+                    "--no-progress",
+                ],
+                True,
+            ),  # fmt: skip
+            (
+                [
+                    "sweep",
+                    w(
+                        "invalid.toml",
+                        'rerun_worst = 0\n[vary."duration_s"]\nvalues = [0.001, 0.002]\n',
+                    ),
+                    "--out",
+                    out + "s",
+                    "--workers",
+                    "1",
+                    "--no-progress",
+                ],
+                True,
+            ),  # fmt: skip
+            (
+                [
+                    "hil",
+                    w("node9.toml", 'duration_s = 0.2\n[[hil.faults]]\nkind = "drop"\nnode = 9\n'),
+                    "--out",
+                    out,
+                    "--no-progress",
+                ],
+                True,
+            ),  # fmt: skip
+            (
+                [
+                    "run",
+                    w("steps.toml", 'duration_s = 4.0\n[reference]\nkind = "steps"\n' + steps),
+                    "--out",
+                    out,
+                    "--no-progress",
+                ],
+                True,
+            ),  # fmt: skip
+            (
+                [
+                    "run",
+                    w("under.toml", "duration_s = 0.3\n[log]\nflush_every_cycles = 1_0\n"),
+                    "--out",
+                    out,
+                    "--no-progress",
+                ],
+                True,
+            ),  # fmt: skip
+            (
+                [
+                    "run",
+                    w(
+                        "unsafe.toml",
+                        'duration_s = 0.6\ncontroller = "pd"\n[disturbance]\n'
+                        "torque_step_time_s = 0.1\ntorque_step_nm = [200000.0, 0.0, 0.0]\n",
+                    ),
+                    "--out",
+                    out,
+                    "--no-progress",
+                ],
+                True,
+            ),  # fmt: skip
+            (["tune", "--controller", "vsc", "--budget", "1", "--out", out], True),
+        ],
+        "named_errors": [
+            (["run", str(tmp / "inc0.toml"), "--out", out, "--no-progress"], True),
+            (
+                [
+                    "sweep",
+                    w("ok.toml", '[vary."seed"]\nvalues = [1]\n'),
+                    "--scheduler",
+                    "not a url",
+                    "--out",
+                    out,
+                ],
+                True,
+            ),  # fmt: skip
+            (["hil", "--bus", "socketcan:../../../etc", "--duration", "0.1", "--out", out], True),
+            (["hil", "--bus", "socketcan:lo", "--duration", "0.1", "--out", out], True),
+            (["tune", "--controller", "pd", "--seed", "-1", "--out", out], True),
+            (
+                [
+                    "run",
+                    "--controller",
+                    f"fmu:{pd},{w('m1.toml', '[[inputs]]' + chr(10))}",
+                    "--out",
+                    out,
+                    "--no-progress",
+                ],
+                True,
+            ),  # fmt: skip
+            (
+                [
+                    "run",
+                    "--controller",
+                    f"fmu:{pd},{w('m2.toml', 'inputs = ' + chr(34) + 'x' + chr(34) + chr(10))}",
+                    "--out",
+                    out,
+                    "--no-progress",
+                ],
+                True,
+            ),  # fmt: skip
+        ],
+    }
+
+
+FMU_CHILD = """
+import math, os, sys
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+path = sys.argv[1]
+md = read_model_description(path)
+vr = {v.name: v.valueReference for v in md.modelVariables}
+params = [v.name for v in md.modelVariables if v.causality == "parameter"]
+d = extract(path)
+fatal = 0
+for p in params:
+    for v in (math.nan, -1.0, 0.0, 1e308):
+        fmu = FMU2Slave(guid=md.guid, unzipDirectory=d, instanceName="p",
+                        modelIdentifier=md.coSimulation.modelIdentifier)
+        fmu.instantiate()
+        try:
+            fmu.setupExperiment(startTime=0.0)
+            fmu.enterInitializationMode()
+            fmu.setReal([vr[p]], [v])
+            fmu.exitInitializationMode()
+            fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=1e-3)
+        except Exception as exc:
+            fatal += "fatal" in str(exc)
+            if "fatal" in str(exc):
+                continue  # pythonfmu freed the instance: any further call crashes
+        fmu.terminate()
+        fmu.freeInstance()
+print(len(params) * 4, fatal, flush=True)
+"""
+
+
+def fmu_counts(tree: str, tmp: Path) -> Counter[str]:
+    """fmi2Fatal answers to the 56 parameter cases, and whether the importer died."""
+    counts: Counter[str] = Counter()
+    fmu = tmp / f"plant-{abs(hash(tree))}.fmu"
+    status, err = _hvsc(tree, ["fmu", "export", "--out", str(fmu)], tmp, timeout=600)
+    if status != 0:
+        counts["fmu.export_failed"] += 1
+        return counts
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    try:
+        proc = subprocess.run([sys.executable, "-c", FMU_CHILD, str(fmu)], capture_output=True,
+                              text=True, timeout=900, cwd=tmp, env=env)  # fmt: skip
+    except subprocess.TimeoutExpired:
+        counts["fmu.hang"] += 1
+        return counts
+    words = proc.stdout.split()
+    if len(words) == 2:
+        counts["fmu.parameter_cases"] += int(words[0])
+        counts["fmu.fatal_status"] += int(words[1])
+    else:
+        counts["fmu.importer_died_before_the_end"] += 1
+    counts["fmu.importer_aborted_at_exit"] += proc.returncode != 0
+    return counts
+
+
+def abuse(tree: str, tmp: Path) -> Counter[str]:
+    counts: Counter[str] = Counter()
+    for category, cases in abuse_cases(tmp, tree).items():
+        for args, must_fail in cases:
+            status, err = _hvsc(tree, args, tmp)
+            counts[f"{category}.{_outcome(status, err, must_fail)}"] += 1
+    counts.update(fmu_counts(tree, tmp))
+    return counts
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cases", type=int, default=1000)
     ap.add_argument("--cli", action="store_true", help="also the (slow) command-line cases")
+    ap.add_argument("--abuse", action="store_true", help="resources, exit status, FMU (slow)")
+    ap.add_argument("--before", help="also run --abuse against this older checkout")
     args = ap.parse_args()
+    if args.abuse:
+        here = str(Path(_HERE).parent)
+        tmp = Path(tempfile.mkdtemp(prefix="hvsc-abuse-"))
+        trees = ([("before", args.before)] if args.before else []) + [("after", here)]
+        results = {name: abuse(tree, tmp) for name, tree in trees}
+        keys = sorted(set().union(*results.values()))
+        for key in keys:
+            for name, _ in trees:
+                print(f"{name}.{key}: {results[name][key]} inputs")
+        for name, _ in trees:
+            bad = sum(
+                v
+                for k, v in results[name].items()
+                if k.endswith(
+                    ("catch_all", "traceback", "hang_or_oom", "exit0_nonsense", "fatal_status")
+                )
+            )
+            print(f"{name}.abuse_bad_outcomes: {bad} inputs")
+        return
     resource.setrlimit(resource.RLIMIT_AS, (6 * 2**30, 6 * 2**30))  # /dev/zero must not eat RAM
     rng = random.Random(20261214)
     counts: Counter[str] = Counter()

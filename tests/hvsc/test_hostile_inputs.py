@@ -320,3 +320,32 @@ def test_tune_flags_are_checked_before_a_cluster_starts(tmp_path, flags, capsys)
     assert main(["tune", "--controller", "vsc", *flags, "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert flags[0] in err and "\n" not in err and not out.exists()
+
+
+def _abuse_bench():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "bench" / "hostile_inputs.py"
+    spec = importlib.util.spec_from_file_location("hostile_inputs_bench", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+CHEAP_EXIT_CASES = ("node9.toml", "steps.toml", "under.toml", "--budget")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("category", ["resources", "named_errors", "exit_status"])
+def test_the_abuse_cases_end_in_named_errors_never_the_catch_all_or_exit_0(tmp_path, category):
+    """bench/hostile_inputs.py --abuse, the cases of one category (exit status: the
+    ones that fail at load time; the runs are the bench's): each is one line
+    from the loader or flag that knows it, within 60 s and 1 GiB."""
+    bench = _abuse_bench()
+    tree = str(Path(__file__).resolve().parents[2])
+    cases = bench.abuse_cases(tmp_path, tree)[category]
+    if category == "exit_status":
+        cases = [c for c in cases if any(k in " ".join(c[0]) for k in CHEAP_EXIT_CASES)]
+    for args, must_fail in cases:
+        status, err = bench._hvsc(tree, args, tmp_path)
+        assert bench._outcome(status, err, must_fail) == "clean_error", (args[:3], status, err)
