@@ -412,6 +412,10 @@ def fmu_counts(tree: str, tmp: Path) -> Counter[str]:
 
 def abuse(tree: str, tmp: Path) -> Counter[str]:
     counts: Counter[str] = Counter()
+    # compile the tree's kernels first (not counted): the limit is for the cases
+    (tmp / "warm.toml").write_text("duration_s = 0.05\n")
+    _hvsc(tree, ["run", str(tmp / "warm.toml"), "--out", str(tmp / "warm"), "--no-progress"],
+          tmp, timeout=900)  # fmt: skip
     for category, cases in abuse_cases(tmp, tree).items():
         for args, must_fail in cases:
             status, err = _hvsc(tree, args, tmp)
