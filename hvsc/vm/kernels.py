@@ -33,6 +33,8 @@ from plant import source_fingerprint
 # numba's portable code: the same key on the host and in the VM (see above).
 VM_NUMBA_ENV = {"NUMBA_CPU_NAME": "generic"}
 KEEP_FOLDERS = 4
+MPL_FOLDER = "matplotlib"
+"""The VM's matplotlib cache, beside the fingerprint folders (never pruned)."""
 
 
 def vm_cache_root() -> Path:
@@ -57,7 +59,8 @@ def _workload_digest(project: Path) -> str:
 def _prune(root: Path, keep: Path) -> None:
     """Drop all but the newest KEEP_FOLDERS fingerprint folders."""
     folders = sorted(
-        (p for p in root.iterdir() if p.is_dir() and p != keep), key=lambda p: p.stat().st_mtime
+        (p for p in root.iterdir() if p.is_dir() and p != keep and p.name != MPL_FOLDER),
+        key=lambda p: p.stat().st_mtime,
     )
     for old in folders[: max(0, len(folders) - (KEEP_FOLDERS - 1))]:
         shutil.rmtree(old, ignore_errors=True)
@@ -71,6 +74,7 @@ def compile_for_vm(project: Path = PROJECT) -> Path:
     if stamp.exists():
         return folder
     folder.mkdir(parents=True, exist_ok=True)
+    (vm_cache_root() / MPL_FOLDER).mkdir(exist_ok=True)
     _prune(vm_cache_root(), folder)
     env = {**os.environ, **VM_NUMBA_ENV, "NUMBA_CACHE_DIR": str(folder)}
     print("compiling the numba kernels for the VM's CPU on the host", flush=True)

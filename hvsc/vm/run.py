@@ -17,6 +17,7 @@ installs qemu-system-x86, busybox-static and can-utils with apt-get (root).
 from __future__ import annotations
 
 import os
+import resource
 import shlex
 import subprocess
 import sys
@@ -34,10 +35,22 @@ from hvsc.vm.image import (
     ensure_kernel,
     ensure_tools,
 )  # fmt: skip
-from hvsc.vm.kernels import VM_NUMBA_ENV, compile_for_vm, index_stamps, vm_cache_folder
+from hvsc.vm.kernels import (
+    MPL_FOLDER,
+    VM_NUMBA_ENV,
+    compile_for_vm,
+    index_stamps,
+    vm_cache_folder,
+)
 from plant import source_fingerprint
 
 __all__ = ["VmError", "run_in_vm", "socketcan_tests"]
+
+
+def _children_cpu_s() -> float:
+    """CPU time (user + system, s) of this process's waited-for children."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
 def _job_script(cmd: list[str], workdir: Path) -> Path:
@@ -54,7 +67,10 @@ def _job_script(cmd: list[str], workdir: Path) -> Path:
         # compiled for numba's portable target (hvsc.vm.kernels).
         + "export HOME=/tmp HVSC_IN_VM=1 "
         + "".join(f"{k}={shlex.quote(v)} " for k, v in VM_NUMBA_ENV.items())
-        + f"NUMBA_CACHE_DIR=/var/cache/hvsc-numba/{source_fingerprint(PROJECT)}\n"
+        + f"NUMBA_CACHE_DIR=/var/cache/hvsc-numba/{source_fingerprint(PROJECT)} "
+        # HOME is a fresh tmpfs each boot: matplotlib's font cache, built in
+        # minutes under emulation, is kept in the share too.
+        + f"MPLCONFIGDIR=/var/cache/hvsc-numba/{MPL_FOLDER}\n"
         f"cd {shlex.quote(str(workdir))} || exit 97\n" + shlex.join(cmd) + "\n"
     )
     return job
@@ -101,6 +117,7 @@ def run_in_vm(cmd: list[str], memory: str = "1024M", timeout_s: float = 1800.0) 
     rc: int | None = None
     inside = False
     expired = threading.Event()
+    t0, cpu0 = time.monotonic(), _children_cpu_s()
     errors = []
     try:
         proc = subprocess.Popen(
@@ -112,9 +129,14 @@ def run_in_vm(cmd: list[str], memory: str = "1024M", timeout_s: float = 1800.0) 
             errors="replace",
         )
         assert proc.stdout is not None
+
         # A silent VM (a hung boot, a test waiting forever) must not hang the
         # caller: a timer kills QEMU at the deadline, which ends the read.
-        timer = threading.Timer(timeout_s, lambda: (expired.set(), proc.kill()))
+        def expire() -> None:
+            expired.set()
+            proc.kill()
+
+        timer = threading.Timer(timeout_s, expire)
         timer.start()
         try:
             for line in proc.stdout:
@@ -137,6 +159,9 @@ def run_in_vm(cmd: list[str], memory: str = "1024M", timeout_s: float = 1800.0) 
         proc.wait(timeout=60)
     finally:
         job.unlink(missing_ok=True)
+    # QEMU's CPU time beside the wall time: on a loaded machine the two part.
+    print(f"hvsc vcan: the VM ran {time.monotonic() - t0:.0f} s "
+          f"({_children_cpu_s() - cpu0:.0f} s of CPU)", file=sys.stderr)  # fmt: skip
     if rc is None:
         raise VmError(
             "the VM stopped without reporting the command's status"

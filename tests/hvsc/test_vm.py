@@ -160,6 +160,7 @@ def test_the_vm_job_runs_with_the_portable_cpu_and_a_cache_per_source_fingerprin
     fp = source_fingerprint(PROJECT)
     assert f"NUMBA_CACHE_DIR=/var/cache/hvsc-numba/{fp}" in text
     assert all(f"{k}={v}" in text for k, v in VM_NUMBA_ENV.items())
+    assert "MPLCONFIGDIR=/var/cache/hvsc-numba/matplotlib" in text
     assert vm_cache_folder().name == fp and vm_cache_folder().parent.name == "numba-vm"
 
 
