@@ -52,6 +52,8 @@ def over_pressure_limit_pa(cyl: CylinderParams) -> float:
     """The drive's over-pressure trip (Pa) from its cylinder's supply and relief pressures."""
     supply, relief = cyl.supply_pressure_pa, cyl.relief_pressure_pa
     return supply + OVER_PRESSURE_SHARE * (relief - supply)
+
+
 SDO_BLOCK_DOWNLOAD = 0xC0
 """Client command specifier (bits 5-7 of byte 0) of an SDO block download (CiA 301)."""
 SDO_ABORT_COMMAND_SPECIFIER = 0x05040001
