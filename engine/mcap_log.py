@@ -52,7 +52,7 @@ CHANNELS: dict[str, dict[str, tuple[int, str, str]]] = {
         "q_est": (3, "rad", "number"),
         "qdot_est": (3, "rad/s", "number"),
         "fk_residual": (0, "m", "number"),
-        "mode": (0, "0 four legs, 1 three legs, 2 safe hold, 3 locked leg", "integer"),
+        "mode": (0, "0 four legs, 1 three legs, 2 safe hold, 3 locked leg, 4 tension", "integer"),
         "health": (4, "1 up, 0 dropped and passive, -1 locked", "number"),
         "cycle_time_us": (0, "us (wall clock)", "number"),
     },

@@ -44,6 +44,7 @@ ControllerKind = Literal["vsc", "pid", "pd"]
 N_DRIVES = 4
 """Drives on the bus (one per leg), CAN nodes 1-4; the controller is node 0."""
 ATTACK_KINDS = ("foreign", "nmt", "sdo_write", "spoof")
+MAX_NODE_ID = 127  # CiA 301 node ids 1-127
 """Fault kinds sent by a node outside the protocol (``node`` does not apply)."""
 
 EVENT_TOL_S = 1e-12
@@ -253,7 +254,13 @@ class Scenario:
         drives = range(1, N_DRIVES + 1)
         for i, f in enumerate(self.hil.faults):
             where = f"hil.faults[{i}]"
-            if f.kind not in ATTACK_KINDS and not (f.node == -1 or 0 <= f.node <= N_DRIVES):
+            if f.kind == "babble":  # the babbler may be a node of its own, not on the segment
+                if not (f.node == -1 or 0 <= f.node <= MAX_NODE_ID):
+                    raise ParameterError(
+                        f"{where}.node",
+                        f"no CANopen node {f.node} (0 = controller, 1-{MAX_NODE_ID}, -1 = any)",
+                    )
+            elif f.kind not in ATTACK_KINDS and not (f.node == -1 or 0 <= f.node <= N_DRIVES):
                 raise ParameterError(
                     f"{where}.node",
                     f"no node {f.node} on the bus (0 = controller, 1-{N_DRIVES} drives, -1 = any)",

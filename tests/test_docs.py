@@ -99,5 +99,7 @@ def test_readme_quotes_the_default_runs_disturbance_recovery(tmp_path):
         log.add_metadata("scenario", {"json": json.dumps(dataclasses.asdict(sc))})
         run_closed_loop(sc, log=log, show_progress=False)
     d = compute_metrics(read_run(path))["disturbance"]
-    worst = max(d[a]["recovery_time_s"] for a in ("psi", "theta", "phi") if d[a]["recovered"])
-    assert worst == pytest.approx(quoted, abs=5e-4)
+    # the step is about X: psi is the axis it disturbs (the others' 2x bands
+    # sit on errors a few 1e-4 deg wide and say little)
+    assert d["psi"]["recovered"]
+    assert d["psi"]["recovery_time_s"] == pytest.approx(quoted, abs=5e-4)

@@ -13,8 +13,14 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 def test_every_example_is_listed_in_the_examples_readme():
-    listed = (EXAMPLES / "README.md").read_text()
-    assert all(f"`{p.name}`" in listed for p in EXAMPLES.glob("*.toml"))
+    """By name, or by a pattern of a family (`hil_attack_*.toml`)."""
+    import fnmatch
+    import re
+
+    listed = re.findall(r"`([^`\s]+\.toml)`", (EXAMPLES / "README.md").read_text())
+    unlisted = [p.name for p in EXAMPLES.glob("*.toml")
+                if not any(fnmatch.fnmatchcase(p.name, pat) for pat in listed)]  # fmt: skip
+    assert not unlisted
 
 
 @pytest.mark.parametrize(

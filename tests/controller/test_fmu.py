@@ -51,8 +51,10 @@ def test_a_fault_reaches_the_fmu_through_health(fmus, scenario):
 
     sc = dataclasses.replace(scenario, controller="pid", fault=FaultConfig(2, 0.5, "block"))
     r = run_closed_loop(sc, make_controller(sc, f"fmu:{fmus['pid']}"), show_progress=False)
-    after = r.rows.t >= 0.5
-    assert np.all(r.rows.health[after, 1] == -1) and np.all(r.rows.u[after, 1] == 0)  # blocked
+    after = r.rows.t >= 0.5 - 1e-9  # the valve is centred from the fault on
+    known = r.rows.t >= 0.5 + sc.fault.diagnosis_delay_s - 1e-9  # the health once diagnosed
+    assert np.all(r.rows.health[known, 1] == -1) and np.all(r.rows.health[~known, 1] == 1)
+    assert np.all(r.rows.u[after, 1] == 0)  # blocked
     assert np.any(r.rows.u[~after, 1] != 0)
 
 

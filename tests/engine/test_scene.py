@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 
 from engine.closed_loop import _slice, run_closed_loop
 from engine.mcap_log import CHANNELS, RunLogWriter, read_run
+from engine.scenario import FaultConfig
 from engine.scene import (
     ENTITIES,
     PLATFORM_TF,
@@ -103,8 +104,9 @@ def test_scene_joints_are_the_plant_kinematics(logs, faulted_run):
             [_rotate(_xyzw(ref["rotation"]), v) for v in np.eye(3)],
             rotation_matrix(q_d[k]).T, atol=1e-12,
         )  # fmt: skip
-        # The failed leg is marked (grey parts, a label) once it has failed.
-        failed = t[k] >= 0.4 - 1e-9
+        # The failed leg is marked (grey parts, a label) once the controller
+        # knows it has failed (the health it logs, after the diagnosis delay).
+        failed = t[k] >= 0.4 + FaultConfig().diagnosis_delay_s - 1e-9
         labels = [x["text"] for x in legs["texts"]]
         assert labels == (["leg 2 passive / lost"] if failed else [])
         grey = [c["color"]["r"] == c["color"]["g"] == c["color"]["b"] for c in legs["cylinders"]]

@@ -386,15 +386,18 @@ def test_an_interrupted_hvsc_hil_writes_the_frames_it_has(tmp_path, monkeypatch)
 
 
 def test_a_run_ending_in_safe_hold_has_an_event_for_it(tmp_path):
-    """Drive 4 falls silent: the controller holds (leg 4 cannot be spared),
-    hvsc hil exits 1 naming the safe hold, and hil.json's events say since
-    when (the cycle the mode went to hold for good)."""
+    """Drives 2 and 3 fall silent: two legs cannot be spared, the controller
+    holds, hvsc hil exits 1 naming the safe hold, and hil.json's events say
+    since when (the cycle the mode went to hold for good)."""
     import json
 
     from hvsc.cli import main
 
-    sc = tmp_path / "silent4.toml"
-    sc.write_text('[[hil.faults]]\nkind = "silent"\nnode = 4\nstart_s = 0.2\n')
+    sc = tmp_path / "silent23.toml"
+    sc.write_text(
+        '[[hil.faults]]\nkind = "silent"\nnode = 2\nstart_s = 0.2\n'
+        '[[hil.faults]]\nkind = "silent"\nnode = 3\nstart_s = 0.2\n'
+    )
     out = tmp_path / "out"
     status = main(["hil", str(sc), "--duration", "0.5", "--out", str(out), "--no-progress"])
     assert status == 1

@@ -78,7 +78,11 @@ def test_events_come_from_the_log_at_the_times_they_happened(fault_run):
     kinds = {(e.kind, round(e.t, 3)) for e in ev}
     assert ("fault", 0.8) in kinds and ("disturbance", 1.2) in kinds
     lost = [e for e in ev if e.kind == "lost"]
-    assert [e.label for e in lost] == ["drive 2 lost"] and abs(lost[0].t - 0.8) < 2e-3
+    # the drive is lost to the controller once diagnosed (default 2 ms), within a cycle
+    from engine.scenario import FaultConfig
+
+    t_known = 0.8 + FaultConfig().diagnosis_delay_s
+    assert [e.label for e in lost] == ["drive 2 lost"] and abs(lost[0].t - t_known) < 1.5e-3
     assert any(e.kind == "mode" and e.label == "three legs" for e in ev)
 
 
