@@ -35,7 +35,8 @@ def test_an_interrupted_realtime_run_logs_what_it_ran_on_the_wall_clock(tmp_path
     """SIGINT (a real signal) 0.3 s into a 30 s real-time run on the virtual
     bus: exit 130; hil.json, frames.log and the MCAP hold the cycles run;
     t = 0 is the first SYNC on the wall clock: the log's epoch plus the first
-    SYNC's t is when it was sent (time.time(), taken beside the send)."""
+    SYNC's t is when it was sent (time.time(), taken beside the send: inside
+    the wall-clock bracket the test takes around that send)."""
     import json
     import os
     import signal
@@ -53,9 +54,10 @@ def test_an_interrupted_realtime_run_logs_what_it_ran_on_the_wall_clock(tmp_path
         threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start()
 
     def send_noting_sync(self, cob_id, data):  # type: ignore[no-untyped-def]
-        if cob_id == 0x080 and not sent_at:
-            sent_at.append(time.time())
+        before = time.time()
         send(self, cob_id, data)
+        if cob_id == 0x080 and not sent_at:
+            sent_at.extend((before, time.time()))
 
     monkeypatch.setattr(realtime._Master, "rebase", rebase_then_interrupt)
     monkeypatch.setattr(realtime._Master, "send", send_noting_sync)
@@ -72,20 +74,26 @@ def test_an_interrupted_realtime_run_logs_what_it_ran_on_the_wall_clock(tmp_path
     assert len(run.channels["/can/frames"]["id"]) == summary["frames"]
     assert len(run.field("/platform/state", "t")) == summary["cycles"]
     first_sync = next(x for x in lines if " 080#" in x)
-    assert abs(float(first_sync.split()[0].strip("()")) - sent_at[0]) < 1e-3
+    # Bracketed, not a tolerance: a loaded machine may pre-empt the sender
+    # between the two clock readings, never move the stamp outside them.
+    slack_s = 1e-6  # candump's microsecond rounding
+    assert sent_at[0] - slack_s <= float(first_sync.split()[0].strip("()")) <= sent_at[1] + slack_s
     epoch_s = int(run.metadata["clock"]["start_epoch_ns"]) / 1e9
     fr = run.channels["/can/frames"]
     t_sync = float(fr["t"][np.flatnonzero(fr["id"] == 0x080)[0]])
-    assert abs(epoch_s + t_sync - sent_at[0]) < 1e-3
+    assert sent_at[0] - slack_s <= epoch_s + t_sync <= sent_at[1] + slack_s
     # The report shows the run's cycle timing, cyclictest's way, as hil.json has it.
     md = (tmp_path / "o" / "report.md").read_text()
     figs = " / ".join(f"{summary[f'cycle_latency_{q}_us']:.0f}" for q in ("p50", "p99", "max"))
     assert "### Real-time cycle" in md
     assert f"| cycle-start latency p50 / p99 / max [us] | {figs} |" in md
     assert 0 <= summary["cycle_latency_p50_us"] <= summary["cycle_latency_max_us"]
-    assert summary["overruns_per_min"] == pytest.approx(
-        60 * summary["overruns"] / (summary["cycles"] * 0.01), rel=0.2
+    # Overruns per minute of the run's schedule, which spans at least its
+    # cycles' periods (more when an overrun skipped a period under load).
+    assert (
+        summary["overruns_per_min"] <= 60 * summary["overruns"] / (summary["cycles"] * 0.01) + 1e-9
     )
+    assert (summary["overruns_per_min"] > 0) == (summary["overruns"] > 0)
 
 
 SILENT_MASTER = """duration_s = 2.0
