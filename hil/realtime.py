@@ -52,6 +52,20 @@ from plant.sensors import N_MEASUREMENTS
 from plant.state import U
 
 
+def wall_minus_perf_s(samples: int = 16) -> float:
+    """The wall clock (``time.time``) minus ``time.perf_counter``, in s.
+
+    One pair of readings is off by however long the thread was pre-empted
+    between them (milliseconds on a loaded machine); like NTP, take the pair
+    bracketed most tightly by two wall-clock readings."""
+    best_gap, offset = float("inf"), 0.0
+    for _ in range(samples):
+        w0, perf, w1 = time.time(), time.perf_counter(), time.time()
+        if w1 - w0 < best_gap:
+            best_gap, offset = w1 - w0, 0.5 * (w0 + w1) - perf
+    return offset
+
+
 @dataclass
 class RealtimeResult:
     t_sched: np.ndarray
@@ -406,7 +420,7 @@ class _Master:
         # Received frames carry the kernel's receive time on the wall clock
         # (CLOCK_REALTIME, as candump prints it): the offset maps it onto
         # perf_counter, the run's clock (both tick at the same rate).
-        self.wall_minus_perf = time.time() - time.perf_counter()
+        self.wall_minus_perf = wall_minus_perf_s()
         self.records: list[FrameRecord] = []
         self.link = CanDriveLink(
             self.send,

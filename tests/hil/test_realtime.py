@@ -196,3 +196,31 @@ def test_the_drive_sides_acceptance_filter_passes_exactly_what_the_drives_consum
         assert set(side.net.subscribers) - {0x7E4} == wanted
     finally:
         side.raw.shutdown()
+
+
+def test_the_wall_clock_offset_ignores_a_pre_empted_reading(monkeypatch):
+    """A true offset of 1000 s between the clocks; the first sample is
+    pre-empted for 5 ms between its readings, the others are not: the offset
+    is the tight sample's, to its bracket; one pair alone is 2.5 ms off."""
+    from hil import realtime
+
+    true_offset_s, stall_s = 1000.0, 5e-3
+
+    def offset_from(samples: int) -> float:
+        perf = iter(float(k) for k in range(100))
+        wall: list[float] = []
+
+        def fake_time() -> float:
+            # A sample reads wall, perf, wall; its perf reading is k, the
+            # true wall time then is 1000 + k.
+            sample, second = divmod(len(wall), 2)
+            late = stall_s if sample == 0 else 1e-7
+            wall.append(true_offset_s + sample + (late if second else 0.0))
+            return wall[-1]
+
+        monkeypatch.setattr(realtime.time, "time", fake_time)
+        monkeypatch.setattr(realtime.time, "perf_counter", lambda: next(perf))
+        return realtime.wall_minus_perf_s(samples=samples)
+
+    assert abs(offset_from(4) - true_offset_s) <= 1e-7
+    assert offset_from(1) - true_offset_s == pytest.approx(0.5 * stall_s)
