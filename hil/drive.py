@@ -12,10 +12,13 @@ with a CiA 408 style device state machine in front of one cylinder.
   sends no SYNC either): no RPDO for 0x2000 ms (EMCY 0x8250), or no
   heartbeat of the master for its consumer time 0x1016.1 (EMCY 0x8130)
   -> HOLD, spool centred at once. While the master's heartbeat is missing
-  no setpoint makes the drive ACTIVE again.
-* Setpoints from one producer only: a second RPDO in one SYNC period
-  (another node sends on the drive's identifier) is not applied; the drive
-  goes to HOLD at once (EMCY 0xFF03) and the next period starts afresh.
+  no setpoint makes the drive ACTIVE again, and no fault reset is taken.
+* Setpoints from one producer only: a synchronous RPDO (CiA 301) is
+  actuated at the next SYNC, control word included. A second RPDO in one
+  SYNC period (another node sends on the drive's identifier) means neither
+  is actuated, whichever came first: the drive goes to HOLD at once (EMCY
+  0xFF03) and the next period starts afresh. So a forged frame sent ahead
+  of the master's cannot enable the drive or reset its fault.
 * On SYNC (NMT operational): apply the last setpoint, sample the sensors
   and send TPDO1 and TPDO2. Over-pressure and end-stop contact fault the
   drive with an EMCY.
@@ -174,6 +177,8 @@ class DriveEmulator:
         """When the master's heartbeat was last heard (-1: not yet; the watch starts with it)."""
         self.rpdos_in_period = -1
         """RPDOs since the last SYNC (-1: no SYNC since the drive became operational)."""
+        self.pending: tuple[int, float] | None = None
+        """(control word, setpoint) of the period's one RPDO, actuated at the next SYNC."""
         self.second_producer = False
         self._load_settings()
         node.add_write_callback(self._on_write)
@@ -230,6 +235,7 @@ class DriveEmulator:
         self.setpoint = 0.0
         self.timed_out = False
         self.second_producer = False
+        self.pending = None
         self._next_heartbeat = self.now
         self.tpdo_counter = 0
         self.setpoint_counter.reset()
@@ -241,6 +247,7 @@ class DriveEmulator:
         if before == p.NMT_OPERATIONAL and after != p.NMT_OPERATIONAL:
             self._go_safe()
         self.rpdos_in_period = -1
+        self.pending = None
         self._next_heartbeat = self.now  # report the change with the next tick
 
     def _go_safe(self) -> None:
@@ -310,13 +317,23 @@ class DriveEmulator:
             self._hold(p.EMCY_HEARTBEAT, "master heartbeat lost")
 
     def _hold(self, code: int, why: str) -> None:
-        """Fail-safe hold: HOLD with the spool centred now (not at the next
-        SYNC, which may never come), and the EMCY saying why."""
-        self.state = p.STATE_HOLD
-        self.machine.set_valve(self.leg, 0.0, 0.0)
+        """Fail-safe hold: an ACTIVE drive to HOLD with the spool centred now
+        (not at the next SYNC, which may never come), and the EMCY saying
+        why. A drive already safe stays as it is: DISABLED is not enabled,
+        FAULT keeps its fail-safe valve. A setpoint received before the hold
+        is dropped: the hold is the newer decision."""
+        self.pending = None
+        self._stop_following()
         self.fail_safe_at.append((self.now, why))
         self.node.emcy.send(code, 0x10)
         self.emcy_sent.append((self.now, code))
+
+    def _stop_following(self) -> None:
+        if self.state == p.STATE_FAULT:
+            return
+        if self.state == p.STATE_ACTIVE:
+            self.state = p.STATE_HOLD
+        self.machine.set_valve(self.leg, 0.0, 0.0)
 
     def on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self.consumer_node == p.MASTER_NODE_ID and len(data) == 1:
@@ -404,19 +421,28 @@ class DriveEmulator:
                 # The master sends one setpoint per SYNC period: a second one
                 # means another producer, and the drive cannot tell which is
                 # the master's. Neither is followed in this period.
+                self.pending = None
                 if not self.second_producer:
                     self.second_producer = True
                     self._hold(p.EMCY_SECOND_PRODUCER, "second setpoint producer")
                 else:
-                    self.state = p.STATE_HOLD
-                    self.machine.set_valve(self.leg, 0.0, 0.0)
+                    self._stop_following()
                 return
-        if not self.master_alive():
-            cw &= ~p.CW_ACTIVE  # no setpoint is followed while the master is missing
-        self.setpoint = max(-1.0, min(1.0, sp))
         self.last_setpoint_t = self.now
         if self.timed_out:
             self.timed_out = False
+        if self.rpdos_in_period < 0:
+            self._actuate(cw, sp)  # no SYNC yet: no period to judge it by
+        else:
+            self.pending = (cw, sp)
+
+    def _actuate(self, cw: int, sp: float) -> None:
+        """Follow one setpoint and its control word."""
+        if not self.master_alive():
+            # No setpoint is followed, and no fault reset taken (the fault's
+            # fail-safe stays), while the master is missing.
+            cw &= ~(p.CW_ACTIVE | p.CW_RESET_FAULT)
+        self.setpoint = max(-1.0, min(1.0, sp))
         self._apply_control_word(cw)
 
     def on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
@@ -424,6 +450,9 @@ class DriveEmulator:
             return
         if self.rpdos_in_period == 1 and self.second_producer:
             self.second_producer = False  # a period with the master's setpoint alone
+        if self.pending is not None:
+            self._actuate(*self.pending)
+            self.pending = None
         self.rpdos_in_period = 0
         self.setpoint_counter.new_period()
         self._watch()
