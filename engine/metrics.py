@@ -16,7 +16,8 @@ Definitions (per axis unless stated):
   unless it does so for at least 0.5 s; the residual offset (mean error of
   the last second minus that of the second before the step);
 * control effort: valve command RMS; hydraulic supply power p_S Q_S from
-  the logged spool and pressures through the nominal valve law;
+  the logged spool and pressures through the nominal valve law, p_S the
+  supply of each cycle (a ``[supply]`` change included);
 * chattering index: valve activity above 20 Hz, the mean power of the
   valve command there (integral of its Welch PSD, 1024-sample segments,
   above CHATTER_HZ), per leg and averaged; its noise floor is what the
@@ -40,6 +41,7 @@ import numpy as np
 from scipy.signal import welch
 
 from engine.mcap_log import RunLog
+from engine.scenario import SupplyConfig
 from plant.config import ConfigError, build
 from plant.hydraulics import CylinderParams, signed_sqrt
 
@@ -270,9 +272,22 @@ def _logged_cylinder(sc: dict[str, Any]) -> CylinderParams:
         return CylinderParams()
 
 
+def _logged_supply_pa(sc: dict[str, Any], t: np.ndarray, nominal_pa: float) -> np.ndarray:
+    """The supply pressure (Pa) at each row's time: the scenario's
+    ``[supply]`` change as the loops set it, at each cycle's sample time."""
+    try:
+        supply = build(SupplyConfig, sc.get("supply", {}), "log metadata")
+    except ConfigError:
+        supply = SupplyConfig()
+    if not supply.pressure_pa:
+        return np.full(len(t), nominal_pa)
+    return np.array([supply.pressure_at(float(tk), nominal_pa) for tk in t])
+
+
 def _effort(log: RunLog, sc: dict[str, Any], t: np.ndarray) -> dict[str, Any]:
     cyl = _logged_cylinder(sc)
-    ps, kv, p_cr = cyl.supply_pressure_pa, cyl.valve_coefficient, cyl.laminar_drop_pa
+    kv, p_cr = cyl.valve_coefficient, cyl.laminar_drop_pa
+    ps = _logged_supply_pa(sc, t, cyl.supply_pressure_pa)
     period = float(sc.get("period_s", np.median(np.diff(t)) if len(t) > 1 else 1e-3))
     res: dict[str, Any] = {"legs": {}}
     power = np.zeros(len(t))
@@ -285,10 +300,11 @@ def _effort(log: RunLog, sc: dict[str, Any], t: np.ndarray) -> dict[str, Any]:
         y = c["spool"][: len(t)]
         pa, pb = c["p_A"][: len(t)], c["p_B"][: len(t)]
         # The supply land's flow (valve_flows: Q_A for y >= 0, -Q_B for y < 0).
+        p_s = ps[: len(y)]
         q_supply = np.where(
-            y >= 0, kv * y * _signed_sqrt(ps - pa, p_cr), -kv * y * _signed_sqrt(ps - pb, p_cr)
+            y >= 0, kv * y * _signed_sqrt(p_s - pa, p_cr), -kv * y * _signed_sqrt(p_s - pb, p_cr)
         )
-        power[: len(u)] += ps * np.maximum(q_supply, 0.0)
+        power[: len(u)] += p_s * np.maximum(q_supply, 0.0)
         if len(u) >= 256:
             f, pxx = welch(u, fs=1.0 / period, nperseg=min(1024, len(u)))
             hf = float(np.trapezoid(pxx[f >= CHATTER_HZ], f[f >= CHATTER_HZ]))

@@ -70,3 +70,34 @@ def test_hydraulic_power_is_supply_pressure_times_the_supply_lands_flow(tmp_path
     peak_w = ps * q_n * (1.0 + 1.0 + 0.5) * (1.0 + (p_cr / dp) ** 2) ** -0.25
     assert effort["hydraulic_power_peak_kw"] == pytest.approx(peak_w / 1e3, rel=1e-9)
     assert effort["hydraulic_power_mean_kw"] == pytest.approx(peak_w / 2e3, rel=1e-9)
+
+
+@pytest.mark.parametrize("ramp_s", [0.0, 0.4])
+def test_hydraulic_power_follows_a_supply_drop(tmp_path, ramp_s):
+    """Leg 1 fully open for the whole run with its chamber held half the
+    rated drop below the supply of each cycle, the supply dropping 21 -> 14
+    MPa at 1 s (a step, or a ramp): the power is p_S(t) Q_N f at each cycle,
+    so its mean is Q_N f times the mean supply, the closed form of the
+    schedule (a flat 21 MPa before, the ramp's midpoint over it, 14 after)."""
+    cyl = CylinderParams()
+    ps0, ps1, t0 = 21e6, 14e6, 1.0
+    dp, p_cr = cyl.rated_drop_pa / 2, cyl.laminar_drop_pa
+    q_f = cyl.rated_flow_l_per_min / 60e3 * (1.0 + (p_cr / dp) ** 2) ** -0.25
+    n = 2000
+    t = np.arange(n) * T
+    after = np.clip((t - t0) / ramp_s, 0.0, 1.0) if ramp_s else (t >= t0 - 1e-9).astype(float)
+    ps_t = ps0 + (ps1 - ps0) * after
+    x = np.zeros((n, 22))
+    x[:, 6] = 1.0
+    x[:, 14] = ps_t - dp  # p_A of leg 1
+    x[:, 15:18] = 5e6
+    x[:, 18:22] = 2e6
+    sc = {"plant": {"cylinder": {"supply_pressure_pa": ps0}},
+          "supply": {"time_s": t0, "pressure_pa": ps1, "ramp_s": ramp_s}}  # fmt: skip
+    effort = metrics_of(tmp_path, x, sc)["effort"]
+    n_ramp = round(ramp_s / T)
+    mean_ps = (
+        round(t0 / T) * ps0 + n_ramp * 0.5 * (ps0 + ps1) + (n - round(t0 / T) - n_ramp) * ps1
+    ) / n
+    assert effort["hydraulic_power_mean_kw"] == pytest.approx(mean_ps * q_f / 1e3, rel=2e-3)
+    assert effort["hydraulic_power_peak_kw"] == pytest.approx(ps0 * q_f / 1e3, rel=1e-9)
