@@ -26,7 +26,8 @@ exactly 1 and each cycle's reference row is the original one, bit for bit.
 
 Kernel arrays by named layout (plant.layout): the state GOVERNOR_STATE (GS:
 tau as a whole sample index and a fraction, s, sdot, target) and the
-constants GOVERNOR_PARAMS (GP, see :func:`pack_params`).
+constants GOVERNOR_PARAMS (GP, see :func:`pack_params`); the row it logs each
+cycle GOVERNOR_ROW (GR: s and tau).
 """
 
 from __future__ import annotations
@@ -62,6 +63,17 @@ class GovernorStateFields(NamedTuple):
 GOVERNOR_STATE = Layout(GovernorStateFields)
 GS = GOVERNOR_STATE.at
 N_GSTATE = GOVERNOR_STATE.size
+
+
+class GovernorRowFields(NamedTuple):
+    """What the governor logs each cycle (the log's governor rows; ungoverned: 1, t)."""
+
+    scale: int = entries(1, "1", "time scale s = dt_ref/dt")
+    t_ref: int = entries(1, "s", "the original reference's time tau the row is taken at")
+
+
+GOVERNOR_ROW = Layout(GovernorRowFields)
+GR = GOVERNOR_ROW.at
 
 
 class GovernorParamFields(NamedTuple):
@@ -254,8 +266,8 @@ def flow_target(g: F64, p: F64, vplus: F64, vminus: F64, j: int, meas: F64, heal
 def governor_cycle(  # type: ignore[no-untyped-def,unused-ignore]
     g, p, ref, vplus, vminus, meas, health, out, logged
 ):
-    """One cycle: the governed reference row into ``out`` (9,), [s, tau (s)] into
-    ``logged`` (2,); then s, sdot and tau advance by one period from the
+    """One cycle: the governed reference row into ``out`` (9,), s and tau (s) into
+    ``logged`` (GOVERNOR_ROW); then s, sdot and tau advance by one period from the
     measured pressures ``meas`` (16,: p_A at 4:8, p_B at 8:12, Pa) and
     ``health`` (4,: 1 in service)."""
     j, u, s, sd = int(g[GS.sample]), g[GS.fraction], g[GS.scale], g[GS.rate]
@@ -266,7 +278,7 @@ def governor_cycle(  # type: ignore[no-untyped-def,unused-ignore]
             d1 = out[REF.qd + i]
             out[REF.qd + i] = s * d1
             out[REF.qdd + i] = s * s * out[REF.qdd + i] + sd * d1
-    logged[0], logged[1] = s, (j + u) * h
+    logged[GR.scale], logged[GR.t_ref] = s, (j + u) * h
     target = flow_target(g, p, vplus, vminus, j, meas, health)
     g[GS.target] = target
     if target < s:  # down, braking in time to stop at the target

@@ -43,7 +43,7 @@ from plant.kinematics import jacobian_rates, rate_map, rotation_matrix
 from plant.model import N_INPUTS, C, Plant, S, SimulationError, chamber_pressures
 from plant.rigid_body import gravity_torque
 from plant.sensors import N_MEASUREMENTS, N_NOISE
-from plant.state import U
+from plant.state import INPUTS, LEGS, STATE, U
 from plant.types import F64
 
 
@@ -330,7 +330,7 @@ def run_closed_loop(
 
     rows = LogBlock(
         t=t,
-        x=np.empty((n, 22)),
+        x=np.empty((n, STATE.size)),
         ref=ref,
         meas=np.empty((n, N_MEASUREMENTS)),
         diag=np.empty((n, N_DIAG)),
@@ -338,9 +338,9 @@ def run_closed_loop(
         tau_ext=np.empty((n, 3)),
         bypass=np.empty((n, 4)),
         health=np.empty((n, 4)),
-        legs=np.empty((n, 8)),
+        legs=np.empty((n, LEGS.size)),
         cycle_time_us=np.empty(n),
-        governor=np.empty((n, 2)),
+        governor=np.empty((n, gov.GOVERNOR_ROW.size)),
     )
     governed = governor_args(scenario, ref)
     u_cmd = np.zeros(4)
@@ -500,7 +500,7 @@ def _python_blocks(
         if governing:
             gov.governor_cycle(g_state, g_par, g_ref, g_up, g_down, meas, health, ref[k], g_rows[k])
         else:
-            g_rows[k, 0], g_rows[k, 1] = 1.0, tk
+            g_rows[k, gov.GR.scale], g_rows[k, gov.GR.t_ref] = 1.0, tk
         c0 = perf()
         step_ctl(state, meas[:N_MEAS], ref[k], health, u_cmd, diag)
         rows.cycle_time_us[k] = (perf() - c0) * 1e-3
@@ -509,13 +509,13 @@ def _python_blocks(
             u_prev[:] = u_cmd
         else:
             drive.write(u_cmd, tk, valve, bypass, hold)
-        u_in[4:7] = torque[0] if tk >= torque[1][0] else dist.torque_nm(tk)
+        u_in[INPUTS.slice("tau")] = torque[0] if tk >= torque[1][0] else dist.torque_nm(tk)
         rows.meas[k] = meas
         rows.diag[k] = diag
         rows.u[k] = valve
         rows.bypass[k] = bypass
         rows.health[k] = health
-        rows.tau_ext[k] = u_in[4:7]
+        rows.tau_ext[k] = u_in[INPUTS.slice("tau")]
         if supply.pressure_pa:  # a drop scheduled: as engine.compiled_loop
             plant.constants[C.ps] = supply.pressure_at(tk, ps0)
         plant.advance_in_place(x, u_in, steps, tk)

@@ -27,7 +27,7 @@ from numba.extending import intrinsic
 
 from controller.base import N_MEAS
 from controller.baselines import pd_cycle, pid_cycle
-from controller.governor import GP, governor_cycle
+from controller.governor import GP, GR, governor_cycle
 from controller.vsc import vsc_cycle
 from plant.layout import Layout, entries
 from plant.model import C, _leg_motion_into, rk4_advance
@@ -188,7 +188,7 @@ def run_cycles(  # type: ignore[no-untyped-def,unused-ignore]
         if governing:
             governor_cycle(g_state, g_par, g_ref, g_up, g_down, meas, health, ref[k], rgov[k])
         else:
-            rgov[k, 0], rgov[k, 1] = 1.0, tk
+            rgov[k, GR.scale], rgov[k, GR.t_ref] = 1.0, tk
         c0: int = monotonic_ns()  # type: ignore[call-arg]
         _controller_cycle(
             kind, cstate, meas[:N_MEAS], ref[k], health, model, mbase, mplat, gains, cscr, u_cmd,

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from engine.log_encoding import Channels, Template, encode_block, make_template, signature_of
 from engine.mcap_writer import ChunkedMcapWriter, message_record
 from engine.scene import SCENE_CHANNELS, Scene, SceneSpec
+from plant.layout import Layout
 from plant.types import F64, I64
 
 #: Channel topics and their fields: name -> (size or 0 for a scalar, unit, kind).
@@ -106,7 +107,13 @@ def json_schema(topic: str) -> dict[str, Any]:
 
 @dataclass
 class LogBlock:
-    """Rows of one block of control cycles, each array (n, ...) (see closed_loop)."""
+    """Rows of one block of control cycles, each array (n, ...) (see closed_loop).
+
+    The columns of x, ref, meas, diag, legs and governor follow the kernels'
+    own layouts (:data:`ROW_LAYOUTS`): slice them by field name,
+    ``rows.x[:, STATE.slice("pa")]``, never by number. u, bypass and health
+    are (n, 4) per leg, tau_ext (n, 3) per axis.
+    """
 
     t: F64
     x: F64
@@ -126,7 +133,28 @@ class LogBlock:
 
     def __post_init__(self) -> None:
         if self.governor is None:
-            self.governor = np.column_stack([np.ones(len(self.t)), self.t])
+            self.governor = ungoverned_rows(self.t)
+
+
+def ungoverned_rows(t: F64) -> F64:
+    """Governor rows (n, GOVERNOR_ROW.size) of an ungoverned run at times ``t`` (n,) s."""
+    from controller.governor import GOVERNOR_ROW, GR
+
+    g = np.empty((len(t), GOVERNOR_ROW.size))
+    g[:, GR.scale], g[:, GR.t_ref] = 1.0, t
+    return g
+
+
+def row_layouts() -> dict[str, Layout[Any]]:
+    """The layout of each :class:`LogBlock` array's columns, by attribute name:
+    the kernels' own (the arrays are the kernels' vectors, a row per cycle)."""
+    from controller.base import DIAG, REFERENCE
+    from controller.governor import GOVERNOR_ROW
+    from plant.sensors import MEASUREMENTS
+    from plant.state import LEGS, STATE
+
+    return {"x": STATE, "ref": REFERENCE, "meas": MEASUREMENTS, "diag": DIAG, "legs": LEGS,
+            "governor": GOVERNOR_ROW}  # fmt: skip
 
 
 class RunLogWriter:
@@ -355,10 +383,11 @@ def channels_of_rows(b: LogBlock) -> dict[str, dict[str, np.ndarray]]:
     """The channels a log of these rows reads back as (:func:`read_run`),
     without writing it: what a metrics-only run (a sweep) computes from."""
     from controller.base import MEAS, REF, D
-    from plant.state import S
+    from controller.governor import GR
+    from plant.state import LG, S
 
     t, x, r, d, m = b.t, b.x, b.ref, b.diag, b.meas
-    g = b.governor if b.governor is not None else np.column_stack([np.ones(len(t)), t])
+    g = b.governor if b.governor is not None else ungoverned_rows(t)
     status = d[:, D.status].astype(np.int64)
     out: dict[str, dict[str, np.ndarray]] = {
         "/platform/state": {"t": t, "q": x[:, S.q : S.q + 3], "omega": x[:, S.w : S.w + 3]},
@@ -367,8 +396,8 @@ def channels_of_rows(b: LogBlock) -> dict[str, dict[str, np.ndarray]]:
             "q_d": r[:, REF.q : REF.q + 3],
             "qdot_d": r[:, REF.qd : REF.qd + 3],
             "qddot_d": r[:, REF.qdd : REF.qdd + 3],
-            "time_scale": g[:, 0],
-            "t_ref": g[:, 1],
+            "time_scale": g[:, GR.scale],
+            "t_ref": g[:, GR.t_ref],
         },  # fmt: skip
         "/controller/sliding_surface": {
             "t": t,
@@ -393,7 +422,7 @@ def channels_of_rows(b: LogBlock) -> dict[str, dict[str, np.ndarray]]:
     }
     for i in range(4):
         out[f"/cylinder/{i + 1}"] = {
-            "t": t, "position": b.legs[:, i], "velocity": b.legs[:, 4 + i],
+            "t": t, "position": b.legs[:, LG.position + i], "velocity": b.legs[:, LG.velocity + i],
             "p_A": x[:, S.pa + i], "p_B": x[:, S.pb + i], "spool": x[:, S.y + i],
             "command": b.u[:, i], "bypass": b.bypass[:, i], "position_measured": m[:, MEAS.x + i],
             "p_A_measured": m[:, MEAS.pa + i], "p_B_measured": m[:, MEAS.pb + i],

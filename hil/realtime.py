@@ -49,7 +49,7 @@ from hil.link import CanDriveLink, StartupError
 from hil.plausibility import ParityCheck, PlausibilityLimits
 from plant.model import Plant
 from plant.sensors import N_MEASUREMENTS
-from plant.state import U
+from plant.state import LEGS, U
 
 
 @dataclass
@@ -254,14 +254,14 @@ class _Rows:
     cycle_us: np.ndarray
     slips: list[float]
     governor: np.ndarray
-    """(n, 2): the governor's time scale s and reference time (s) per cycle."""
+    """(n, 2): the governor's time scale s and reference time (s) per cycle (GOVERNOR_ROW)."""
 
     @classmethod
     def empty(cls, n: int) -> _Rows:
         return cls(
             n, np.zeros(n), np.zeros(n), np.full(n, np.nan), np.zeros(n, dtype=bool),
             np.zeros((n, N_MEASUREMENTS)), np.zeros((n, N_DIAG)), np.zeros((n, 4)), np.zeros(n),
-            [], np.zeros((n, 2)),
+            [], np.zeros((n, gov.GOVERNOR_ROW.size)),
         )  # fmt: skip
 
 
@@ -374,7 +374,7 @@ def _write_log(
     """The run's rows (the plant as the drive side recorded it) and its frames."""
     n = rows.n
     plant = Plant(scenario.plant)
-    legs = np.zeros((n, 8))
+    legs = np.zeros((n, LEGS.size))
     for k in range(n):
         plant.leg_motion_into(hx[k], legs[k])
     block = LogBlock(

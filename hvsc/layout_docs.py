@@ -14,20 +14,21 @@ def all_layouts() -> dict[str, Layout[Any]]:
     from controller.base import DIAG, REFERENCE
     from controller.baselines import PD_GAINS, PD_STATE, PID_GAINS, PID_STATE
     from controller.estimator import ESTIMATE
-    from controller.governor import GOVERNOR_PARAMS, GOVERNOR_STATE
+    from controller.governor import GOVERNOR_PARAMS, GOVERNOR_ROW, GOVERNOR_STATE
     from controller.nominal import MODEL
     from controller.structure import HOLD, RETURN
     from controller.vsc import GAINS, OBSERVER, STATE
     from engine.compiled_loop import EVENTS
     from plant.model import CONSTANTS
     from plant.sensors import MEASUREMENTS, SENSOR_PARAMS
-    from plant.state import INPUTS
+    from plant.state import INPUTS, LEGS
     from plant.state import STATE as PLANT_STATE
 
     return {
         "plant.model.CONSTANTS": CONSTANTS,
         "plant.state.STATE": PLANT_STATE,
         "plant.state.INPUTS": INPUTS,
+        "plant.state.LEGS": LEGS,
         "plant.sensors.SENSOR_PARAMS": SENSOR_PARAMS,
         "plant.sensors.MEASUREMENTS": MEASUREMENTS,
         "controller.base.REFERENCE": REFERENCE,
@@ -41,6 +42,7 @@ def all_layouts() -> dict[str, Layout[Any]]:
         "controller.vsc.OBSERVER": OBSERVER,
         "controller.governor.GOVERNOR_STATE": GOVERNOR_STATE,
         "controller.governor.GOVERNOR_PARAMS": GOVERNOR_PARAMS,
+        "controller.governor.GOVERNOR_ROW": GOVERNOR_ROW,
         "controller.baselines.PID_GAINS": PID_GAINS,
         "controller.baselines.PID_STATE": PID_STATE,
         "controller.baselines.PD_GAINS": PD_GAINS,
@@ -64,7 +66,13 @@ state vector holds it.
 
 def document() -> str:
     """The Markdown page."""
-    parts = [HEADER]
+    from engine.mcap_log import row_layouts
+
+    named = {id(lay): name for name, lay in all_layouts().items()}
+    rows = ", ".join(f"{a} (`{named[id(lay)]}`)" for a, lay in row_layouts().items())
+    parts = [HEADER.rstrip("\n") + " A run's log rows (`engine.mcap_log.LogBlock`) are these\n"
+             f"vectors, a row per cycle: {rows}. Python slices them by field name,\n"
+             '`rows.x[:, STATE.slice("pa", "pb")]`, never by number.\n\n']  # fmt: skip
     for name, layout in all_layouts().items():
         parts.append(f"## `{name}` ({layout.size} entries)\n\n{layout.doc}\n\n")
         parts.append(layout.table() + "\n\n")

@@ -15,7 +15,8 @@ with its size, unit and meaning::
 
 A kernel reads ``gains[G.period]`` or ``gains[G.lambda_ + k]``; a packer
 writes ``GAINS.pack(lambda_=..., period=...)`` (every field by name, or an
-error naming it). Appending or inserting a field moves every later offset
+error naming it); Python code slices a vector or a log's rows by name,
+``rows.x[:, STATE.slice("pa")]``. Appending or inserting a field moves every later offset
 with it, so no index is written by hand and none twice.
 
 Why a NamedTuple: numba freezes a module-level tuple as a compile-time
@@ -96,11 +97,27 @@ class Layout(Generic[T]):
         self.offsets = tuple(offsets[:-1])
         self.size = offsets[-1]
         self.at: T = cast(T, declared(*self.offsets))
+        self._slices = {
+            n: slice(o, o + z) for n, o, z in zip(names, self.offsets, self.sizes, strict=True)
+        }
 
-    def slice(self, name: str) -> slice:
-        """The entries of field ``name``."""
+    def slice(self, name: str, last: str | None = None) -> slice:
+        """The entries of field ``name``, or of the fields ``name`` .. ``last``
+        (in array order, both included): ``x[..., STATE.slice("pa", "pb")]``
+        is every chamber pressure of a state (or of each row of states).
+
+        Raises
+        ------
+        KeyError
+            An unknown field (named in the message), or ``last`` before ``name``.
+        """
+        if last is None and name in self._slices:
+            return self._slices[name]
         i = self._index(name)
-        return slice(self.offsets[i], self.offsets[i] + self.sizes[i])
+        j = i if last is None else self._index(last)
+        if j < i:
+            raise KeyError(f"{self.title}: field {last!r} comes before {name!r}")
+        return slice(self.offsets[i], self.offsets[j] + self.sizes[j])
 
     def _index(self, name: str) -> int:
         try:

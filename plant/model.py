@@ -67,7 +67,7 @@ from plant.layout import Layout, entries
 from plant.params import PlantConfig
 from plant.rigid_body import GRAVITY_M_PER_S2, gravity_torque_at_into
 from plant.sensors import MEAS, N_MEASUREMENTS, N_NOISE, measure_into, pack_sensor_params
-from plant.state import INPUTS, STATE, S, U
+from plant.state import INPUTS, LEGS, LG, STATE, S, U
 from plant.types import F64
 
 Scratch = tuple[F64, F64, F64, F64, F64, F64, F64, F64, F64, F64]
@@ -392,8 +392,8 @@ def _leg_motion_into(x: F64, base: F64, plat: F64, home: F64, scratch: Scratch, 
     rotation_into(x[S.q], x[S.q + 1], x[S.q + 2], r)
     ik_into(base, plat, r, b, ln, un, jac)
     for i in range(4):
-        out[i] = ln[i] - home[i]
-        out[4 + i] = jac[i, 0] * x[S.w] + jac[i, 1] * x[S.w + 1] + jac[i, 2] * x[S.w + 2]
+        out[LG.position + i] = ln[i] - home[i]
+        out[LG.velocity + i] = jac[i, 0] * x[S.w] + jac[i, 1] * x[S.w + 1] + jac[i, 2] * x[S.w + 2]
 
 
 def chamber_pressures(x: F64, vapour_pressure_pa: float) -> F64:
@@ -590,15 +590,15 @@ class Plant:
         return u
 
     def outputs(self, x: F64) -> PlantOutputs:
-        legs = np.empty(8)
+        legs = np.empty(LEGS.size)
         self.leg_motion_into(x, legs)
         c = self.config.cylinder
         p = chamber_pressures(x, c.vapour_pressure_pa)
         return PlantOutputs(
             q=x[S.q : S.q + 3].copy(),
             omega=x[S.w : S.w + 3].copy(),
-            piston_position=legs[0:4],
-            piston_velocity=legs[4:8],
+            piston_position=legs[LEGS.slice("position")],
+            piston_velocity=legs[LEGS.slice("velocity")],
             p_a=p[0:4],
             p_b=p[4:8],
             spool=x[S.y : S.y + 4].copy(),
@@ -615,7 +615,8 @@ class Plant:
         )  # fmt: skip
 
     def leg_motion_into(self, x: F64, out: F64) -> None:
-        """True piston positions (4, m) and velocities (4, m/s) into ``out`` (8,)."""
+        """True piston positions (4, m) and velocities (4, m/s) into ``out``
+        (LEGS.size,), layout plant.state.LEGS."""
         _leg_motion_into(x, self._base, self._plat, self._home_lengths, self._scratch, out)
 
     def sensor_rng(self, seed: int | None = None) -> np.random.Generator:

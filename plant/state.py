@@ -1,7 +1,10 @@
-"""Layouts of the plant's state and input vectors (plant.model, plant.sensors).
+"""Layouts of the plant's state and input vectors and of its leg-motion
+output (plant.model, plant.sensors).
 
 Apart from plant.model so that the sensor kernel, which plant.model
-imports, reads the same state layout.
+imports, reads the same state layout. A run's log rows (engine.mcap_log.LogBlock)
+hold these vectors as they are: ``rows.x[:, STATE.slice("pa")]`` is the
+p_A states of every row.
 """
 
 from __future__ import annotations
@@ -42,3 +45,14 @@ class InputFields(NamedTuple):
 
 INPUTS = Layout(InputFields)
 U = INPUTS.at
+
+
+class LegMotionFields(NamedTuple):
+    """The true leg motion plant.model's leg-motion kernel writes (the log's legs rows)."""
+
+    position: int = entries(4, "m", "piston positions x_i = l_i - l_i(home)")
+    velocity: int = entries(4, "m/s", "piston velocities xdot_i = J_i . omega")
+
+
+LEGS = Layout(LegMotionFields)
+LG = LEGS.at
