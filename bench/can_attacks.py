@@ -45,7 +45,7 @@ import numpy as np  # noqa: E402
 from controller.base import D  # noqa: E402
 from engine.scenario import Scenario, load_scenario  # noqa: E402
 from hil import protocol as p  # noqa: E402
-from plant.state import S  # noqa: E402
+from plant.state import STATE, S  # noqa: E402
 
 T_ATTACK = 1.0
 RATE_HZ = 500.0
@@ -87,7 +87,7 @@ def measure(path: Path) -> dict[str, Any]:
     floated = sc.fault.leg - 1 if sc.fault.leg > 0 and sc.fault.valve == "float" else -1
     driven = [c for c in range(8) if c % 4 != floated]
     ws = sc.plant.workspace
-    qdeg = np.degrees(rows.x[:, :3])
+    qdeg = np.degrees(rows.x[:, STATE.slice("q")])
     beyond = max(
         max(qdeg[:, i].max() - ws.bounds_deg(a)[1], ws.bounds_deg(a)[0] - qdeg[:, i].min())
         for i, a in enumerate(("psi", "theta", "phi"))
@@ -96,7 +96,7 @@ def measure(path: Path) -> dict[str, Any]:
         "beyond_workspace": float(beyond),
         "detected_after": min(noticed) - T_ATTACK if noticed else -1.0,
         "reaction": f"{MODE_NAMES.get(int(rows.diag[-1, D.mode]), '?')}, drives {states}",
-        "max_angle": float(np.degrees(np.abs(rows.x[:, :3])).max()),
+        "max_angle": float(np.degrees(np.abs(rows.x[:, STATE.slice("q")])).max()),
         "chamber_min": float(chambers.min() / 1e6),
         "chamber_min_driven": float(chambers[:, driven].min() / 1e6),
         "chamber_max": float(chambers.max() / 1e6),

@@ -27,9 +27,11 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from controller.base import REFERENCE  # noqa: E402
 from engine.hil_params import HilParams  # noqa: E402
 from engine.scenario import load_scenario  # noqa: E402
 from hil.run import configured_load, run_lockstep, with_rate  # noqa: E402
+from plant.state import STATE  # noqa: E402
 
 DATA_BITRATE = 5e6
 
@@ -41,7 +43,7 @@ def lockstep(sc, hil: HilParams, name: str) -> None:  # type: ignore[no-untyped-
     r = run_lockstep(sc, hil, show_progress=False)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     s = r.summary()
-    e = r.run.rows.x[:, :3] - r.run.rows.ref[:, :3]
+    e = r.run.rows.x[:, STATE.slice("q")] - r.run.rows.ref[:, REFERENCE.slice("q")]
     rms = np.degrees(np.sqrt(np.mean(e**2, axis=0)))
     for axis, v in zip(("psi", "theta", "phi"), rms, strict=True):
         print(f"{name}_rms_error_{axis}: {v:.5f} deg")

@@ -28,12 +28,13 @@ import dataclasses  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from controller.base import D  # noqa: E402
+from controller.base import REFERENCE, D  # noqa: E402
+from controller.governor import GOVERNOR_ROW  # noqa: E402
 from engine.closed_loop import reference_samples, run_closed_loop  # noqa: E402
 from engine.envelope import leg_demands  # noqa: E402
 from engine.mcap_log import LogBlock  # noqa: E402
 from engine.scenario import load_scenario  # noqa: E402
-from plant.state import S  # noqa: E402
+from plant.state import STATE, S  # noqa: E402
 
 OFF_START_DEG = (1.5, -1.0, 2.0)
 
@@ -68,14 +69,15 @@ def main() -> None:
         r = run_closed_loop(run, show_progress=False)
         valve = np.abs(r.rows.diag[:, D.u : D.u + 4]) >= 1.0
         print(f"{name}_valve_at_limit: {100.0 * valve.any(axis=1).mean():.2f} % of cycles")
-        e = np.degrees(np.abs(r.rows.x[:, :3] - r.rows.ref[:, :3]))
+        e = np.degrees(np.abs(r.rows.x[:, STATE.slice("q")] - r.rows.ref[:, REFERENCE.slice("q")]))
         print(f"{name}_max_error: {e.max():.3f} deg")
         rms = 100 * np.sqrt(np.mean(e**2, axis=0)) / np.asarray(sc.reference.amplitude_deg)
         print(f"{name}_rms_error: {rms[0]:.3f}/{rms[1]:.3f}/{rms[2]:.3f} % of amplitude")
-        s = r.rows.governor[:, 0]
+        s = r.rows.governor[:, GOVERNOR_ROW.at.scale]
         print(f"{name}_min_time_scale: {s.min():.3f}")
         print(f"{name}_time_governed: {np.count_nonzero(s < 1.0) * run.period_s:.2f} s")
-        print(f"{name}_reference_lag_at_end: {t[-1] - r.rows.governor[-1, 1]:.2f} s")
+        lag = t[-1] - r.rows.governor[-1, GOVERNOR_ROW.at.t_ref]
+        print(f"{name}_reference_lag_at_end: {lag:.2f} s")
         lowest = chamber_figures(name, r.rows, vapour)
     on = run_closed_loop(sc, show_progress=False).rows
     off_sc = dataclasses.replace(sc, governor=dataclasses.replace(sc.governor, enabled=False))

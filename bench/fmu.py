@@ -36,6 +36,8 @@ from hvsc.fmu.export import export_plant_fmu  # noqa: E402
 from hvsc.fmu.platform_plant import INPUTS, OUTPUTS  # noqa: E402
 from plant.model import Plant  # noqa: E402
 from plant.params import PlantConfig  # noqa: E402
+from plant.state import INPUTS as PLANT_INPUTS  # noqa: E402
+from plant.state import LEGS, STATE  # noqa: E402
 
 
 def _load(path: str, name: str):  # type: ignore[no-untyped-def]
@@ -57,7 +59,7 @@ def plant_fmu(tmp: Path) -> None:
     plant = Plant()
     x0 = plant.equilibrium()
     u = bench_plant.command_pattern(2.0)
-    u[:, :4] += plant.holding_command(x0)[:4]
+    u[:, PLANT_INPUTS.slice("valve")] += plant.holding_command(x0)[PLANT_INPUTS.slice("valve")]
     plant.simulate(x0, u[:5], 1e-3)
     t0 = time.perf_counter()
     _, xs = plant.simulate(x0, u, 1e-3)
@@ -78,20 +80,20 @@ def plant_fmu(tmp: Path) -> None:
     outs = np.empty((len(u), len(OUTPUTS)))
     t0 = time.perf_counter()
     for k in range(len(u)):
-        fmu.setReal(in_vrs, list(u[k, :7]))
+        fmu.setReal(in_vrs, list(u[k, PLANT_INPUTS.slice("valve", "tau")]))
         fmu.doStep(currentCommunicationPoint=k * 1e-3, communicationStepSize=1e-3)
         outs[k] = fmu.getReal(out_vrs)
     via_fmu = (time.perf_counter() - t0) / len(u)
     fmu.terminate()
     fmu.freeInstance()
     ref = xs[1:]
-    legs = np.empty((len(ref), 8))
+    legs = np.empty((len(ref), LEGS.size))
     for k in range(len(ref)):
         plant.leg_motion_into(ref[k], legs[k])
-    d_angle = np.degrees(np.abs(outs[:, 0:3] - ref[:, 0:3]).max())
-    d_rate = np.abs(outs[:, 3:6] - ref[:, 3:6]).max()
-    d_pos = np.abs(outs[:, 6:10] - legs[:, 0:4]).max()
-    d_p = np.abs(outs[:, 10:18] - ref[:, 14:22]).max() / 1e6
+    d_angle = np.degrees(np.abs(outs[:, 0:3] - ref[:, STATE.slice("q")]).max())
+    d_rate = np.abs(outs[:, 3:6] - ref[:, STATE.slice("w")]).max()
+    d_pos = np.abs(outs[:, 6:10] - legs[:, LEGS.slice("position")]).max()
+    d_p = np.abs(outs[:, 10:18] - ref[:, STATE.slice("pa", "pb")]).max() / 1e6
     print(f"plant_fmu_max_diff_angle: {d_angle:.3g} deg")
     print(f"plant_fmu_max_diff_rate: {d_rate:.3g} rad/s")
     print(f"plant_fmu_max_diff_position: {d_pos:.3g} m")
@@ -112,7 +114,9 @@ def controller_fmus(tmp: Path) -> None:
         s = dataclasses.replace(sc, controller=kind)
         fmu_run = run_closed_loop(s, make_controller(s, f"fmu:{paths[kind]}"), show_progress=False)
         native = run_closed_loop(s, show_progress=False, x0=fmu_run.rows.x[0], compiled=False)
-        diff = np.degrees(np.abs(fmu_run.rows.x[:, :3] - native.rows.x[:, :3]).max())
+        diff = np.degrees(
+            np.abs(fmu_run.rows.x[:, STATE.slice("q")] - native.rows.x[:, STATE.slice("q")]).max()
+        )
         print(f"native_{kind}_cycle_median: {np.median(native.cycle_time_us):.1f} us")
         print(f"{label}_fmu_cycle_median: {np.median(fmu_run.cycle_time_us):.1f} us")
         print(f"{label}_fmu_max_diff_angle_vs_native: {diff:.3g} deg")

@@ -28,12 +28,14 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from controller.base import REFERENCE  # noqa: E402
 from engine.closed_loop import run_closed_loop  # noqa: E402
 from engine.hil_params import HilParams  # noqa: E402
 from engine.log_process import BackgroundRunLog  # noqa: E402
 from engine.scenario import load_scenario  # noqa: E402
 from hil.realtime import run_realtime, sleep_until  # noqa: E402
 from hil.run import run_lockstep, with_rate  # noqa: E402
+from plant.state import STATE  # noqa: E402
 
 
 def timer_baseline(period: float, seconds: float) -> np.ndarray:
@@ -68,7 +70,7 @@ def main() -> None:
             res = run_lockstep(sc, HilParams(), log=log, show_progress=False)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     s = res.summary()
-    e = res.run.rows.x[:, :3] - res.run.rows.ref[:, :3]
+    e = res.run.rows.x[:, STATE.slice("q")] - res.run.rows.ref[:, REFERENCE.slice("q")]
     rms = np.degrees(np.sqrt(np.mean(e**2, axis=0)))
     print(f"lockstep_rms_error_psi: {rms[0]:.5f} deg")
     print(f"lockstep_bus_load: {s['bus_load_measured_pct']:.1f} %")

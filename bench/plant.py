@@ -31,6 +31,7 @@ from scipy.integrate import solve_ivp  # noqa: E402
 
 from plant.model import N_INPUTS, N_STATES, Plant  # noqa: E402
 from plant.numpy_reference import derivatives, reference_params  # noqa: E402
+from plant.state import INPUTS, STATE  # noqa: E402
 
 HOLD_S = 1e-3
 
@@ -111,9 +112,9 @@ def run_python_control(params, x0, u):  # type: ignore[no-untyped-def]
 def max_difference(a: np.ndarray, b: np.ndarray) -> tuple[float, float, float]:
     d = np.abs(a - b)
     return (
-        float(np.degrees(d[:, 0:3].max())),
-        float(d[:, 14:22].max() / 1e6),
-        float(d[:, 6:10].max() * 100),
+        float(np.degrees(d[:, STATE.slice("q")].max())),
+        float(d[:, STATE.slice("pa", "pb")].max() / 1e6),
+        float(d[:, STATE.slice("y")].max() * 100),
     )
 
 
@@ -126,7 +127,7 @@ def main() -> None:
     plant = Plant()
     x0 = plant.equilibrium()
     u = command_pattern(args.duration)
-    u[:, :4] += plant.holding_command(x0)[:4]
+    u[:, INPUTS.slice("valve")] += plant.holding_command(x0)[INPUTS.slice("valve")]
     params = reference_params(plant.config)
 
     t_ours, xs_ours = run_ours(plant, x0, u, args.repeats)
@@ -141,7 +142,7 @@ def main() -> None:
         print(f"max_diff_angle_vs_{label}: {dq:.3g} deg")
         print(f"max_diff_pressure_vs_{label}: {dp:.3g} MPa")
         print(f"max_diff_spool_vs_{label}: {dy:.3g} %")
-    print(f"angle_excursion: {np.degrees(np.abs(xs_ours[:, :3]).max()):.3f} deg")
+    print(f"angle_excursion: {np.degrees(np.abs(xs_ours[:, STATE.slice('q')]).max()):.3f} deg")
     print(f"step: {plant.step_s:g} s")
     print(f"real_time_factor_solve_ivp: {rtf_ivp:.3g} x")
     print(f"real_time_factor_python_control: {rtf_ctl:.3g} x")

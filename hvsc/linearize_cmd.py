@@ -29,6 +29,7 @@ from plant.linearize import (
 )
 from plant.model import Plant
 from plant.params import load_plant_config
+from plant.state import STATE
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -106,9 +107,9 @@ def run(args: argparse.Namespace) -> int:
             "platform_frequency_hz": cf.platform_frequency_hz.tolist(),
         },
         "operating_point": {
-            "p_A_pa": x0[14:18].tolist(),
-            "p_B_pa": x0[18:22].tolist(),
-            "spool": x0[6:10].tolist(),
+            "p_A_pa": x0[STATE.slice("pa")].tolist(),
+            "p_B_pa": x0[STATE.slice("pb")].tolist(),
+            "spool": x0[STATE.slice("y")].tolist(),
         },
         "state_names": list(sys.state_labels),
         "A": sys.A.tolist(),

@@ -7,19 +7,21 @@ import dataclasses
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from controller.base import N_DIAG, D
+from controller.base import N_DIAG, REFERENCE, D
 from controller.nominal import NominalModel
 from controller.vsc import CS, VariableStructureController, VscGains
 from engine.closed_loop import run_closed_loop
 from engine.scenario import DisturbanceConfig, load_scenario
 from plant.kinematics import leg_lengths, rate_map
+from plant.sensors import MEASUREMENTS
+from plant.state import STATE
 
 from .test_vsc import rigid_body_rates
 
 
 def _worst_rms(sc):
     r = run_closed_loop(sc, show_progress=False)
-    e = r.rows.x[1000:, :3] - r.rows.ref[1000:, :3]
+    e = r.rows.x[1000:, STATE.slice("q")] - r.rows.ref[1000:, REFERENCE.slice("q")]
     return float(np.sqrt(np.mean(e**2, axis=0)).max())
 
 
@@ -59,9 +61,9 @@ def test_observer_estimates_an_external_torque():
     f_prev = np.zeros(4)
     for _ in range(600):
         meas = np.zeros(12)
-        meas[0:4] = leg_lengths(cfg.geometry, q) - home
-        meas[8:12] = 8e6
-        meas[4:8] = (f_prev + 8e6 * cyl.area_b_m2) / cyl.area_a_m2
+        meas[MEASUREMENTS.slice("x")] = leg_lengths(cfg.geometry, q) - home
+        meas[MEASUREMENTS.slice("pb")] = 8e6
+        meas[MEASUREMENTS.slice("pa")] = (f_prev + 8e6 * cyl.area_b_m2) / cyl.area_a_m2
         ctl.step(state, meas, np.zeros(9), np.ones(4), u, diag)
         f_prev = diag[D.fd : D.fd + 4].copy()
         torque = np.linalg.solve(rate_map(q).T, diag[D.tau : D.tau + 3]) + tau_ext

@@ -9,11 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.governor import _forward_max, leg_velocities, reference_at
+from controller.base import REFERENCE
+from controller.governor import GOVERNOR_ROW, _forward_max, leg_velocities, reference_at
 from controller.reference import build_reference
 from engine.closed_loop import run_closed_loop
 from engine.metrics import compute_metrics
 from engine.scenario import load_scenario
+from plant.state import LEGS, STATE
 
 
 def _fast(sc, enabled=True, duration_s=10.0):
@@ -64,7 +66,7 @@ def _flow_ratio(sc, rows, v):
     """Flow a leg velocity v (N, 4) needs over what the fully open valve passes
     into its driven chamber at the logged (true) pressure."""
     cyl = sc.plant.cylinder
-    pa, pb = rows.x[:, 14:18], rows.x[:, 18:22]
+    pa, pb = rows.x[:, STATE.slice("pa")], rows.x[:, STATE.slice("pb")]
     need = np.where(v >= 0, cyl.area_a_m2 * v, -cyl.area_b_m2 * v)
     drop = np.maximum(cyl.supply_pressure_pa - np.where(v >= 0, pa, pb), 0.0)
     return need / np.maximum(cyl.valve_coefficient * np.sqrt(drop), 1e-12)
@@ -73,12 +75,13 @@ def _flow_ratio(sc, rows, v):
 def test_3_hz_governed_no_chamber_below_half_a_megapascal(runs_3hz):
     sc, _ = load_scenario(None)
     free, gov = runs_3hz[False].rows, runs_3hz[True].rows
-    assert free.x[:, 14:22].min() < 0.5e6  # without it: cavitation (the issue's case)
-    assert gov.x[:, 14:22].min() >= 0.5e6
+    chambers = STATE.slice("pa", "pb")
+    assert free.x[:, chambers].min() < 0.5e6  # without it: cavitation (the issue's case)
+    assert gov.x[:, chambers].min() >= 0.5e6
     # Physics: each leg's true velocity needs at most what its open valve
     # passes at the chamber pressure of the moment (ungoverned it needs more).
-    assert _flow_ratio(sc, free, free.legs[:, 4:]).max() > 1.0
-    assert _flow_ratio(sc, gov, gov.legs[:, 4:]).max() <= 1.0
+    assert _flow_ratio(sc, free, free.legs[:, LEGS.slice("velocity")]).max() > 1.0
+    assert _flow_ratio(sc, gov, gov.legs[:, LEGS.slice("velocity")]).max() <= 1.0
     # ... and never more than the no-load flow / area at the supply.
     cyl = sc.plant.cylinder
     no_load = cyl.valve_coefficient * math.sqrt(cyl.supply_pressure_pa - cyl.tank_pressure_pa)
@@ -91,19 +94,19 @@ def test_governed_reference_is_the_original_on_a_slowed_clock(runs_3hz):
     # t_ref advances at s (trapezoid); s, sdot bounded; no step in the pose.
     sc, _ = load_scenario(None)
     rows = runs_3hz[True].rows
-    s, t_ref = rows.governor[:, 0], rows.governor[:, 1]
+    s, t_ref = rows.governor[:, GOVERNOR_ROW.at.scale], rows.governor[:, GOVERNOR_ROW.at.t_ref]
     fast = _fast(sc)
     q, qd, _ = build_reference(fast.reference, sc.plant.workspace, Path(".")).evaluate(t_ref)
-    np.testing.assert_allclose(rows.ref[:, 0:3], q, atol=1e-10)
-    np.testing.assert_allclose(rows.ref[:, 3:6], s[:, None] * qd, atol=1e-7)
+    np.testing.assert_allclose(rows.ref[:, REFERENCE.slice("q")], q, atol=1e-10)
+    np.testing.assert_allclose(rows.ref[:, REFERENCE.slice("qd")], s[:, None] * qd, atol=1e-7)
     h, g = sc.period_s, sc.governor
     np.testing.assert_allclose(np.diff(t_ref), 0.5 * h * (s[1:] + s[:-1]), atol=1e-12)
     assert s.min() >= g.min_scale and s.max() == 1.0 and s.min() < 0.9
     sdot = np.diff(s) / h
     assert np.abs(sdot).max() <= g.max_rate_per_s * (1 + 1e-6) + 1e-9
     assert np.abs(np.diff(sdot)).max() / h <= g.max_accel_per_s2 * (1 + 1e-6) + 1e-6
-    step = np.abs(np.diff(rows.ref[:, 0:3], axis=0)).max()
-    assert step <= 1.01 * np.abs(rows.ref[:, 3:6]).max() * h
+    step = np.abs(np.diff(rows.ref[:, REFERENCE.slice("q")], axis=0)).max()
+    assert step <= 1.01 * np.abs(rows.ref[:, REFERENCE.slice("qd")]).max() * h
 
 
 def test_default_run_is_the_same_to_the_bit_with_and_without_it():
@@ -112,7 +115,7 @@ def test_default_run_is_the_same_to_the_bit_with_and_without_it():
     a, b = run_closed_loop(sc, show_progress=False), run_closed_loop(off, show_progress=False)
     for name in ("x", "ref", "u", "diag"):
         assert np.array_equal(getattr(a.rows, name), getattr(b.rows, name)), name
-    assert np.all(a.rows.governor[:, 0] == 1.0)
+    assert np.all(a.rows.governor[:, GOVERNOR_ROW.at.scale] == 1.0)
 
 
 def test_python_loop_governs_as_the_compiled_one():
@@ -120,7 +123,7 @@ def test_python_loop_governs_as_the_compiled_one():
     fast = _fast(sc, duration_s=1.6)  # governed from about 1.1 s
     a = run_closed_loop(fast, show_progress=False)
     b = run_closed_loop(fast, show_progress=False, compiled=False)
-    assert a.rows.governor[:, 0].min() < 1.0
+    assert a.rows.governor[:, GOVERNOR_ROW.at.scale].min() < 1.0
     for name in ("x", "ref", "governor"):
         assert np.array_equal(getattr(a.rows, name), getattr(b.rows, name)), name
 
@@ -138,16 +141,19 @@ def test_metrics_and_report_say_what_the_governor_did(runs_3hz, tmp_path):
         w.write_block(rows)
     metrics = compute_metrics(read_run(path))
     m = metrics["governor"]
-    s = rows.governor[:, 0]
+    s = rows.governor[:, GOVERNOR_ROW.at.scale]
     assert m["min_scale"] == s.min()
     assert m["time_governed_s"] == pytest.approx(np.count_nonzero(s < 1) * sc.period_s)
-    assert m["reference_lag_s"] == pytest.approx(rows.t[-1] - rows.governor[-1, 1])
+    assert m["reference_lag_s"] == pytest.approx(
+        rows.t[-1] - rows.governor[-1, GOVERNOR_ROW.at.t_ref]
+    )
     assert m["tracking_measured_against"] == "governed reference"
     from hvsc.report import sections
 
     table = dict(sections(metrics))["Reference governor"]
     assert ["tracking error measured against", "governed reference"] in table
-    e = np.degrees(rows.x[:, 0] - rows.ref[:, 0])  # the log's q_d is the governed one
+    roll = STATE.at.q  # the log's q_d is the governed one
+    e = np.degrees(rows.x[:, roll] - rows.ref[:, REFERENCE.at.q])
     assert compute_metrics(read_run(path))["psi"]["rms_error_deg"] == pytest.approx(
         np.sqrt(np.mean(e**2)), rel=1e-12
     )

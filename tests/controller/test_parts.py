@@ -15,6 +15,7 @@ from controller.nominal import NominalModel
 from plant.hydraulics import valve_flows
 from plant.kinematics import jacobian_rates, leg_lengths, make_scratch
 from plant.params import PlantConfig
+from plant.sensors import MEASUREMENTS
 
 CFG = PlantConfig()
 
@@ -183,7 +184,7 @@ def test_feed_forward_velocity_blends_reference_and_estimate(controller, share):
         ctl = TaskPdController(model, dataclasses.replace(PdGains(), force_loop=loop), 1e-3)
     state = ctl.initial_state(np.zeros(3))
     meas = np.zeros(12)
-    meas[4:8], meas[8:12] = 9e6, 11e6
+    meas[MEASUREMENTS.slice("pa")], meas[MEASUREMENTS.slice("pb")] = 9e6, 11e6
     qdot_d = np.array([0.05, -0.03, 0.08])
     ref = np.concatenate([np.zeros(3), qdot_d, np.zeros(3)])
     u, diag = np.zeros(4), np.zeros(N_DIAG)

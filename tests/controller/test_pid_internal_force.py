@@ -14,6 +14,7 @@ from engine.closed_loop import make_controller, run_closed_loop
 from engine.scenario import load_scenario
 from plant.kinematics import ik_into, matmul43_33_into, rate_map_into, rotation_into
 from plant.model import Plant
+from plant.state import STATE
 
 
 def internal_force_n(plant: Plant, area_a: float, area_b: float, x: np.ndarray) -> float:
@@ -30,7 +31,7 @@ def internal_force_n(plant: Plant, area_a: float, area_b: float, x: np.ndarray) 
     rate_map_into(x[1], x[2], e)
     matmul43_33_into(jac, e, je)
     null_vector_into(je, n)
-    return float(n @ (x[14:18] * area_a - x[18:22] * area_b))
+    return float(n @ (x[STATE.slice("pa")] * area_a - x[STATE.slice("pb")] * area_b))
 
 
 def test_internal_force_loop_holds_the_preload_the_position_loops_cannot_see():

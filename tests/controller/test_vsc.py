@@ -11,6 +11,7 @@ from controller.vsc import VariableStructureController, VscGains
 from plant.kinematics import leg_lengths, rate_map, rotation_matrix
 from plant.params import PlantConfig
 from plant.rigid_body import gravity_torque
+from plant.sensors import MEASUREMENTS
 
 
 def rigid_body_rates(cfg: PlantConfig, q, omega, torque):
@@ -41,10 +42,10 @@ def test_sliding_variable_decays_on_the_nominal_model():
     s_hist = []
     for _ in range(400):
         meas = np.zeros(12)
-        meas[0:4] = leg_lengths(cfg.geometry, q) - home
+        meas[MEASUREMENTS.slice("x")] = leg_lengths(cfg.geometry, q) - home
         # chamber pressures that make the measured force equal the last demand
-        meas[8:12] = 8e6
-        meas[4:8] = (f_prev + 8e6 * cyl.area_b_m2) / cyl.area_a_m2
+        meas[MEASUREMENTS.slice("pb")] = 8e6
+        meas[MEASUREMENTS.slice("pa")] = (f_prev + 8e6 * cyl.area_b_m2) / cyl.area_a_m2
         ctl.step(state, meas, ref, health, u, diag)
         f_prev = diag[D.fd : D.fd + 4].copy()
         tau_gen = diag[D.tau : D.tau + 3]

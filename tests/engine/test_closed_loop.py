@@ -11,16 +11,18 @@ from controller.base import (
     MODE_LOCKED,
     MODE_TENSION,
     MODE_THREE_LEGS,
+    REFERENCE,
     D,
 )
 from engine.closed_loop import make_controller, run_closed_loop
 from engine.scenario import DisturbanceConfig, FaultConfig
+from plant.state import LEGS, STATE
 
 from .conftest import shortened, with_fault
 
 
 def errors(result):
-    return result.rows.x[:, :3] - result.rows.ref[:, :3]
+    return result.rows.x[:, STATE.slice("q")] - result.rows.ref[:, REFERENCE.slice("q")]
 
 
 def quiet(sc, duration):
@@ -31,7 +33,7 @@ def test_short_vsc_run_tracks_within_one_percent(default_scenario):
     r = run_closed_loop(quiet(default_scenario, 3.0), show_progress=False)
     rms = np.degrees(np.sqrt(np.mean(errors(r) ** 2, axis=0)))
     assert np.all(rms < 0.01 * np.array([2.5, 2.5, 4.0]))
-    assert r.rows.x[:, 14:22].min() > 0.5e6
+    assert r.rows.x[:, STATE.slice("pa", "pb")].min() > 0.5e6
 
 
 def test_vsc_beats_pid_by_two_on_every_axis(default_scenario):
@@ -103,7 +105,7 @@ def test_a_floating_leg_4_is_warned_about_and_yaw_held_by_tension(default_scenar
     e = np.degrees(errors(r)[2500:])
     rms = np.sqrt(np.mean(e**2, axis=0))
     assert rms[0] < 0.01 * 2.5 and rms[1] < 0.01 * 2.5, rms
-    assert np.degrees(np.abs(r.rows.x[:, 2]).max()) < 5.0
+    assert np.degrees(np.abs(r.rows.x[:, STATE.at.q + 2]).max()) < 5.0
     healthy = [14, 15, 16, 18, 19, 20]
     assert r.rows.x[:, healthy].min() > 0.5e6
 
@@ -118,7 +120,8 @@ def test_leg_4_blocks_by_default_and_the_others_go_on_tracking_roll_and_pitch(de
     assert rms[0] < 0.05 * 2.5 and rms[1] < 0.05 * 2.5, rms  # roll and pitch still tracked
     # The locked leg only creeps (leakage of its centred valve, the oil column's
     # give under the changing load) and is not fought: its chambers stay in range.
-    creep = abs(r.rows.legs[-1, 3] - r.rows.legs[2000, 3]) / (r.rows.t[-1] - r.rows.t[2000])
+    leg4 = r.rows.legs[:, LEGS.at.position + 3]
+    creep = abs(leg4[-1] - leg4[2000]) / (r.rows.t[-1] - r.rows.t[2000])
     assert creep < 3e-3
     locked = r.rows.x[1500:, [17, 21]]
     assert locked.min() > 0.5e6 and locked.max() < sc.plant.cylinder.relief_pressure_pa
@@ -160,8 +163,10 @@ def test_a_start_off_the_reference_is_bumpless(default_scenario):
     # 10 cycles at vapour pressure, 38 saturated, the preload at -85 kN).
     sc = dataclasses.replace(quiet(default_scenario, 2.0), initial_pose_deg=(1.5, -1.0, 2.0))
     r = run_closed_loop(sc, show_progress=False)
-    np.testing.assert_allclose(np.degrees(r.rows.x[0, :3]), [1.5, -1.0, 2.0], atol=1e-12)
-    assert r.rows.x[:, 14:22].min() > 0.5e6
+    np.testing.assert_allclose(
+        np.degrees(r.rows.x[0, STATE.slice("q")]), [1.5, -1.0, 2.0], atol=1e-12
+    )
+    assert r.rows.x[:, STATE.slice("pa", "pb")].min() > 0.5e6
     assert not np.any(r.rows.diag[:, D.status] == 1)  # no allocation saturation
     # Joined: after the return (|c| / 0.05 rad/s = 0.7 s) it tracks as usual.
     rms = np.degrees(np.sqrt(np.mean(errors(r)[1000:] ** 2, axis=0)))

@@ -7,9 +7,12 @@ import dataclasses
 import numpy as np
 import pytest
 
+from controller.base import REFERENCE
 from engine.closed_loop import run_closed_loop
 from engine.scenario import DisturbanceConfig, Scenario, load_scenario
 from plant.config import ConfigError, build
+from plant.sensors import MEASUREMENTS
+from plant.state import LEGS, STATE
 
 from .conftest import shortened
 
@@ -26,9 +29,10 @@ def test_controller_reads_the_sample_of_latency_ago(default_scenario, compiled):
     # the true legs at cycle k - 3 (to its 1 um quantisation), in both loops.
     sc = _with_latency(shortened(default_scenario, 0.3), 3e-3)
     rows = run_closed_loop(sc, show_progress=False, compiled=compiled).rows
-    seen, true = rows.meas[3:, 0:4], rows.legs[:-3, 0:4]
+    seen, true = rows.meas[3:, MEASUREMENTS.slice("x")], rows.legs[:-3, LEGS.slice("position")]
     assert np.abs(seen - true).max() <= 0.5e-6 + 1e-12
-    assert np.abs(rows.meas[1:, 0:4] - rows.legs[1:, 0:4]).max() > 1e-5  # it is late
+    late = rows.meas[1:, MEASUREMENTS.slice("x")] - rows.legs[1:, LEGS.slice("position")]
+    assert np.abs(late).max() > 1e-5  # it is late
 
 
 def test_latency_must_be_whole_control_periods():
@@ -48,7 +52,7 @@ def test_prediction_over_the_latency_restores_tracking():
 
     def worst(s):
         r = run_closed_loop(s, show_progress=False).rows
-        e = r.x[1000:, :3] - r.ref[1000:, :3]
+        e = r.x[1000:, STATE.slice("q")] - r.ref[1000:, REFERENCE.slice("q")]
         return float(np.sqrt(np.mean(e**2, axis=0)).max())
 
     zero = worst(sc)

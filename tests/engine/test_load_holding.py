@@ -10,7 +10,7 @@ import pytest
 
 from engine.closed_loop import run_closed_loop
 from engine.scenario import FaultConfig, load_scenario
-from plant.state import S
+from plant.state import LEGS, S
 
 FAULT_AT_S = 0.5
 
@@ -30,7 +30,7 @@ def _unexplained_m3(sc, rows):
     summed over the cycles (what the valve must have put in), and A_A |dx|."""
     cyl = sc.plant.cylinder
     k = int(np.searchsorted(rows.t, FAULT_AT_S)) + 1
-    x, pa, pb = rows.legs[k:, 0], rows.x[k:, S.pa], rows.x[k:, S.pb]
+    x, pa, pb = rows.legs[k:, LEGS.at.position], rows.x[k:, S.pa], rows.x[k:, S.pb]
     dt = np.diff(rows.t[k:])
     va = cyl.volume_a0_m3 + cyl.area_a_m2 * x
     mid = lambda a: (a[1:] + a[:-1]) / 2  # noqa: E731 (trapezoid over each cycle)

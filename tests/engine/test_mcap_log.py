@@ -12,9 +12,11 @@ import time
 import numpy as np
 import pytest
 
+from controller.base import DIAG, REFERENCE
 from engine.closed_loop import run_closed_loop
 from engine.log_process import BackgroundRunLog
 from engine.mcap_log import CHANNELS, RunLogWriter, read_run
+from plant.state import STATE
 
 from ..mcap_doctor import doctor_errors
 from .conftest import shortened
@@ -56,13 +58,17 @@ def test_round_trip_values_are_equal(logged_run):
     assert not log.truncated
     assert log.message_count == len(rows.t) * len(CHANNELS)
     np.testing.assert_array_equal(log.field("/platform/state", "t"), rows.t)
-    np.testing.assert_array_equal(log.field("/platform/state", "q"), rows.x[:, 0:3])
-    np.testing.assert_array_equal(log.field("/platform/state", "omega"), rows.x[:, 3:6])
-    np.testing.assert_array_equal(log.field("/platform/reference", "qddot_d"), rows.ref[:, 6:9])
-    np.testing.assert_array_equal(log.field("/cylinder/3", "p_B"), rows.x[:, 20])
+    np.testing.assert_array_equal(log.field("/platform/state", "q"), rows.x[:, STATE.slice("q")])
+    np.testing.assert_array_equal(
+        log.field("/platform/state", "omega"), rows.x[:, STATE.slice("w")]
+    )
+    np.testing.assert_array_equal(
+        log.field("/platform/reference", "qddot_d"), rows.ref[:, REFERENCE.slice("qdd")]
+    )
+    np.testing.assert_array_equal(log.field("/cylinder/3", "p_B"), rows.x[:, STATE.at.pb + 2])
     np.testing.assert_array_equal(log.field("/cylinder/2", "command"), rows.u[:, 1])
     np.testing.assert_array_equal(log.field("/allocation/forces", "f_desired"),
-                                  rows.diag[:, 13:17])  # fmt: skip
+                                  rows.diag[:, DIAG.slice("fd")])  # fmt: skip
     assert log.metadata["scenario"] == {"json": "{}"}
 
 
@@ -75,7 +81,9 @@ def test_truncated_log_reads_up_to_its_last_complete_chunk(logged_run, tmp_path)
     assert log.truncated and log.notes
     t = log.field("/platform/state", "t")
     assert 0 < len(t) < len(result.rows.t)
-    np.testing.assert_array_equal(log.field("/platform/state", "q"), result.rows.x[: len(t), :3])
+    np.testing.assert_array_equal(
+        log.field("/platform/state", "q"), result.rows.x[: len(t), STATE.slice("q")]
+    )
     for topic in REQUIRED:
         assert len(log.channels[topic]["t"]) == len(t)  # trimmed to a common end
 
@@ -94,7 +102,7 @@ def test_background_writer_equals_direct_writer(default_scenario, tmp_path):
     with BackgroundRunLog(tmp_path / "bg.mcap") as log:
         r = run_closed_loop(sc, log=log, show_progress=False)
     got = read_run(tmp_path / "bg.mcap")
-    np.testing.assert_array_equal(got.field("/platform/state", "q"), r.rows.x[:, :3])
+    np.testing.assert_array_equal(got.field("/platform/state", "q"), r.rows.x[:, STATE.slice("q")])
 
 
 @pytest.mark.slow

@@ -7,8 +7,11 @@ import json
 import numpy as np
 import pytest
 
+from controller.base import DIAG, REFERENCE
 from engine.mcap_log import LogBlock, RunLogWriter, read_run
 from engine.metrics import compute_metrics
+from plant.sensors import MEASUREMENTS
+from plant.state import LEGS, STATE
 
 T = 1e-3
 
@@ -16,15 +19,15 @@ T = 1e-3
 def synthetic_log(tmp_path, q, qd, scenario, u=None):
     n = len(q)
     t = np.arange(n) * T
-    x = np.zeros((n, 22))
-    x[:, :3] = q
-    x[:, 14:22] = 5e6
-    ref = np.zeros((n, 9))
+    x = np.zeros((n, STATE.size))
+    x[:, STATE.slice("q")] = q
+    x[:, STATE.slice("pa", "pb")] = 5e6
+    ref = np.zeros((n, REFERENCE.size))
     ref[:, :3] = qd
     block = LogBlock(
-        t=t, x=x, ref=ref, meas=np.zeros((n, 16)), diag=np.zeros((n, 31)),
+        t=t, x=x, ref=ref, meas=np.zeros((n, MEASUREMENTS.size)), diag=np.zeros((n, DIAG.size)),
         u=np.zeros((n, 4)) if u is None else u, tau_ext=np.zeros((n, 3)),
-        bypass=np.zeros((n, 4)), health=np.ones((n, 4)), legs=np.zeros((n, 8)),
+        bypass=np.zeros((n, 4)), health=np.ones((n, 4)), legs=np.zeros((n, LEGS.size)),
         cycle_time_us=np.ones(n),
     )  # fmt: skip
     path = tmp_path / "syn.mcap"

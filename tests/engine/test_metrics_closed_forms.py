@@ -11,9 +11,12 @@ import math
 import numpy as np
 import pytest
 
+from controller.base import DIAG, REFERENCE
 from engine.mcap_log import LogBlock, RunLogWriter, read_run
 from engine.metrics import compute_metrics
 from plant.hydraulics import CylinderParams
+from plant.sensors import MEASUREMENTS
+from plant.state import LEGS, STATE
 
 T = 1e-3
 
@@ -22,10 +25,11 @@ def metrics_of(tmp_path, x, scenario, u=None):
     """compute_metrics of a log whose state rows are ``x`` (n, 22)."""
     n = len(x)
     block = LogBlock(
-        t=np.arange(n) * T, x=x, ref=np.zeros((n, 9)), meas=np.zeros((n, 16)),
-        diag=np.zeros((n, 31)), u=np.zeros((n, 4)) if u is None else u,
+        t=np.arange(n) * T, x=x, ref=np.zeros((n, REFERENCE.size)),
+        meas=np.zeros((n, MEASUREMENTS.size)),
+        diag=np.zeros((n, DIAG.size)), u=np.zeros((n, 4)) if u is None else u,
         tau_ext=np.zeros((n, 3)), bypass=np.zeros((n, 4)), health=np.ones((n, 4)),
-        legs=np.zeros((n, 8)), cycle_time_us=np.ones(n),
+        legs=np.zeros((n, LEGS.size)), cycle_time_us=np.ones(n),
     )  # fmt: skip
     path = tmp_path / "syn.mcap"
     with RunLogWriter(path) as w:
@@ -40,8 +44,8 @@ def test_first_order_step_settles_into_the_2_percent_band_at_tau_ln_50(tmp_path,
     n, t0, step_deg = 3000, 0.5, 2.0
     t = np.arange(n) * T
     y = np.where(t >= t0, 1.0 - np.exp(-(t - t0) / tau), 0.0)
-    x = np.zeros((n, 22))
-    x[:, 14:22] = 5e6
+    x = np.zeros((n, STATE.size))
+    x[:, STATE.slice("pa", "pb")] = 5e6
     x[:, 1] = np.radians(step_deg) * y
     sc = {"reference": {"kind": "steps", "offset_deg": [0, 0, 0],
                         "steps": [{"time_s": t0, "target_deg": [0, step_deg, 0]}]}}  # fmt: skip
@@ -61,11 +65,11 @@ def test_hydraulic_power_is_supply_pressure_times_the_supply_lands_flow(tmp_path
     ps, dp, p_cr = cyl.supply_pressure_pa, cyl.rated_drop_pa / 2, cyl.laminar_drop_pa
     q_n = cyl.rated_flow_l_per_min / 60e3
     n = 2000
-    x = np.zeros((n, 22))
+    x = np.zeros((n, STATE.size))
     half = slice(0, n // 2)
-    x[half, 6:10] = [1.0, -1.0, 0.5, 0.0]
-    x[:, 14:18] = [ps - dp, 12e6, ps - dp, 9e6]  # p_A
-    x[:, 18:22] = [2e6, ps - dp, 2e6, 4e6]  # p_B
+    x[half, STATE.slice("y")] = [1.0, -1.0, 0.5, 0.0]
+    x[:, STATE.slice("pa")] = [ps - dp, 12e6, ps - dp, 9e6]  # p_A
+    x[:, STATE.slice("pb")] = [2e6, ps - dp, 2e6, 4e6]  # p_B
     effort = metrics_of(tmp_path, x, {})["effort"]
     peak_w = ps * q_n * (1.0 + 1.0 + 0.5) * (1.0 + (p_cr / dp) ** 2) ** -0.25
     assert effort["hydraulic_power_peak_kw"] == pytest.approx(peak_w / 1e3, rel=1e-9)

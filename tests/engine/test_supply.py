@@ -17,7 +17,7 @@ from plant.model import C, Plant, S
 from plant.numpy_reference import derivatives as numpy_derivatives
 from plant.numpy_reference import reference_params
 from plant.params import PlantConfig
-from plant.state import INPUTS, U
+from plant.state import INPUTS, STATE, U
 
 from .conftest import shortened
 
@@ -84,8 +84,8 @@ def test_dropped_supply_matches_the_numpy_reference(rng):
     for _ in range(10):
         x = plant.equilibrium(np.radians(rng.uniform(-5, 5, 3)))
         x[S.w : S.w + 3] = rng.normal(0, 0.05, 3)
-        x[6:14] = rng.normal(0, 0.3, 8)
-        x[14:] += rng.normal(0, 1e6, 8)
+        x[STATE.slice("y", "yd")] = rng.normal(0, 0.3, 8)
+        x[STATE.slice("pa", "pb")] += rng.normal(0, 1e6, 8)
         u = np.zeros(INPUTS.size)
         u[U.valve : U.valve + 4] = rng.uniform(-1, 1, 4)
         u[U.tau : U.tau + 3] = rng.normal(0, 500, 3)

@@ -30,6 +30,7 @@ from hil.e2e import (
     e2e_crc,
 )
 from plant.config import ParameterError
+from plant.state import STATE
 
 # ----------------------------------------------------------------- the wire
 
@@ -402,7 +403,7 @@ def test_fd_replayed_locked_leg4_is_found_by_its_counter_and_taken_as_locked(hil
     assert np.all(rows.u[k:, 3] == 0.0) and np.all(rows.bypass[k:, 3] == 0.0)  # really locked
     assert np.all(rows.health[k:, 3] == -1.0)
     assert np.all(rows.diag[k:, D.mode] == MODE_LOCKED)
-    assert rows.x[:, 14:22].min() / 1e6 > 0.5  # no chamber near vapour pressure
+    assert rows.x[:, STATE.slice("pa", "pb")].min() / 1e6 > 0.5  # no chamber near vapour pressure
 
 
 # ------------------------------------------------------------ command line
@@ -465,4 +466,6 @@ def test_forged_setpoint_frames_without_the_e2e_crc_are_ignored_by_the_drives(hi
     assert all(n - 2 <= d.malformed <= n for d in r.segment.drives)
     assert not any(d.fail_safe_at for d in r.segment.drives)
     assert r.summary()["frames_by_class"]["intruding"] >= n - 1
-    np.testing.assert_allclose(r.run.rows.x[:, :3], clean.run.rows.x[:, :3], atol=1e-4)
+    np.testing.assert_allclose(
+        r.run.rows.x[:, STATE.slice("q")], clean.run.rows.x[:, STATE.slice("q")], atol=1e-4
+    )

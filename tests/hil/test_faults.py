@@ -16,19 +16,22 @@ from controller.base import (
     MODE_LOCKED,
     MODE_TENSION,
     MODE_THREE_LEGS,
+    REFERENCE,
     D,
 )
 from engine.hil_params import BusFault, HilParams
 from engine.scenario import FaultConfig
 from hil import protocol as p
 from hil.run import run_lockstep
+from plant.sensors import MEASUREMENTS
+from plant.state import STATE
 
 
 def run(sc, *faults):
     r = run_lockstep(sc, HilParams(faults=faults), show_progress=False)
     rows = r.run.rows
     mode = rows.diag[:, D.mode]
-    err = np.degrees(np.abs(rows.x[:, :3] - rows.ref[:, :3]).max())
+    err = np.degrees(np.abs(rows.x[:, STATE.slice("q")] - rows.ref[:, REFERENCE.slice("q")]).max())
     return r, r.summary(), mode, err
 
 
@@ -40,7 +43,7 @@ WATCHDOG_S = p.SETPOINT_TIMEOUT_MS / 1000
 
 
 def chamber_min_mpa(r):  # type: ignore[no-untyped-def]
-    return r.run.rows.x[:, 14:22].min() / 1e6
+    return r.run.rows.x[:, STATE.slice("pa", "pb")].min() / 1e6
 
 
 def test_silent_node_is_detected_locked_and_recovers(hil_scenario):
@@ -85,7 +88,7 @@ def test_losing_leg_4_on_the_bus_locks_it_and_legs_1_to_3_go_on(hil_scenario):
     assert chamber_min_mpa(r) > 0.5
     # Yaw stays where the locked leg holds it (so err, against the scenario's
     # reference, is large); the platform stays in the workspace.
-    q = np.degrees(np.abs(r.run.rows.x[:, :3])).max(axis=0)
+    q = np.degrees(np.abs(r.run.rows.x[:, STATE.slice("q")])).max(axis=0)
     assert np.all(q < [3.0, 3.0, 5.0]), q
 
 
@@ -101,7 +104,7 @@ def test_babbling_node_starves_the_bus_and_the_controller_holds_until_it_stops(h
     assert sorted(s["recovered_at_s"]) == ["1", "2", "3", "4"] and 0.7 < back < 1.0
     assert np.all(mode[cycle(sc, 0.52) : cycle(sc, back) - 1] == MODE_HOLD)
     assert np.all(mode[cycle(sc, back) + 1 :] == MODE_FOUR_LEGS)
-    assert r.run.rows.x[:, 14:22].min() > 0.5e6
+    assert r.run.rows.x[:, STATE.slice("pa", "pb")].min() > 0.5e6
     # The drives' watchdogs centred their spools when the setpoints stopped;
     # the master's queued setpoints then arrive in one SYNC period, which the
     # drives cannot tell from a second producer (they hold for that period).
@@ -190,7 +193,7 @@ def test_the_master_says_locked_only_of_legs_the_drives_hold(hil_scenario, fault
     sc = dataclasses.replace(hil_scenario, duration_s=1.35, fault=drive_fault)
     r = run_lockstep(sc, HilParams(faults=(fault,)), show_progress=False)
     rows, leg = r.run.rows, fault.node - 1
-    health, bypass, spool = rows.health, rows.bypass, rows.x[:, 6:10]
+    health, bypass, spool = rows.health, rows.bypass, rows.x[:, STATE.slice("y")]
     assert not np.any((health == -1.0) & (bypass > 0.0))
     opened = np.flatnonzero(bypass[:, leg] > 0.0)
     assert (len(opened) > 0) == (valve == "float")
@@ -209,7 +212,7 @@ def test_the_master_says_locked_only_of_legs_the_drives_hold(hil_scenario, fault
 
 def beyond_workspace_deg(sc, rows):  # type: ignore[no-untyped-def]
     """How far the platform went beyond its workspace box (deg, worst axis)."""
-    q = np.degrees(rows.x[:, :3])
+    q = np.degrees(rows.x[:, STATE.slice("q")])
     ws = sc.plant.workspace
     return max(
         max(q[:, i].max() - ws.bounds_deg(a)[1], ws.bounds_deg(a)[0] - q[:, i].min())
@@ -218,7 +221,7 @@ def beyond_workspace_deg(sc, rows):  # type: ignore[no-untyped-def]
 
 
 def end_stop_margin_m(sc, rows):  # type: ignore[no-untyped-def]
-    return sc.plant.cylinder.stroke_m / 2 - np.abs(rows.meas[:, 0:4]).max()
+    return sc.plant.cylinder.stroke_m / 2 - np.abs(rows.meas[:, MEASUREMENTS.slice("x")]).max()
 
 
 @pytest.mark.parametrize(
@@ -252,7 +255,8 @@ def test_without_the_master_every_drive_holds_on_its_own_clock(hil_scenario, fau
     # platform barely moves (after a bus-off it tracks again, test_hostile_bus).
     k = cycle(sc, 1.0 + WATCHDOG_S + sc.period_s)
     quiet_end = cycle(sc, min(fault.end_s, sc.duration_s))
-    assert np.degrees(np.abs(rows.x[k:quiet_end, :3] - rows.x[k, :3])).max() < 0.5
+    q = STATE.slice("q")
+    assert np.degrees(np.abs(rows.x[k:quiet_end, q] - rows.x[k, q])).max() < 0.5
     assert chamber_min_mpa(r) > 0.5
     if fault.end_s < sc.duration_s:
         assert mode[-1] == MODE_FOUR_LEGS and s["unrecovered_drives"] == []
@@ -319,11 +323,13 @@ def test_a_30_mpa_machine_runs_over_can_as_it_runs_direct(hil_scenario, tmp_path
     r, s, mode, err = run(sc)
     assert not s["emcy"] and s["unrecovered_drives"] == []
     assert np.all(mode == MODE_FOUR_LEGS)
-    assert r.run.rows.x[:, 14:22].max() > 22.5e6  # the old fixed trip would have faulted
+    chambers = r.run.rows.x[:, STATE.slice("pa", "pb")]
+    assert chambers.max() > 22.5e6  # the old fixed trip would have faulted
     # RPDOs act at the next SYNC: the direct link with its computation delay.
     direct = run_closed_loop(dataclasses.replace(sc, computation_delay=True),
                              show_progress=False)  # fmt: skip
-    e_direct = np.degrees(np.abs(direct.rows.x[:, :3] - direct.rows.ref[:, :3]).max())
+    q, q_d = direct.rows.x[:, STATE.slice("q")], direct.rows.ref[:, REFERENCE.slice("q")]
+    e_direct = np.degrees(np.abs(q - q_d).max())
     assert err == pytest.approx(e_direct, rel=0.1)
 
 

@@ -16,6 +16,8 @@ from engine.hil_params import BusFault, HilParams
 from hil import protocol as p
 from hil.link import RESTART_BACKOFF_MAX_S
 from hil.run import run_lockstep
+from plant.sensors import MEASUREMENTS
+from plant.state import STATE
 
 WORKSPACE_DEG = 5.0
 
@@ -26,11 +28,11 @@ def run(sc, *faults, bus="virtual"):
 
 
 def angles_deg(rows):
-    return np.degrees(np.abs(rows.x[:, :3])).max()
+    return np.degrees(np.abs(rows.x[:, STATE.slice("q")])).max()
 
 
 def pressures_mpa(rows):
-    p_all = rows.x[:, 14:22]
+    p_all = rows.x[:, STATE.slice("pa", "pb")]
     return p_all.min() / 1e6, p_all.max() / 1e6
 
 
@@ -156,7 +158,8 @@ def test_broadcast_nmt_stop_holds_the_platform_where_it_is(hil_scenario, clean):
     k = int(0.5 / sc.period_s)
     held = np.flatnonzero(mode == MODE_HOLD)
     assert held[0] == k and mode[-1] == MODE_FOUR_LEGS  # the master restarted all four
-    drift = np.degrees(np.abs(rows.x[k : held[-1], :3] - rows.x[k, :3])).max()
+    q = STATE.slice("q")
+    drift = np.degrees(np.abs(rows.x[k : held[-1], q] - rows.x[k, q])).max()
     assert drift < 0.5 and angles_deg(rows) < WORKSPACE_DEG
     lo, hi = pressures_mpa(rows)
     assert lo > 0.5 and hi < 23.0
@@ -299,7 +302,7 @@ def test_a_position_beyond_the_stroke_is_implausible(hil_scenario):
     )
     k = int(0.5 / sc.period_s)
     assert s["frames_by_class"]["implausible"] >= 50
-    assert np.abs(rows.meas[k:, 0]).max() <= half
+    assert np.abs(rows.meas[k:, MEASUREMENTS.at.x]).max() <= half
     assert s["lost_at_s"]["1"] - 0.5 <= 3 * sc.period_s
 
 
@@ -312,7 +315,7 @@ def test_a_negative_absolute_pressure_is_implausible(hil_scenario):
         ),
     )
     assert s["frames_by_class"]["implausible"] == 10
-    assert rows.meas[:, 4 + 2].min() > -0.1e6
+    assert rows.meas[:, MEASUREMENTS.at.pa + 2].min() > -0.1e6
 
 
 @pytest.mark.parametrize("leg", [1, 4])
@@ -619,7 +622,8 @@ def test_a_second_tpdo_producer_is_seen_at_any_phase_of_the_cycle(hil_scenario, 
     locked = k + int(round(p.SETPOINT_TIMEOUT_MS / 1000 / sc.period_s))
     assert np.all(rows.health[k:, 0] <= 0.0) and np.all(rows.health[locked:, 0] == -1.0)
     assert np.all(rows.diag[locked + 1 :, D.mode] == MODE_LOCKED)
-    assert np.abs(np.diff(rows.meas[:, 0])).max() < 1e-3  # no 10 mm jump ever accepted
+    leg1 = rows.meas[:, MEASUREMENTS.at.x]
+    assert np.abs(np.diff(leg1)).max() < 1e-3  # no 10 mm jump ever accepted
     assert angles_deg(rows) < WORKSPACE_DEG
 
 

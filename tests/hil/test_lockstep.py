@@ -8,14 +8,17 @@ import dataclasses
 import numpy as np
 import pytest
 
+from controller.base import REFERENCE
 from engine.closed_loop import run_closed_loop
 from engine.hil_params import HilParams
 from hil import protocol as p
 from hil.run import run_lockstep
+from plant.sensors import MEASUREMENTS
+from plant.state import LEGS, STATE
 
 
 def errors(rows):
-    return rows.x[:, :3] - rows.ref[:, :3]
+    return rows.x[:, STATE.slice("q")] - rows.ref[:, REFERENCE.slice("q")]
 
 
 def test_lockstep_tracking_equals_direct_link_up_to_can_quantisation(hil_scenario):
@@ -38,7 +41,8 @@ def test_lockstep_tracking_equals_direct_link_up_to_can_quantisation(hil_scenari
     # The positions the controller saw over CAN are the true ones to within
     # the sensor's 1 um quantisation: the TPDO's 1 um unit adds nothing.
     rows = can_run.run.rows
-    assert np.abs(rows.meas[5:, 0:4] - rows.legs[5:, 0:4]).max() <= 0.5e-6 + 1e-12
+    seen, true = rows.meas[5:, MEASUREMENTS.slice("x")], rows.legs[5:, LEGS.slice("position")]
+    assert np.abs(seen - true).max() <= 0.5e-6 + 1e-12
 
 
 def test_lockstep_is_deterministic(hil_scenario):

@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from controller.base import REFERENCE
 from engine.closed_loop import DirectLink, run_closed_loop
 from engine.hil_params import HilParams
 from engine.scenario import Scenario, load_scenario
@@ -16,6 +17,7 @@ from hil.run import run_lockstep, with_rate
 from plant.config import ParameterError
 from plant.model import Plant
 from plant.sensors import MEAS
+from plant.state import STATE
 
 
 class PdoRoundingLink(DirectLink):
@@ -39,7 +41,7 @@ class PdoRoundingLink(DirectLink):
 
 
 def errors(rows):
-    return rows.x[:, :3] - rows.ref[:, :3]
+    return rows.x[:, STATE.slice("q")] - rows.ref[:, REFERENCE.slice("q")]
 
 
 @pytest.fixture(scope="module")

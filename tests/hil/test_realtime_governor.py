@@ -9,6 +9,7 @@ import dataclasses
 
 import numpy as np
 
+from controller.governor import GOVERNOR_ROW
 from engine.closed_loop import make_controller, reference_samples, run_closed_loop
 from engine.scenario import load_scenario
 from hil.realtime import ControlStep
@@ -44,7 +45,8 @@ def test_realtime_step_governs_as_the_python_loop():
     sc, _ = load_scenario(None)
     fast = _fast(sc, True)
     rows = run_closed_loop(fast, show_progress=False, compiled=False).rows
-    assert rows.governor[:, 0].min() < 1.0  # the 3 Hz sines are governed from about 1.1 s
+    scale = rows.governor[:, GOVERNOR_ROW.at.scale]
+    assert scale.min() < 1.0  # the 3 Hz sines are governed from about 1.1 s
     ref, gov_rows, us, diags = _replay(fast, rows)
     assert np.array_equal(gov_rows, rows.governor)
     assert np.array_equal(ref, rows.ref)  # the governed rows, written in place

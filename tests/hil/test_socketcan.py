@@ -21,6 +21,7 @@ from engine.hil_params import HilParams
 from hil import protocol as p
 from hil.device_files import DATA_DIR, DBC_NAME
 from hil.run import run_lockstep
+from plant.state import STATE
 
 RCVBUF = str(32 << 20)
 """candump's receive buffer (-r, bytes): a replayed burst must not overflow it."""
@@ -383,4 +384,4 @@ def test_nmt_stop_sent_with_cansend_mid_run_leaves_the_platform_in_the_workspace
     assert s["master_counters"].get("foreign_nmt") == 1
     assert 0.5 <= s["lost_at_s"]["2"] <= 0.51 and s["unrecovered_drives"] == []
     assert s["recovered_at_s"]["2"] < 0.6
-    assert np.degrees(np.abs(r.run.rows.x[:, :3])).max() < 5.5
+    assert np.degrees(np.abs(r.run.rows.x[:, STATE.slice("q")])).max() < 5.5

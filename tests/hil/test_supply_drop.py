@@ -7,11 +7,13 @@ import dataclasses
 
 import numpy as np
 
+from controller.base import REFERENCE
 from engine.closed_loop import run_closed_loop
 from engine.hil_params import HilParams
 from engine.scenario import SupplyConfig
 from hil.run import run_lockstep
 from plant.model import S
+from plant.state import STATE
 
 
 def test_lockstep_supply_drop_equals_the_direct_one(hil_scenario):
@@ -31,5 +33,8 @@ def test_lockstep_supply_drop_equals_the_direct_one(hil_scenario):
     # within what the CAN quantisation changes.
     gap = np.abs(can.x[after, S.pa :] - direct.x[after, S.pa :]).max()
     assert effect > 1e5 and gap < 0.1 * effect, (effect, gap)
-    e_can, e_dir = can.x[:, :3] - can.ref[:, :3], direct.x[:, :3] - direct.ref[:, :3]
+    e_can, e_dir = (
+        can.x[:, STATE.slice("q")] - can.ref[:, REFERENCE.slice("q")],
+        direct.x[:, STATE.slice("q")] - direct.ref[:, REFERENCE.slice("q")],
+    )
     assert np.abs(e_can - e_dir).max() < 2.5e-5  # rad, as without the drop (test_lockstep)

@@ -12,6 +12,8 @@ from hvsc.cli import main
 from hvsc.fmu.platform_plant import INPUTS, OUTPUTS
 from plant.model import Plant
 from plant.params import PlantConfig
+from plant.state import INPUTS as PLANT_INPUTS
+from plant.state import STATE
 
 pytestmark = pytest.mark.slow
 
@@ -34,7 +36,7 @@ def commands(n, seed=2):
         u[:, i] = 0.03 * np.sin(2 * np.pi * (0.9 + 0.5 * i) * t + i) + 0.003 * rng.standard_normal(
             n
         )
-    u[:, 4:7] = [200.0, -100.0, 50.0]
+    u[:, PLANT_INPUTS.slice("tau")] = [200.0, -100.0, 50.0]
     return u
 
 
@@ -55,7 +57,7 @@ def step_fmu(path, u, start_values=None):
     outs = []
     try:
         for k in range(len(u)):
-            fmu.setReal([vr[n] for n in INPUTS], list(u[k, :7]))
+            fmu.setReal([vr[n] for n in INPUTS], list(u[k, PLANT_INPUTS.slice("valve", "tau")]))
             fmu.doStep(currentCommunicationPoint=k * 1e-3, communicationStepSize=1e-3)
             outs.append(fmu.getReal([vr[n] for n in OUTPUTS]))
     finally:
@@ -93,9 +95,9 @@ def test_stepping_the_fmu_is_the_native_plant(fmu, mass):
     _, xs = plant.simulate(x0, u, 1e-3)
     outs = step_fmu(fmu, u, {"payload_mass_kg": mass} if mass else None)
     legs = np.array([plant.outputs(x).piston_position for x in xs[1:]])
-    np.testing.assert_allclose(outs[:, 0:3], xs[1:, 0:3], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(outs[:, 0:3], xs[1:, STATE.slice("q")], rtol=0, atol=1e-14)
     np.testing.assert_allclose(outs[:, 6:10], legs, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(outs[:, 10:18], xs[1:, 14:22], rtol=1e-14)
+    np.testing.assert_allclose(outs[:, 10:18], xs[1:, STATE.slice("pa", "pb")], rtol=1e-14)
     assert np.degrees(np.ptp(xs[:, 0])) > 0.01  # the commands did move it
 
 

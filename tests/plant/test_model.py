@@ -19,7 +19,7 @@ from plant.numpy_reference import derivatives as numpy_derivatives
 from plant.numpy_reference import reference_params
 from plant.params import PlantConfig, SimulationParams
 from plant.rigid_body import GRAVITY_M_PER_S2, gravity_torque
-from plant.state import U
+from plant.state import STATE, U
 
 
 def plant_with(sim: SimulationParams | None = None, **cylinder) -> Plant:
@@ -52,8 +52,8 @@ def test_compiled_derivative_equals_numpy_reference(rng):
     for _ in range(20):
         x = plant.equilibrium(np.radians(rng.uniform(-5, 5, 3)))
         x[S.w : S.w + 3] = rng.normal(0, 0.05, 3)
-        x[6:14] = rng.normal(0, 0.3, 8)
-        x[14:] += rng.normal(0, 1e6, 8)
+        x[STATE.slice("y", "yd")] = rng.normal(0, 0.3, 8)
+        x[STATE.slice("pa", "pb")] += rng.normal(0, 1e6, 8)
         u = random_input(rng)
         np.testing.assert_allclose(
             plant.derivatives(0, x, u), numpy_derivatives(0, x, u, params), rtol=1e-10, atol=1e-9
@@ -68,9 +68,9 @@ def test_compiled_derivative_equals_numpy_reference_with_vapour_voids(rng):
     for _ in range(20):
         x = plant.equilibrium(np.radians(rng.uniform(-3, 3, 3)))
         x[S.w : S.w + 3] = rng.normal(0, 0.05, 3)
-        x[6:14] = rng.normal(0, 0.3, 8)
+        x[STATE.slice("y", "yd")] = rng.normal(0, 0.3, 8)
         voids = rng.random(8) < 0.5
-        x[14:][voids] = rng.uniform(-12e6, 0.0, voids.sum())
+        x[STATE.slice("pa", "pb")][voids] = rng.uniform(-12e6, 0.0, voids.sum())
         u = random_input(rng)
         np.testing.assert_allclose(
             plant.derivatives(0, x, u), numpy_derivatives(0, x, u, params), rtol=1e-9, atol=1e-6
@@ -84,8 +84,9 @@ def test_compiled_derivative_equals_numpy_reference_with_null_leakage(rng):
     for _ in range(20):
         x = plant.equilibrium(np.radians(rng.uniform(-5, 5, 3)))
         x[S.w : S.w + 3] = rng.normal(0, 0.05, 3)
-        x[6:14] = rng.normal(0, 0.3, 8) * rng.choice([1.0, 0.01], 8)  # near null and open
-        x[14:] += rng.normal(0, 1e6, 8)
+        spools = STATE.slice("y", "yd")
+        x[spools] = rng.normal(0, 0.3, 8) * rng.choice([1.0, 0.01], 8)  # near null and open
+        x[STATE.slice("pa", "pb")] += rng.normal(0, 1e6, 8)
         u = random_input(rng)
         np.testing.assert_allclose(
             plant.derivatives(0, x, u), numpy_derivatives(0, x, u, params), rtol=1e-10, atol=1e-9
@@ -221,7 +222,7 @@ def hydraulic_energy(plant: Plant, xs: np.ndarray) -> np.ndarray:
     """Elastic energy of the oil, V (beta (exp(p/beta) - 1) - p) per chamber
     (exact for a constant bulk modulus, zero at p = 0)."""
     cyl = plant.config.cylinder
-    x = leg_lengths(plant.config.geometry, xs[:, :3]) - leg_lengths(
+    x = leg_lengths(plant.config.geometry, xs[:, STATE.slice("q")]) - leg_lengths(
         plant.config.geometry, np.zeros(3)
     )
     beta = cyl.bulk_modulus_pa
@@ -236,7 +237,7 @@ def hydraulic_energy(plant: Plant, xs: np.ndarray) -> np.ndarray:
 
 def mechanical_energy(plant: Plant, xs: np.ndarray) -> np.ndarray:
     pay = plant.config.payload
-    r = rotation_matrix(xs[:, :3])
+    r = rotation_matrix(xs[:, STATE.slice("q")])
     ib = r @ pay.inertia_matrix @ np.swapaxes(r, 1, 2)
     w = xs[:, S.w : S.w + 3]
     kinetic = 0.5 * np.einsum("ni,nij,nj->n", w, ib, w)
@@ -284,7 +285,7 @@ def test_static_sag_matches_hydraulic_compliance():
     x0 = plant.equilibrium(q0, leg_forces_n=np.zeros(4))
     x0[S.y : S.y + 4] = 0.0
     _, xs = plant.simulate(x0, held(0.0, n=1500), 1e-3)
-    dq_sim = xs[-1, :3] - q0
+    dq_sim = xs[-1, STATE.slice("q")] - q0
     assert np.abs(xs[-1, S.w : S.w + 3]).max() < 1e-6  # settled
 
     x_leg = leg_lengths(geom, q0) - leg_lengths(geom, np.zeros(3))
@@ -312,7 +313,7 @@ def test_bang_bang_keeps_pressures_and_pistons_in_bounds(rng):
     p = chamber_pressures(xs, cyl.vapour_pressure_pa)
     assert p.min() >= cyl.vapour_pressure_pa and p.max() <= cyl.relief_pressure_pa
     assert p.max() > 0.9 * cyl.supply_pressure_pa  # the test was violent
-    pistons = leg_lengths(plant.config.geometry, xs[:, :3]) - leg_lengths(
+    pistons = leg_lengths(plant.config.geometry, xs[:, STATE.slice("q")]) - leg_lengths(
         plant.config.geometry, np.zeros(3)
     )
     assert np.abs(pistons).max() > 0.049  # reached the stops
