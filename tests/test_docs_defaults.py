@@ -1,0 +1,197 @@
+"""Defaults, limits and sizes docs/model.md and README.md quote, checked
+against the code they come from (tests/test_docs.py holds the others), so
+that changing a default or a layout without its doc fails here.
+
+Each expected text is spelt from the code's value, not copied from the doc.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text()
+MODEL = (ROOT / "docs" / "model.md").read_text()
+
+
+def _flat(text: str) -> str:
+    return " ".join(text.split())
+
+
+def _g(v: float) -> str:
+    """A number as the docs print it (shortest round trip, no trailing zeros)."""
+    return f"{v:g}"
+
+
+def _e(v: float) -> str:
+    """A number in the docs' short exponent form: 1e9, 2e6, 1e-3."""
+    mantissa, exponent = f"{v:e}".split("e")
+    return f"{float(mantissa):g}e{int(exponent)}"
+
+
+def _table(text: str, header: str) -> dict[str, str]:
+    """The two-column Markdown table under the line ``header``: first cell -> second."""
+    block = text.split(header, 1)[1].split("\n\n", 2)[1]
+    rows = [line.strip("|").split("|") for line in block.splitlines() if line.startswith("|")]
+    return {r[0].strip(): r[1].strip() for r in rows[2:]}
+
+
+def test_model_md_cylinder_table_is_the_cylinder_defaults() -> None:
+    from plant.hydraulics import CylinderParams
+
+    c = CylinderParams()
+    mpa = 1e-6
+    want = {
+        "bore / rod": f"{_g(c.bore_m * 1e3)} mm / {_g(c.rod_m * 1e3)} mm",
+        "stroke": f"{_g(c.stroke_m * 1e3)} mm (±{_g(c.stroke_m * 500)} mm about home)",
+        "dead volume per chamber with hose": f"{_g(c.dead_volume_m3 * 1e3)} L",
+        "bulk modulus β": f"{_g(c.bulk_modulus_pa * 1e-9)} GPa",
+        "supply / tank / relief": f"{_g(c.supply_pressure_pa * mpa)} / "
+        f"{_g(c.tank_pressure_pa * mpa)} / {_g(c.relief_pressure_pa * mpa)} MPa",
+        "vapour pressure": f"{_g(c.vapour_pressure_pa * 1e-3)} kPa",
+        "rated flow at rated drop": f"{_g(c.rated_flow_l_per_min)} L/min at "
+        f"{_g(c.rated_drop_pa * mpa)} MPa",
+        "laminar region p_cr": f"{_g(c.laminar_drop_pa * mpa)} MPa",
+        "spool": f"{_g(c.spool_frequency_hz)} Hz, damping {_g(c.spool_damping)}",
+        "internal leakage C_in": f"{_g(c.leakage_m3_per_s_pa)} m³/(s Pa)",
+        "friction: viscous / Coulomb / Stribeck": f"{_g(c.viscous_n_s_per_m)} N s/m / "
+        f"{_g(c.coulomb_n)} N / {_g(c.stribeck_peak_n)} N at "
+        f"{_g(c.stribeck_velocity_m_per_s * 1e3)} mm/s",
+        "end stops": f"{_e(c.end_stop_stiffness_n_per_m)} N/m, "
+        f"{_e(c.end_stop_damping_n_s_per_m)} N s/m",
+    }
+    table = _table(MODEL, "Defaults (`CylinderParams`)")
+    assert {k: table.get(k) for k in want} == want
+    assert table["valve null leakage"].startswith(f"{_g(c.null_leakage_l_per_min)} (")
+    assert f"typical {_g(c.supply_pressure_pa * 1e-5)} bar industrial servo hydraulics" in MODEL
+
+
+def test_model_md_payload_sensors_step_and_periods_are_the_defaults() -> None:
+    from engine.hil_params import HilParams
+    from engine.scenario import load_scenario
+    from plant.params import SimulationParams
+    from plant.rigid_body import Payload
+    from plant.sensors import SensorParams
+
+    p, s, text = Payload(), SensorParams(), _flat(MODEL)
+    com = ", ".join(f"{v:.2f}" if v else "0" for v in p.com_m)
+    inertia = ", ".join(_g(v) for v in p.inertia_kg_m2[:3])
+    assert p.inertia_kg_m2[3:] == (0.0, 0.0, 0.0)  # diagonal, as the doc writes it
+    assert f"m = {_g(p.mass_kg)} kg, c^m = ({com}) m, I^m = diag({inertia}) kg m²" in text
+    assert f"default {_g(SimulationParams().step_s * 1e3)} ms) resolves the spool" in text
+    assert f"position ({_g(s.position_resolution_m * 1e6)} µm resolution)" in text
+    assert f"default {_g(s.pressure_noise_pa * 1e-3)} kPa," in text
+    assert f"spool position (noise {_e(s.spool_noise)})" in text
+    assert f"`latency_s` (default {_g(s.latency_s)}," in text
+    period_ms, can_ms = load_scenario(None)[0].period_s * 1e3, 1e3 / HilParams().rate_hz
+    assert f"(period T, default {_g(period_ms)} ms; {_g(can_ms)} ms over CAN)" in text
+    assert f"step `[simulation] step_s` (default {_e(SimulationParams().step_s)} s)" in (
+        _flat(README)
+    )
+
+
+def test_model_md_controller_defaults_are_the_default_scenarios() -> None:
+    from controller.vsc import VscGains
+    from engine.scenario import load_scenario
+
+    sc = load_scenario(None)[0]
+    v, fl, text = sc.vsc, sc.vsc.force_loop, _flat(MODEL)
+    assert v == VscGains()  # the scenario's are the dataclass defaults the doc names
+
+    def per_axis(values: tuple[float, ...]) -> str:
+        return "/".join(_g(x) for x in values)
+
+    assert len(set(v.lambda_per_s)) == len(set(v.integral_per_s2)) == 1
+    assert len(set(v.boundary_layer_rad_s)) == 1
+    defaults = (
+        f"Defaults Λ = {_g(v.lambda_per_s[0])} 1/s, Λ_I = {_g(v.integral_per_s2[0])} 1/s², "
+        f"K = {per_axis(v.switching_nm)} N m, Φ = {_g(v.boundary_layer_rad_s[0])} rad/s"
+    )
+    assert defaults in text
+    assert f"K_d = {per_axis(v.damping_nm_s)} N m s/rad, f_c = {_g(v.derivative_cutoff_hz)} Hz" in (
+        text
+    )
+    assert v.observer_cutoff_hz == 0.0 and "off by default): a disturbance" in text
+    assert f"internal preload (default {_g(fl.preload_n * 1e-3)} kN)" in text
+    assert f"({_g(fl.gain_per_kn)} per kN)" in text
+    assert f"(`friction_feedforward`, default {_g(fl.friction_feedforward)}:" in text
+    assert f"(`feedforward_reference`, default {_g(fl.feedforward_reference)})" in text
+    delay = sc.fault.diagnosis_delay_s
+    assert f"(default {_g(delay * 1e3)} ms: the status word in the drive's next TPDO" in text
+
+
+def test_model_md_singular_values_at_home_are_the_jacobians() -> None:
+    """numpy's SVD of the home Jacobian, not plant.indices' own closed form."""
+    from plant.geometry import Geometry
+    from plant.kinematics import jacobian
+
+    sv = np.linalg.svd(jacobian(Geometry(), np.zeros(3)), compute_uv=False)
+    quoted = re.search(r"At home the singular values of J are ([0-9., ]+) m and\s+Q = ([0-9.]+)",
+                       MODEL)  # fmt: skip
+    assert quoted is not None
+    values = [float(x) for x in quoted.group(1).replace(" ", "").strip(",").split(",")]
+    np.testing.assert_allclose(values, sv, atol=5e-6)  # printed to 5 decimals
+    assert float(quoted.group(2)) == pytest.approx(np.prod(sv), abs=5e-7)
+
+
+def test_model_md_can_timing_and_frame_bits_are_the_protocols() -> None:
+    from engine.hil_params import HilParams
+    from hil import protocol as p
+
+    text, rate = _flat(MODEL), HilParams().rate_hz
+    assert f"NMT state, every {p.HEARTBEAT_MS} ms (0x1017)" in text
+    assert f"setpoint watchdog (0x2000, {p.SETPOINT_TIMEOUT_MS} ms)" in text
+    assert (
+        f"(0x1016.1, node 0x{p.MASTER_NODE_ID:X}, {p.MASTER_HEARTBEAT_TIMEOUT_MS} ms; it sends "
+        f"one every {p.MASTER_HEARTBEAT_MS} ms)"
+    ) in text
+    assert f"per node every {p.AUDIT_HEARTBEATS * p.HEARTBEAT_MS} ms" in text
+    assert f"after the watchdog time ({p.SETPOINT_TIMEOUT_MS} ms)" in text
+    assert f"spool setpoint 0x6300.1 ({p.SPOOL_FULL_SCALE} = 100 %)" in MODEL
+    # the bit-length formula the doc writes, for every classic length
+    for n in range(9):
+        assert p.frame_bits(n) == 8 * n + 47 + (34 + 8 * n - 1) // 4
+    assert "8n + 47 + ⌊(34 + 8n − 1)/4⌋ bits" in text
+    frames = p.cycle_frames()
+    bits = sum(p.frame_bits(size) for _, _, size in frames)
+    load = 100 * p.configured_bus_load(rate)
+    assert (
+        f"one cycle ({len(frames)} frames) takes {bits} bit times, so {_g(rate)} Hz loads the "
+        f"bus to {load:.1f} % with heartbeats and audit and 1 kHz does not fit"
+    ) in text
+    assert p.configured_bus_load(1000.0) > 1.0
+
+
+def test_readme_state_table_and_input_size_are_the_plants_layouts() -> None:
+    from plant.state import INPUTS, STATE
+
+    table = _table(README, "array the caller owns (layout `plant.state.STATE`):")
+    slices = [tuple(int(v) for v in k.split(":")) for k in table]
+    assert slices == [(o, o + n) for o, n in zip(STATE.offsets, STATE.sizes, strict=True)]
+    assert f"the state is a plain ({STATE.size},)" in README
+    assert f"Inputs ({INPUTS.size},): four valve commands" in README
+    assert [INPUTS.sizes[INPUTS.names.index(n)] for n in ("valve", "tau", "bypass", "hold")] == [
+        4,
+        3,
+        4,
+        4,
+    ]  # fmt: skip  (four valve commands, the torque, four bypasses, four holding valves)
+
+
+def test_readme_over_pressure_trip_and_stuck_readings_are_the_drives() -> None:
+    from hil.drive import OVER_PRESSURE_SHARE, over_pressure_limit_pa
+    from hil.plausibility import FROZEN_CYCLES
+    from plant.hydraulics import CylinderParams
+
+    text = _flat(README)
+    share = {0.25: "1/4", 0.5: "half", 0.75: "3/4"}[OVER_PRESSURE_SHARE]
+    limit = over_pressure_limit_pa(CylinderParams()) * 1e-6
+    assert (
+        f"The over-pressure trip sits {share} of the way from supply to relief pressure "
+        f"({_g(limit)} MPa by default)"
+    ) in text
+    assert f"readings repeat bit for bit for {FROZEN_CYCLES} cycles" in text
