@@ -195,3 +195,78 @@ def test_readme_over_pressure_trip_and_stuck_readings_are_the_drives() -> None:
         f"({_g(limit)} MPa by default)"
     ) in text
     assert f"readings repeat bit for bit for {FROZEN_CYCLES} cycles" in text
+
+
+def test_can_fd_md_frame_times_and_loads_are_the_protocols() -> None:
+    """docs/can_fd.md's arithmetic, from hil.protocol's frame model and the
+    defaults ([hil] bitrate and data_bitrate)."""
+    from engine.hil_params import HilParams
+    from hil import protocol as p
+
+    text, h = _flat((ROOT / "docs" / "can_fd.md").read_text()), HilParams()
+    us = 1e6
+    assert f"arbitration at `bitrate` ({_g(h.bitrate / 1e6)} Mbit/s)" in text
+    assert f"(default {_g(h.data_bitrate / 1e6)} Mbit/s, 1-8 Mbit/s" in text
+
+    def frame_us(n: int) -> float:
+        return p.fd_frame_time_s(n, False, h.bitrate, h.data_bitrate, True) * us
+
+    nominal = p.fd_frame_bits(16)[0]
+    assert nominal == p.fd_frame_bits(64)[0]  # "whatever its length"
+    assert f"rate: {nominal} bits, {_g(nominal / h.bitrate * us)} us at 1 Mbit/s" in text
+    setpoints, tpdo = p.SETPOINTS_FD.size, p.TPDO_FD.size
+    for n in (tpdo, setpoints):
+        bits = p.fd_frame_bits(n)
+        assert f"{n} bytes: {bits[0]} + {bits[1]}" in text
+        assert f"{frame_us(n):.1f} us" in text
+    sync = p.frame_bits(0) / h.bitrate * us
+    frames = (sync, frame_us(setpoints), p.FD_NODES * frame_us(tpdo))
+    one_frame = f"{_g(sync)} + {frame_us(setpoints):.1f} + {p.FD_NODES} x {frame_us(tpdo):.1f}"
+    assert f"makes it {one_frame} = {sum(frames):.0f} us" in text
+    load = 100 * p.configured_bus_load(1000.0, h.bitrate, fd=True, data_bitrate=h.data_bitrate)
+    assert f"**{load:.1f} %** at 1 kHz" in text
+    per_drive = sync + p.FD_NODES * (frame_us(8) + frame_us(tpdo))
+    assert f"({_g(8)} bytes with counter and CRC, {frame_us(8):.1f} us each)" in text
+    assert f"= {per_drive:.0f} us," in text
+
+
+def test_threat_model_md_reactions_are_the_masters() -> None:
+    from hil import protocol as p
+    from hil.link import CONTRADICTED_FAULT_CYCLES
+    from hil.plausibility import FROZEN_CYCLES, RESPONSE_WINDOW_S, RESPONSE_WINDOWS
+    from hil.recovery import FAULT_RESET_FIRST_S, RESTART_BACKOFF_MAX_S, RESTART_BACKOFF_MIN_S
+    from plant.sensors import SensorParams
+
+    text = _flat((ROOT / "docs" / "threat_model.md").read_text())
+    back_off = f"{_g(RESTART_BACKOFF_MIN_S * 1e3)} ms … {_g(RESTART_BACKOFF_MAX_S)} s"
+    assert f"with a growing back-off ({back_off}) instead of a cap" in text
+    assert f"contradicts for {CONTRADICTED_FAULT_CYCLES} cycles" in text
+    reset = (
+        f"{_g(FAULT_RESET_FIRST_S * 1e3)} ms after the confirmation and then after doubling "
+        f"intervals up to {_g(RESTART_BACKOFF_MAX_S)} s"
+    )
+    assert reset in text
+    window = f"each chamber's commanded volume over {_g(RESPONSE_WINDOW_S * 1e3)} ms"
+    assert window in text and RESPONSE_WINDOWS == 2 and "after two windows" in text
+    noise = SensorParams().pressure_noise_pa
+    assert f"readings bit-identical for {FROZEN_CYCLES} cycles: a drive's noisy sensors " in text
+    assert f"({_g(noise * 1e-3)} kPa pressure noise, ten TPDO counts)" in text
+    assert noise / 1e3 == 10  # ten counts of the TPDO's 1 kPa
+    load = p.configured_bus_load(500.0)
+    assert f"the 500 Hz cycle already uses {100 * load:.0f} % of 1 Mbit/s" in text
+    # two more bytes in each of the four TPDO2s
+    wider = load + 4 * 500 * (p.frame_bits(6) - p.frame_bits(4)) / 1e6
+    assert f"TPDO2 from 4 to 6 bytes puts the 500 Hz cycle at {100 * wider:.1f} % of 1 Mbit/s" in (
+        text
+    )
+
+
+def test_architecture_md_vector_sizes_are_the_layouts() -> None:
+    from plant.sensors import MEASUREMENTS
+    from plant.state import STATE
+
+    text = _flat((ROOT / "docs" / "architecture.md").read_text())
+    assert MEASUREMENTS.names == ("x", "pa", "pb", "spool")
+    assert f"the measurement vector ({MEASUREMENTS.size}: positions, p_A, p_B, spool)" in text
+    assert STATE.names == ("q", "w", "y", "yd", "pa", "pb")
+    assert f"plant state x ({STATE.size}: q, ω, spool y and ẏ, p_A, p_B)" in text
