@@ -270,3 +270,35 @@ def test_architecture_md_vector_sizes_are_the_layouts() -> None:
     assert f"the measurement vector ({MEASUREMENTS.size}: positions, p_A, p_B, spool)" in text
     assert STATE.names == ("q", "w", "y", "yd", "pa", "pb")
     assert f"plant state x ({STATE.size}: q, ω, spool y and ẏ, p_A, p_B)" in text
+
+
+def test_readme_describes_the_default_scenario_it_runs() -> None:
+    """`make run`'s paragraph and the controllers' defaults, from the embedded
+    default scenario (engine/data/default_scenario.toml) and the dataclasses."""
+    from engine.hil_params import HilParams
+    from engine.scenario import load_scenario
+
+    sc, text = load_scenario(None)[0], _flat(README)
+    ref, dist = sc.reference, sc.disturbance
+    axis = "XYZ"[int(np.flatnonzero(dist.torque_step_nm)[0])]
+    assert (
+        ref.kind == "sine" and sc.controller == "vsc" and np.count_nonzero(dist.torque_step_nm) == 1
+    )
+    heavier = 100 * (sc.plant.payload.mass_kg / sc.nominal.payload.mass_kg - 1)
+    paragraph = (
+        f"{_g(sc.duration_s)} s of roll, pitch and yaw sines "
+        f"({', '.join(_g(a) for a in ref.amplitude_deg)} deg at "
+        f"{', '.join(_g(f) for f in ref.frequency_hz)} Hz after a {_g(ref.ramp_s)} s smooth start) "
+        f"under the variable-structure controller, with the real payload {heavier:.0f} % heavier "
+        f"than the controller's nominal one and a {_g(max(dist.torque_step_nm))} N m torque step "
+        f"about {axis} at {_g(dist.torque_step_time_s)} s"
+    )
+    assert paragraph in text
+    assert f"true payload ({_g(sc.plant.payload.mass_kg)} kg," in text
+    assert f"(`ramp_s = {_g(ref.ramp_s)}`, the default)" in text
+    assert f"they declare their period (default {_g(sc.period_s * 1e3)} ms)" in text
+    assert all(
+        i == lam**2 / 4 for i, lam in zip(sc.vsc.integral_per_s2, sc.vsc.lambda_per_s, strict=True)
+    )
+    assert "(Lambda_I = Lambda^2 / 4 by default:" in text
+    assert f"the wall clock at `--rate` (default {_g(HilParams().rate_hz)} Hz)" in text
