@@ -302,3 +302,20 @@ def test_readme_describes_the_default_scenario_it_runs() -> None:
     )
     assert "(Lambda_I = Lambda^2 / 4 by default:" in text
     assert f"the wall clock at `--rate` (default {_g(HilParams().rate_hz)} Hz)" in text
+
+
+def test_the_parity_threshold_and_the_smallest_offset_it_sees_are_the_quoted() -> None:
+    """The residual of a leg-i sensor error d is |n_i| d, n the unit left null
+    vector of J (numpy's SVD at home): the smallest offset the 0.5 mm threshold
+    catches on legs 1-3 is threshold / |n_i|; leg 4 has no component."""
+    from engine.hil_params import HilParams
+    from plant.geometry import Geometry
+    from plant.kinematics import jacobian
+
+    n = np.linalg.svd(jacobian(Geometry(), np.zeros(3)).T)[2][-1]
+    assert abs(n[3]) < 1e-12 and np.allclose(np.abs(n[:3]), np.abs(n[0]))
+    threshold_mm = HilParams().consistency_threshold_m * 1e3
+    smallest_mm = threshold_mm / abs(n[0])
+    assert f"({smallest_mm:.2f} mm crosses the {_g(threshold_mm)} mm threshold)" in _flat(MODEL)
+    assert f"(FK residual > {_g(threshold_mm)} mm for 2 cycles): offsets ≥ {smallest_mm:.2f} mm " \
+        "at home" in README  # fmt: skip
