@@ -319,3 +319,22 @@ def test_the_parity_threshold_and_the_smallest_offset_it_sees_are_the_quoted() -
     assert f"({smallest_mm:.2f} mm crosses the {_g(threshold_mm)} mm threshold)" in _flat(MODEL)
     assert f"(FK residual > {_g(threshold_mm)} mm for 2 cycles): offsets ≥ {smallest_mm:.2f} mm " \
         "at home" in README  # fmt: skip
+
+
+def test_model_md_yaw_stiffness_of_a_common_tension_is_the_geometrys() -> None:
+    """Legs 1-3 in tension T: the yaw moment's slope -d(J^T f)_yaw/dphi per kN,
+    by a central difference of the Jacobian (not the controller's own law)."""
+    from controller.allocation import FLOAT_TENSION_N
+    from plant.geometry import Geometry
+    from plant.kinematics import jacobian
+
+    def yaw_moment(phi: float, tension_n: float) -> float:
+        f = -tension_n * np.array([1.0, 1.0, 1.0, 0.0])  # positive f pushes: tension < 0
+        return float((jacobian(Geometry(), np.array([0.0, 0.0, phi])).T @ f)[2])
+
+    h = 1e-6
+    per_kn = -(yaw_moment(h, 1e3) - yaw_moment(-h, 1e3)) / (2 * h)
+    text = _flat(MODEL)
+    assert f"restoring yaw moment as the platform yaws (+{per_kn:.0f} N m/rad per kN;" in text
+    at_t = per_kn * FLOAT_TENSION_N / 1e6
+    assert f"(T = {_g(FLOAT_TENSION_N / 1e3)} kN: +{at_t:.1f} kN m/rad)" in text
