@@ -338,3 +338,17 @@ def test_model_md_yaw_stiffness_of_a_common_tension_is_the_geometrys() -> None:
     assert f"restoring yaw moment as the platform yaws (+{per_kn:.0f} N m/rad per kN;" in text
     at_t = per_kn * FLOAT_TENSION_N / 1e6
     assert f"(T = {_g(FLOAT_TENSION_N / 1e3)} kN: +{at_t:.1f} kN m/rad)" in text
+
+
+def test_model_md_structure_switching_constants_are_the_controllers() -> None:
+    from controller import allocation as a
+    from controller import structure as s
+
+    text = _flat(MODEL)
+    assert f"keeps a small weight ({_e(s.PASSIVE_SENSOR_WEIGHT)}) in the forward kinematics" in text
+    assert f"(T ≥ |q̇_d| / {_g(s.HOLD_RETURN_ACC_RAD_S2)} rad/s²)" in text
+    assert f"blend in from the held (measured) forces over {_g(s.REJOIN_S)} s" in text
+    assert f"below {_g(a.LOCKED_MIN_FORCE_N / 1e3)} kN of compression" in text
+    assert f"(by at most {_g(a.LOCKED_PRELOAD_SHIFT_N / 1e3)} kN, within" in text
+    window = f"{_g(s.RETURN_MIN_S)}-{_g(s.RETURN_MAX_S)} s"
+    assert f"T = |c|∞ / {_g(s.RETURN_RATE_RAD_S)} rad/s within {window}" in text
