@@ -173,6 +173,7 @@ def test_readme_state_table_and_input_size_are_the_plants_layouts() -> None:
     slices = [tuple(int(v) for v in k.split(":")) for k in table]
     assert slices == [(o, o + n) for o, n in zip(STATE.offsets, STATE.sizes, strict=True)]
     assert f"the state is a plain ({STATE.size},)" in README
+    assert f"`control.StateSpace` ({STATE.size} states, the {INPUTS.size} plant inputs" in README
     assert f"Inputs ({INPUTS.size},): four valve commands" in README
     assert [INPUTS.sizes[INPUTS.names.index(n)] for n in ("valve", "tau", "bypass", "hold")] == [
         4,
