@@ -162,3 +162,22 @@ def test_each_named_field_holds_what_the_plant_defines(short_run: Any) -> None:
                                              rows.x[:, STATE.slice("pb")]]))  # fmt: skip
     spool = rows.x[:, STATE.slice("y")]
     assert np.abs(spool).max() <= 1.0 and np.abs(spool).max() > 0  # normalised, moving
+
+
+@pytest.mark.parametrize("layout", [*row_layouts().values(), INPUTS], ids=lambda lay: lay.title)
+def test_a_span_of_fields_is_their_entries_together(layout: Layout[Any]) -> None:
+    """slice(a, b) is the union of the fields a .. b, each taken alone; b before a,
+    or a name the layout lacks, is an error naming it."""
+    index = np.arange(layout.size)
+    names = layout.names
+    for i, first in enumerate(names):
+        for last in names[i:]:
+            alone = np.concatenate(
+                [index[layout.slice(n)] for n in names[i : names.index(last) + 1]]
+            )
+            assert index[layout.slice(first, last)].tolist() == alone.tolist()
+        for earlier in names[:i]:
+            with pytest.raises(KeyError, match=repr(earlier)):
+                layout.slice(first, earlier)
+    with pytest.raises(KeyError, match="'no_such_field'"):
+        layout.slice("no_such_field")
