@@ -91,11 +91,12 @@ def test_hydraulic_power_follows_a_supply_drop(tmp_path, ramp_s):
     t = np.arange(n) * T
     after = np.clip((t - t0) / ramp_s, 0.0, 1.0) if ramp_s else (t >= t0 - 1e-9).astype(float)
     ps_t = ps0 + (ps1 - ps0) * after
-    x = np.zeros((n, 22))
-    x[:, 6] = 1.0
-    x[:, 14] = ps_t - dp  # p_A of leg 1
-    x[:, 15:18] = 5e6
-    x[:, 18:22] = 2e6
+    x = np.zeros((n, STATE.size))
+    y, pa = STATE.slice("y"), STATE.slice("pa")
+    x[:, y.start] = 1.0  # leg 1's spool
+    x[:, pa] = 5e6
+    x[:, pa.start] = ps_t - dp  # p_A of leg 1
+    x[:, STATE.slice("pb")] = 2e6
     sc = {"plant": {"cylinder": {"supply_pressure_pa": ps0}},
           "supply": {"time_s": t0, "pressure_pa": ps1, "ramp_s": ramp_s}}  # fmt: skip
     effort = metrics_of(tmp_path, x, sc)["effort"]
