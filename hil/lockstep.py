@@ -95,7 +95,7 @@ class _DriveNetwork(canopen.Network):
 class LockstepSegment:
     """Controller, drives and machine on one bus segment."""
 
-    command_delay_cycles = 1
+    command_delay_cycles = p.SETPOINT_DELAY_CYCLES
     """A setpoint acts from the next SYNC (synchronous RPDOs): the loop's one
     cycle of computation delay is the bus's (engine.closed_loop.DriveLink)."""
 

@@ -83,6 +83,9 @@ TPDO1_MAPPING = (0x60410010, 0x66010120, 0x63010110)
 # in CiA 408); hil.device_files.PDOS is the table these entries must equal.
 TPDO2_MAPPING = (0x63810110, 0x23810110)
 SYNCHRONOUS = 1
+SETPOINT_DELAY_CYCLES = 1
+"""Cycles a setpoint waits before it acts: a synchronous RPDO acts from the
+next SYNC (CiA 301), in lockstep and in real time alike."""
 """PDO transmission type: acyclic synchronous, every SYNC (0x1400/0x18xx sub 2)."""
 
 

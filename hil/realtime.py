@@ -146,8 +146,9 @@ def run_realtime(
 ) -> RealtimeResult:
     """Run on the wall clock at ``hil.rate_hz``; on a virtual bus the drive
     side is a thread of this process, on SocketCAN it is a separate process."""
-    from hil.run import with_rate
+    from hil.run import check_loop_over_can, with_rate
 
+    check_loop_over_can(scenario)  # before any thread, process or socket
     scenario = with_rate(scenario, hil.rate_hz)
     controller = make_controller(scenario, kind)
     t_grid, ref = reference_samples(scenario, base_dir)

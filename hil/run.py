@@ -90,6 +90,30 @@ def with_rate(scenario: Scenario, rate_hz: float) -> Scenario:
     return dataclasses.replace(scenario, period_s=period)
 
 
+def check_loop_over_can(scenario: Scenario) -> None:
+    """Refuse, before any start-up, what a CAN loop (lockstep or real time)
+    cannot give: a sensor latency, or less than its cycle of command latency.
+
+    A sensor latency is checked first, on the scenario as loaded (its value
+    need not be whole periods of the bus rate). The drives sample at SYNC,
+    and the master's checks of the readings against its setpoints assume
+    fresh readings (with one, measured in lockstep, it rejects some and
+    holds the last), so such a loop would not be the direct link's.
+
+    Raises
+    ------
+    ParameterError
+        naming ``plant.sensors.latency_s`` or ``computation_delay``.
+    """
+    if scenario.plant.sensors.latency_s > 0.0:
+        raise ParameterError(
+            "plant.sensors.latency_s",
+            f"{scenario.plant.sensors.latency_s:g} s: a sensor latency is a direct-link "
+            "parameter (over CAN the drives sample at SYNC); set it to 0 for hvsc hil",
+        )
+    loop_delay_added(scenario, p.SETPOINT_DELAY_CYCLES)
+
+
 def run_lockstep(
     scenario: Scenario,
     hil: HilParams,
@@ -106,18 +130,8 @@ def run_lockstep(
     time, at ``hil.rate_hz`` (a command line's ``--rate`` is applied to
     ``hil`` before, in hvsc.hil_cmd); ``live`` (hvsc.live) serves it live;
     ``in_process``: see hil.lockstep (default: over ``virtual``)."""
+    check_loop_over_can(scenario)  # the bus's own cycle: LockstepSegment.command_delay_cycles
     scenario = with_rate(scenario, hil.rate_hz)
-    # What the bus cannot give the loop is refused before start-up: less than
-    # its cycle of command latency, or a sensor latency (the master's checks
-    # of the readings against its setpoints assume fresh readings: with one,
-    # measured, it rejects some and holds the last).
-    loop_delay_added(scenario, LockstepSegment.command_delay_cycles)
-    if scenario.plant.sensors.latency_s > 0.0:
-        raise ParameterError(
-            "plant.sensors.latency_s",
-            f"{scenario.plant.sensors.latency_s:g} s: a sensor latency is a direct-link "
-            "parameter (over CAN the drives sample at SYNC); set it to 0 for hvsc hil",
-        )
     controller = make_controller(scenario, kind)
     machine = Machine.for_scenario(scenario, base_dir, kind)
     if not bus_spec.startswith("virtual"):

@@ -74,10 +74,14 @@ def _plan(args: argparse.Namespace) -> _HilPlan | int:
     one-line error (flags out of range, a bus that cannot work, an overload)."""
     from engine.hil_params import HilParams
     from hil.buses import BusSpecError, check_bus_spec, check_fd_bus_spec
-    from hil.run import LOAD_WARNING, configured_load, with_rate
+    from hil.run import LOAD_WARNING, check_loop_over_can, configured_load, with_rate
     from plant.config import ParameterError
 
     scenario, base_dir = load_scenario(args.scenario)
+    try:  # both modes, before the output folder or any start-up
+        check_loop_over_can(scenario)
+    except ParameterError as exc:
+        return _fail(str(exc))
     for warning in scenario.warnings():
         print(f"hvsc hil: warning: {warning}", file=sys.stderr)
     hil: HilParams = scenario.hil

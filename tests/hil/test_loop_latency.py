@@ -7,6 +7,8 @@ import dataclasses
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from engine.closed_loop import DirectLink, run_closed_loop
 from engine.hil_params import HilParams
@@ -99,3 +101,56 @@ def test_hvsc_hil_refuses_it_in_one_line_exit_2(tmp_path, capsys):
     assert main(["hil", str(scen), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "computation_delay" in err[0]
+
+
+@settings(
+    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    mode=st.sampled_from(["realtime", "lockstep"]),
+    period_ms=st.sampled_from([0.5, 1.0, 2.0, 5.0]),
+    data=st.data(),
+)
+def test_hvsc_hil_refuses_a_sensor_latency_in_either_mode_before_start_up(
+    tmp_path_factory, capsys, mode, period_ms, data
+):
+    """Any latency the strict loader takes (whole periods of the file's
+    period, up to its 0.1 s range), with or without --rate: one line naming
+    the field and the value, exit 2, and not even the output folder made
+    (so no drive thread, process or socket was started either)."""
+    from hvsc.cli import main
+
+    n = data.draw(st.integers(1, int(round(100 / period_ms))), label="latency_periods")
+    latency_s = n * period_ms * 1e-3
+    rate = data.draw(st.sampled_from([[], ["--rate", "250"], ["--rate", "1000"]]), label="rate")
+    folder = tmp_path_factory.mktemp("lat")
+    scen = folder / "latency.toml"
+    scen.write_text(
+        f"duration_s = 0.05\nperiod_s = {period_ms * 1e-3!r}\n"
+        f"[plant.sensors]\nlatency_s = {latency_s!r}\n"
+    )
+    out = folder / "out"
+    status = main(["hil", str(scen), "--mode", mode, *rate, "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2
+    assert len(err) == 1, err
+    assert err[0].startswith("hvsc hil: error: plant.sensors.latency_s: ")
+    assert f"{latency_s:g} s" in err[0]
+    assert not out.exists()
+
+
+def test_run_realtime_refuses_them_before_its_drive_side_starts(default_at_bus_rate, monkeypatch):
+    from hil import realtime
+
+    def no_start_up(*args, **kwargs):  # type: ignore[no-untyped-def]
+        raise AssertionError("the drive side was started")
+
+    monkeypatch.setattr(realtime, "DriveSide", no_start_up)
+    monkeypatch.setattr(realtime, "_Master", no_start_up)
+    sc = dataclasses.replace(default_at_bus_rate, duration_s=0.05)
+    sensors = dataclasses.replace(sc.plant.sensors, latency_s=sc.period_s)
+    late = dataclasses.replace(sc, plant=dataclasses.replace(sc.plant, sensors=sensors))
+    with pytest.raises(ParameterError, match="plant.sensors.latency_s"):
+        realtime.run_realtime(late, HilParams())
+    with pytest.raises(ParameterError, match="computation_delay.*next SYNC"):
+        realtime.run_realtime(dataclasses.replace(sc, computation_delay=False), HilParams())
