@@ -271,7 +271,7 @@ class DriveEmulator:
             return
         self.node.sdo.on_request(can_id, data, timestamp)
 
-    def inject_fault(self, code: int = 0xFF00) -> None:
+    def inject_fault(self, code: int = p.EMCY_INTERNAL) -> None:
         """An internal drive fault (e.g. valve electronics): FAULT with its EMCY."""
         self._fault(code)
 

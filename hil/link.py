@@ -559,6 +559,7 @@ class CanDriveLink:
             "lost_at_s": {str(k): v for k, v in st.lost_at.items()},
             "recovered_at_s": {str(k): v for k, v in st.recovered_at.items()},
             "events": [{"t": t, "node": n, "what": w} for t, n, w in st.events],
+            "fault_resets": [dict(r) for r in st.fault_resets],
             "safe_hold_requested_at_s": st.safe_hold_at,
             "unrecovered_drives": self.unrecovered(),
             "sdo_timeouts": self.sdo.timeouts,

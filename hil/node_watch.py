@@ -23,6 +23,12 @@ class LinkStats:
     sync_to_tpdo_s: list[float] = field(default_factory=list)
     events: list[tuple[float, int, str]] = field(default_factory=list)
     """(time, node, what) of everything the master noticed and did."""
+    fault_resets: list[dict[str, Any]] = field(default_factory=list)
+    """One per fault-reset edge the master sent (hil.recovery.fault_reset):
+    ``node``, ``t_s`` (the cycle whose setpoint frame carried the reset bit),
+    ``cause`` (the drive's last fault EMCY before it) and ``result``: taken
+    (the drive's next status left FAULT), refused (still in FAULT) or
+    pending (no answer seen: the drive went down, or the run ended)."""
     counters: dict[str, int] = field(default_factory=dict)
     safe_hold_at: float | None = None
     """When the master asked for a safe hold (sensors inconsistent)."""

@@ -67,6 +67,15 @@ EMCY_SECOND_PRODUCER = 0xFF03  # a second producer of the drive's setpoint RPDO
 #: EMCY codes that report a drive's fail-safe hold, not a fault of the drive.
 EMCY_WARNINGS = (EMCY_SETPOINT_TIMEOUT, EMCY_HEARTBEAT, EMCY_SECOND_PRODUCER)
 EMCY_RESET = 0x0000
+EMCY_INTERNAL = 0xFF00  # an internal drive fault (e.g. valve electronics)
+EMCY_NAMES = {
+    EMCY_OVER_PRESSURE: "over-pressure",
+    EMCY_END_STOP: "end stop",
+    EMCY_INTERNAL: "internal fault",
+    EMCY_SETPOINT_TIMEOUT: "setpoint timeout",
+    EMCY_HEARTBEAT: "master heartbeat lost",
+    EMCY_SECOND_PRODUCER: "second setpoint producer",
+}
 
 # NMT (CiA 301): commands of the master's frame 0x000, and the node states a
 # heartbeat reports.

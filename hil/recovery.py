@@ -182,8 +182,32 @@ def fault_reset(link: CanDriveLink, nid: int, w: NodeWatch) -> None:
     clear); one that refuses it is tried again later, never given up."""
     step = fault_reset_step(w, link.now)
     if step == RESET_PLANNED and w.fault_resets > 0:
+        _answer(link, nid, "refused")
         link.event(nid, f"still in FAULT: fault reset in {w.reset_backoff_s * 1e3:.0f} ms")
     elif step == SEND_RESET:
+        link.stats.fault_resets.append(
+            {"node": nid, "t_s": link.now, "cause": fault_cause(link, nid), "result": "pending"}
+        )
         link.event(nid, "fault reset")
     elif step == LEFT_FAULT:
+        _answer(link, nid, "taken")
         node_down(link, nid, "fault reset taken: re-configuring")
+
+
+def fault_cause(link: CanDriveLink, nid: int) -> str:
+    """What the drive said its fault was: its last EMCY (not a warning or
+    a reset) the master received, e.g. "0xFF01 over-pressure"; without one
+    (dropped, or never sent), what the master saw: its status word."""
+    for _, node, code in reversed(link.stats.emcy):
+        if node == nid and code not in (p.EMCY_RESET, *p.EMCY_WARNINGS):
+            return f"0x{code:04X} {p.EMCY_NAMES.get(code, 'drive fault')}"
+    return "status FAULT, no EMCY"
+
+
+def _answer(link: CanDriveLink, nid: int, result: str) -> None:
+    """The drive's answer to its last fault reset (see LinkStats.fault_resets)."""
+    for r in reversed(link.stats.fault_resets):
+        if r["node"] == nid:
+            if r["result"] == "pending":
+                r["result"] = result
+            return

@@ -98,6 +98,21 @@ def realtime_sections(log: RunLog) -> list[Section]:
     return [("Real-time cycle", _table(["quantity", "value"], rows))]
 
 
+def hil_sections(log: RunLog) -> list[Section]:
+    """What a HIL run's hil_summary adds to the report: the real-time
+    cycle's timing, and every fault reset the master sent (hil.recovery)."""
+    try:
+        s = json.loads(log.metadata.get("hil_summary", {}).get("json", "{}"))
+    except ValueError:
+        return []
+    resets = s.get("fault_resets") or []
+    if not resets:
+        return realtime_sections(log)
+    rows = [[f"{r['t_s']:.3f}", r["node"], r["cause"], r["result"]] for r in resets]
+    table = _table(["t [s]", "node", "cause (last fault EMCY)", "result"], rows)
+    return [*realtime_sections(log), ("Master's fault resets", table)]
+
+
 def _live_events(events: list[dict[str, Any]]) -> Section:
     """Every change a live client made (hvsc.live), when it took effect."""
     rows = [[f"{e['t_s']:.3f}", e["kind"], json.dumps(e["detail"]), e["source"]] for e in events]
@@ -385,7 +400,7 @@ def write_report(
         tg = targets(m)
         md += ["### Targets", "", markdown(tg), ""]
         body += ["<h3>Targets</h3>", html_table(tg)]
-        for title, table in sections(m) + realtime_sections(log):
+        for title, table in sections(m) + hil_sections(log):
             md += [f"### {title}", "", markdown(table), ""]
             body += [f"<h3>{html.escape(title)}</h3>", html_table(table)]
         if m.get("closed_loop_margins"):

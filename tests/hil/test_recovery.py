@@ -197,3 +197,85 @@ def test_200000_random_frames_leave_every_drive_back():
     spec.loader.exec_module(bench)
     f = bench.fuzz()
     assert f["sent"] >= 200_000 and f["back"] == 4
+
+
+def _frames_from_mcap(path) -> list[dict]:
+    """The run's /can/frames, read with the mcap library itself (not
+    engine.mcap_log), in log order."""
+    import json
+
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as fh:
+        return [json.loads(m.data) for _, _, m in make_reader(fh).iter_messages(["/can/frames"])]
+
+
+def _resets_on_the_wire(frames: list[dict], nid: int) -> list[dict]:
+    """Every setpoint frame the master put on the wire for ``nid`` with the
+    fault-reset bit in its control word, with what the frames say of it: the
+    drive's last fault EMCY before it, and its status in its next TPDO1."""
+    out = []
+    for i, f in enumerate(frames):
+        data = bytes.fromhex(f["data"])
+        if f["id"] != p.RPDO1_BASE + nid or f["node"] != 0 or f["fate"] != "ok":
+            continue
+        if not int.from_bytes(data[:2], "little") & p.CW_RESET_FAULT:
+            continue
+        codes = [int.from_bytes(bytes.fromhex(e["data"])[:2], "little")
+                 for e in frames[:i] if e["id"] == p.EMCY_BASE + nid]  # fmt: skip
+        faults = [c for c in codes if c not in (p.EMCY_RESET, *p.EMCY_WARNINGS)]
+        answer = next((bytes.fromhex(e["data"]) for e in frames[i + 1 :]
+                       if e["id"] == p.TPDO1_BASE + nid and e["fate"] == "ok"), None)  # fmt: skip
+        if answer is None:
+            result = "pending"
+        else:
+            state = int.from_bytes(answer[:2], "little") & p.SW_STATE_MASK
+            result = "refused" if state == p.STATE_FAULT else "taken"
+        out.append({"t": f["t"], "cause": faults[-1] if faults else None, "result": result})
+    return out
+
+
+@pytest.mark.parametrize("case", ["trips_once", "latched_float"])
+def test_hil_json_lists_each_fault_reset_as_the_frames_in_the_mcap_show_it(
+    case, tmp_path, monkeypatch
+):
+    """``hvsc hil`` (lockstep): drive 2 trips on over-pressure once at 0.5 s
+    (the master's reset is taken), or its valve floats for good from 0.5 s
+    (every reset refused). hil.json's ``fault_resets`` is, one for one, the
+    setpoint frames with the reset bit the MCAP's /can/frames hold: the same
+    node and cycle, the cause the drive's last fault EMCY on the wire gave,
+    and the answer its next TPDO1's status gives; the report lists them."""
+    import json
+
+    from hvsc.cli import main
+
+    scen = tmp_path / "fault.toml"
+    text = "duration_s = 1.6\n[disturbance]\ntorque_step_nm = [0, 0, 0]\n"
+    if case == "latched_float":
+        text += '[fault]\nleg = 2\ntime_s = 0.5\nvalve = "float"\n'
+    else:
+        monkeypatch.setattr(hil.drive, "DriveEmulator", _TripsOnce)
+    scen.write_text(text)
+    out = tmp_path / "out"
+    main(["hil", str(scen), "--out", str(out), "--no-progress"])
+    s = json.loads((out / "hil.json").read_text())
+    listed = s["fault_resets"]
+    wire = _resets_on_the_wire(_frames_from_mcap(out / "run.mcap"), 2)
+    assert {r["node"] for r in listed} == {2}
+    assert len(listed) == len(wire) >= (4 if case == "latched_float" else 1)
+    for r, w in zip(listed, wire, strict=True):
+        assert 0.0 < w["t"] - r["t_s"] < DT  # on the wire within the cycle it names
+        assert r["cause"].startswith(f"0x{w['cause']:04X} ")
+        assert r["result"] == w["result"]
+    code, result = (
+        (p.EMCY_INTERNAL, "refused") if case == "latched_float" else (p.EMCY_OVER_PRESSURE, "taken")
+    )
+    assert {w["cause"] for w in wire} == {code}
+    assert result in {r["result"] for r in listed}
+    # The events say the same, one "fault reset" per entry.
+    sent = [e["t"] for e in s["events"] if e["node"] == 2 and e["what"] == "fault reset"]
+    assert sent == [r["t_s"] for r in listed]
+    report = (out / "report.md").read_text()
+    assert "Master's fault resets" in report
+    for r in listed:
+        assert f"| {r['t_s']:.3f} | 2 | {r['cause']} | {r['result']} |" in report
