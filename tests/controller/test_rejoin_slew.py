@@ -1,0 +1,119 @@
+"""A locked leg and its rejoin within the bumpless bound, over the direct
+link: leg j is locked (spool centred, reported as a rigid link) from 0.5 s
+and back at 0.8 s; while it is down the link holds its last position
+reading and gives the fresh one a cycle before its health returns (as the
+CAN master does: a restarted drive's TPDOs come before it is taken back)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from controller.base import MEAS, MODE_FOUR_LEGS, MODE_LOCKED, D
+from engine.closed_loop import DirectLink, run_closed_loop
+from engine.scenario import DisturbanceConfig, load_scenario
+from plant.model import Plant
+from plant.state import S
+
+T_LOCK, T_BACK = 0.5, 0.8
+PERIOD = 0.002
+
+
+class LockedThenBack(DirectLink):
+    def __init__(self, plant, scenario, n, leg: int, stale: bool) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(plant, scenario, n)
+        self.leg, self.stale, self.held = leg, stale, None
+
+    def read(self, x, k, t, meas_out, health_out):  # type: ignore[no-untyped-def]
+        super().read(x, k, t, meas_out, health_out)
+        j = self.leg
+        if T_LOCK <= t < T_BACK:
+            health_out[j] = -1.0
+            if self.held is None:
+                self.held = meas_out[MEAS.x + j]
+            if self.stale and t < T_BACK - PERIOD - 1e-9:
+                meas_out[MEAS.x + j] = self.held
+
+    def write(self, u_cmd, t, valve_out, bypass_out, hold_out):  # type: ignore[no-untyped-def]
+        super().write(u_cmd, t, valve_out, bypass_out, hold_out)
+        if T_LOCK <= t < T_BACK:
+            valve_out[self.leg] = 0.0  # the drive's fail-safe: spool centred
+
+
+def bumpless_step_bound(sc) -> float:  # type: ignore[no-untyped-def]
+    """The plant's per-cycle spool step that moves a blocked piston-side
+    chamber at mid-stroke by 0.25 MPa: beta K_v sqrt(p_S/2) du T / V_A0
+    (tests/hil/test_hostile_bus.py's bound for leaving the safe hold)."""
+    cyl = sc.plant.cylinder
+    per_unit = cyl.bulk_modulus_pa * cyl.valve_coefficient * np.sqrt(cyl.supply_pressure_pa / 2)
+    return 0.25e6 * cyl.volume_a0_m3 / (per_unit * sc.period_s)
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    sc = load_scenario(None)[0]
+    return dataclasses.replace(sc, period_s=PERIOD, duration_s=1.4, disturbance=DisturbanceConfig())
+
+
+def run(sc, leg: int, stale: bool):  # type: ignore[no-untyped-def]
+    link = LockedThenBack(Plant(sc.plant), sc, sc.n_cycles, leg, stale)
+    return run_closed_loop(sc, link=link, show_progress=False).rows
+
+
+def steps(sc, leg: int, stale: bool):  # type: ignore[no-untyped-def]
+    """The run and its controller commands' per-cycle changes (diag: what it
+    sent; row k is u_{k+1} - u_k), the locked leg's left out while locked."""
+    rows = run(sc, leg, stale)
+    u, mode = rows.diag[:, D.u : D.u + 4], rows.diag[:, D.mode]
+    du = np.abs(np.diff(u, axis=0))
+    du[:, leg] = np.where(mode[1:] == MODE_LOCKED, 0.0, du[:, leg])
+    return rows, du
+
+
+K_LOCK, K_BACK = int(round(T_LOCK / PERIOD)), int(round(T_BACK / PERIOD))
+
+
+@pytest.mark.parametrize("leg", [0, 1, 2])
+def test_a_rejoin_from_fresh_readings_stays_within_the_bound(scenario, leg):
+    """Readings fresh throughout: from two cycles before the leg is back to
+    the end, no command changes by more than the bound a cycle (measured
+    0.018 / 0.024 / 0.029 against 0.037), no chamber nears vapour pressure,
+    and the platform tracks again."""
+    rows, du = steps(scenario, leg, stale=False)
+    mode = rows.diag[:, D.mode]
+    assert np.all(mode[K_LOCK:K_BACK] == MODE_LOCKED) and np.all(mode[K_BACK:] == MODE_FOUR_LEGS)
+    assert du[K_BACK - 3 :].max() <= bumpless_step_bound(scenario)
+    assert rows.x[:, S.pa : S.pb + 4].min() > 0.5e6
+    tail = int(0.2 / PERIOD)
+    assert np.abs(np.degrees(rows.diag[-tail:, D.e : D.e + 3])).max() < 0.02
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="open (issue 20): the locked leg's stale position, "
+    "refreshed a cycle before it is back, steps the commands by 0.13-0.20",
+)
+@pytest.mark.parametrize("leg", [0, 1, 2])
+def test_a_rejoin_after_the_stale_reading_the_master_held_stays_within_the_bound(scenario, leg):
+    """As over CAN: the position the master held while the drive was down
+    is replaced by its fresh one a cycle before the rejoin (0.17 mm in
+    examples/hil_hostile_bus.toml). Measured: 0.196 / 0.140 / 0.172 in that
+    cycle, 0.202 / 0.127 / 0.184 in the rejoin's, against 0.037."""
+    rows, du = steps(scenario, leg, stale=True)
+    assert du[K_BACK - 3 :].max() <= bumpless_step_bound(scenario)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="open (issue 20): entering the locked-leg structure "
+    "steps the force targets by 15-19 kN and a command by 0.12-0.29",
+)
+def test_entering_the_locked_leg_structure_stays_within_the_bound(scenario):
+    """Measured: legs 1 / 2 / 3 locked, the free legs' largest command step
+    in the first 0.1 s 0.119 / 0.286 / 0.029, force targets 15.3 / 19.0 /
+    3.9 kN, against 0.037."""
+    worst = max(steps(scenario, leg, stale=False)[1][K_LOCK - 1 : K_LOCK + 50].max()
+                for leg in (0, 1, 2))  # fmt: skip
+    assert worst <= bumpless_step_bound(scenario)
