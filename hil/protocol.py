@@ -67,6 +67,15 @@ EMCY_SECOND_PRODUCER = 0xFF03  # a second producer of the drive's setpoint RPDO
 #: EMCY codes that report a drive's fail-safe hold, not a fault of the drive.
 EMCY_WARNINGS = (EMCY_SETPOINT_TIMEOUT, EMCY_HEARTBEAT, EMCY_SECOND_PRODUCER)
 EMCY_RESET = 0x0000
+EMCY_INTERNAL = 0xFF00  # an internal drive fault (e.g. valve electronics)
+EMCY_NAMES = {
+    EMCY_OVER_PRESSURE: "over-pressure",
+    EMCY_END_STOP: "end stop",
+    EMCY_INTERNAL: "internal fault",
+    EMCY_SETPOINT_TIMEOUT: "setpoint timeout",
+    EMCY_HEARTBEAT: "master heartbeat lost",
+    EMCY_SECOND_PRODUCER: "second setpoint producer",
+}
 
 # NMT (CiA 301): commands of the master's frame 0x000, and the node states a
 # heartbeat reports.
@@ -83,6 +92,9 @@ TPDO1_MAPPING = (0x60410010, 0x66010120, 0x63010110)
 # in CiA 408); hil.device_files.PDOS is the table these entries must equal.
 TPDO2_MAPPING = (0x63810110, 0x23810110)
 SYNCHRONOUS = 1
+SETPOINT_DELAY_CYCLES = 1
+"""Cycles a setpoint waits before it acts: a synchronous RPDO acts from the
+next SYNC (CiA 301), in lockstep and in real time alike."""
 """PDO transmission type: acyclic synchronous, every SYNC (0x1400/0x18xx sub 2)."""
 
 
