@@ -55,6 +55,11 @@ class CylinderParams:
     land leaks as an orifice of the same fixed opening (the radial clearance
     of a critically lapped spool), so a centred valve pulls its chambers
     towards (p_S + p_T) / 2; 0 = an ideal land (docs/model.md §4)."""
+    check_cracking_pa: float = 0.3e6
+    """Cracking pressure of the load-holding (pilot-operated check) valves in
+    both lines, when they are closed (plant input ``hold``): oil flows into a
+    held chamber only while the valve side beats the chamber by this much,
+    never out of it (:func:`held_valve_flows`, docs/model.md §4)."""
     viscous_n_s_per_m: float = 3000.0
     coulomb_n: float = 300.0
     stribeck_peak_n: float = 500.0
@@ -87,6 +92,9 @@ class CylinderParams:
         "null_leakage_l_per_min": Range(
             0.0, 50.0, "L/min", "servo-valve null leakage, below a tenth of rated flow"
         ),
+        "check_cracking_pa": Range(
+            0.05e6, 1e6, "Pa", "cracking pressures of pilot-operated check valves"
+        ),
         "viscous_n_s_per_m": Range(0.0, 1e7, "N s/m", "seal and load damping"),
         "coulomb_n": Range(0.0, 1e5, "N", "seal friction"),
         "stribeck_peak_n": Range(0.0, 1e5, "N", "breakaway above Coulomb"),
@@ -105,7 +113,7 @@ class CylinderParams:
             "supply_pressure_pa", "tank_pressure_pa", "relief_pressure_pa",
             "vapour_pressure_pa", "rated_flow_l_per_min", "rated_drop_pa", "laminar_drop_pa",
             "spool_frequency_hz", "spool_damping", "stribeck_velocity_m_per_s",
-            "friction_smoothing_m_per_s", "end_stop_stiffness_n_per_m",
+            "friction_smoothing_m_per_s", "end_stop_stiffness_n_per_m", "check_cracking_pa",
         ):  # fmt: skip
             require_positive(name, getattr(self, name))
         for name in (
@@ -299,6 +307,27 @@ def valve_flows(
     qa = kv * (yp * signed_sqrt(ps - pa, p_cr) - yn * signed_sqrt(pa - pt, p_cr))
     qb = kv * (yp * signed_sqrt(pb - pt, p_cr) - yn * signed_sqrt(ps - pb, p_cr))
     return qa, qb
+
+
+@njit(cache=True, fastmath=True)
+def held_valve_flows(
+    y: float, pa: float, pb: float, ps: float, pt: float, kv: float, p_cr: float, y0: float,
+    p_crack: float,
+) -> tuple[float, float]:  # fmt: skip
+    """:func:`valve_flows` through closed load-holding valves: (Q_A into A, Q_B out of B), m^3/s.
+
+    A pilot-operated check valve with its pilot off is a check valve between
+    the servo valve's port and the chamber: it seats against flow out of the
+    chamber and opens into it once the line beats the chamber by the
+    cracking pressure ``p_crack`` (Pa). The line between them holds no oil
+    of its own, so while the check passes oil the line sits at p + p_crack
+    (an ideal poppet: no further drop) and the servo valve's orifice law
+    sets the flow; when that flow would leave the chamber the poppet seats
+    and nothing flows. The flow falls to 0 continuously as it seats (the
+    right-hand side stays Lipschitz, as at the lands' switch at y = 0).
+    """
+    qa, qb = valve_flows(y, pa + p_crack, pb + p_crack, ps, pt, kv, p_cr, y0)
+    return (qa if qa > 0.0 else 0.0), (qb if qb < 0.0 else 0.0)
 
 
 @njit(cache=True, fastmath=True)

@@ -21,9 +21,11 @@ connects both chambers of its cylinder to tank through an orifice the size
 of a servo-valve land: it is the fail-safe "float" of a faulted drive,
 which leaves that cylinder passive so that the other three can move the
 platform. A closed load-holding valve (pilot-operated check valves in both
-lines, > 0.5 closed) cuts the servo valve off from the chambers: the
-"block" of a drive built with them, which leaves only the cross-piston
-leakage to creep the cylinder (and the bypass, which sits at the cylinder).
+lines, > 0.5 closed) stops all flow out of the chambers towards the servo
+valve and lets oil in only above its cracking pressure: the "block" of a
+drive built with them, which with a centred tight valve leaves only the
+cross-piston leakage to creep the cylinder (and the bypass, which sits at
+the cylinder).
 
 The legs are massless (piston and rod mass can be lumped into the payload);
 piston position and velocity follow from the leg kinematics:
@@ -53,6 +55,7 @@ from plant.hydraulics import (
     chamber_state_rate,
     end_stop_force,
     friction_force,
+    held_valve_flows,
     signed_sqrt,
     valve_flows,
 )
@@ -103,6 +106,7 @@ class ConstantFields(NamedTuple):
     kv: int = entries(1, "m^3/(s sqrt(Pa))", "valve flow coefficient")
     pcr: int = entries(1, "Pa", "width p_cr of the laminar region of the orifice law")
     y0: int = entries(1, "1", "null-leakage opening of every valve land")
+    pcrack: int = entries(1, "Pa", "cracking pressure of the load-holding check valves")
     wv: int = entries(1, "rad/s", "spool natural frequency")
     zv: int = entries(1, "1", "spool damping ratio")
     cin: int = entries(1, "m^3/(s Pa)", "cross-piston leakage coefficient C_in")
@@ -158,6 +162,7 @@ def pack_constants(cfg: PlantConfig) -> F64:
         kv=c.valve_coefficient,
         pcr=c.laminar_drop_pa,
         y0=c.null_leak_opening,
+        pcrack=c.check_cracking_pa,
         wv=2.0 * math.pi * c.spool_frequency_hz,
         zv=c.spool_damping,
         cin=c.leakage_m3_per_s_pa,
@@ -227,9 +232,10 @@ def derivatives_into(
         yd = x[S.yd + i]
         sa, sb = x[S.pa + i], x[S.pb + i]
         pa, pb = chamber_pressure(sa, pvap), chamber_pressure(sb, pvap)
-        qa, qb = valve_flows(y, pa, pb, ps, pt, p[C.kv], p[C.pcr], p[C.y0])
-        if u[U.hold + i] > 0.5:  # load-holding valves closed: the valve is cut off
-            qa, qb = 0.0, 0.0
+        if u[U.hold + i] > 0.5:  # load-holding valves closed: check valves into the chambers
+            qa, qb = held_valve_flows(y, pa, pb, ps, pt, p[C.kv], p[C.pcr], p[C.y0], p[C.pcrack])
+        else:
+            qa, qb = valve_flows(y, pa, pb, ps, pt, p[C.kv], p[C.pcr], p[C.y0])
         va = p[C.va0] + aa * xi
         vb = p[C.vb0] - ab * xi
         ql = p[C.cin] * (pa - pb)

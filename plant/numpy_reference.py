@@ -9,7 +9,10 @@ two agree to rounding. Its valve is four land orifices, each with the same
 leak area, sized from the catalogue's null leakage in its own terms. Its
 cavitation is written from the mass balance in its own terms: the oil
 filling a chamber, V_oil = V exp((s - p_vap) / beta) below the vapour
-pressure, changes by the inflow, dV_oil/dt = Q_in.
+pressure, changes by the inflow, dV_oil/dt = Q_in. Its load-holding check
+valves decide from the line's dead-head pressure (where the servo valve's
+port flow is zero, found by bisection): oil flows in only while that beats
+the chamber by the cracking pressure.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ def reference_params(cfg: PlantConfig) -> dict[str, Any]:
         "p_S": c.supply_pressure_pa, "p_T": c.tank_pressure_pa,
         "K_v": c.valve_coefficient, "p_cr": c.laminar_drop_pa,
         "Q_null": c.null_leakage_l_per_min / 60e3, "dp_N": c.rated_drop_pa,
+        "p_crack": c.check_cracking_pa,
         "w_v": 2 * np.pi * c.spool_frequency_hz, "zeta_v": c.spool_damping,
         "C_in": c.leakage_m3_per_s_pa,
         "b_v": c.viscous_n_s_per_m, "F_c": c.coulomb_n, "F_s": c.stribeck_peak_n,
@@ -67,6 +71,17 @@ def _state_rate(
     return np.where(s >= pvap, filled, void)
 
 
+def _dead_head(inflow: Any, lo: float, hi: float, n: int = 4) -> np.ndarray:
+    """Pressure (n,) in [lo, hi] at which ``inflow(p)``, a flow that falls with
+    the line pressure p, is zero: the pressure of a line that nothing leaves."""
+    a, b = np.full(n, lo), np.full(n, hi)
+    for _ in range(80):  # bisection: 2^-80 of the supply is far below rounding
+        mid = (a + b) / 2
+        up = inflow(mid) > 0
+        a, b = np.where(up, mid, a), np.where(up, b, mid)
+    return (a + b) / 2
+
+
 def derivatives(t: float, x: np.ndarray, u: np.ndarray, params: dict[str, Any]) -> np.ndarray:
     """dx/dt for state (22,) and input (15,), layout as in :mod:`plant.model`."""
     P = params
@@ -91,10 +106,25 @@ def derivatives(t: float, x: np.ndarray, u: np.ndarray, params: dict[str, Any]) 
     # with the ports blocked (each land then drops dp_N / 2).
     a0 = P["Q_null"] / (2 * sq(P["dp_N"] / 2))
     open_p, open_n = P["K_v"] * np.maximum(y, 0) + a0, P["K_v"] * np.maximum(-y, 0) + a0
-    qa = open_p * sq(P["p_S"] - pa) - open_n * sq(pa - P["p_T"])
-    qb = open_p * sq(pb - P["p_T"]) - open_n * sq(P["p_S"] - pb)
-    held = u[11:15] > 0.5  # load-holding valves closed: no valve flow reaches the chambers
-    qa, qb = np.where(held, 0.0, qa), np.where(held, 0.0, qb)
+
+    # The flows a port sends into its chamber at line pressure p (B's is A's
+    # with the lands swapped).
+    def into_a(p: np.ndarray) -> np.ndarray:
+        return open_p * sq(P["p_S"] - p) - open_n * sq(p - P["p_T"])
+
+    def into_b(p: np.ndarray) -> np.ndarray:
+        return open_n * sq(P["p_S"] - p) - open_p * sq(p - P["p_T"])
+
+    qa, qb = into_a(pa), -into_b(pb)
+    # Closed load-holding valves (check valves, pilot off): a line whose port
+    # would push oil in dead-heads at p_line; the check opens when that beats
+    # the chamber by p_crack and the line then sits at p + p_crack.
+    held = u[11:15] > 0.5
+    pc = P["p_crack"]
+    open_a = _dead_head(into_a, P["p_T"], P["p_S"]) > pa + pc
+    open_b = _dead_head(into_b, P["p_T"], P["p_S"]) > pb + pc
+    qa = np.where(held, np.where(open_a, into_a(pa + pc), 0.0), qa)
+    qb = np.where(held, np.where(open_b, -into_b(pb + pc), 0.0), qb)
     va = P["V_A0"] + P["A_A"] * xp
     vb = P["V_B0"] - P["A_B"] * xp
     ql = P["C_in"] * (pa - pb)

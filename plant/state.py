@@ -36,7 +36,7 @@ class InputFields(NamedTuple):
         4,
         "1",
         "load-holding (pilot-operated check) valves closed when > 0.5: a faulted "
-        "drive's block that cuts its valve off from the chambers",
+        "drive's block: no flow out of the chambers, in only above the cracking pressure",
     )
 
 

@@ -1,5 +1,7 @@
-"""A blocked drive with load-holding valves: its cylinder is cut off from the
-valve, so its chambers' oil balance holds with the cross-piston leak alone."""
+"""A blocked drive with load-holding valves: no oil leaves its chambers
+towards the (leaking, centred) valve, which feeds them only through the
+check valves, so each chamber's oil balance holds with the cross-piston leak
+and the check valves' inflow alone."""
 
 from __future__ import annotations
 
@@ -10,9 +12,13 @@ import pytest
 
 from engine.closed_loop import run_closed_loop
 from engine.scenario import FaultConfig, load_scenario
+from plant.hydraulics import valve_flows
 from plant.state import S
 
 FAULT_AT_S = 0.5
+SETTLE = 20
+"""Cycles after the fault before the balance starts: the centred spool's
+transient (120 Hz) is over, so a trapezoid over a cycle integrates the flows."""
 
 
 def _blocked_leg_1(load_holding):
@@ -25,18 +31,35 @@ def _blocked_leg_1(load_holding):
     return sc, run_closed_loop(sc, show_progress=False).rows
 
 
-def _unexplained_m3(sc, rows):
-    """Leg 1's chamber A after the block: A_A dx + (V_A / beta) dp_A + Q_leak dt
-    summed over the cycles (what the valve must have put in), and A_A |dx|."""
+def _balance_m3(sc, rows):
+    """Leg 1's chambers after the block, summed over the cycles: what the valve
+    must have put into A and B (A_A dx + (V_A / beta) dp_A + Q_leak dt, and
+    -A_B dx + (V_B / beta) dp_B - Q_leak dt), the check valves' inflow by the
+    orifice law at the line pressure p + p_crack (0 when it would flow out),
+    and A_A |dx|."""
     cyl = sc.plant.cylinder
-    k = int(np.searchsorted(rows.t, FAULT_AT_S)) + 1
-    x, pa, pb = rows.legs[k:, 0], rows.x[k:, S.pa], rows.x[k:, S.pb]
+    k = int(np.searchsorted(rows.t, FAULT_AT_S)) + SETTLE
+    x, y = rows.legs[k:, 0], rows.x[k:, S.y]
+    pa, pb = rows.x[k:, S.pa], rows.x[k:, S.pb]
     dt = np.diff(rows.t[k:])
-    va = cyl.volume_a0_m3 + cyl.area_a_m2 * x
+    aa, ab, beta = cyl.area_a_m2, cyl.area_b_m2, cyl.bulk_modulus_pa
+    va, vb = cyl.volume_a0_m3 + aa * x, cyl.volume_b0_m3 - ab * x
     mid = lambda a: (a[1:] + a[:-1]) / 2  # noqa: E731 (trapezoid over each cycle)
     leak = cyl.leakage_m3_per_s_pa * mid(pa - pb) * dt
-    balance = cyl.area_a_m2 * np.diff(x) + mid(va) / cyl.bulk_modulus_pa * np.diff(pa) + leak
-    return float(balance.sum()), float(cyl.area_a_m2 * abs(x[-1] - x[0])), (pa, pb, va, x)
+    into_a = aa * np.diff(x) + mid(va) / beta * np.diff(pa) + leak
+    into_b = -ab * np.diff(x) + mid(vb) / beta * np.diff(pb) - leak
+    pc = cyl.check_cracking_pa
+    law = np.array([
+        valve_flows(yi, pai + pc, pbi + pc, cyl.supply_pressure_pa, cyl.tank_pressure_pa,
+                    cyl.valve_coefficient, cyl.laminar_drop_pa, cyl.null_leak_opening)
+        for yi, pai, pbi in zip(y, pa, pb, strict=True)
+    ])  # fmt: skip
+    check_a, check_b = np.maximum(law[:, 0], 0.0), np.maximum(-law[:, 1], 0.0)
+    return (
+        (float(into_a.sum()), float(into_b.sum())),
+        (float((mid(check_a) * dt).sum()), float((mid(check_b) * dt).sum())),
+        float(aa * abs(x[-1] - x[0])),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -44,26 +67,27 @@ def runs():
     return {hold: _blocked_leg_1(hold) for hold in (False, True)}
 
 
-def test_closed_load_holding_valves_leave_the_leak_alone_to_creep_the_cylinder(runs):
-    sc, rows = runs[True]
-    unexplained, moved, (pa, pb, va, x) = _unexplained_m3(sc, rows)
+def _assert_balance(sc, rows):
+    (into_a, into_b), (check_a, check_b), moved = _balance_m3(sc, rows)
     assert moved > 0.0
-    assert abs(unexplained) < 1e-3 * moved  # nothing else reached chamber A
-    # The creep rate of an isolated cylinder at a steady force, from its two
-    # chambers' balances: v = -Q_leak (A_A/V_A + A_B/V_B) / (A_A^2/V_A + A_B^2/V_B).
-    cyl = sc.plant.cylinder
-    aa, ab = cyl.area_a_m2, cyl.area_b_m2
-    vb = cyl.volume_b0_m3 - ab * x
-    v = -cyl.leakage_m3_per_s_pa * (pa - pb) * (aa / va + ab / vb) / (aa**2 / va + ab**2 / vb)
-    duration = rows.t[-1] - rows.t[int(np.searchsorted(rows.t, FAULT_AT_S)) + 1]
-    assert x[-1] - x[0] == pytest.approx(v.mean() * duration, rel=0.25)
+    # Nothing but the check valves' inflow reached either chamber.
+    assert abs(into_a - check_a) < 1e-3 * moved
+    assert abs(into_b - check_b) < 1e-3 * moved
+    return check_a, check_b, moved
 
 
-def test_without_them_the_leaking_valve_moves_the_blocked_cylinder(runs):
+def test_closed_load_holding_valves_let_the_leaking_valve_only_fill_the_chambers(runs):
+    check_a, check_b, moved = _assert_balance(*runs[True])
+    # The centred leaking valve's lines dead-head at (p_S + p_T) / 2: it fills
+    # the chamber below that less the cracking pressure, and nothing leaves.
+    assert check_a + check_b > 1e-3 * moved
+
+
+def test_without_them_the_leaking_valve_moves_oil_both_ways(runs):
     sc, rows = runs[False]
-    unexplained, moved, _ = _unexplained_m3(sc, rows)
-    assert abs(unexplained) > 0.1 * moved  # the centred valve's null leakage
-    assert moved > _unexplained_m3(*runs[True])[1]
+    (into_a, into_b), (check_a, check_b), moved = _balance_m3(sc, rows)
+    # The open lines' null leakage: far from what the check valves would pass.
+    assert abs(into_a - check_a) + abs(into_b - check_b) > 0.1 * moved
 
 
 def test_a_can_drive_built_with_them_closes_them_on_its_block(runs):
@@ -75,5 +99,4 @@ def test_a_can_drive_built_with_them_closes_them_on_its_block(runs):
     sc, _ = runs[True]
     short = dataclasses.replace(sc, duration_s=1.5)
     rows = run_lockstep(short, HilParams(), show_progress=False).run.rows
-    unexplained, moved, _ = _unexplained_m3(short, rows)
-    assert moved > 0.0 and abs(unexplained) < 1e-3 * moved
+    _assert_balance(short, rows)

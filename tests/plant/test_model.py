@@ -92,17 +92,16 @@ def test_compiled_derivative_equals_numpy_reference_with_null_leakage(rng):
         )
 
 
-@pytest.mark.parametrize("null_leak", [0.0, 0.3])
-def test_closed_load_holding_valves_leave_only_the_cross_piston_leak(rng, null_leak):
-    # At rest, a cylinder cut off from its valve bleeds only through the piston:
-    # dp_A/dt = -Q_leak beta / V_A, dp_B/dt = +Q_leak beta / V_B, Q_leak =
-    # C_in (p_A - p_B), whatever the spool does (here wide open).
-    plant = plant_with(null_leakage_l_per_min=null_leak)
+def test_closed_load_holding_valves_and_a_centred_tight_valve_leave_only_the_cross_piston_leak():
+    # At rest, a cylinder whose check valves are closed and whose (tight) valve
+    # is centred bleeds only through the piston: dp_A/dt = -Q_leak beta / V_A,
+    # dp_B/dt = +Q_leak beta / V_B, Q_leak = C_in (p_A - p_B).
+    plant = Plant()
     cyl = plant.config.cylinder
     x = plant.equilibrium(np.radians([1.0, -2.0, 3.0]))
-    x[S.y : S.y + 4] = rng.uniform(-1, 1, 4)
+    x[S.y : S.y + 4] = 0.0
     xp = plant.outputs(x).piston_position
-    dx = plant.derivatives(0, x, held(rng.uniform(-1, 1, 4), hold=(1, 1, 1, 1))[0])
+    dx = plant.derivatives(0, x, held(np.zeros(4), hold=(1, 1, 1, 1))[0])
     pa, pb = x[S.pa : S.pa + 4], x[S.pb : S.pb + 4]
     q_leak = cyl.leakage_m3_per_s_pa * (pa - pb)
     va = cyl.volume_a0_m3 + cyl.area_a_m2 * xp
@@ -110,10 +109,109 @@ def test_closed_load_holding_valves_leave_only_the_cross_piston_leak(rng, null_l
     beta = cyl.bulk_modulus_pa
     np.testing.assert_allclose(dx[S.pa : S.pa + 4], -q_leak * beta / va, rtol=1e-9)
     np.testing.assert_allclose(dx[S.pb : S.pb + 4], q_leak * beta / vb, rtol=1e-9)
-    # Open, the same centred valve moves the pressures (it passes oil, leaky or not).
-    x[S.y : S.y + 4] = 0.3
-    open_dx = plant.derivatives(0, x, held(np.full(4, 0.3))[0])
-    assert np.all(np.abs(open_dx[S.pa : S.pa + 4] - dx[S.pa : S.pa + 4]) > 1e6)
+
+
+def _held_at_rest(pose_deg, spool, pa, pb, hold=1, **cylinder):
+    """(dp_A/dt, dp_B/dt, V_A, V_B, cylinder) of the four legs at rest at
+    ``pose_deg`` with spools ``spool``, chamber pressures ``pa``, ``pb`` and
+    no cross-piston leak."""
+    plant = plant_with(leakage_m3_per_s_pa=0.0, **cylinder)
+    x = plant.equilibrium(np.radians(pose_deg))
+    x[S.y : S.y + 4], x[S.pa : S.pa + 4], x[S.pb : S.pb + 4] = spool, pa, pb
+    dx = plant.derivatives(0, x, held(spool, hold=(hold,) * 4)[0])
+    cyl = plant.config.cylinder
+    xp = plant.outputs(x).piston_position
+    va = cyl.volume_a0_m3 + cyl.area_a_m2 * xp
+    vb = cyl.volume_b0_m3 - cyl.area_b_m2 * xp
+    return dx[S.pa : S.pa + 4], dx[S.pb : S.pb + 4], va, vb, cyl
+
+
+def test_a_held_chamber_below_the_line_fills_at_the_orifice_law_rate(rng):
+    # Spool open towards A by y: the line from P sits at p_A + p_crack while
+    # the check passes oil, so (turbulent, the catalogue's law) Q_A = Q_N y
+    # sqrt((p_S - p_crack - p_A) / (dp_N / 2)) and dp_A/dt = beta Q_A / V_A;
+    # its slope in p_A by central differences is -beta Q_N y / (2 V_A
+    # sqrt(dp_N / 2) sqrt(p_S - p_crack - p_A)). Chamber B, towards tank, is
+    # sealed: dp_B/dt = 0. The spool mirrored fills B the same way.
+    cyl = plant_with().config.cylinder
+    ps, pc, beta = cyl.supply_pressure_pa, cyl.check_cracking_pa, cyl.bulk_modulus_pa
+    qn = cyl.rated_flow_l_per_min / 60e3
+    half_n = cyl.rated_drop_pa / 2
+    for _ in range(10):
+        pose = rng.uniform(-3, 3, 3)
+        y = rng.uniform(0.05, 1.0, 4)
+        low = rng.uniform(0.5e6, ps - pc - 5e6, 4)
+        other = rng.uniform(0.5e6, 20e6, 4)
+        for side in ("A", "B"):
+            sp, pa, pb = (y, low, other) if side == "A" else (-y, other, low)
+            d_fill, d_sealed, va, vb, _ = _held_at_rest(pose, sp, pa, pb)
+            if side == "B":
+                d_fill, d_sealed, va = d_sealed, d_fill, vb
+            drop = ps - pc - low
+            fill = beta * qn * y * np.sqrt(drop / half_n) / va
+            np.testing.assert_allclose(d_fill, fill, rtol=1e-3)
+            np.testing.assert_array_equal(d_sealed, 0.0)
+            h = 1e3
+            up = _held_at_rest(pose, sp, pa + h * (side == "A"), pb + h * (side == "B"))
+            dn = _held_at_rest(pose, sp, pa - h * (side == "A"), pb - h * (side == "B"))
+            k = 0 if side == "A" else 1
+            slope = (up[k] - dn[k]) / (2 * h)
+            closed = -beta * qn * y / (2 * va * np.sqrt(half_n) * np.sqrt(drop))
+            np.testing.assert_allclose(slope, closed, rtol=3e-3)
+
+
+def test_a_held_chamber_within_the_cracking_pressure_of_the_line_gets_no_oil(rng):
+    # p_S - p_crack < p_A < p_S: an open valve would still fill chamber A, but
+    # the closed check valve needs the line p_crack above the chamber.
+    cyl = plant_with().config.cylinder
+    ps, pc = cyl.supply_pressure_pa, cyl.check_cracking_pa
+    for _ in range(10):
+        y = rng.uniform(0.05, 1.0, 4)
+        pa = ps - pc * rng.uniform(0.02, 0.98, 4)
+        pb = rng.uniform(0.5e6, 20e6, 4)
+        pose = rng.uniform(-3, 3, 3)
+        d_held = _held_at_rest(pose, y, pa, pb)[0]
+        d_free = _held_at_rest(pose, y, pa, pb, hold=0)[0]
+        np.testing.assert_array_equal(d_held, 0.0)
+        assert np.all(d_free > 0.0)
+
+
+def test_no_oil_leaves_a_held_chamber_whatever_the_spool_does(rng):
+    # Any spool, any chamber pressures, leaking valve or not: the closed check
+    # valves pass oil only into the chambers (the same states unheld lose oil).
+    lost = 0
+    for _ in range(20):
+        leak = float(rng.choice([0.0, rng.uniform(0.0, 4.0)]))
+        y = rng.uniform(-1, 1, 4) * rng.choice([1.0, 1e-3], 4)
+        pa, pb = rng.uniform(1e4, 23e6, 4), rng.uniform(1e4, 23e6, 4)
+        pose = rng.uniform(-3, 3, 3)
+        d_a, d_b, *_ = _held_at_rest(pose, y, pa, pb, null_leakage_l_per_min=leak)
+        assert np.all(d_a >= 0.0) and np.all(d_b >= 0.0)
+        f_a, f_b, *_ = _held_at_rest(pose, y, pa, pb, hold=0, null_leakage_l_per_min=leak)
+        lost += int(np.sum(f_a < 0) + np.sum(f_b < 0))
+    assert lost > 0
+
+
+def test_compiled_derivative_equals_numpy_reference_with_load_holding_valves(rng):
+    # All check valves closed, chambers on both sides of the line's dead-head
+    # pressure less the cracking pressure, leaking valves and cracking drawn.
+    params = None
+    for _ in range(20):
+        plant = plant_with(
+            null_leakage_l_per_min=float(rng.choice([0.0, rng.uniform(0, 2)])),
+            check_cracking_pa=rng.uniform(0.05e6, 1e6),
+        )
+        params = reference_params(plant.config)
+        x = plant.equilibrium(np.radians(rng.uniform(-5, 5, 3)))
+        x[S.w : S.w + 3] = rng.normal(0, 0.05, 3)
+        x[6:14] = rng.normal(0, 0.3, 8) * rng.choice([1.0, 0.01, 0.0], 8)
+        x[14:] = rng.uniform(1e5, 22e6, 8)
+        u = random_input(rng)
+        u[U.hold : U.hold + 4] = 1.0
+        np.testing.assert_allclose(
+            plant.derivatives(0, x, u), numpy_derivatives(0, x, u, params), rtol=1e-10, atol=1e-9
+        )
+    assert params is not None
 
 
 def test_centred_leaking_valve_pulls_a_blocked_chamber_to_mid_pressure():
