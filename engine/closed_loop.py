@@ -274,6 +274,24 @@ def reference_samples(scenario: Scenario, base_dir: str | None = None) -> tuple[
     return t, np.hstack([q, qd, qdd])
 
 
+def start_pose(scenario: Scenario, ref: F64) -> F64:
+    """The true pose (3,) rad at t = 0: ``initial_pose_deg`` if the scenario
+    sets one, else the first row of the reference ``ref`` (N, 9)."""
+    if scenario.initial_pose_deg is not None:  # off the reference: a bumpless start
+        return np.radians(np.asarray(scenario.initial_pose_deg, dtype=float))
+    return np.array(ref[0, REF.q : REF.q + 3], dtype=float)
+
+
+def start_controller(ctl: SampledController, scenario: Scenario, ref: F64) -> F64:
+    """The controller's state at t = 0: started from the start pose, and, off
+    the reference, joining it smoothly (every loop starts it so)."""
+    q0 = start_pose(scenario, ref)
+    state = ctl.initial_state(q0)
+    if scenario.initial_pose_deg is not None and isinstance(ctl, CompiledController):
+        ctl.join_reference(state, q0 - ref[0, REF.q : REF.q + 3])
+    return state
+
+
 def initial_state(plant: Plant, controller: SampledController, q0: F64) -> F64:
     """The plant at rest at the first reference pose, with the leg forces the
     controller's allocation asks for there (gravity and internal preload), so
@@ -320,13 +338,9 @@ def run_closed_loop(
     n = scenario.n_cycles
     t, ref = reference_samples(scenario, base_dir)
     drive = link or DirectLink(plant, scenario, n)
-    q0 = ref[0, REF.q : REF.q + 3]
-    if scenario.initial_pose_deg is not None:  # off the reference: a bumpless start
-        q0 = np.radians(np.asarray(scenario.initial_pose_deg, dtype=float))
+    q0 = start_pose(scenario, ref)
     x = initial_state(plant, ctl, q0) if x0 is None else np.array(x0, dtype=float)
-    state = ctl.initial_state(q0)
-    if scenario.initial_pose_deg is not None and isinstance(ctl, CompiledController):
-        ctl.join_reference(state, q0 - ref[0, REF.q : REF.q + 3])
+    state = start_controller(ctl, scenario, ref)
 
     rows = LogBlock(
         t=t,

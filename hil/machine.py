@@ -37,15 +37,20 @@ class Machine:
     def for_scenario(
         cls, scenario: Any, base_dir: str | None = None, kind: str | None = None, spare: int = 0
     ) -> Machine:
-        """The scenario's machine at rest at its first reference pose, holding
-        the forces its controller (``kind``) allocates there (as a direct run
-        starts); noise for n_cycles + ``spare`` samples."""
-        from controller.base import REF
-        from engine.closed_loop import initial_state, make_controller, reference_samples
+        """The scenario's machine at rest at its start pose (``initial_pose_deg``
+        or the first reference pose), holding the forces its controller
+        (``kind``) allocates there (as a direct run starts); noise for
+        n_cycles + ``spare`` samples."""
+        from engine.closed_loop import (
+            initial_state,
+            make_controller,
+            reference_samples,
+            start_pose,
+        )
 
         plant = Plant(scenario.plant)
         _, ref = reference_samples(scenario, base_dir)
-        x0 = initial_state(plant, make_controller(scenario, kind), ref[0, REF.q : REF.q + 3])
+        x0 = initial_state(plant, make_controller(scenario, kind), start_pose(scenario, ref))
         return cls(plant, x0, scenario.seed, scenario.n_cycles + spare)
 
     def sample(self, k: int) -> None:

@@ -34,8 +34,14 @@ import can
 import numpy as np
 
 from controller import governor as gov
-from controller.base import N_DIAG, N_MEAS, REF, D
-from engine.closed_loop import governor_args, load_kernels, make_controller, reference_samples
+from controller.base import N_DIAG, N_MEAS, D
+from engine.closed_loop import (
+    governor_args,
+    load_kernels,
+    make_controller,
+    reference_samples,
+    start_controller,
+)
 from engine.hil_params import HilParams
 from engine.mcap_log import LogBlock
 from engine.scenario import Scenario
@@ -280,7 +286,8 @@ class ControlStep:
         self.t_grid, self.ref = t_grid, ref
         self.governed = governor_args(scenario, ref)
         self.governing = bool(self.governed[1][gov.GP.on] != 0.0)
-        self.state = controller.initial_state(ref[0, REF.q : REF.q + 3])
+        # From the start pose, joining the reference as the direct run does.
+        self.state = start_controller(controller, scenario, ref)
 
     def warm_up(self, meas: np.ndarray, health: np.ndarray, u: np.ndarray,
                 diag: np.ndarray) -> None:  # fmt: skip
