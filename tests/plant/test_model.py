@@ -205,8 +205,8 @@ def test_compiled_derivative_equals_numpy_reference_with_load_holding_valves(rng
         params = reference_params(plant.config)
         x = plant.equilibrium(np.radians(rng.uniform(-5, 5, 3)))
         x[S.w : S.w + 3] = rng.normal(0, 0.05, 3)
-        x[6:14] = rng.normal(0, 0.3, 8) * rng.choice([1.0, 0.01, 0.0], 8)
-        x[14:] = rng.uniform(1e5, 22e6, 8)
+        x[STATE.slice("y", "yd")] = rng.normal(0, 0.3, 8) * rng.choice([1.0, 0.01, 0.0], 8)
+        x[STATE.slice("pa", "pb")] = rng.uniform(1e5, 22e6, 8)
         u = random_input(rng)
         u[U.hold : U.hold + 4] = 1.0
         np.testing.assert_allclose(
