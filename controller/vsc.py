@@ -136,16 +136,25 @@ class VscGains:
     it sets the slope K / Phi inside the layer (12000/12000/10000 N m s/rad,
     as with the former 600/600/500 N m and 0.05 rad/s); the wider layer keeps
     s inside it at 2 Hz, where the former one saturated and lost gain."""
-    damping_nm_s: Vec3 = (20000.0, 20000.0, 12000.0)
-    """K_d, N m s/rad."""
-    integral_per_s2: Vec3 = (900.0, 900.0, 900.0)
+    damping_nm_s: Vec3 = (13000.0, 13000.0, 7800.0)
+    """K_d, N m s/rad. Re-derived for the loop's cycle of computation delay
+    (the CAN loop's latency, the default scenario's): the former
+    20000/20000/12000 put the mismatch machine (examples/eval_mismatch.toml)
+    in a limit cycle (1.48 %, chattering 3e-2); the loop's derivative gain is
+    K_d + K / Phi + M Lambda (the model term), and 0.65 of the former K_d
+    keeps it out of the cycle, the lost gain restored at low frequency by
+    Lambda_I (see the README's study)."""
+    integral_per_s2: Vec3 = (3000.0, 3000.0, 3000.0)
     """Lambda_I of the integral sliding surface s = edot + Lambda e + Lambda_I int e:
-    a steady disturbance leaves no offset (0 gives the classical surface). The
-    default Lambda^2 / 4 makes the motion on the surface critically damped
-    (e'' + Lambda e' + Lambda_I e = 0: a double pole at -Lambda / 2)."""
+    a steady disturbance leaves no offset (0 gives the classical surface). On
+    the surface e'' + Lambda e' + Lambda_I e = 0: the default's poles are
+    -30 +- 45.8j 1/s (damping 0.55; Lambda^2 / 4 = 900, the former default,
+    is the critically damped one). The larger Lambda_I buys back the low-frequency
+    gain the smaller K_d gives up (with 0.7 of the former K_d, 3500 puts the
+    mismatch machine in its limit cycle again)."""
     integral_limit_rad_s: float = 5e-3
     """A hard bound on |int e|, rad s (a last resort, not the anti-windup:
-    at the default gains it stands for Lambda_I lim (K_d + K / Phi) = 144
+    at the default gains it stands for Lambda_I lim (K_d + K / Phi) = 375
     kN m, beyond what the legs can push, so it never caps rejection). The
     anti-windup is conditional integration: while the last cycle saturated
     (the allocation clipped a leg force or a valve command reached +-1),
