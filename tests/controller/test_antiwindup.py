@@ -41,8 +41,15 @@ def test_large_torque_step_leaves_no_offset():
     )  # fmt: skip
     offsets = paired_residual_offset_deg(sc)
     assert np.all(np.abs(offsets) <= 0.005), offsets
-    # and the clamp, had it stayed, caps it: the test can tell the two apart
-    capped = dataclasses.replace(sc, vsc=dataclasses.replace(sc.vsc, integral_limit_rad_s=1e-4))
+    # and the clamp, had it stayed, caps it: the test can tell the two apart.
+    # The old clamp held at most Lambda_I lim (K_d + K / Phi) = 900 * 1e-4 *
+    # 32000 = 2.88 kN m on psi at the gains of its day; the same torque cap at
+    # the present gains is the clamp that cannot absorb the 5 kN m step.
+    g = sc.vsc
+    cap_nm = 2.88e3
+    slope = g.damping_nm_s[0] + g.switching_nm[0] / g.boundary_layer_rad_s[0]
+    lim = cap_nm / (g.integral_per_s2[0] * slope)
+    capped = dataclasses.replace(sc, vsc=dataclasses.replace(g, integral_limit_rad_s=lim))
     try:
         assert max(np.abs(paired_residual_offset_deg(capped))) > 0.05
     except SimulationError:  # pragma: no cover - a diverged capped run tells them apart too

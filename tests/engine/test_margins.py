@@ -66,12 +66,15 @@ def test_delay_block_is_a_pure_delay():
 
 
 def test_the_platform_loop_loses_stability_where_the_simulation_does():
-    # README / issue 21: in the simulation, 2 ms of sensor latency made the
-    # default run's error 5x worse and 3 ms put it in a limit cycle.
-    # Sensor latency alone, as the README's figures (no computation delay).
+    # README: in the simulation at the default gains (re-derived for the
+    # cycle of computation delay), 2 ms of sensor latency holds (0.445 %,
+    # chattering 1.0e-6), 3 ms is the limit cycle's onset (0.671 %, 1.4e-3)
+    # and 4 ms a limit cycle (1.490 %, 7.5e-2, unsafe); at the former gains
+    # 3 ms was already one. Sensor latency alone, as the README's figures
+    # (no computation delay).
     sc = dataclasses.replace(load_scenario(None)[0], computation_delay=False)
     radius, pm = [], []
-    for n in (0, 2, 3):
+    for n in (0, 2, 4):
         sensors = dataclasses.replace(sc.plant.sensors, latency_s=n * sc.period_s)
         s = dataclasses.replace(sc, plant=dataclasses.replace(sc.plant, sensors=sensors))
         r = closed_loop_margins(s, "vsc", np.zeros(3))
