@@ -3,7 +3,8 @@
 The controller (this process) and the drive side (its own process) talk
 over ``vcan0`` at --rate Hz (default 1000; classic CAN, which vcan carries
 without a bit rate: the model's bus-load check, 137 % of 1 Mbit/s at 1 kHz,
-does not apply to it, so it is not asked). Printed: how late each cycle
+does not apply to it, so it is not asked; ``--fd``: the CAN FD mapping,
+``[hil] bus = "fd"``, vcan0 with mtu 72, 45 % of 1/5 Mbit/s at 1 kHz). Printed: how late each cycle
 started against its absolute schedule (p50/p99/max, us: cyclictest's
 latency), overruns per minute (a cycle whose TPDOs were not all in, or whose
 work ended after the next cycle was due), SYNC-to-last-TPDO; beside them, in
@@ -52,13 +53,13 @@ def plain_timer_late_us(period_s: float, seconds: float) -> np.ndarray:
     return np.maximum(late, 0.0) * 1e6
 
 
-def run_here(rate_hz: float, seconds: float, bus: str) -> None:
+def run_here(rate_hz: float, seconds: float, bus: str, fd: bool = False) -> None:
     from engine.scenario import load_scenario
     from hil.realtime import run_realtime
 
     with tempfile.TemporaryDirectory() as tmp:
         scen = Path(tmp) / "rt.toml"
-        scen.write_text(f"duration_s = {seconds}\n")
+        scen.write_text(f"duration_s = {seconds}\n" + ('[hil]\nbus = "fd"\n' if fd else ""))
         sc, base = load_scenario(scen)
         sc = dataclasses.replace(sc, period_s=1.0 / rate_hz)
         timer = plain_timer_late_us(1.0 / rate_hz, seconds)
@@ -66,7 +67,7 @@ def run_here(rate_hz: float, seconds: float, bus: str) -> None:
                          base_dir=str(base), out_dir=Path(tmp), scenario_file=scen)  # fmt: skip
     s = r.summary()
     run_min = s["cycles"] / rate_hz / 60.0
-    print(f"bus: {bus} at {rate_hz:g} Hz for {seconds:g} s")
+    print(f"bus: {bus} ({'CAN FD' if fd else 'classic'}) at {rate_hz:g} Hz for {seconds:g} s")
     print(f"timer_latency_p50: {np.percentile(timer, 50):.0f} us")
     print(f"timer_latency_p99: {np.percentile(timer, 99):.0f} us")
     print(f"timer_latency_max: {timer.max():.0f} us")
@@ -124,10 +125,11 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=1000.0, help="control rate, Hz")
     ap.add_argument("--seconds", type=float, default=3.0, help="length of each run, s")
     ap.add_argument("--bus", default="socketcan:vcan0", help="socketcan:vcan0 or virtual")
+    ap.add_argument("--fd", action="store_true", help='CAN FD ([hil] bus = "fd")')
     args = ap.parse_args()
     if args.bus.startswith("socketcan") and not VCAN.exists():
         return run_in_the_vm(sys.argv[1:], args.rate, args.seconds)
-    run_here(args.rate, args.seconds, args.bus)
+    run_here(args.rate, args.seconds, args.bus, args.fd)
     return 0
 
 

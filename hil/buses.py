@@ -134,6 +134,35 @@ class ScreenCounts:
         return sum(self.counts.values())
 
 
+def protocol_message(cob_id: int, data: bytes, fd_bus: bool = False) -> can.Message:
+    """The frame the protocol sends on ``cob_id``: a CAN FD frame with the
+    bit-rate switch on :data:`hil.protocol.FD_IDS` of an FD bus (``fd_bus``),
+    a classic 11-bit data frame elsewhere."""
+    fd = fd_bus and cob_id in p.FD_IDS
+    return can.Message(arbitration_id=cob_id, data=data, is_extended_id=False,
+                       is_fd=fd, bitrate_switch=fd)  # fmt: skip
+
+
+class FdNetwork(canopen.Network):
+    """A canopen network on a real bus that sends the protocol's PDOs as CAN
+    FD frames (``fd_bus``; canopen's own ``send_message`` sends classic ones)."""
+
+    def __init__(self, bus: can.BusABC, fd_bus: bool) -> None:
+        super().__init__(bus)
+        self.fd_bus = fd_bus
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        if remote or not self.fd_bus:
+            super().send_message(can_id, data, remote)
+            return
+        if self.bus is None:
+            raise RuntimeError("Not connected to CAN bus")
+        msg = protocol_message(can_id, bytes(data), True)
+        with self.send_lock:
+            self.bus.send(msg)
+        self.check()
+
+
 def screen(net: canopen.Network, msg: Any, counts: ScreenCounts, fd: bool = False) -> bool:
     """Hand one frame to the drives' canopen network if it is a frame of the
     format (classic 11-bit data, or CAN FD on an FD bus's PDO identifiers,

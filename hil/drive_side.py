@@ -16,13 +16,12 @@ import time
 from pathlib import Path
 
 import can
-import canopen
 import numpy as np
 from can.typechecking import CanFilter
 
 from engine.scenario import Scenario, load_scenario
 from hil import protocol as p
-from hil.buses import ScreenCounts, open_bus, screen
+from hil.buses import FdNetwork, ScreenCounts, open_bus, screen
 from hil.drive import drive_emulators
 from hil.machine import Machine
 from plant.model import N_INPUTS
@@ -31,8 +30,12 @@ from plant.model import N_INPUTS
 class DriveSide:
     """Machine and drives on one bus, driven by SYNC frames (notifier thread)."""
 
-    def __init__(self, bus_spec: str, scenario: Scenario, base_dir: str | None = None) -> None:
+    def __init__(
+        self, bus_spec: str, scenario: Scenario, base_dir: str | None = None, fd: bool = False
+    ) -> None:
         self.scenario = scenario
+        self.fd = fd
+        """A CAN FD bus (``[hil] bus = "fd"``): the FD PDO mapping (hil.protocol)."""
         n = scenario.n_cycles
         self.machine = Machine.for_scenario(scenario, base_dir, spare=1)
         self.plant = self.machine.plant
@@ -40,20 +43,21 @@ class DriveSide:
         # engine.closed_loop.load_kernels), not inside the first SYNC.
         self.machine.sample(0)
         self.plant.advance(self.machine.x, self.machine.inputs, self.plant.step_s)
-        self.raw = open_bus(bus_spec)
-        if bus_spec.startswith("socketcan"):
+        socketcan = bus_spec.startswith("socketcan")
+        self.raw = open_bus(bus_spec, **({"fd": True} if fd and socketcan else {}))
+        if socketcan:
             # The drives' acceptance filter, in the kernel (a real drive's CAN
             # controller filters in hardware): every other node's frame was a
             # Python call per frame here, and beside a flood on an emulated
             # CPU the queue, and every SDO answer's delay with it, grew without
             # bound (start-up failed: no SDO answer from a drive for 7 s).
-            self.raw.set_filters(acceptance_filters(drive_ids=(1, 2, 3, 4)))
-        self.net = canopen.Network(self.raw)
+            self.raw.set_filters(acceptance_filters(drive_ids=(1, 2, 3, 4), fd=fd))
+        self.net = FdNetwork(self.raw, fd)
         self.screen = ScreenCounts()
         self._notifier: can.Notifier | None = None
         self.net.subscribe(p.SYNC_ID, self._on_sync)  # before the drives: sample first
         self.drives = drive_emulators(
-            self.net, self.machine, scenario.plant.cylinder.stroke_m, scenario.fault
+            self.net, self.machine, scenario.plant.cylinder.stroke_m, scenario.fault, fd
         )
         self.history_x = np.zeros((n + 1, 22))
         self.history_u = np.zeros((n + 1, N_INPUTS))
@@ -141,12 +145,14 @@ class DriveSide:
         self.raw.shutdown()
 
 
-def acceptance_filters(drive_ids: tuple[int, ...]) -> list[CanFilter]:
+def acceptance_filters(drive_ids: tuple[int, ...], fd: bool = False) -> list[CanFilter]:
     """python-can filters (11-bit identifiers, exact) for what the drives
-    consume: NMT, SYNC, the master's heartbeat, and per drive its RPDO1 and
-    SDO requests (any producer: a second one is what the drives detect)."""
+    consume: NMT, SYNC, the master's heartbeat, and per drive its RPDO1 (on
+    a CAN FD bus, ``fd``: the one setpoint frame for all) and SDO requests
+    (any producer: a second one is what the drives detect)."""
     ids = [p.NMT_ID, p.SYNC_ID, p.HEARTBEAT_BASE + p.MASTER_NODE_ID]
-    ids += [base + n for n in drive_ids for base in (p.RPDO1_BASE, p.SDO_RX_BASE)]
+    ids += [p.SETPOINTS_FD_ID] if fd else [p.RPDO1_BASE + n for n in drive_ids]
+    ids += [p.SDO_RX_BASE + n for n in drive_ids]
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]  # exact, 11-bit
 
 
@@ -164,7 +170,7 @@ class _ScreenListener(can.Listener):
             now = side.clock()
             for d in side.drives:
                 d.now = now  # a frame's time on the drive's clock (setpoint received at)
-            screen(side.net, msg, side.screen)
+            screen(side.net, msg, side.screen, side.fd)
 
 
 def _drives_main(argv: list[str]) -> int:
@@ -175,16 +181,17 @@ def _drives_main(argv: list[str]) -> int:
     ap.add_argument("--duration", type=float, required=True)
     ap.add_argument("--history", type=Path, required=True)
     ap.add_argument("--ready", type=Path, help="file to create once the drives listen")
+    ap.add_argument("--fd", action="store_true", help="a CAN FD bus (its PDO mapping)")
     args = ap.parse_args(argv)
     sc, base = load_scenario(args.scenario)
     sc = dataclasses.replace(sc, period_s=1 / args.rate, duration_s=args.duration)
-    side = DriveSide(args.bus, sc, str(base))
+    side = DriveSide(args.bus, sc, str(base), args.fd)
 
     def record(can_id: int, data: bytearray, ts: float) -> None:
         side.record_inputs()
 
-    for nid in (1, 2, 3, 4):
-        side.net.subscribe(p.RPDO1_BASE + nid, record)
+    for cob_id in [p.SETPOINTS_FD_ID] if args.fd else [p.RPDO1_BASE + n for n in (1, 2, 3, 4)]:
+        side.net.subscribe(cob_id, record)
     # The master ends the run: a Ctrl-C reaches the whole process group, and
     # the master, stopping between two cycles, still wants the history so
     # far; it asks with SIGTERM.

@@ -41,7 +41,7 @@ from engine.mcap_log import LogBlock
 from engine.scenario import Scenario
 from engine.signals import STOP, RunStopped
 from hil import protocol as p
-from hil.buses import open_bus
+from hil.buses import open_bus, protocol_message
 from hil.busmodel import FrameRecord
 from hil.drive_side import DriveSide
 from hil.framelog import FrameLog
@@ -154,14 +154,17 @@ def run_realtime(
     load_kernels(scenario, kind, base_dir)  # before any socket opens
     drive_side: DriveSide | None = None
     proc, hist = None, None
-    if bus_spec.startswith("socketcan"):
-        proc, hist = _spawn_drive_process(scenario, bus_spec, scenario_file, out_dir)
+    fd = hil.bus == "fd"
+    socketcan = bus_spec.startswith("socketcan")
+    if socketcan:
+        proc, hist = _spawn_drive_process(scenario, bus_spec, scenario_file, out_dir, fd)
     else:
-        drive_side = DriveSide(bus_spec, scenario, base_dir)
+        drive_side = DriveSide(bus_spec, scenario, base_dir, fd)
         drive_side.start()
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(2e-4)  # let the other thread in quickly
-    master = _Master(open_bus(bus_spec), scenario, hil)
+    master = _Master(open_bus(bus_spec, **({"fd": True} if fd and socketcan else {})),
+                     scenario, hil)  # fmt: skip
     try:
         master.start_up()
         if live is not None:  # hvsc.live: publishes and applies changes after each cycle
@@ -211,7 +214,11 @@ def run_realtime(
 
 
 def _spawn_drive_process(
-    scenario: Scenario, bus_spec: str, scenario_file: Path | None, out_dir: Path | None
+    scenario: Scenario,
+    bus_spec: str,
+    scenario_file: Path | None,
+    out_dir: Path | None,
+    fd: bool = False,
 ) -> tuple[subprocess.Popen[bytes], Path]:
     """Start the drive process (``python -m hil.drive_side``) and wait until its drives listen."""
     if scenario_file is None:
@@ -222,7 +229,7 @@ def _spawn_drive_process(
     rate = str(1 / scenario.period_s)
     args = ["--bus", bus_spec, "--scenario", str(scenario_file), "--rate", rate,
             "--duration", str(scenario.duration_s), "--history", str(hist),
-            "--ready", str(ready)]  # fmt: skip
+            "--ready", str(ready), *(["--fd"] if fd else [])]  # fmt: skip
     proc = subprocess.Popen(
         [sys.executable, "-m", "hil.drive_side", *args],
         stdout=hist.with_suffix(".log").open("w"),
@@ -397,6 +404,8 @@ class _Master:
 
     def __init__(self, raw: can.BusABC, scenario: Scenario, hil: HilParams) -> None:
         self.raw = raw
+        self.fd = hil.bus == "fd"
+        """A CAN FD bus: the FD PDO mapping (one TPDO per drive, one setpoint frame)."""
         # A silent master ([[hil.faults]] kind "silent", node 0): from start_s
         # of the run (after start-up) it sends nothing, until end_s.
         self.silent = [(f.start_s, f.end_s) for f in hil.faults
@@ -421,12 +430,14 @@ class _Master:
             setpoint_timeout_ms=max(
                 p.SETPOINT_TIMEOUT_MS, int(np.ceil(SETPOINT_CYCLES * scenario.period_s * 1e3))
             ),
+            fd=self.fd,
         )
         # ... and later still on a loaded one: each retry waits twice as long
         # (1, 2, 4 s), as the drive's queue may hold another node's flood.
         self.link.sdo.backoff = 2.0
         nodes = self.link.node_ids
-        self.tpdo_ids = {p.TPDO1_BASE + n for n in nodes} | {p.TPDO2_BASE + n for n in nodes}
+        bases = (p.TPDO_FD_BASE,) if self.fd else (p.TPDO1_BASE, p.TPDO2_BASE)
+        self.tpdo_ids = {b + n for b in bases for n in nodes}
         self.expected = len(self.tpdo_ids)
 
     def now(self) -> float:
@@ -459,8 +470,9 @@ class _Master:
         if self.running and any(a <= t < b for a, b in self.silent):
             self.records.append(FrameRecord(t, t, t, cob_id, bytes(data), 0, "silent"))
             return
-        self.raw.send(can.Message(arbitration_id=cob_id, data=data, is_extended_id=False))
-        self.records.append(FrameRecord(t, t, t, cob_id, bytes(data), 0, "ok"))
+        msg = protocol_message(cob_id, data, self.fd)
+        self.raw.send(msg)
+        self.records.append(FrameRecord(t, t, t, cob_id, bytes(data), 0, "ok", fd=msg.is_fd))
 
     def receive(self, msg: can.Message) -> str:
         t = self._stamp(msg)

@@ -104,10 +104,6 @@ def _plan(args: argparse.Namespace) -> _HilPlan | int:
     scenario = with_rate(scenario, rate)
     if args.duration is not None:
         scenario = dataclasses.replace(scenario, duration_s=args.duration)
-    if hil.bus == "fd" and args.mode != "lockstep":
-        return _fail(
-            '[hil] bus = "fd" runs in --mode lockstep (the real-time drive side is classic)'
-        )
     load = configured_load(rate, hil)
     bus = f"{hil.bitrate / 1e6:g} Mbit/s"
     if hil.bus == "fd":

@@ -431,17 +431,78 @@ def test_hvsc_hil_at_1khz_on_fd_runs_without_allow_overload(tmp_path, capsys):
     assert "##" in (out / "frames.log").read_text()  # candump's CAN FD format
 
 
-@pytest.mark.parametrize(
-    ("flags", "what"),
-    [(["--mode", "realtime"], "--mode lockstep"), (["--bus", "socketcan:lo"], "")],
-)
-def test_fd_refusals_are_one_line_errors(tmp_path, capsys, flags, what):
+def test_an_fd_bus_on_a_classic_interface_is_a_one_line_error(tmp_path, capsys):
     from hvsc.cli import main
 
-    args = ["hil", str(_fd_scenario(tmp_path)), *flags, "--duration", "0.1"]
+    args = ["hil", str(_fd_scenario(tmp_path)), "--bus", "socketcan:lo", "--duration", "0.1"]
     assert main([*args, "--out", str(tmp_path / "o"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and what in err[0]
+    assert len(err) == 1
+
+
+@pytest.mark.parametrize(("bus", "refused"), [("fd", False), ("classic", True)])
+def test_realtime_at_1khz_needs_allow_overload_on_classic_only(tmp_path, capsys, monkeypatch,
+                                                               bus, refused):  # fmt: skip
+    """`hvsc hil --mode realtime --rate 1000`: on FD (45 % of 1/5 Mbit/s)
+    the run is started without --allow-overload; on classic (137 % of
+    1 Mbit/s) it is a one-line refusal (exit 2) before any bus opens. (The
+    real-time run itself is replaced: its wall-clock figures are bench's.)"""
+    from hil import realtime
+    from hvsc.cli import main
+
+    started = []
+
+    def no_run(*args, **kwargs):  # type: ignore[no-untyped-def]
+        started.append(args[1].bus)
+        raise realtime.StartupError("not run here")
+
+    monkeypatch.setattr(realtime, "run_realtime", no_run)
+    path = _fd_scenario(tmp_path)
+    path.write_text(path.read_text().replace('"fd"', f'"{bus}"'))
+    args = ["hil", str(path), "--mode", "realtime", "--rate", "1000", "--duration", "0.1"]
+    status = main([*args, "--out", str(tmp_path / "o"), "--no-progress"])
+    text = capsys.readouterr()
+    if refused:
+        assert status == 2 and not started
+        assert "--allow-overload" in text.err.strip().splitlines()[0]
+    else:
+        assert status == 1 and started == ["fd"]  # the stub's start-up failure
+        assert "44.6 % of CAN FD 1/5 Mbit/s at 1000 Hz" in text.out
+
+
+@pytest.mark.slow
+def test_realtime_on_fd_over_the_virtual_bus_speaks_the_fd_mapping(hil_scenario):
+    """Real time on python-can's virtual bus (threads) with ``bus = "fd"``:
+    the run completes; every frame the master sent and heard on an FD
+    identifier is a CAN FD frame of the length the FD DBC declares (one
+    setpoint frame per cycle, one TPDO per drive: no classic TPDO1/2), every
+    other one classic; none the master or the drives could not read.
+    (Timing figures are not asserted: see bench/realtime.py.)"""
+    from hil.realtime import run_realtime
+
+    from .test_socketcan_fd import fd_frame_lengths
+
+    sc = dataclasses.replace(hil_scenario, duration_s=0.4)
+    r = run_realtime(sc, dataclasses.replace(sc.hil, bus="fd", rate_hz=250.0), "virtual:rtfd")
+    s = r.summary()
+    assert s["cycles"] == 100
+    lengths = fd_frame_lengths()
+    assert sorted(lengths) == [*range(p.TPDO_FD_BASE + 1, p.TPDO_FD_BASE + 5), p.SETPOINTS_FD_ID]
+    for f in r.records:
+        assert f.fd == (f.cob_id in lengths), f
+        if f.fd:
+            assert len(f.data) == lengths[f.cob_id], f
+    ours = [f for f in r.records if f.t_end >= 0 and f.node == 0 and f.fate == "ok"]
+    setpoints = sum(1 for f in ours if f.cob_id == p.SETPOINTS_FD_ID)
+    syncs = sum(1 for f in ours if f.cob_id == p.SYNC_ID)
+    assert syncs == 101 and setpoints == 100  # a setpoint frame per cycle, one last SYNC
+    assert not any(p.TPDO2_BASE < f.cob_id <= p.TPDO2_BASE + 4 for f in r.records)
+    assert not any(p.RPDO1_BASE < f.cob_id <= p.RPDO1_BASE + 4 for f in r.records)
+    tpdos = {f.cob_id for f in r.records if f.node != 0 and f.fd}
+    assert tpdos == set(range(p.TPDO_FD_BASE + 1, p.TPDO_FD_BASE + 5))
+    by_class = s["frames_by_class"]
+    assert by_class["malformed"] == by_class["foreign"] == by_class["unknown"] == 0
+    assert by_class["valid"] > 4 * 100
 
 
 def test_forged_setpoint_frames_without_the_e2e_crc_are_ignored_by_the_drives(hil_scenario):

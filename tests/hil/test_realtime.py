@@ -154,11 +154,13 @@ def test_a_silent_master_leaves_every_drive_in_its_fail_safe_on_the_wall_clock(t
     silent_master_checks(r.drive_holds, frames_of(r.records), r.drive_final_states, 100.0)
 
 
-def test_the_drive_sides_acceptance_filter_passes_exactly_what_the_drives_consume():
+@pytest.mark.parametrize("fd", [False, True])
+def test_the_drive_sides_acceptance_filter_passes_exactly_what_the_drives_consume(fd):
     """Every 11-bit identifier, standard and extended, sent on a virtual bus
     (python-can filters it as the kernel would): only the drives' own
-    identifiers (what their canopen network subscribes) come through, and
-    only as standard frames."""
+    identifiers (what their canopen network subscribes; on a CAN FD bus,
+    ``fd``, the one setpoint frame 0x200 for the four RPDO1s) come through,
+    and only as standard frames."""
     import can
 
     from hil.drive_side import DriveSide, acceptance_filters
@@ -166,7 +168,7 @@ def test_the_drive_sides_acceptance_filter_passes_exactly_what_the_drives_consum
     rx = can.Bus(interface="virtual", channel="acc", receive_own_messages=False)
     tx = can.Bus(interface="virtual", channel="acc")
     try:
-        rx.set_filters(acceptance_filters((1, 2, 3, 4)))
+        rx.set_filters(acceptance_filters((1, 2, 3, 4), fd))
         for ident in range(0x800):
             for ext in (False, True):
                 tx.send(can.Message(arbitration_id=ident, is_extended_id=ext, data=b"\0"))
@@ -176,13 +178,14 @@ def test_the_drive_sides_acceptance_filter_passes_exactly_what_the_drives_consum
     finally:
         rx.shutdown()
         tx.shutdown()
-    wanted = {0x000, 0x080, 0x77F, *range(0x201, 0x205), *range(0x601, 0x605)}
+    setpoints = {0x200} if fd else set(range(0x201, 0x205))
+    wanted = {0x000, 0x080, 0x77F, *setpoints, *range(0x601, 0x605)}
     assert sorted(got) == sorted((i, False) for i in wanted)
     # what the drive emulators subscribe to, from their canopen network
     from engine.scenario import load_scenario
 
     sc, base = load_scenario(None)
-    side = DriveSide("virtual:acc2", sc, str(base))
+    side = DriveSide("virtual:acc2", sc, str(base), fd)
     try:
         # less canopen's own LSS master (0x7E4: slave answers), which no drive uses
         assert set(side.net.subscribers) - {0x7E4} == wanted
