@@ -168,10 +168,15 @@ class LiveView:
         self._frames_sent = 0
         self.frames_dropped = 0
         """HIL: frames not sent (beyond ``MAX_LIVE_FRAMES`` since the last row sent)."""
-        if hil:  # the log's own channel of the raw frames
-            from hil.framelog import FRAMES_SCHEMA, FRAMES_TOPIC
+        self._bus_t0 = 0.0
+        """HIL: start of the next /can/bus interval (the end of the last one sent), s."""
+        self._bus_pending: list[Any] = []
+        """HIL: frames recorded, not yet in a /can/bus interval (they end after it)."""
+        if hil:  # the log's own channels of the raw frames and of the bus
+            from hil.framelog import BUS_SCHEMA, BUS_TOPIC, FRAMES_SCHEMA, FRAMES_TOPIC
 
             self._channel(FRAMES_TOPIC, str(FRAMES_SCHEMA["title"]), FRAMES_SCHEMA)
+            self._channel(BUS_TOPIC, str(BUS_SCHEMA["title"]), BUS_SCHEMA)
         svc = self._services() if services else []
         caps = [Capability.Parameters] + ([Capability.Services] if svc else [])
         self.server = foxglove.start_server(
@@ -285,7 +290,7 @@ class LiveView:
                 out += [m for m in self.scene.messages_of_block(self.epoch_ns, row)
                         if m[0] in watched]  # fmt: skip
         if self._frames is not None:
-            out += self._frame_messages(watched)
+            out += self._frame_messages(watched, float(rows.t[picked[-1]]) + self.scenario.period_s)
         out.sort(key=lambda m: m[1])
         for topic, tj, msg in out:
             ns = self.epoch_ns + int(round(tj * 1e9))
@@ -326,20 +331,35 @@ class LiveView:
         the bus carries them): each row sent takes the ones since the last."""
         self._frames, self._frames_sent = records, len(records)
 
-    def _frame_messages(self, watched: set[str]) -> list[tuple[str, float, dict[str, Any]]]:
+    def _frame_messages(
+        self, watched: set[str], t1: float
+    ) -> list[tuple[str, float, dict[str, Any]]]:
         """The frames recorded since the last row sent, each as the log has
         it on /can/frames (its message at its end time), the newest
-        ``MAX_LIVE_FRAMES``."""
-        from hil.framelog import FRAMES_TOPIC, frame_message
+        ``MAX_LIVE_FRAMES``; and the bus from the last row sent to ``t1``
+        (the end of this row's cycle, s) as the log has it on /can/bus
+        (hil.framelog.bus_message of the frames that ended in the interval,
+        and in real time of those recorded too late for the last one)."""
+        from hil.framelog import BUS_TOPIC, FRAMES_TOPIC, bus_message, frame_message
 
         assert self._frames is not None
         new = self._frames[self._frames_sent :]
         self._frames_sent += len(new)
+        out: list[tuple[str, float, dict[str, Any]]] = []
+        if t1 > self._bus_t0:  # (kept up unwatched too: a late subscriber's first interval)
+            t0, pending = self._bus_t0, self._bus_pending + new
+            # From t = 0 (start-up is before it) to t1: on the wall clock a
+            # frame recorded after its interval went out counts in this one.
+            inside = [r for r in pending if 0.0 <= r.t_end < t1]
+            self._bus_pending = [r for r in pending if r.t_end >= t1]
+            self._bus_t0 = t1
+            if BUS_TOPIC in watched:
+                out.append((BUS_TOPIC, t1, bus_message(inside, t0, t1)))
         if FRAMES_TOPIC not in watched:
-            return []
+            return out
         kept = sorted(new, key=lambda r: r.t_end)[-MAX_LIVE_FRAMES:]
         self.frames_dropped += len(new) - len(kept)
-        return [(FRAMES_TOPIC, r.t_end, frame_message(r)) for r in kept]
+        return out + [(FRAMES_TOPIC, r.t_end, frame_message(r)) for r in kept]
 
     def _apply(self, kind: str, args: dict[str, Any], source: str, control: LiveControl) -> None:
         if kind == "parameter":

@@ -283,7 +283,7 @@ def test_nmt_stop_over_a_live_hil_run_stops_the_drive(tmp_path, default_scenario
     offline run with the same NMT as a scenario fault at the logged time."""
     from engine.hil_params import BusFault, HilParams
     from hil import protocol as p
-    from hil.framelog import FRAMES_TOPIC
+    from hil.framelog import BUS_TOPIC, FRAMES_TOPIC
     from hil.run import run_lockstep, with_rate
 
     sc = dataclasses.replace(default_scenario, duration_s=0.6, disturbance=DisturbanceConfig())
@@ -329,6 +329,23 @@ def test_nmt_stop_over_a_live_hil_run_stops_the_drive(tmp_path, default_scenario
     _same_frames_as_the_log(client, path, FRAMES_TOPIC)
     sent = [orjson.loads(m.data) for m in client.messages if m.topic == FRAMES_TOPIC]
     assert any(m["t"] == stop and m["id"] == 0 and m["data"] == "0202" for m in sent)
+    # The bus live, as the log writes /can/bus: one message per row sent, the
+    # intervals back to back from t = 0, each counting the log's frames that
+    # ended in it (the TPDOs by the protocol's identifiers), its load the
+    # run's measured one over the time they cover.
+    bus = [orjson.loads(m.data) for m in client.messages if m.topic == BUS_TOPIC]
+    assert len(bus) >= 5  # 7: the rows sent 0.1 s apart, the first at 0
+    tpdo_ids = [b + n for b in (p.TPDO1_BASE, p.TPDO2_BASE) for n in (1, 2, 3, 4)]
+    t0 = 0.0
+    for m in bus:
+        assert m["t"] - m["interval_s"] == pytest.approx(t0, abs=1e-12)
+        inside = (t >= t0) & (t < m["t"])
+        assert m["frames"] == inside.sum()
+        assert m["tpdo_frames"] == np.isin(ids[inside], tpdo_ids).sum()
+        assert m["nmt_frames"] == (ids[inside] == p.NMT_ID).sum()
+        t0 = m["t"]
+    busy = sum(m["load_pct"] * m["interval_s"] for m in bus) / t0
+    assert busy == pytest.approx(live.summary()["bus_load_measured_pct"], rel=0.1)
     # Every frame from t = 0 to the last row sent went out live (fewer than
     # MAX_LIVE_FRAMES per row).
     t_last = max(orjson.loads(m.data)["t"] for m in client.messages if m.topic == "/platform/state")
@@ -347,7 +364,7 @@ def test_nmt_over_a_live_real_time_hil_run(tmp_path, default_scenario):
     is refused (the drive side owns the plant)."""
     from engine.hil_params import HilParams
     from hil import protocol as p
-    from hil.framelog import FRAMES_TOPIC
+    from hil.framelog import BUS_TOPIC, FRAMES_TOPIC
     from hil.realtime import run_realtime
     from hil.run import with_rate
 
@@ -397,6 +414,14 @@ def test_nmt_over_a_live_real_time_hil_run(tmp_path, default_scenario):
     assert np.count_nonzero(tpdo < restart) <= syncs_before_stop
     assert any(m.topic == FRAMES_TOPIC for m in client.messages)
     _same_frames_as_the_log(client, path, FRAMES_TOPIC)
+    # The bus live: intervals back to back from t = 0, counting no frame the
+    # log does not have in them (one recorded late counts in the next).
+    bus = [orjson.loads(m.data) for m in client.messages if m.topic == BUS_TOPIC]
+    assert bus and bus[0]["t"] == pytest.approx(bus[0]["interval_s"], abs=1e-12)
+    for prev, cur in zip(bus, bus[1:], strict=False):
+        assert cur["t"] - cur["interval_s"] == pytest.approx(prev["t"], abs=1e-12)
+    assert 0 < sum(m["frames"] for m in bus) <= np.count_nonzero((t >= 0) & (t < bus[-1]["t"]))
+    assert sum(m["tpdo_frames"] for m in bus) > 0
 
 
 def _same_frames_as_the_log(client, path, topic):
