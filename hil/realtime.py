@@ -509,7 +509,13 @@ class _Master:
 
         def poll() -> float:
             self.receive_until(time.perf_counter() + 1e-3)
-            self.link.sdo.poll(self.now())
+            # Judge the SDO timeouts at a time by which every frame received
+            # is read: on a slow (emulated) CPU the master reads behind the
+            # socket's queue, and an answer waiting in it behind heartbeats
+            # timed out (VM: 190 answers per drive on candump, "no SDO response").
+            now = self.now()
+            self.receive_until(None)
+            self.link.sdo.poll(now)
             return self.now()
 
         self.link.now = self.now()
