@@ -33,12 +33,28 @@ from typing import Any
 
 from pythonfmu import Fmi2Causality, Fmi2Initial, Fmi2Slave, Fmi2Variability, Integer, Real
 
-# pythonfmu 0.7.0's native library re-runs this file in this module's namespace on every
-# fmi2Instantiate and then releases one reference to the namespace too many (findClass:
-# Py_DECREF of PyModule_GetDict's borrowed dict). Each run keeps one here to balance it. This
-# alone does not stop the importer's occasional abort at exit (issue 24: still open).
-_NAMESPACE_REFS: list = globals().get("_NAMESPACE_REFS", [])
-_NAMESPACE_REFS.append(globals())
+
+def _balance_find_class() -> None:
+    """Give this module's namespace the reference pythonfmu's findClass takes from it.
+
+    pythonfmu's native library (0.6.4 to 0.7.0 at least) runs this file once more
+    on every fmi2Instantiate, with this module's dict as globals and a fresh dict as
+    locals, and then calls Py_DECREF on the dict it got from PyModule_GetDict, a
+    borrowed reference: one reference too few per instance. At interpreter exit the
+    dict is then freed while functions still point at it, and the importer aborts
+    ("corrupted double-linked list", found in libgfortran's exit handler or
+    elsewhere). The reference is taken in C (Py_IncRef): a Python container holding
+    the dict would be emptied by the module teardown and give it back. Should
+    pythonfmu stop the extra Py_DECREF, this leaks one dict reference per instance,
+    which is harmless."""
+    import ctypes
+
+    incref = ctypes.PYFUNCTYPE(None, ctypes.py_object)(("Py_IncRef", ctypes.pythonapi))
+    incref(globals())
+
+
+if globals() is not locals():  # run by pythonfmu's findClass, not imported
+    _balance_find_class()
 
 AXES = ("psi", "theta", "phi")
 

@@ -1,15 +1,12 @@
 """Child process of test_fmu_export: every parameter case, 100 hypothesis draws and
 hostile steps and inputs against one plant FMU in one fmpy process. After each
 case's seven calls an instance that answered fmi2Error is reset and run once
-more (it must work). Prints one JSON object and ends with os._exit: pythonfmu
-0.7.0's library still corrupts the heap now and then by interpreter exit (2 of 8
-runs of 4 good instances abort in libgfortran's fini, wrapper or not; open)."""
+more (it must work). Prints one JSON object and exits normally."""
 
 from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 
 import hypothesis
@@ -113,8 +110,6 @@ def main() -> None:
     out.append(case({}, inputs={"u_1": math.nan}))
     out.append(case({}))
     print(json.dumps(out))
-    sys.stdout.flush()
-    os._exit(0)
 
 
 if __name__ == "__main__":

@@ -162,8 +162,8 @@ def _natively_valid(settings: dict[str, float]) -> bool:
 
 def test_the_fmu_survives_hostile_parameters_in_one_process(fmu, tmp_path):
     """56 parameter cases (NaN, -1, 0, 1e308 for each of 14), 100 hypothesis draws
-    and hostile steps (1e9 s, NaN) and inputs in one importing process (which ends
-    with os._exit: the exit-time abort is still open, see the child). A value hvsc's own loader and
+    and hostile steps (1e9 s, NaN) and inputs in one importing process, which exits
+    normally with status 0. A value hvsc's own loader and
     plant reject (the oracle) is fmi2Error, never fmi2Discard or fmi2Fatal, at the
     call that brings it (fmi2ExitInitializationMode for a parameter, fmi2SetReal for
     an input, fmi2DoStep for a step), with one log line naming it; every later call
@@ -203,6 +203,39 @@ def test_the_fmu_survives_hostile_parameters_in_one_process(fmu, tmp_path):
     big = next(c for c in cases if c["step"] == 1e9)
     assert "more than 1000000 internal steps" in big["logs"][0][1]
     assert cases[-1]["statuses"] == good  # and the process still steps a good one
+
+
+IMPORTERS = 8
+
+
+def test_importing_processes_exit_normally(fmu, tmp_path):
+    """IMPORTERS fresh fmpy processes, each holding four instances at once, stepping
+    and freeing them, all exit normally with status 0 (no os._exit). Before the fix
+    1 to 2 of 8 aborted at exit ("corrupted double-linked list"): pythonfmu's findClass
+    released one reference to the model module's namespace too many per instance.
+    Each child also shows the count balanced: the references the garbage collector
+    finds to the namespace, less its reference count, stay constant per instance
+    (they grew by one per instance before)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    child = Path(__file__).with_name("fmu_exit_child.py")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    procs = [subprocess.Popen([sys.executable, str(child), str(fmu)], cwd=tmp_path, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(IMPORTERS)]  # fmt: skip
+    results = []
+    for p in procs:
+        out, err = p.communicate()
+        results.append((p.returncode, out, err))
+    assert [status for status, _, _ in results] == [0] * IMPORTERS, [e[-500:] for *_, e in results]
+    for _, out, _ in results:
+        report = json.loads(out)
+        assert report["steps"] == 4 * 20
+        assert len(set(report["unaccounted"])) == 1, report  # no reference lost per instance
 
 
 def test_the_fmu_carries_its_code_and_names_what_it_needs(fmu, tmp_path):
