@@ -61,12 +61,26 @@ def test_a_run_on_a_full_disk_says_which_file_and_keeps_what_fits(tmp_path, smal
         json.loads((out / "metrics.json").read_text())  # the numbers came first, whole
 
 
-@pytest.mark.parametrize("small_disk", [200], indirect=True)
+#: Disk sizes for the export: most below the FMU's size (about 590 kB), one perhaps not.
+EXPORT_KIB = sorted(random.Random(2024).sample(range(16, 700, 8), 3))
+
+
+@pytest.mark.parametrize("small_disk", EXPORT_KIB, indirect=True)
 def test_an_fmu_export_on_a_full_disk_leaves_no_temporary_file(tmp_path, small_disk):
+    """The export writes the FMU beside its destination under a temporary name
+    and renames it: a disk that fills up leaves neither name behind."""
+    import zipfile
+
     dest = small_disk / "plant.fmu"
     proc = hvsc("fmu", "export", "--out", str(dest), cwd=tmp_path)
+    if proc.returncode == 0:  # it fitted: the whole FMU, nothing else
+        assert [p.name for p in small_disk.iterdir()] == ["plant.fmu"]
+        with zipfile.ZipFile(dest) as z:
+            assert z.testzip() is None
+        return
     assert proc.returncode == 1, proc.stderr
     check_one_line_naming_a_file(proc, small_disk)
+    assert str(dest) in proc.stderr
     assert list(small_disk.iterdir()) == []
 
 
