@@ -22,7 +22,9 @@ speed-up of issue 26 (commit 9e7aa90) and checked after it (9 of 9 equal);
 it was written again when the locked-leg rejoin of issue 20 (forces the
 legs hold, not the three-leg solution) changed three cases on purpose
 (hil_bus_faults, hil_hostile_bus, hil_attack_rpdo_injection: rows, frames
-and log; the other six cases were still equal).
+and log; the other six cases were still equal), and again for the
+re-derived VSC defaults of issue 21 (every case's rows, frames and log)
+together with the master's fault-reset record in hil.json (every summary).
 """
 
 from __future__ import annotations
