@@ -25,6 +25,7 @@ from hil.buses import FdNetwork, ScreenCounts, open_bus, screen
 from hil.drive import drive_emulators
 from hil.machine import Machine
 from plant.model import N_INPUTS
+from plant.state import STATE
 
 
 class DriveSide:
@@ -59,7 +60,7 @@ class DriveSide:
         self.drives = drive_emulators(
             self.net, self.machine, scenario.plant.cylinder.stroke_m, scenario.fault, fd
         )
-        self.history_x = np.zeros((n + 1, 22))
+        self.history_x = np.zeros((n + 1, STATE.size))
         self.history_u = np.zeros((n + 1, N_INPUTS))
         self.k = 0
         self.n = n
