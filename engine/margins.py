@@ -28,7 +28,6 @@ from typing import Any
 
 import control
 import numpy as np
-from numpy.typing import NDArray
 from scipy.linalg import matrix_balance
 
 from controller.base import N_MEAS, REF, CompiledController
@@ -38,8 +37,8 @@ from engine.scenario import Scenario
 from plant.linearize import linearize, without_dry_friction
 from plant.model import Plant
 from plant.sensors import N_NOISE
+from plant.types import F64
 
-F64 = NDArray[np.float64]
 KINDS = ("vsc", "pd", "pid")
 N_VALVES = 4
 

@@ -56,6 +56,7 @@ from hil.recovery import (
 )
 from hil.sdo import SdoClient, is_download_request
 from plant.sensors import MEAS
+from plant.types import F64
 
 __all__ = [
     "RESTART_BACKOFF_MAX_S",
@@ -69,7 +70,6 @@ __all__ = [
     "dropped_drive_is_locked",
 ]
 
-F64 = NDArray[np.float64]
 CONTRADICTED_FAULT_CYCLES = 10
 """Cycles a drive whose fault was confirmed may report another state before
 the master restarts it to see (a real fault keeps it in FAULT)."""

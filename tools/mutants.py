@@ -104,8 +104,8 @@ MUTANTS = (
            "outside = np.flatnonzero(np.abs(dev) > 0.04 * abs(delta))",
            ("tests/engine/test_metrics_closed_forms.py",)),
     Mutant("hydraulic power: a retracting leg fed through chamber A", "engine/metrics.py",
-           "-kv * y * _signed_sqrt(ps - pb, p_cr)",
-           "-kv * y * _signed_sqrt(ps - pa, p_cr)",
+           "-kv * y * _signed_sqrt(p_s - pb, p_cr)",
+           "-kv * y * _signed_sqrt(p_s - pa, p_cr)",
            ("tests/engine/test_metrics_closed_forms.py",)),
 )  # fmt: skip
 
