@@ -298,10 +298,11 @@ def test_readme_describes_the_default_scenario_it_runs() -> None:
     assert f"true payload ({_g(sc.plant.payload.mass_kg)} kg," in text
     assert f"(`ramp_s = {_g(ref.ramp_s)}`, the default)" in text
     assert f"they declare their period (default {_g(sc.period_s * 1e3)} ms)" in text
-    assert all(
-        i == lam**2 / 4 for i, lam in zip(sc.vsc.integral_per_s2, sc.vsc.lambda_per_s, strict=True)
-    )
-    assert "(Lambda_I = Lambda^2 / 4 by default:" in text
+    (lam,), (lam_i,) = set(sc.vsc.lambda_per_s), set(sc.vsc.integral_per_s2)
+    # e'' + Lambda e' + Lambda_I e = 0: damping Lambda / (2 sqrt(Lambda_I)).
+    damping = lam / (2.0 * np.sqrt(lam_i))
+    assert f"(Lambda = {_g(lam)}, Lambda_I = {_g(lam_i)} by default: the motion on the " \
+        f"surface has damping {damping:.2f};" in text  # fmt: skip
     assert f"the wall clock at `--rate` (default {_g(HilParams().rate_hz)} Hz)" in text
 
 
