@@ -98,19 +98,38 @@ def realtime_sections(log: RunLog) -> list[Section]:
     return [("Real-time cycle", _table(["quantity", "value"], rows))]
 
 
+MAX_EVENT_ROWS = 200
+"""Rows of the master's events the report lists; a fuzzed bus logs
+thousands, and hil.json keeps them all."""
+
+
 def hil_sections(log: RunLog) -> list[Section]:
     """What a HIL run's hil_summary adds to the report: the real-time
-    cycle's timing, and every fault reset the master sent (hil.recovery)."""
+    cycle's timing, every fault reset the master sent (hil.recovery), and
+    what the master saw and did, when (its events: drives lost and back,
+    restarts, intruding frames, holds)."""
     try:
         s = json.loads(log.metadata.get("hil_summary", {}).get("json", "{}"))
     except ValueError:
         return []
-    resets = s.get("fault_resets") or []
-    if not resets:
-        return realtime_sections(log)
-    rows = [[f"{r['t_s']:.3f}", r["node"], r["cause"], r["result"]] for r in resets]
-    table = _table(["t [s]", "node", "cause (last fault EMCY)", "result"], rows)
-    return [*realtime_sections(log), ("Master's fault resets", table)]
+    out = realtime_sections(log)
+    if resets := s.get("fault_resets") or []:
+        rows = [[f"{r['t_s']:.3f}", r["node"], r["cause"], r["result"]] for r in resets]
+        table = _table(["t [s]", "node", "cause (last fault EMCY)", "result"], rows)
+        out.append(("Master's fault resets", table))
+    if events := s.get("events") or []:
+        out.append(_master_events(events))
+    return out
+
+
+def _master_events(events: list[dict[str, Any]]) -> Section:
+    """The master's events in time order, the first :data:`MAX_EVENT_ROWS`
+    listed and the rest counted."""
+    shown = events[:MAX_EVENT_ROWS]
+    rows: list[list[Any]] = [[f"{e['t']:.3f}", e["node"], e["what"]] for e in shown]
+    if len(events) > len(shown):
+        rows.append(["...", "", f"{len(events) - len(shown)} more in hil.json"])
+    return "Master's events", _table(["t [s]", "node", "event"], rows)
 
 
 def _live_events(events: list[dict[str, Any]]) -> Section:

@@ -279,3 +279,7 @@ def test_hil_json_lists_each_fault_reset_as_the_frames_in_the_mcap_show_it(
     assert "Master's fault resets" in report
     for r in listed:
         assert f"| {r['t_s']:.3f} | 2 | {r['cause']} | {r['result']} |" in report
+    # ... and every event of the master, in hil.json's order.
+    assert report.count("| fault reset |") == len(sent)
+    at = [report.index(f"| {e['t']:.3f} | {e['node']} | {e['what']} |") for e in s["events"]]
+    assert at == sorted(at)

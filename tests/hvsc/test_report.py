@@ -297,3 +297,33 @@ def test_chromium_shows_every_image_without_errors_at_laptop_width(fault_run, tm
             assert facts["font"] >= 12, page
     finally:
         browser.close()
+
+
+@settings(max_examples=30, deadline=None)
+@given(n=st.integers(0, 600), seed=st.integers(0, 2**31))
+def test_the_master_events_table_lists_the_first_rows_and_counts_the_rest(n, seed):
+    """hil.json's events (any number, a fuzzed bus logs thousands): the
+    report lists the first MAX_EVENT_ROWS in order and says how many it
+    left to hil.json; no events, no section."""
+    from types import SimpleNamespace
+
+    from hvsc.report import MAX_EVENT_ROWS, hil_sections
+
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.uniform(0.0, 10.0, n))
+    what = ["lost", "back", "restart", "intruding RPDO", "fault reset"]
+    events = [{"t": float(ti), "node": int(rng.integers(0, 5)), "what": what[int(rng.integers(5))]}
+              for ti in t]  # fmt: skip
+    log = SimpleNamespace(metadata={"hil_summary": {"json": json.dumps({"events": events})}})
+    got = dict(hil_sections(log))  # type: ignore[arg-type]
+    if n == 0:
+        assert "Master's events" not in got
+        return
+    header, *rows = got["Master's events"]
+    assert header == ["t [s]", "node", "event"]
+    listed = min(n, MAX_EVENT_ROWS)
+    expect = [[f"{e['t']:.3f}", str(e["node"]), e["what"]] for e in events[:listed]]
+    assert rows[:listed] == expect
+    assert rows[listed:] == (
+        [] if n <= MAX_EVENT_ROWS else [["...", "", f"{n - listed} more in hil.json"]]
+    )
