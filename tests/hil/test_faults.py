@@ -128,9 +128,10 @@ def test_dropped_frames_are_survived(hil_scenario):
 
 
 def test_corrupted_payloads_are_screened(hil_scenario):
-    # Node 1's position frames: a corrupted SDO response during a re-configuration
-    # still ends it for good (issue 20, item 3), so which frames the seeded draws
-    # hit would decide the outcome with every frame of the node corrupted.
+    # Node 1's position frames only: with every frame of the node corrupted, a
+    # garbled SDO response retries the re-configuration with back-off
+    # (test_hostile_bus's corrupted-SDO case), so how long the drive stays out
+    # would depend on which frames the seeded draws hit.
     r, s, mode, err = run(hil_scenario, BusFault(kind="corrupt", cob_id=0x181, probability=0.3))
     assert s["fault_counts"]["corrupted"] > 100
     assert s["implausible_at_controller"] > 10
