@@ -79,7 +79,7 @@ K_LOCK, K_BACK = int(round(T_LOCK / PERIOD)), int(round(T_BACK / PERIOD))
 def test_a_rejoin_from_fresh_readings_stays_within_the_bound(scenario, leg):
     """Readings fresh throughout: from two cycles before the leg is back to
     the end, no command changes by more than the bound a cycle (measured
-    0.018 / 0.024 / 0.029 against 0.037), no chamber nears vapour pressure,
+    0.016 / 0.023 / 0.029 against 0.037), no chamber nears vapour pressure,
     and the platform tracks again."""
     rows, du = steps(scenario, leg, stale=False)
     mode = rows.diag[:, D.mode]
@@ -90,30 +90,35 @@ def test_a_rejoin_from_fresh_readings_stays_within_the_bound(scenario, leg):
     assert np.abs(np.degrees(rows.diag[-tail:, D.e : D.e + 3])).max() < 0.02
 
 
-@pytest.mark.xfail(
+STALE_OPEN = pytest.mark.xfail(
     strict=True,
     reason="open (issue 20): the locked leg's stale position, "
-    "refreshed a cycle before it is back, steps the commands by 0.13-0.20",
+    "refreshed a cycle before it is back, steps the commands by 0.09-0.10",
 )
-@pytest.mark.parametrize("leg", [0, 1, 2])
+
+
+@pytest.mark.parametrize(
+    "leg", [pytest.param(0, marks=STALE_OPEN), 1, pytest.param(2, marks=STALE_OPEN)]
+)
 def test_a_rejoin_after_the_stale_reading_the_master_held_stays_within_the_bound(scenario, leg):
     """As over CAN: the position the master held while the drive was down
     is replaced by its fresh one a cycle before the rejoin (0.17 mm in
-    examples/hil_hostile_bus.toml). Measured: 0.196 / 0.140 / 0.172 in that
-    cycle, 0.202 / 0.127 / 0.184 in the rejoin's, against 0.037."""
+    examples/hil_hostile_bus.toml). Measured at the present VSC gains:
+    0.102 / 0.023 / 0.089 against 0.037 (leg 2 within it; at the former
+    gains 0.202 / 0.140 / 0.184, none)."""
     rows, du = steps(scenario, leg, stale=True)
     assert du[K_BACK - 3 :].max() <= bumpless_step_bound(scenario)
 
 
 @pytest.mark.xfail(
     strict=True,
-    reason="open (issue 20): entering the locked-leg structure "
-    "steps the force targets by 15-19 kN and a command by 0.12-0.29",
+    reason="open (issue 20): entering the locked-leg structure steps a command by up to 0.27",
 )
 def test_entering_the_locked_leg_structure_stays_within_the_bound(scenario):
-    """Measured: legs 1 / 2 / 3 locked, the free legs' largest command step
-    in the first 0.1 s 0.119 / 0.286 / 0.029, force targets 15.3 / 19.0 /
-    3.9 kN, against 0.037."""
+    """Measured at the present VSC gains: legs 1 / 2 / 3 locked, the free
+    legs' largest command step in the first 0.1 s 0.104 / 0.268 / 0.025
+    against 0.037 (at the former gains 0.119 / 0.286 / 0.029, force targets
+    15.3 / 19.0 / 3.9 kN)."""
     worst = max(steps(scenario, leg, stale=False)[1][K_LOCK - 1 : K_LOCK + 50].max()
                 for leg in (0, 1, 2))  # fmt: skip
     assert worst <= bumpless_step_bound(scenario)
