@@ -134,6 +134,14 @@ def started(link: CanDriveLink, nid: int) -> None:
     w.phase = "up"
     w.misses = 0
     w.recheck = w.fault == "confirmed"
+    # A sensor fault is judged anew, as after a boot: readings that still
+    # jump, repeat or disagree are found again within the same few cycles,
+    # while forged frames that are gone no longer keep a healthy drive out
+    # for good (the 2e5 fuzz lost drive 4 so). Its first reading is the new
+    # reference for the step check: the piston may have moved while it was down.
+    if w.sensor_fault:
+        w.sensor_fault, w.x_accepted, w.step_rejects, w.frozen = False, None, 0, 0
+        link.event(nid, "sensor fault re-checked after its restart")
     w.audit_next = link.now + link.heartbeat_ms / 1000.0
     link.event(nid, "configured and started")
 

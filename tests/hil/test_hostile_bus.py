@@ -11,6 +11,7 @@ import can
 import numpy as np
 import pytest
 
+import hil.drive
 from controller.base import MODE_FOUR_LEGS, MODE_HOLD, MODE_LOCKED, D
 from engine.hil_params import BusFault, HilParams
 from hil import protocol as p
@@ -645,3 +646,47 @@ def test_corrupted_sdo_responses_during_reconfiguration_do_not_lose_the_drive(hi
     back = s["recovered_at_s"]["2"]
     assert 0.7 < back < 0.7 + RESTART_BACKOFF_MAX_S and s["unrecovered_drives"] == []
     assert np.all(rows.health[int(round(back / sc.period_s)) :, 1] == 1.0)
+
+
+class _GlitchingSensor(hil.drive.DriveEmulator):
+    """Drive 2's position sensor reads 10 mm off from 0.5 to 0.56 s (a real
+    glitch that passes), its frames otherwise as they are."""
+
+    def on_sync(self, can_id, data, timestamp):  # type: ignore[no-untyped-def]
+        machine = self.machine
+        if self.id == 2 and 0.5 <= self.now < 0.56:
+            real = machine.reading
+
+            def off(leg):  # type: ignore[no-untyped-def]
+                x, pa, pb, spool = real(leg)
+                return x + 0.01, pa, pb, spool
+
+            machine.reading = off  # type: ignore[method-assign]
+            try:
+                super().on_sync(can_id, data, timestamp)
+            finally:
+                del machine.reading
+        else:
+            super().on_sync(can_id, data, timestamp)
+
+
+def test_a_sensor_fault_is_judged_anew_after_a_restart(hil_scenario, monkeypatch):
+    """Drive 2's position jumps 10 mm for 60 ms: the step check (the valve
+    cannot move it so far in a cycle) sets its sensor fault and the leg is
+    dropped. Once the glitch is gone, an NMT stop from another node at 0.8 s
+    gets the drive restarted by the master, and the restart judges the
+    sensor anew: it is followed again and the run ends on four legs (before,
+    only a boot cleared a sensor fault: the 2e5 fuzz ended with drive 4 up,
+    ACTIVE and never followed again)."""
+    monkeypatch.setattr(hil.drive, "DriveEmulator", _GlitchingSensor)
+    sc = dataclasses.replace(hil_scenario, duration_s=1.3)
+    stop = BusFault(kind="nmt", command=p.NMT_STOP, target=2, start_s=0.8)
+    r, s, rows = run(sc, stop)
+    ev = [(e["t"], e["what"]) for e in s["events"] if e["node"] == 2]
+    faulted = [t for t, w in ev if "position jumped" in w]
+    rechecked = [t for t, w in ev if "sensor fault re-checked" in w]
+    assert len(faulted) == 1 and 0.5 < faulted[0] < 0.56
+    assert len(rechecked) == 1 and 0.8 < rechecked[0] < 0.9
+    assert s["unrecovered_drives"] == [] and s["recovered_at_s"]["2"] >= rechecked[0]
+    assert np.all(rows.diag[int(1.0 / sc.period_s) :, D.mode] == MODE_FOUR_LEGS)
+    assert angles_deg(rows) < WORKSPACE_DEG and pressures_mpa(rows)[0] > 0.5
