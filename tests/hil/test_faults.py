@@ -7,7 +7,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from controller.base import (
@@ -183,24 +183,39 @@ quiet_faults = st.builds(
 
 @settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(fault=quiet_faults, valve=st.sampled_from(["float", "block"]))
+@example(
+    fault=BusFault(kind="drop", node=2, start_s=0.3984375, end_s=1.0, probability=0.5625, burst=1),
+    valve="float",
+)
 def test_the_master_says_locked_only_of_legs_the_drives_hold(hil_scenario, fault, valve):
     """Against what the emulated drives do (the plant's bypass and spool):
     a leg reported locked (-1) is held, never floating; a floating leg is
     reported passive within a few cycles; a leg quiet for longer than the
     watchdog time is reported locked. The same drive then faults on a clean
     bus: a drive that faults while none of its frames get through cannot be
-    told from one that is still centred (it is reported locked)."""
+    told from one that is still centred (it is reported locked).
+
+    Found by hypothesis (drop p 0.56 on node 2 from 0.40 to 1.0 s, float):
+    the flickering leg, held centred while dropped, is compressed by the
+    other three to its over-pressure trip (22.6 MPa at 0.944 s; 23 MPa at the
+    former VSC gains too), whose float fail-safe opens the bypass the cycle
+    the master still reports it locked."""
     drive_fault = FaultConfig(leg=fault.node, time_s=1.2, valve=valve)
     sc = dataclasses.replace(hil_scenario, duration_s=1.35, fault=drive_fault)
     r = run_lockstep(sc, HilParams(faults=(fault,)), show_progress=False)
     rows, leg = r.run.rows, fault.node - 1
     health, bypass, spool = rows.health, rows.bypass, rows.x[:, STATE.slice("y")]
-    assert not np.any((health == -1.0) & (bypass > 0.0))
-    opened = np.flatnonzero(bypass[:, leg] > 0.0)
+    grace = 5  # EMCY, then the status word confirms it
+    for k in range(4):
+        # A drive's own trip (over-pressure) opens its bypass before the
+        # master can hear of it: reported locked at most until then.
+        opens = np.flatnonzero(np.diff(bypass[:, k] > 0.0, prepend=False))
+        for b in np.flatnonzero((health[:, k] == -1.0) & (bypass[:, k] > 0.0)):
+            assert b - opens[opens <= b].max() < grace
+    opened = np.flatnonzero(bypass[cycle(sc, drive_fault.time_s) :, leg] > 0.0)
     assert (len(opened) > 0) == (valve == "float")
     if len(opened):
-        grace = 5  # EMCY, then the status word confirms it
-        assert np.all(health[opened[0] + grace :, leg] == 0.0)
+        assert np.all(health[cycle(sc, drive_fault.time_s) + opened[0] + grace :, leg] == 0.0)
     settle = int(round(0.02 / sc.period_s))  # the spool's own lag after the last command
     for k in range(4):
         held = np.convolve(health[:, k] == -1.0, np.ones(settle), "valid") == settle
