@@ -63,9 +63,13 @@ KNOBS: dict[str, tuple[Knob, ...]] = {
         Knob("integral_per_s2", 1.0, 4.0),
         Knob("force_loop.gain_per_kn", -3.0, -0.5),
     ),
+    # The PD is tuned with the integral and acceleration feed-forward the
+    # VSC has (issue 21: like for like), each free to go towards zero.
     "pd": (
         Knob("kp_nm_per_rad", -1.0, 1.3, scale=True),
         Knob("kd_nm_s_per_rad", -1.0, 1.3, scale=True),
+        Knob("ki_nm_per_rad_s", 5.0, 9.0),
+        Knob("acceleration_feedforward", -2.0, 0.3),
         Knob("force_loop.gain_per_kn", -3.0, -0.5),
     ),
     "pid": (

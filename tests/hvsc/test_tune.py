@@ -32,10 +32,20 @@ def short():
 
 @pytest.mark.parametrize("kind", ["vsc", "pd"])
 def test_the_start_point_is_the_scenarios_own_gains(short, kind):
+    """The scenario's own gains, but an option the scenario has off (0: the
+    PD's integral and acceleration feed-forward), which a log-scale knob
+    starts at its lowest value."""
     tuned = getattr(apply(short, kind, start_point(short, kind)), kind)
     own = getattr(short, kind)
-    for a, b in zip(dataclasses.astuple(tuned), dataclasses.astuple(own), strict=True):
-        np.testing.assert_allclose(np.ravel(a), np.ravel(b), rtol=1e-12)
+    off = {k.path: 10.0**k.lo for k in KNOBS[kind] if not np.any(getattr(own, k.path, 1.0))}
+    assert set(off) == ({"ki_nm_per_rad_s", "acceleration_feedforward"} if kind == "pd" else set())
+    for field in dataclasses.fields(own):
+        a, b = getattr(tuned, field.name), getattr(own, field.name)
+        if field.name in off:
+            np.testing.assert_allclose(np.ravel(a), off[field.name], rtol=1e-12)
+        else:
+            flat = dataclasses.astuple if dataclasses.is_dataclass(b) else (lambda v: v)
+            np.testing.assert_allclose(np.ravel(flat(a)), np.ravel(flat(b)), rtol=1e-12)
 
 
 def test_a_scale_knob_keeps_the_ratio_between_axes(short):
