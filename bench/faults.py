@@ -19,7 +19,9 @@ check) valves, which a "block" closes (``[fault] load_holding``): the
 blocked cylinder is cut off from its valve and creeps only through the
 piston. Either way the bench prints the creep of leg 1 blocked at 2 s, at
 20 s, without and with them (``--creep-only``: just those two lines;
-``--null-leakage 0.3``: with servo valves that leak 0.3 L/min at null).
+``--null-leakage 0.3``: with servo valves that leak 0.3 L/min at null;
+``--vented``: the block also vents the valve's lines to tank, so the
+closed checks stay shut, ``[cylinder] check_lines_vented``).
 Prints one line per case and link, the creep, the CAN count, the direct
 count last.
 """
@@ -106,15 +108,22 @@ def main() -> None:
         metavar="L_PER_MIN",
         help="the servo valves' null leakage ([cylinder] null_leakage_l_per_min)",
     )
+    ap.add_argument(
+        "--vented",
+        action="store_true",
+        help="the block also vents the valve lines to tank ([cylinder] check_lines_vented)",
+    )
     args = ap.parse_args()
     sc, _ = load_scenario(None)
     sc = dataclasses.replace(sc, duration_s=DURATION_S)
+    cyl = sc.plant.cylinder
     if args.null_leakage is not None:
         try:
-            cyl = dataclasses.replace(sc.plant.cylinder, null_leakage_l_per_min=args.null_leakage)
+            cyl = dataclasses.replace(cyl, null_leakage_l_per_min=args.null_leakage)
         except ParameterError as exc:
             ap.error(f"--null-leakage: {exc}")
-        sc = dataclasses.replace(sc, plant=dataclasses.replace(sc.plant, cylinder=cyl))
+    cyl = dataclasses.replace(cyl, check_lines_vented=args.vented)
+    sc = dataclasses.replace(sc, plant=dataclasses.replace(sc.plant, cylinder=cyl))
     creep = (creep_mm(sc, False), creep_mm(sc, True))
     creep_name = f"blocked_leg{CREEP_LEG}_creep_at_{DURATION_S:g}s"
     if args.creep_only:

@@ -60,6 +60,13 @@ class CylinderParams:
     both lines, when they are closed (plant input ``hold``): oil flows into a
     held chamber only while the valve side beats the chamber by this much,
     never out of it (:func:`held_valve_flows`, docs/model.md §4)."""
+    check_lines_vented: bool = False
+    """The block that closes the load-holding valves also vents the servo
+    valve's lines to tank (a dump valve, as a fail-safe manifold has), so a
+    closed check sees tank pressure behind it and stays shut: nothing enters
+    or leaves a held chamber through the valve, however much it leaks. False:
+    the lines dead-head at the leaking valve's pressure, about (p_S + p_T) / 2,
+    and feed any held chamber below that less the cracking pressure."""
     viscous_n_s_per_m: float = 3000.0
     coulomb_n: float = 300.0
     stribeck_peak_n: float = 500.0

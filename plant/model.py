@@ -107,6 +107,7 @@ class ConstantFields(NamedTuple):
     pcr: int = entries(1, "Pa", "width p_cr of the laminar region of the orifice law")
     y0: int = entries(1, "1", "null-leakage opening of every valve land")
     pcrack: int = entries(1, "Pa", "cracking pressure of the load-holding check valves")
+    vent: int = entries(1, "1", "1: a held cylinder's valve lines vented to tank (checks shut)")
     wv: int = entries(1, "rad/s", "spool natural frequency")
     zv: int = entries(1, "1", "spool damping ratio")
     cin: int = entries(1, "m^3/(s Pa)", "cross-piston leakage coefficient C_in")
@@ -163,6 +164,7 @@ def pack_constants(cfg: PlantConfig) -> F64:
         pcr=c.laminar_drop_pa,
         y0=c.null_leak_opening,
         pcrack=c.check_cracking_pa,
+        vent=1.0 if c.check_lines_vented else 0.0,
         wv=2.0 * math.pi * c.spool_frequency_hz,
         zv=c.spool_damping,
         cin=c.leakage_m3_per_s_pa,
@@ -232,7 +234,9 @@ def derivatives_into(
         yd = x[S.yd + i]
         sa, sb = x[S.pa + i], x[S.pb + i]
         pa, pb = chamber_pressure(sa, pvap), chamber_pressure(sb, pvap)
-        if u[U.hold + i] > 0.5:  # load-holding valves closed: check valves into the chambers
+        if u[U.hold + i] > 0.5 and p[C.vent] > 0.5:  # closed, lines at tank: checks shut
+            qa, qb = 0.0, 0.0
+        elif u[U.hold + i] > 0.5:  # load-holding valves closed: check valves into the chambers
             qa, qb = held_valve_flows(y, pa, pb, ps, pt, p[C.kv], p[C.pcr], p[C.y0], p[C.pcrack])
         else:
             qa, qb = valve_flows(y, pa, pb, ps, pt, p[C.kv], p[C.pcr], p[C.y0])

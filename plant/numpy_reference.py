@@ -40,6 +40,7 @@ def reference_params(cfg: PlantConfig) -> dict[str, Any]:
         "K_v": c.valve_coefficient, "p_cr": c.laminar_drop_pa,
         "Q_null": c.null_leakage_l_per_min / 60e3, "dp_N": c.rated_drop_pa,
         "p_crack": c.check_cracking_pa,
+        "vented": c.check_lines_vented,
         "w_v": 2 * np.pi * c.spool_frequency_hz, "zeta_v": c.spool_damping,
         "C_in": c.leakage_m3_per_s_pa,
         "b_v": c.viscous_n_s_per_m, "F_c": c.coulomb_n, "F_s": c.stribeck_peak_n,
@@ -121,8 +122,11 @@ def derivatives(t: float, x: np.ndarray, u: np.ndarray, params: dict[str, Any]) 
     # the chamber by p_crack and the line then sits at p + p_crack.
     held = u[11:15] > 0.5
     pc = P["p_crack"]
-    open_a = _dead_head(into_a, P["p_T"], P["p_S"]) > pa + pc
-    open_b = _dead_head(into_b, P["p_T"], P["p_S"]) > pb + pc
+    # Lines vented to tank behind closed checks: the line is at p_T, below
+    # any chamber, so neither check opens.
+    shut = bool(P["vented"])
+    open_a = (_dead_head(into_a, P["p_T"], P["p_S"]) > pa + pc) & (not shut)
+    open_b = (_dead_head(into_b, P["p_T"], P["p_S"]) > pb + pc) & (not shut)
     qa = np.where(held, np.where(open_a, into_a(pa + pc), 0.0), qa)
     qb = np.where(held, np.where(open_b, -into_b(pb + pc), 0.0), qb)
     va = P["V_A0"] + P["A_A"] * xp

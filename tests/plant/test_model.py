@@ -193,14 +193,40 @@ def test_no_oil_leaves_a_held_chamber_whatever_the_spool_does(rng):
     assert lost > 0
 
 
+def test_vented_lines_keep_every_held_chamber_shut_and_unheld_ones_as_they_were(rng):
+    # [cylinder] check_lines_vented: the block puts the valve's lines at tank,
+    # so a closed check (line at p_T, below any chamber) never opens: at rest
+    # with no cross-piston leak every held chamber's pressure is constant,
+    # whatever the spool and the valve's leak; the same states unheld, vented
+    # or not, have the same derivative (venting acts only with the hold).
+    filled = 0
+    for _ in range(20):
+        leak = float(rng.choice([0.0, rng.uniform(0.0, 4.0)]))
+        y = rng.uniform(-1, 1, 4) * rng.choice([1.0, 1e-3, 0.0], 4)
+        pa, pb = rng.uniform(1e4, 23e6, 4), rng.uniform(1e4, 23e6, 4)
+        pose = rng.uniform(-3, 3, 3)
+        kw = {"null_leakage_l_per_min": leak}
+        d_a, d_b, *_ = _held_at_rest(pose, y, pa, pb, check_lines_vented=True, **kw)
+        np.testing.assert_array_equal(d_a, 0.0)
+        np.testing.assert_array_equal(d_b, 0.0)
+        h_a, h_b, *_ = _held_at_rest(pose, y, pa, pb, **kw)  # not vented: the checks may open
+        filled += int(np.sum(h_a > 0) + np.sum(h_b > 0))
+        free = _held_at_rest(pose, y, pa, pb, hold=0, **kw)[:2]
+        free_vented = _held_at_rest(pose, y, pa, pb, hold=0, check_lines_vented=True, **kw)[:2]
+        np.testing.assert_array_equal(free, free_vented)
+    assert filled > 0
+
+
 def test_compiled_derivative_equals_numpy_reference_with_load_holding_valves(rng):
     # All check valves closed, chambers on both sides of the line's dead-head
-    # pressure less the cracking pressure, leaking valves and cracking drawn.
+    # pressure less the cracking pressure, leaking valves and cracking drawn,
+    # the lines vented or not.
     params = None
     for _ in range(20):
         plant = plant_with(
             null_leakage_l_per_min=float(rng.choice([0.0, rng.uniform(0, 2)])),
             check_cracking_pa=rng.uniform(0.05e6, 1e6),
+            check_lines_vented=bool(rng.integers(2)),
         )
         params = reference_params(plant.config)
         x = plant.equilibrium(np.radians(rng.uniform(-5, 5, 3)))
