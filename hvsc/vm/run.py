@@ -57,7 +57,8 @@ def _job_script(cmd: list[str], workdir: Path) -> Path:
     jobs = CACHE / "jobs"
     jobs.mkdir(parents=True, exist_ok=True)
     job = jobs / f"job-{os.getpid()}-{time.monotonic_ns()}.sh"
-    keep = ("PATH", "VIRTUAL_ENV", "CI", "LANG", "PYTHONPATH", "HVSC_VCAN_CACHE")
+    # HVSC_VM_OPEN: the known-open VM tests run only when it is set (tests/hil).
+    keep = ("PATH", "VIRTUAL_ENV", "CI", "LANG", "PYTHONPATH", "HVSC_VCAN_CACHE", "HVSC_VM_OPEN")
     env = "".join(f"export {k}={shlex.quote(os.environ[k])}\n" for k in keep if k in os.environ)
     job.write_text(
         "#!/bin/sh\n"

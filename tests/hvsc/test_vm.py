@@ -193,3 +193,28 @@ def test_a_silent_vm_is_killed_at_its_deadline_not_waited_for(tmp_path, monkeypa
     monkeypatch.setattr(vm_run, "build_initramfs", lambda moddir: tmp_path / "initrd")
     with pytest.raises(VmError, match="did not finish within 0.5 s"):
         vm_run.run_in_vm(["true"], timeout_s=0.5)
+
+
+@pytest.mark.parametrize("value", [None, "1"])
+def test_the_vm_job_gets_the_open_tests_switch_when_the_host_has_it(monkeypatch, value):
+    """HVSC_VM_OPEN=1 on the host runs the known-open VM tests (tests/hil's
+    open_in_the_vm): the job's shell must see it (before, the job dropped it
+    and the opt-in could not take effect); unset on the host, unset there."""
+    import subprocess
+
+    from hvsc.vm.image import PROJECT
+    from hvsc.vm.run import _job_script
+
+    if value is None:
+        monkeypatch.delenv("HVSC_VM_OPEN", raising=False)
+    else:
+        monkeypatch.setenv("HVSC_VM_OPEN", value)
+    job = _job_script(["true"], PROJECT)
+    try:
+        lines = job.read_text().splitlines()
+        exports = "".join(ln + "\n" for ln in lines if ln.startswith("export "))
+    finally:
+        job.unlink()
+    seen = subprocess.run(["sh", "-c", exports + 'printf %s "${HVSC_VM_OPEN-unset}"'],
+                          capture_output=True, text=True, check=True).stdout  # fmt: skip
+    assert seen == (value or "unset")
