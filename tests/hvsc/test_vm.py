@@ -215,6 +215,7 @@ def test_the_vm_job_gets_the_open_tests_switch_when_the_host_has_it(monkeypatch,
         exports = "".join(ln + "\n" for ln in lines if ln.startswith("export "))
     finally:
         job.unlink()
-    seen = subprocess.run(["sh", "-c", exports + 'printf %s "${HVSC_VM_OPEN-unset}"'],
-                          capture_output=True, text=True, check=True).stdout  # fmt: skip
+    # A shell with none of this process's environment: only the job's exports.
+    seen = subprocess.run(["/bin/sh", "-c", exports + 'printf %s "${HVSC_VM_OPEN-unset}"'],
+                          capture_output=True, text=True, check=True, env={}).stdout  # fmt: skip
     assert seen == (value or "unset")
