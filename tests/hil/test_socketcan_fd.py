@@ -112,9 +112,9 @@ REALTIME_FD_50HZ = (
 
 OPEN_REALTIME = open_in_the_vm(
     "about 5 min",
-    "open (issue 26): in the VM the real-time start-up over vcan0 failed for classic "
-    "and FD alike, 'no SDO response from node N to 3 tries within 7000 ms' (the drive "
-    "process logged nothing else); a 1 kHz FD bench run in the same VM got through it",
+    "open (issue 26): in the VM the real-time start-up over vcan0 fails: before the "
+    "SDO-timeout fix 'no SDO response from node N to 3 tries within 7000 ms', after it "
+    "(2026-12-24) 'drive(s) [2]: configuration did not finish' (10 000 polls of >= 1 ms)",
 )
 
 
