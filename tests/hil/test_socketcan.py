@@ -216,7 +216,7 @@ def test_realtime_beside_cangen_logs_on_candumps_clock(tmp_path):
     "about 4 min",
     "not yet seen passing in the VM (issue 20): the emulated machine stalls the "
     "drive side for whole cycles; last VM run (2026-12-24): drive 1 held at 1.55 s, "
-    "0.45 s after the master fell silent (bound 0.35 s)",
+    "0.55 s after the master fell silent (bound 0.35 s)",
 )
 def test_a_silent_master_then_sigint_over_socketcan(tmp_path, monkeypatch):
     """`hvsc hil --mode realtime` over vcan0 at 50 Hz for 20 s; the master
