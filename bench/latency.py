@@ -22,7 +22,6 @@ sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != _HERE]
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import dataclasses  # noqa: E402
-from typing import Any  # noqa: E402
 
 if _REPO not in sys.path:
     sys.path.insert(0, _REPO)
@@ -64,7 +63,7 @@ def main() -> None:
     sc = dataclasses.replace(
         sc, duration_s=6.0, disturbance=DisturbanceConfig(), computation_delay=False
     )
-    zero: Any = measure(sc)
+    zero = measure(sc)
     print(f"latency_0ms_rms: {zero[1]:.4f} % chattering {zero[2]:.2e} {zero[0]}")
     for lat in LATENCIES_S:
         ms = f"{lat * 1e3:.0f}ms"

@@ -25,20 +25,20 @@ class BusSpecError(ValueError):
     """A ``--bus`` value that names no usable bus."""
 
 
-def open_bus(spec: str, **kwargs: Any) -> can.BusABC:
-    """``virtual`` / ``virtual:NAME`` or ``socketcan:CHANNEL``."""
+def open_bus(spec: str, fd: bool = False) -> can.BusABC:
+    """``virtual`` / ``virtual:NAME`` or ``socketcan:CHANNEL``; ``fd``: a CAN FD
+    bus (a SocketCAN socket opened for FD frames; the virtual bus carries them
+    anyway)."""
     kind, _, channel = spec.partition(":")
     if kind == "virtual":
-        return can.Bus(
-            interface="virtual", channel=channel or "hvsc", preserve_timestamps=True, **kwargs
-        )
+        return can.Bus(interface="virtual", channel=channel or "hvsc", preserve_timestamps=True)
     if kind == "socketcan":
         if not channel:
             raise BusSpecError("socketcan needs a channel, e.g. --bus socketcan:vcan0")
         if not os.path.exists(f"/sys/class/net/{channel}"):
             raise BusSpecError(f"no CAN interface {channel!r} on this machine (see hvsc vcan)")
         try:
-            bus = can.Bus(interface="socketcan", channel=channel, **kwargs)
+            bus = can.Bus(interface="socketcan", channel=channel, fd=fd)
         except (OSError, can.CanError) as exc:
             raise BusSpecError(f"cannot open socketcan:{channel}: {exc}") from None
         _enlarge_receive_queue(bus)

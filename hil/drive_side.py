@@ -44,9 +44,8 @@ class DriveSide:
         # engine.closed_loop.load_kernels), not inside the first SYNC.
         self.machine.sample(0)
         self.plant.advance(self.machine.x, self.machine.inputs, self.plant.step_s)
-        socketcan = bus_spec.startswith("socketcan")
-        self.raw = open_bus(bus_spec, **({"fd": True} if fd and socketcan else {}))
-        if socketcan:
+        self.raw = open_bus(bus_spec, fd)
+        if bus_spec.startswith("socketcan"):
             # The drives' acceptance filter, in the kernel (a real drive's CAN
             # controller filters in hardware): every other node's frame was a
             # Python call per frame here, and beside a flood on an emulated
@@ -152,7 +151,7 @@ def acceptance_filters(drive_ids: tuple[int, ...], fd: bool = False) -> list[Can
     a CAN FD bus, ``fd``: the one setpoint frame for all) and SDO requests
     (any producer: a second one is what the drives detect)."""
     ids = [p.NMT_ID, p.SYNC_ID, p.HEARTBEAT_BASE + p.MASTER_NODE_ID]
-    ids += [p.SETPOINTS_FD_ID] if fd else [p.RPDO1_BASE + n for n in drive_ids]
+    ids += p.setpoint_ids(drive_ids, fd)
     ids += [p.SDO_RX_BASE + n for n in drive_ids]
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]  # exact, 11-bit
 
@@ -191,7 +190,7 @@ def _drives_main(argv: list[str]) -> int:
     def record(can_id: int, data: bytearray, ts: float) -> None:
         side.record_inputs()
 
-    for cob_id in [p.SETPOINTS_FD_ID] if args.fd else [p.RPDO1_BASE + n for n in (1, 2, 3, 4)]:
+    for cob_id in p.setpoint_ids((1, 2, 3, 4), args.fd):
         side.net.subscribe(cob_id, record)
     # The master ends the run: a Ctrl-C reaches the whole process group, and
     # the master, stopping between two cycles, still wants the history so

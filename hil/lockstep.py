@@ -133,15 +133,14 @@ class LockstepSegment:
         self._raw_drives: can.BusABC | None = None
         self._raw_outside: can.BusABC | None = None
         self._raw_tap: can.BusABC | None = None
-        kw = {"fd": True} if fd_bus and not bus_spec.startswith("virtual") else {}
         if self.in_process:
             self._raw_tap = open_bus(bus_spec)
         else:
-            self._raw_master = open_bus(bus_spec, **kw)
-            self._raw_drives = open_bus(bus_spec, **kw)
+            self._raw_master = open_bus(bus_spec, fd_bus)
+            self._raw_drives = open_bus(bus_spec, fd_bus)
             outside = ("foreign", "nmt", "sdo_write")
             if any(f.kind in outside or (f.kind == "spoof" and f.period_s > 0) for f in hil.faults):
-                self._raw_outside = open_bus(bus_spec, **kw)
+                self._raw_outside = open_bus(bus_spec, fd_bus)
         self.drive_net = _DriveNetwork(self)
         self.machine = machine
         self.drive_net.subscribe(p.SYNC_ID, self._machine_sync)

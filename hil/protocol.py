@@ -318,6 +318,12 @@ def setpoints_fd_mapping(node_id: int) -> tuple[int, ...]:
     return tuple(out) + tuple(_entry(i, s, c) for _, i, s, c in SETPOINTS_E2E)
 
 
+def setpoint_ids(drive_ids: tuple[int, ...], fd: bool) -> list[int]:
+    """Identifiers the master's setpoints go out on: each drive's RPDO1, or on
+    a CAN FD bus (``fd``) the one setpoint frame for all."""
+    return [SETPOINTS_FD_ID] if fd else [RPDO1_BASE + n for n in drive_ids]
+
+
 FD_IDS = frozenset([SETPOINTS_FD_ID] + [TPDO_FD_BASE + n for n in range(1, 128)])
 """Identifiers that carry CAN FD frames on an FD bus (every other one stays classic)."""
 

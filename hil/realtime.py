@@ -176,16 +176,14 @@ def run_realtime(
     drive_side: DriveSide | None = None
     proc, hist = None, None
     fd = hil.bus == "fd"
-    socketcan = bus_spec.startswith("socketcan")
-    if socketcan:
+    if bus_spec.startswith("socketcan"):
         proc, hist = _spawn_drive_process(scenario, bus_spec, scenario_file, out_dir, fd)
     else:
         drive_side = DriveSide(bus_spec, scenario, base_dir, fd)
         drive_side.start()
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(2e-4)  # let the other thread in quickly
-    master = _Master(open_bus(bus_spec, **({"fd": True} if fd and socketcan else {})),
-                     scenario, hil)  # fmt: skip
+    master = _Master(open_bus(bus_spec, fd), scenario, hil)
     try:
         master.start_up()
         if live is not None:  # hvsc.live: publishes and applies changes after each cycle

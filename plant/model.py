@@ -234,10 +234,12 @@ def derivatives_into(
         yd = x[S.yd + i]
         sa, sb = x[S.pa + i], x[S.pb + i]
         pa, pb = chamber_pressure(sa, pvap), chamber_pressure(sb, pvap)
-        if u[U.hold + i] > 0.5 and p[C.vent] > 0.5:  # closed, lines at tank: checks shut
-            qa, qb = 0.0, 0.0
-        elif u[U.hold + i] > 0.5:  # load-holding valves closed: check valves into the chambers
-            qa, qb = held_valve_flows(y, pa, pb, ps, pt, p[C.kv], p[C.pcr], p[C.y0], p[C.pcrack])
+        if u[U.hold + i] > 0.5:  # load-holding valves closed: check valves into the chambers
+            if p[C.vent] > 0.5:  # the lines at tank behind them: they stay shut
+                qa, qb = 0.0, 0.0
+            else:
+                qa, qb = held_valve_flows(y, pa, pb, ps, pt, p[C.kv], p[C.pcr], p[C.y0],
+                                          p[C.pcrack])  # fmt: skip
         else:
             qa, qb = valve_flows(y, pa, pb, ps, pt, p[C.kv], p[C.pcr], p[C.y0])
         va = p[C.va0] + aa * xi

@@ -122,11 +122,11 @@ def derivatives(t: float, x: np.ndarray, u: np.ndarray, params: dict[str, Any]) 
     # the chamber by p_crack and the line then sits at p + p_crack.
     held = u[11:15] > 0.5
     pc = P["p_crack"]
-    # Lines vented to tank behind closed checks: the line is at p_T, below
-    # any chamber, so neither check opens.
-    shut = bool(P["vented"])
-    open_a = (_dead_head(into_a, P["p_T"], P["p_S"]) > pa + pc) & (not shut)
-    open_b = (_dead_head(into_b, P["p_T"], P["p_S"]) > pb + pc) & (not shut)
+    if P["vented"]:  # the lines at p_T behind the checks, below any chamber: shut
+        open_a = open_b = np.zeros(4, dtype=bool)
+    else:
+        open_a = _dead_head(into_a, P["p_T"], P["p_S"]) > pa + pc
+        open_b = _dead_head(into_b, P["p_T"], P["p_S"]) > pb + pc
     qa = np.where(held, np.where(open_a, into_a(pa + pc), 0.0), qa)
     qb = np.where(held, np.where(open_b, -into_b(pb + pc), 0.0), qb)
     va = P["V_A0"] + P["A_A"] * xp
