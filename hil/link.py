@@ -31,7 +31,8 @@ hil.intake (TPDO intake: the cycle's readings), hil.judge (the readings'
 plausibility judgement, against the limits of hil.plausibility),
 hil.recovery (NMT/heartbeat watch, restarts, fault resets),
 hil.configuration (SDO configuration and audit, start-up), hil.health
-(judging a drive); this class holds the state and runs the cycle.
+(judging a drive), hil.fault_report (confirming a fault report); this
+class holds the state and runs the cycle.
 """
 
 from __future__ import annotations
@@ -45,6 +46,8 @@ from hil import configuration, recovery
 from hil import protocol as p
 from hil.configuration import StartupError, configured_objects
 from hil.e2e import StreamGuard
+from hil.fault_report import CONTRADICTED_FAULT_CYCLES, StatusVerdict, judge_status
+from hil.fault_report import NOTHING as NO_STATUS_ACTION
 from hil.frames import Classifier
 from hil.health import drive_healthy, dropped_drive_is_locked
 from hil.intake import TpdoIntake
@@ -61,6 +64,7 @@ from plant.sensors import MEAS
 from plant.types import F64
 
 __all__ = [
+    "CONTRADICTED_FAULT_CYCLES",
     "RESTART_BACKOFF_MAX_S",
     "RESTART_BACKOFF_MIN_S",
     "RESTART_CALM_S",
@@ -71,10 +75,6 @@ __all__ = [
     "configured_objects",
     "dropped_drive_is_locked",
 ]
-
-CONTRADICTED_FAULT_CYCLES = 10
-"""Cycles a drive whose fault was confirmed may report another state before
-the master restarts it to see (a real fault keeps it in FAULT)."""
 
 
 class CanDriveLink:
@@ -261,7 +261,9 @@ class CanDriveLink:
         if ok and readings is not None:
             t1, t2 = readings
             judge.accepted(w, t1.position_m, self.now)
-            self._judge_status(nid, w, t1.status_word)
+            verdict = judge_status(w, t1.status_word)
+            if verdict is not NO_STATUS_ACTION:
+                self._act_on_status(nid, verdict)
             meas = self.meas
             meas[MEAS.x + k], meas[MEAS.spool + k] = t1.position_m, t1.spool
             meas[MEAS.pa + k], meas[MEAS.pb + k] = t2.p_a_pa, t2.p_b_pa
@@ -272,41 +274,13 @@ class CanDriveLink:
         intake.close(r)
         return ok
 
-    def _judge_status(self, nid: int, w: NodeWatch, status_word: int) -> None:
-        state = status_word & p.SW_STATE_MASK
-        w.status = status_word
-        if w.fault == "confirmed":
-            # A latched fault stays FAULT through an NMT restart; a fault the
-            # drive does not report after one was forged (two forged
-            # indications; before, only a boot cleared it: fuzz lost drives).
-            # A confirmed fault the drive's status keeps contradicting gets
-            # it restarted (from FAULT a drive cannot be started).
-            w.fault_cycles = w.fault_cycles + 1 if state != p.STATE_FAULT else 0
-            if w.recheck and w.fault_cycles >= 2:
-                w.fault, w.fault_cycles, w.recheck = "none", 0, False
-                self.event(nid, f"fault cleared: {p.STATE_NAMES[state]} after its restart")
-            elif not w.recheck and w.fault_cycles >= CONTRADICTED_FAULT_CYCLES and w.phase == "up":
-                w.fault_cycles = 0
-                self._node_down(nid, "confirmed fault contradicted by its status: restart")
-            return
-        if state == p.STATE_FAULT:
-            w.fault_cycles += 1
-            if w.fault == "suspect" or w.fault_cycles >= 2:
-                w.fault, w.fault_cycles = "confirmed", 0
-                self.event(nid, "fault confirmed")
-            else:
-                w.fault = "suspect"
-                # One FAULT status alone: not followed this cycle, like a miss.
-                w.status = p.STATE_ACTIVE
-                w.misses += 1
-        elif w.fault == "suspect":
-            w.fault_cycles += 1
-            if w.fault_cycles >= 2:
-                self.stats.count("fault_report_contradicted")
-                self.event(nid, "fault report contradicted by the drive's status")
-                w.fault, w.fault_cycles = "none", 0
-        else:
-            w.fault_cycles = 0
+    def _act_on_status(self, nid: int, verdict: StatusVerdict) -> None:
+        if verdict.contradicted:
+            self.stats.count("fault_report_contradicted")
+        if verdict.event is not None:
+            self.event(nid, verdict.event)
+        if verdict.restart:
+            self._node_down(nid, "confirmed fault contradicted by its status: restart")
 
     def _set_health(self, k: int, nid: int, healthy: bool, locked: bool = False) -> None:
         """1 healthy; -1 dropped, holding its cylinder (locked); 0 dropped, passive."""

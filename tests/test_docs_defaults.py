@@ -233,7 +233,7 @@ def test_can_fd_md_frame_times_and_loads_are_the_protocols() -> None:
 
 def test_threat_model_md_reactions_are_the_masters() -> None:
     from hil import protocol as p
-    from hil.link import CONTRADICTED_FAULT_CYCLES
+    from hil.fault_report import CONTRADICTED_FAULT_CYCLES
     from hil.plausibility import FROZEN_CYCLES, RESPONSE_WINDOW_S, RESPONSE_WINDOWS
     from hil.recovery import FAULT_RESET_FIRST_S, RESTART_BACKOFF_MAX_S, RESTART_BACKOFF_MIN_S
     from plant.sensors import SensorParams

@@ -95,7 +95,7 @@ def test_a_fault_needs_two_indications_and_then_latches():
     assert h[1] == 0.0 and link.nodes[2].fault == "confirmed"
     # ...but a confirmed fault the status keeps contradicting (two forged
     # indications) gets the drive restarted: a real fault stays FAULT.
-    from hil.link import CONTRADICTED_FAULT_CYCLES
+    from hil.fault_report import CONTRADICTED_FAULT_CYCLES
 
     for k in range(1, CONTRADICTED_FAULT_CYCLES - 1):  # 0.010 s was the first
         _, h = cycle(link, 0.010 + 0.002 * k)
