@@ -37,7 +37,7 @@ from typing import Any
 
 import can
 
-from engine.hil_params import BusFault
+from engine.hil_params import BusFault, HilParams
 from hil import protocol as p
 
 #: Node number of frames injected from outside the protocol's nodes.
@@ -57,11 +57,11 @@ def heard_record(msg: Any, t: float) -> FrameRecord:
 
 @dataclass(frozen=True)
 class BusParams:
-    bitrate: float = 1e6
+    bitrate: float = HilParams.bitrate
     faults: tuple[BusFault, ...] = field(default_factory=tuple)
     seed: int = 0
     tx_queue_frames: int = 32
-    data_bitrate: float = 2e6
+    data_bitrate: float = HilParams.data_bitrate
     """CAN FD data phase rate (frames with the bit-rate switch)."""
     fd: bool = False
     """A CAN FD bus: the segment's frames on ``protocol.FD_IDS`` go out as

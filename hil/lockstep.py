@@ -63,7 +63,7 @@ def collect_window_s(
     bitrate: float,
     n_nodes: int = len(NODES),
     fd: bool = False,
-    data_bitrate: float = 5e6,
+    data_bitrate: float = HilParams.data_bitrate,
 ) -> float:
     """How long after SYNC the master waits at most for the cycle's TPDOs:
     the latest time from which its setpoints (one RPDO per drive; on a CAN

@@ -28,6 +28,7 @@ import struct
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+from engine.hil_params import HilParams
 from hil.e2e import e2e_crc
 from plant.sensors import MEAS
 
@@ -499,7 +500,11 @@ def cycle_frames(n_nodes: int = 4, fd: bool = False) -> list[tuple[str, int, int
 
 
 def frame_time_s(
-    cob_id: int, n_bytes: int, bitrate: float, fd: bool = False, data_bitrate: float = 5e6
+    cob_id: int,
+    n_bytes: int,
+    bitrate: float,
+    fd: bool = False,
+    data_bitrate: float = HilParams.data_bitrate,
 ) -> float:
     """Wire time of one of the protocol's frames (s): an FD frame with the
     bit-rate switch on :data:`FD_IDS` of an FD bus, else a classic 11-bit one."""
@@ -540,11 +545,11 @@ AUDIT_HEARTBEATS = 2
 
 def configured_bus_load(
     cycle_hz: float,
-    bitrate: float = 1e6,
+    bitrate: float = HilParams.bitrate,
     n_nodes: int = 4,
     heartbeat_ms: float = HEARTBEAT_MS,
     fd: bool = False,
-    data_bitrate: float = 5e6,
+    data_bitrate: float = HilParams.data_bitrate,
 ) -> float:
     """Fraction of the bus the configured cyclic traffic occupies, computed (not
     measured: the bus model measures, hil.busmodel): the cycle's frames, the

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from engine.hil_params import HilParams
 from engine.mcap_log import RunLog
 from engine.metrics import AXES, MIN_PRESSURE_TARGET_PA, scenario_of
 from hvsc.outputs import WriteError
@@ -278,8 +279,8 @@ def measured_bus_load(log: RunLog, ev: list[Event], path: Path | None, m: dict[s
     if not fr:
         return None
     hil = scenario_of(log).get("hil", {})
-    bitrate = float(hil.get("bitrate", 1e6))
-    data_bitrate = float(hil.get("data_bitrate", 5e6))
+    bitrate = float(hil.get("bitrate", HilParams.bitrate))
+    data_bitrate = float(hil.get("data_bitrate", HilParams.data_bitrate))
     lost = ("dropped", "silent", "bus_off", "overrun")
     on_wire = np.array([not str(f).startswith(lost) for f in fr["fate"]], dtype=bool)
     t = fr["t"][on_wire]

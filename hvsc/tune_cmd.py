@@ -48,9 +48,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="address of a running Dask scheduler (tcp://host:8786)",
     )
     p.add_argument("--workers", type=_positive, help="local cluster size (default: all cores)")
-    p.add_argument("--max-command-rms", type=float, default=0.08)
-    p.add_argument("--max-chattering", type=float, default=1e-6)
-    p.add_argument("--min-pressure-mpa", type=float, default=0.5)
+    limits = Limits()
+    p.add_argument("--max-command-rms", type=float, default=limits.command_rms)
+    p.add_argument("--max-chattering", type=float, default=limits.chattering_index)
+    p.add_argument("--min-pressure-mpa", type=float, default=limits.min_pressure_mpa)
     p.set_defaults(func=run)
 
 

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from engine.metrics import MIN_PRESSURE_TARGET_PA
 from engine.scenario import Scenario
 
 PENALTY_FAILED = 1e3
@@ -89,7 +90,7 @@ class Limits:
     """Mean over the legs of the valve-command RMS (fraction of full spool)."""
     chattering_index: float = 1e-6
     """Mean valve-command power above 20 Hz (metrics' chattering index)."""
-    min_pressure_mpa: float = 0.5
+    min_pressure_mpa: float = MIN_PRESSURE_TARGET_PA / 1e6
     """Lowest chamber pressure (cavitation margin)."""
 
 

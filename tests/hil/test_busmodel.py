@@ -146,3 +146,22 @@ def test_candump_lines_read_back_by_python_can_as_the_frames_they_were(tmp_path)
     # The error frame candump printed in the VM (issue 26): flag, class bits, 8 bytes.
     line = candump_line(FrameRecord(0, 0, 0.5, 0x126, b"", 255, "ok", error=True), 0, "vcan0")
     assert line == "(0000000000.500000) vcan0 20000126#0000000000000000\n"
+
+
+def test_every_bitrate_default_is_the_hil_parameters_own():
+    """The bitrates have one home, ``[hil]`` (engine.hil_params.HilParams):
+    the bus model and the protocol's wire-time functions default to it (the
+    bus model's FD data rate once defaulted to 2 Mbit/s against [hil]'s 5)."""
+    import inspect
+
+    from engine.hil_params import HilParams
+    from hil import lockstep
+    from hil import protocol as p
+
+    hil = HilParams()
+    assert (BusParams().bitrate, BusParams().data_bitrate) == (hil.bitrate, hil.data_bitrate)
+    for fn in (p.frame_time_s, p.configured_bus_load, lockstep.collect_window_s):
+        params = inspect.signature(fn).parameters
+        assert params["data_bitrate"].default == hil.data_bitrate, fn.__name__
+        if "bitrate" in params and params["bitrate"].default is not inspect.Parameter.empty:
+            assert params["bitrate"].default == hil.bitrate, fn.__name__

@@ -158,3 +158,20 @@ def test_the_budget_is_a_number_of_runs_never_exceeded(short, monkeypatch, kind,
         runs = sum(calls) * n_scenarios + n_scenarios  # + the fragment check
         assert r.runs == sum(calls) * n_scenarios and runs <= budget, (budget, runs)
         assert runs > budget - n_scenarios * (5 * dim + 1) * 2  # the budget is used, roughly
+
+
+def test_the_command_lines_limits_default_to_the_tuners_own():
+    """``hvsc tune``'s limit flags have no defaults of their own: without
+    them the tuner applies ``Limits()`` (whose cavitation margin is the
+    metrics' MIN_PRESSURE_TARGET_PA)."""
+    from engine.metrics import MIN_PRESSURE_TARGET_PA
+    from hvsc.cli import build_parser
+
+    args = build_parser().parse_args(["tune", "--controller", "vsc"])
+    limits = Limits()
+    assert (args.max_command_rms, args.max_chattering, args.min_pressure_mpa) == (
+        limits.command_rms,
+        limits.chattering_index,
+        limits.min_pressure_mpa,
+    )
+    assert limits.min_pressure_mpa * 1e6 == MIN_PRESSURE_TARGET_PA
