@@ -354,3 +354,11 @@ def test_model_md_structure_switching_constants_are_the_controllers() -> None:
     assert f"(by at most {_g(a.LOCKED_PRELOAD_SHIFT_N / 1e3)} kN, within" in text
     window = f"{_g(s.RETURN_MIN_S)}-{_g(s.RETURN_MAX_S)} s"
     assert f"T = |c|∞ / {_g(s.RETURN_RATE_RAD_S)} rad/s within {window}" in text
+
+
+def test_readme_force_arrow_scale_is_the_scenes() -> None:
+    from engine.scene import FORCE_ARROW_M_PER_KN
+
+    text = _flat(README)
+    scale = f"{_g(FORCE_ARROW_M_PER_KN * 1e3)} mm per kN (`engine.scene.FORCE_ARROW_M_PER_KN`"
+    assert f"beyond the platform joint, pointing the way F pushes the joint, {scale}" in text
