@@ -15,7 +15,7 @@ inputs             unit    meaning
 x_1 .. x_4         m       measured piston positions from mid-stroke
 p_A_1 .. p_A_4     Pa      measured cap-side chamber pressures
 p_B_1 .. p_B_4     Pa      measured rod-side chamber pressures
-health_1 .. 4      1       1 drive up, 0 lost or faulted
+health_1 .. 4      1       1 drive up, 0 dropped (passive), -1 locked
 psi_d, theta_d,    rad     reference angles
 phi_d
 psi_dot_d, ...     rad/s   reference rates

@@ -109,7 +109,7 @@ class Result:
         """Every per-cycle field as a 1-D numpy array of one value per
         cycle, named ``topic.field`` (``platform/state.t``) and, for a
         vector field, ``topic.field[i]`` (``platform/state.q[0]``, rad).
-        Units are those of docs/architecture.md's log schema (SI)."""
+        Units are those of the README's log schema (SI)."""
         out: dict[str, np.ndarray] = {}
         chans = self.log.channels
         n = min((len(chans[t]["t"]) for t in ROW_TOPICS if chans.get(t)), default=0)
