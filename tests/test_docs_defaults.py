@@ -362,3 +362,33 @@ def test_readme_force_arrow_scale_is_the_scenes() -> None:
     text = _flat(README)
     scale = f"{_g(FORCE_ARROW_M_PER_KN * 1e3)} mm per kN (`engine.scene.FORCE_ARROW_M_PER_KN`"
     assert f"beyond the platform joint, pointing the way F pushes the joint, {scale}" in text
+
+
+def test_readme_governor_and_flow_warning_are_the_controllers() -> None:
+    from controller.governor import GovernorConfig
+    from engine.envelope import FLOW_HEADROOM
+
+    g, text = GovernorConfig(), _flat(README)
+    assert f"less than {_g(FLOW_HEADROOM)} times the flow the reference needs" in text
+    assert f"dt_ref/dt = s in [{_g(g.min_scale)}, 1]" in text
+    window = f"over the next {_g(g.preview_s)} s"
+    assert f"{_g(g.flow_headroom)} times the flow its reference velocity needs {window}" in text
+    bounds = f"|ṡ| ≤ {_g(g.max_rate_per_s)} /s and |s̈| ≤ {_g(g.max_accel_per_s2)} /s²"
+    assert bounds in text
+    assert f"it returns to 1 with a {_g(g.release_s)} s time constant" in text
+
+
+def test_readme_bus_load_warning_and_master_limits_are_the_hils() -> None:
+    import inspect
+
+    from hil import recovery
+    from hil.link import CanDriveLink
+    from hil.run import LOAD_WARNING
+
+    text = _flat(README)
+    assert f"warns above {_g(LOAD_WARNING * 100)} %" in text
+    miss = inspect.signature(CanDriveLink).parameters["miss_limit"].default
+    row = f"| TPDOs missing {miss} cycles / stale heartbeat | {miss} cycles / 1.5 heartbeat"
+    assert row in text
+    lo, hi = recovery.RESTART_BACKOFF_MIN_S, recovery.RESTART_BACKOFF_MAX_S
+    assert f"a doubling back-off ({_g(lo * 1e3)} ms-{_g(hi)} s)" in text
