@@ -392,3 +392,61 @@ def test_readme_bus_load_warning_and_master_limits_are_the_hils() -> None:
     assert row in text
     lo, hi = recovery.RESTART_BACKOFF_MIN_S, recovery.RESTART_BACKOFF_MAX_S
     assert f"a doubling back-off ({_g(lo * 1e3)} ms-{_g(hi)} s)" in text
+
+
+def _usage_lines() -> dict[str, str]:
+    """The README's command-line block: command -> its usage (continuation
+    lines joined; "" the line of hvsc's own flags)."""
+    block = README.split("## Command line", 1)[1].split("\n\n    hvsc --help\n", 1)[1]
+    block = block.split("\n\n", 1)[0]
+    usage: dict[str, str] = {}
+    last = ""
+    for line in block.splitlines():
+        words = line.split()
+        if words[0] == "hvsc":
+            last = words[1] if words[1].isalpha() else ""  # "": hvsc's own flags
+            last += f" {words[2]}" if last == "fmu" else ""
+            usage[last] = line
+        else:
+            usage[last] += " " + line.strip()
+    return usage
+
+
+def test_readme_command_line_block_has_every_flag_of_every_command() -> None:
+    """Each command's usage line in the README names exactly the long flags
+    its argparse parser has (hvsc.cli), no more and no fewer."""
+    import argparse
+    import re
+
+    from hvsc.cli import build_parser
+
+    def flags(parser: argparse.ArgumentParser) -> set[str]:
+        return {o for a in parser._actions for o in a.option_strings if o.startswith("--")} - {
+            "--help"
+        }
+
+    top = build_parser()
+    commands: dict[str, argparse.ArgumentParser] = {"": top}
+    for action in top._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                nested = [a for a in sub._actions if isinstance(a, argparse._SubParsersAction)]
+                for n in nested:
+                    commands.update({f"{name} {k}": v for k, v in n.choices.items()})
+                if not nested:
+                    commands[name] = sub
+    usage = _usage_lines()
+    assert set(usage) == set(commands)
+    for name, parser in commands.items():
+        assert set(re.findall(r"--[a-z][a-z-]*", usage[name])) == flags(parser), name
+
+
+def test_readme_fault_kinds_and_plots_are_the_codes() -> None:
+    import typing
+
+    from engine.hil_params import FaultKind
+    from hvsc.run_plots import RUN_PLOTS
+
+    assert f"# {' | '.join(typing.get_args(FaultKind))}\n" in README
+    names = ", ".join(n.replace("_", " ") for n in RUN_PLOTS)
+    assert f"and PNG plots ({names})." in _flat(README)
