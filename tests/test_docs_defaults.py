@@ -450,3 +450,19 @@ def test_readme_fault_kinds_and_plots_are_the_codes() -> None:
     assert f"# {' | '.join(typing.get_args(FaultKind))}\n" in README
     names = ", ".join(n.replace("_", " ") for n in RUN_PLOTS)
     assert f"and PNG plots ({names})." in _flat(README)
+
+
+def test_readme_package_table_names_every_module() -> None:
+    """Each module and sub-package of the five packages is named in its
+    package's row of the README's table (`name`, or `*_cmd` for the commands)."""
+    import fnmatch
+    import re
+
+    for package in ("plant", "controller", "engine", "hil", "hvsc"):
+        row = next(line for line in README.splitlines() if line.startswith(f"| `{package}/` |"))
+        named = set(re.findall(r"`([a-z0-9_*]+)/?`", row))
+        folder = ROOT / package
+        modules = {p.stem for p in folder.glob("*.py") if not p.stem.startswith("__")}
+        modules |= {p.name for p in folder.iterdir() if p.is_dir() and p.name != "__pycache__"}
+        missing = [m for m in sorted(modules) if not any(fnmatch.fnmatch(m, n) for n in named)]
+        assert not missing, (package, missing)
