@@ -466,3 +466,29 @@ def test_readme_package_table_names_every_module() -> None:
         modules |= {p.name for p in folder.iterdir() if p.is_dir() and p.name != "__pycache__"}
         missing = [m for m in sorted(modules) if not any(fnmatch.fnmatch(m, n) for n in named)]
         assert not missing, (package, missing)
+
+
+def test_readme_fail_safes_pid_loop_and_mutant_count_are_the_codes() -> None:
+    import importlib.util
+    import sys
+
+    from controller.baselines import PidGains
+    from engine.scenario import DEFAULT_FAIL_SAFE
+
+    text = _flat(README)
+    floats = [leg for leg, kind in sorted(DEFAULT_FAIL_SAFE.items()) if kind == "float"]
+    blocks = [leg for leg, kind in sorted(DEFAULT_FAIL_SAFE.items()) if kind == "block"]
+    assert (floats, blocks) == ([1, 2, 3], [4])  # the README's wording below names them so
+    assert "each drive's configured one: legs 1-3 float, leg 4 blocks" in text
+    pid = PidGains()
+    assert f"from {_g(pid.internal_force_n / 1e3)} kN is" in text
+    assert f"with the loop at {_g(pid.internal_force_gain_per_kn)}/kN" in text
+    spec = importlib.util.spec_from_file_location("mutants", ROOT / "tools" / "mutants.py")
+    assert spec is not None and spec.loader is not None
+    mutants = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mutants  # its dataclasses look their module up
+    try:
+        spec.loader.exec_module(mutants)
+    finally:
+        del sys.modules[spec.name]
+    assert f"make mutants # {len(mutants.MUTANTS)} deliberate mutations" in text
