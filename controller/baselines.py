@@ -136,8 +136,8 @@ def pid_cycle(state, meas, ref, health, model, base, plat, gains, scratch, u_out
     qn = np.empty(3)
     weights = np.abs(health)  # a locked leg's position is still measured
     estimate_into(
-        base, plat, model[M.lhome : M.lhome + 4], meas[MEAS.x : MEAS.x + 4], weights, period, a,
-        state, lengths, qn, scratch,
+        base, plat, model[M.lhome : M.lhome + 4], meas[MEAS.x : MEAS.x + 4], weights,
+        np.zeros(4), period, a, state, lengths, qn, scratch,
     )  # fmt: skip
     # The internal force along the null vector at the estimated pose.
     k_lam = gains[PIDG.k_lambda]

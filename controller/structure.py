@@ -250,11 +250,20 @@ def observe_into(
     lengths = np.empty(4)
     qn = np.empty(3)
     weights = np.empty(4)  # a locked leg's position is still measured (and rigid)
+    may_be_held = np.zeros(4)
+    was_locked = -1
+    if int(state[mode_index]) == MODE_LOCKED:
+        was_locked = int(state[hold_index + H.blend_leg])
     for i in range(4):
         weights[i] = max(abs(health[i]), PASSIVE_SENSOR_WEIGHT)
+        # The link may hold a locked drive's last position and give the
+        # fresh one a cycle before or as the drive is taken back: that step
+        # moves the pose estimate but gives the rate no kick (estimator).
+        if health[i] < 0.0 or i == was_locked:
+            may_be_held[i] = 1.0
     estimate_into(
-        base, plat, model[M.lhome : M.lhome + 4], meas[MEAS.x : MEAS.x + 4], weights, period_s,
-        filter_a, state, lengths, qn, scratch,
+        base, plat, model[M.lhome : M.lhome + 4], meas[MEAS.x : MEAS.x + 4], weights, may_be_held,
+        period_s, filter_a, state, lengths, qn, scratch,
     )  # fmt: skip
     rotation_into(state[E.q], state[E.q + 1], state[E.q + 2], r)
     rate_map_into(state[E.q + 1], state[E.q + 2], e)

@@ -31,8 +31,8 @@ def estimated_rate_amplitude(f_hz: float, cutoff_hz: float, period_s: float) -> 
     for k in range(n):
         q = np.array([1e-3 * np.sin(2 * np.pi * f_hz * k * period_s), 0.0, 0.0])
         x = leg_lengths(g, q) - home
-        estimate_into(g.base_points, g.platform_points, home, x, np.ones(4), period_s, a, est,
-                      ln, qn, scratch)  # fmt: skip
+        estimate_into(g.base_points, g.platform_points, home, x, np.ones(4), np.zeros(4),
+                      period_s, a, est, ln, qn, scratch)  # fmt: skip
         rates[k] = est[E.qdot]
     return float(np.abs(rates[n // 2 :]).max())
 

@@ -2,7 +2,8 @@
 link: leg j is locked (spool centred, reported as a rigid link) from 0.5 s
 and back at 0.8 s; while it is down the link holds its last position
 reading and gives the fresh one a cycle before its health returns (as the
-CAN master does: a restarted drive's TPDOs come before it is taken back)."""
+CAN master does: a restarted drive's TPDOs come before it is taken back)
+or with it."""
 
 from __future__ import annotations
 
@@ -22,9 +23,12 @@ PERIOD = 0.002
 
 
 class LockedThenBack(DirectLink):
-    def __init__(self, plant, scenario, n, leg: int, stale: bool) -> None:  # type: ignore[no-untyped-def]
+    """Leg ``leg`` locked over [T_LOCK, T_BACK); with ``stale`` its position
+    held from T_LOCK until ``lead`` cycles before T_BACK."""
+
+    def __init__(self, plant, scenario, n, leg: int, stale: bool, lead: int = 1) -> None:  # type: ignore[no-untyped-def]
         super().__init__(plant, scenario, n)
-        self.leg, self.stale, self.held = leg, stale, None
+        self.leg, self.stale, self.lead, self.held = leg, stale, lead, None
 
     def read(self, x, k, t, meas_out, health_out):  # type: ignore[no-untyped-def]
         super().read(x, k, t, meas_out, health_out)
@@ -33,7 +37,7 @@ class LockedThenBack(DirectLink):
             health_out[j] = -1.0
             if self.held is None:
                 self.held = meas_out[MEAS.x + j]
-            if self.stale and t < T_BACK - PERIOD - 1e-9:
+            if self.stale and t < T_BACK - self.lead * PERIOD - 1e-9:
                 meas_out[MEAS.x + j] = self.held
 
     def write(self, u_cmd, t, valve_out, bypass_out, hold_out):  # type: ignore[no-untyped-def]
@@ -57,15 +61,15 @@ def scenario():
     return dataclasses.replace(sc, period_s=PERIOD, duration_s=1.4, disturbance=DisturbanceConfig())
 
 
-def run(sc, leg: int, stale: bool):  # type: ignore[no-untyped-def]
-    link = LockedThenBack(Plant(sc.plant), sc, sc.n_cycles, leg, stale)
+def run(sc, leg: int, stale: bool, lead: int = 1):  # type: ignore[no-untyped-def]
+    link = LockedThenBack(Plant(sc.plant), sc, sc.n_cycles, leg, stale, lead)
     return run_closed_loop(sc, link=link, show_progress=False).rows
 
 
-def steps(sc, leg: int, stale: bool):  # type: ignore[no-untyped-def]
+def steps(sc, leg: int, stale: bool, lead: int = 1):  # type: ignore[no-untyped-def]
     """The run and its controller commands' per-cycle changes (diag: what it
     sent; row k is u_{k+1} - u_k), the locked leg's left out while locked."""
-    rows = run(sc, leg, stale)
+    rows = run(sc, leg, stale, lead)
     u, mode = rows.diag[:, D.u : D.u + 4], rows.diag[:, D.mode]
     du = np.abs(np.diff(u, axis=0))
     du[:, leg] = np.where(mode[1:] == MODE_LOCKED, 0.0, du[:, leg])
@@ -75,12 +79,12 @@ def steps(sc, leg: int, stale: bool):  # type: ignore[no-untyped-def]
 K_LOCK, K_BACK = int(round(T_LOCK / PERIOD)), int(round(T_BACK / PERIOD))
 
 
-@pytest.mark.parametrize("leg", [0, 1, 2])
+@pytest.mark.parametrize("leg", [0, 1, 2, 3])
 def test_a_rejoin_from_fresh_readings_stays_within_the_bound(scenario, leg):
     """Readings fresh throughout: from two cycles before the leg is back to
     the end, no command changes by more than the bound a cycle (measured
-    0.016 / 0.023 / 0.029 against 0.037), no chamber nears vapour pressure,
-    and the platform tracks again."""
+    0.016 / 0.023 / 0.029 / 0.032 against 0.037), no chamber nears vapour
+    pressure, and the platform tracks again."""
     rows, du = steps(scenario, leg, stale=False)
     mode = rows.diag[:, D.mode]
     assert np.all(mode[K_LOCK:K_BACK] == MODE_LOCKED) and np.all(mode[K_BACK:] == MODE_FOUR_LEGS)
@@ -90,23 +94,21 @@ def test_a_rejoin_from_fresh_readings_stays_within_the_bound(scenario, leg):
     assert np.abs(np.degrees(rows.diag[-tail:, D.e : D.e + 3])).max() < 0.02
 
 
-STALE_OPEN = pytest.mark.xfail(
-    strict=True,
-    reason="open (issue 20): the locked leg's stale position, "
-    "refreshed a cycle before it is back, steps the commands by 0.09-0.10",
-)
-
-
-@pytest.mark.parametrize(
-    "leg", [pytest.param(0, marks=STALE_OPEN), 1, pytest.param(2, marks=STALE_OPEN)]
-)
-def test_a_rejoin_after_the_stale_reading_the_master_held_stays_within_the_bound(scenario, leg):
+@pytest.mark.parametrize("lead", [1, 0])
+@pytest.mark.parametrize("leg", [0, 1, 2, 3])
+def test_a_rejoin_after_the_stale_reading_the_master_held_stays_within_the_bound(
+    scenario, leg, lead
+):
     """As over CAN: the position the master held while the drive was down
-    is replaced by its fresh one a cycle before the rejoin (0.17 mm in
-    examples/hil_hostile_bus.toml). Measured at the present VSC gains:
-    0.102 / 0.023 / 0.089 against 0.037 (leg 2 within it; at the former
-    gains 0.202 / 0.140 / 0.184, none)."""
-    rows, du = steps(scenario, leg, stale=True)
+    is replaced by its fresh one a cycle before the rejoin (lead 1; 0.17 mm
+    in examples/hil_hostile_bus.toml) or as it comes back (lead 0). The
+    estimator leaves that step out of the rate (controller.estimator); the
+    pose takes it. Measured, legs 1 / 2 / 3 / 4: lead 1 0.027 / 0.022 /
+    0.029 / 0.025, lead 0 0.015 / 0.022 / 0.029 / 0.022 against 0.037;
+    the step differenced into the rate gave lead 1 0.116 / 0.021 / 0.096 /
+    0.065 (the rate spike lifted the free legs' force targets by 9 kN for
+    a cycle), lead 0 0.041 / 0.020 / 0.047 / 0.118."""
+    rows, du = steps(scenario, leg, stale=True, lead=lead)
     assert du[K_BACK - 3 :].max() <= bumpless_step_bound(scenario)
 
 
