@@ -24,7 +24,12 @@ legs hold, not the three-leg solution) changed three cases on purpose
 (hil_bus_faults, hil_hostile_bus, hil_attack_rpdo_injection: rows, frames
 and log; the other six cases were still equal), and again for the
 re-derived VSC defaults of issue 21 (every case's rows, frames and log)
-together with the master's fault-reset record in hil.json (every summary).
+together with the master's fault-reset record in hil.json (every summary),
+and again when the estimator began to leave a locked leg's refreshed held
+position out of the rate (issues 20, 22): the four cases with a locked leg
+(hil_bus_faults, hil_hostile_bus, hil_attack_rpdo_injection: rows, frames
+and log; hil_attack_nmt_stop_then_start_all: rows, the safe hold's
+diagnostics only); the other five were still equal.
 """
 
 from __future__ import annotations
