@@ -199,7 +199,10 @@ def test_the_master_says_locked_only_of_legs_the_drives_hold(hil_scenario, fault
     the flickering leg, held centred while dropped, is compressed by the
     other three to its over-pressure trip (22.6 MPa at 0.944 s; 23 MPa at the
     former VSC gains too), whose float fail-safe opens the bypass the cycle
-    the master still reports it locked."""
+    the master still reports it locked. Since the estimator leaves a locked
+    leg's refreshed held position out of the rate it peaks at 21.6 MPa
+    (0.948 s) without tripping: 0.9 MPa under the 22.5 MPa trip, not a
+    cure (a chamber still reaches 0.01 MPa at 0.506 s)."""
     drive_fault = FaultConfig(leg=fault.node, time_s=1.2, valve=valve)
     sc = dataclasses.replace(hil_scenario, duration_s=1.35, fault=drive_fault)
     r = run_lockstep(sc, HilParams(faults=(fault,)), show_progress=False)
