@@ -6,6 +6,7 @@ import operator
 from pathlib import Path
 from typing import Any
 
+from engine.outputs import write_atomic
 from hil.busmodel import FrameRecord
 
 FRAMES_TOPIC = "/can/frames"
@@ -189,14 +190,13 @@ def write_candump(
 ) -> int:
     """Frames that reached the wire, in time order, as a ``candump -L`` log
     (epoch timestamps: ``epoch_s`` plus each frame's bus time). Written under a
-    temporary name and renamed; an OSError names ``path``."""
+    temporary name and renamed (engine.outputs.write_atomic: a full disk leaves no
+    half-written log under either name; a WriteError names ``path``)."""
     wire = sorted((r for r in records if r.on_wire), key=lambda r: r.t_end)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
+
+    def write(tmp: Path) -> None:
         with tmp.open("w") as fh:
             fh.writelines(candump_line(r, epoch_s, channel) for r in wire)
-        tmp.replace(path)
-    except OSError as exc:  # a full disk: no half-written log under either name
-        tmp.unlink(missing_ok=True)
-        raise OSError(exc.errno, exc.strerror, str(path)) from None
+
+    write_atomic(path, write)
     return len(wire)

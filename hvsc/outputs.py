@@ -1,27 +1,34 @@
-"""Output folders and files: checked before a run starts, written so that a
-crash or a full disk never leaves a half-written file under the final name."""
+"""Output folders and files of the command line: checked before a run starts,
+written so that a crash or a full disk never leaves a half-written file under
+the final name. The folder check, the atomic writers, their errors and the
+one-line form live in engine.outputs (shared with hil/); the argparse types
+of the output flags and the plots' writer live here."""
 
 from __future__ import annotations
 
-import os
-import re
-import tempfile
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from engine.outputs import (
+    OutputError,
+    WriteError,
+    cannot_write,
+    copy_atomic,
+    error_line,
+    one_line,
+    prepare_out,
+    print_error,
+    print_warning,
+    write_atomic,
+    write_bytes_atomic,
+    write_text_atomic,
+)
 
-class OutputError(OSError):
-    """An output folder or file cannot be written; the message says which and why."""
-
-
-class WriteError(OutputError):
-    """A file could not be written during a run (a full disk, a file-size limit): the
-    run failed (exit 1), not its input; the message names the file (``path``)."""
-
-    def __init__(self, message: str, path: Path | None = None) -> None:
-        super().__init__(message)
-        self.path = path
+__all__ = [
+    "OutputError", "WriteError", "cannot_write", "controller_choice", "copy_atomic",
+    "error_line", "one_line", "out_folder", "prepare_out", "print_error", "print_warning",
+    "save_png", "write_atomic", "write_bytes_atomic", "write_text_atomic",
+]  # fmt: skip
 
 
 def out_folder(text: str) -> Path:
@@ -50,89 +57,6 @@ def controller_choice(text: str) -> str:
     raise argparse.ArgumentTypeError(f"{text!r}: choose vsc, pd, pid or fmu:PATH")
 
 
-def prepare_out(out: Path | str, flag: str = "--out") -> Path:
-    """Create the output folder (and parents) and check that files can be
-    written in it; raises OutputError naming the folder and the reason."""
-    text = str(out)
-    if not text.strip():
-        raise OutputError(f"{flag} is empty: give an output folder")
-    if "\0" in text:
-        raise OutputError(f"{flag} {text!r} contains a NUL byte")
-    p = Path(text)
-    if p.exists() and not p.is_dir():
-        raise OutputError(f"{flag} {p} is a file, not a folder")
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=".hvsc-write-test-", dir=p)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise OutputError(f"{flag} {p}: cannot write there ({exc.strerror or exc})") from None
-    return p
-
-
-def write_atomic(path: Path, write: Callable[[Path], object]) -> None:
-    """Call ``write(tmp)`` for a temporary name beside ``path``, then rename it
-    over ``path``: readers see the old file or the complete new one."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise cannot_write(path, exc) from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def cannot_write(path: Path, exc: OSError) -> WriteError:
-    """The WriteError of an OSError met writing ``path`` (a full disk, a file-size
-    limit, a folder gone read-only): one line naming the file."""
-    # the system's words for the errno (pyarrow's own strerror is a paragraph)
-    why = os.strerror(exc.errno) if exc.errno else (exc.strerror or str(exc))
-    return WriteError(f"{path}: cannot write ({why})", path)
-
-
-def copy_atomic(source: Path, path: Path) -> None:
-    """Copy ``source`` to ``path`` as write_atomic writes (a WriteError naming ``path``)."""
-    import shutil
-
-    write_atomic(path, lambda tmp: shutil.copyfile(source, tmp))
-
-
-_CANNOT_WRITE = re.compile(r": cannot write \(([^)]*)\)(?:; )?(.*)$")
-
-
-def one_line(*errors: object) -> str:
-    """Errors met one after the other as one line, each said once: the first
-    in full; later files that could not be written for the same reason only
-    by name ("; nor b.json, c.md"), since a full disk fails all after it."""
-    parts: list[str] = []
-    nor: list[str] = []
-    reason = None  # of the last file that could not be written
-    for err in errors:
-        text = "" if err is None else str(err)
-        if not text:
-            continue
-        path = getattr(err, "path", None)
-        m = _CANNOT_WRITE.search(text) if path is not None else None
-        if path is not None and m and m[1] == reason:
-            if not nor:
-                parts.append("")  # where the names go
-            nor.append(path.name)
-            parts[-1] = "nor " + ", ".join(nor)
-            text = m[2]  # what the error adds beyond its file (the report's note)
-            if not text:
-                continue
-        else:
-            reason = m[1] if m else None
-        nor = []
-        if text not in parts:
-            parts.append(text)
-    return "; ".join(parts)
-
-
 def save_png(fig: Any, path: Path, dpi: int = 110) -> None:
     """Save a matplotlib figure atomically and close it."""
     import matplotlib.pyplot as plt
@@ -141,10 +65,3 @@ def save_png(fig: Any, path: Path, dpi: int = 110) -> None:
         write_atomic(path, lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))
     finally:
         plt.close(fig)
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    def write(tmp: Path) -> None:
-        tmp.write_text(text)
-
-    write_atomic(path, write)

@@ -21,7 +21,7 @@ import zipfile
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
-from hvsc.outputs import WriteError
+from hvsc.outputs import write_atomic
 from plant.params import PlantConfig
 
 SCRIPT = Path(__file__).with_name("platform_plant.py")
@@ -106,8 +106,8 @@ def _add_units(src: Path, dest: Path, units: dict[str, str], step_s: float) -> N
                             if t in tags), exp)  # fmt: skip
         exp.set("stepSize", f"{max(step_s, 1e-3):.16g}")
         xml = ET.tostring(root, encoding="utf-8", xml_declaration=True)
-        tmp = dest.with_name(f".{dest.name}.tmp")
-        try:
+
+        def write(tmp: Path) -> None:
             with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as zout:
                 for item in zin.infolist():
                     data = xml if item.filename == "modelDescription.xml" else zin.read(item)
@@ -116,13 +116,8 @@ def _add_units(src: Path, dest: Path, units: dict[str, str], step_s: float) -> N
                         item = zipfile.ZipInfo(f"binaries/linux64/{INNER_NAME}", item.date_time)
                         item.compress_type, item.external_attr = zipfile.ZIP_DEFLATED, 0o755 << 16
                     zout.writestr(item, data)
-            os.replace(tmp, dest)
-        except OSError as exc:  # a full disk: no half-written FMU under either name
-            tmp.unlink(missing_ok=True)
-            raise WriteError(f"{dest}: cannot write ({exc.strerror or exc})") from None
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+
+        write_atomic(dest, write)  # a full disk: no half-written FMU under either name
 
 
 def _build_wrapper(root: ET.Element, tmp: Path) -> tuple[str, bytes] | None:
