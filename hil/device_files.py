@@ -1,6 +1,7 @@
 """Generate the drive's EDS (CiA 306) and the bus's DBC from
 :mod:`hil.protocol`. The shipped files under ``hil/data/`` are these
-outputs; ``python -m hil.device_files`` writes them anew and a test checks
+outputs; ``python -m hil.device_files [--out DIR]`` writes them anew
+(atomically: a full disk leaves each file old or whole) and a test checks
 that they are current.
 
 Both come from one table, :data:`PDOS`: each PDO's fields name the object
@@ -26,11 +27,20 @@ stamps the day it runs, so the shipped file could never be current.
 from __future__ import annotations
 
 import struct
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from engine.hil_params import HilParams
+from engine.outputs import (
+    OutputError,
+    WriteError,
+    one_line,
+    prepare_out,
+    print_error,
+    write_text_atomic,
+)
 from hil import protocol as p
 
 DATA_DIR = Path(__file__).parent / "data"
@@ -613,16 +623,55 @@ def _nmt_frames(message: Any, signal: Any, n_nodes: int) -> list[Any]:
 
 
 def write_files(directory: Path = DATA_DIR) -> list[Path]:
-    directory.mkdir(parents=True, exist_ok=True)
-    eds, dbc = directory / EDS_NAME, directory / DBC_NAME
-    eds_fd, dbc_fd = directory / EDS_FD_NAME, directory / DBC_FD_NAME
-    eds.write_text(eds_text())
-    dbc.write_text(dbc_text())
-    eds_fd.write_text(eds_text(fd=True))
-    dbc_fd.write_text(dbc_text(fd=True))
-    return [eds, dbc, eds_fd, dbc_fd]
+    """Write the four files into ``directory`` (checked first: an OutputError
+    naming it), each under a temporary name renamed over the old one, so a
+    full disk leaves each file old or new, never half (engine.outputs). All
+    four are tried; one WriteError names those the disk refused (the first in
+    full, the others by name)."""
+    prepare_out(directory, "--out")
+    texts = {
+        EDS_NAME: eds_text(),
+        DBC_NAME: dbc_text(),
+        EDS_FD_NAME: eds_text(fd=True),
+        DBC_FD_NAME: dbc_text(fd=True),
+    }
+    written, refused = [], []
+    for name, text in texts.items():
+        try:
+            write_text_atomic(directory / name, text)
+            written.append(directory / name)
+        except WriteError as exc:
+            refused.append(exc)
+    if refused:
+        raise WriteError(one_line(*refused), refused[0].path)
+    return written
+
+
+PROG = "python -m hil.device_files"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m hil.device_files [--out DIR]``: 0 written, 2 a folder that
+    cannot be written (nothing written), 1 a disk that refused a file."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog=PROG, description="Write the drive's EDS and the bus's DBC "
+                                 "(classic and CAN FD) from hil.protocol.")  # fmt: skip
+    ap.add_argument("--out", type=Path, default=DATA_DIR,
+                    help=f"folder to write them to (default: {DATA_DIR})")  # fmt: skip
+    args = ap.parse_args(argv)
+    try:
+        paths = write_files(args.out)
+    except WriteError as exc:  # a full disk: a run of the tool that failed
+        print_error(PROG, str(exc))
+        return 1
+    except OutputError as exc:  # the folder: bad input, before anything was written
+        print_error(PROG, str(exc))
+        return 2
+    for path in paths:
+        print(f"wrote {path}")
+    return 0
 
 
 if __name__ == "__main__":
-    for path in write_files():
-        print(f"wrote {path}")
+    sys.exit(main())

@@ -18,7 +18,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import HealthCheck, Phase, event, given, settings
 from hypothesis import strategies as st
 
 pytestmark = pytest.mark.slow
@@ -377,6 +377,70 @@ def test_linearize_on_a_full_disk(tmp_path, pages):
             return
         check_failure(proc, left, disk)
         numbers_before_plots(left, "o", {"linearization.json"})
+
+
+@full_disks(12)
+@given(pages=st.integers(1, 16), old=st.booleans())
+def test_device_files_on_a_full_disk(tmp_path, pages, old):
+    """``python -m hil.device_files --out DISK``: each of the four files is the
+    old one or the whole new one (renamed over it), never half; the refused
+    ones are named in one line (the first in full, the others by name), exit
+    1; nothing hidden left. ``old``: an older set is there first."""
+    import contextlib
+    import io
+    import re
+    import tempfile
+
+    from hil import device_files as df
+
+    from ..small_disk import files_under, small_disk
+
+    new = {df.EDS_NAME: df.eds_text(), df.DBC_NAME: df.dbc_text(),
+           df.EDS_FD_NAME: df.eds_text(fd=True), df.DBC_FD_NAME: df.dbc_text(fd=True)}  # fmt: skip
+    folder = Path(tempfile.mkdtemp(dir=tmp_path))
+    with small_disk(folder / "disk", pages) as disk:
+        before = {}
+        if old:
+            for name in new:
+                with contextlib.suppress(OSError):  # as much of the old set as fits
+                    (disk / name).write_text(f"old {name}\n")
+                    before[name] = f"old {name}\n"
+            for name in set(new) - set(before):
+                (disk / name).unlink(missing_ok=True)
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            status = df.main(["--out", str(disk)])
+        left = files_under(disk)
+        assert not [n for n in left if n.startswith(".")], left
+        refused = [n for n in new if (disk / n).exists() is False or
+                   (disk / n).read_text() != new[n]]  # fmt: skip
+        for name in left:
+            assert (disk / name).read_text() in (new[name], before.get(name)), name
+        event(f"{len(refused)} of 4 refused")
+        if status == 0:
+            assert refused == [] and err.getvalue() == ""
+            return
+        assert status == 1 and refused
+        lines = err.getvalue().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"{df.PROG}: error: "), lines
+        assert lines[0].count(SPACE) == 1
+        first = re.search(r"error: (/\S+): cannot write", lines[0])
+        assert first and Path(first[1]).name == refused[0], (lines, refused)
+        assert all(n in lines[0] for n in refused)
+
+
+def test_device_files_into_a_read_only_folder_is_one_line_naming_it(tmp_path, capsys):
+    from hil import device_files as df
+
+    from ..small_disk import files_under, read_only_folder
+
+    with read_only_folder(tmp_path / "ro") as ro:
+        assert df.main(["--out", str(ro)]) == 2
+        err = capsys.readouterr().err.splitlines()
+        assert len(err) == 1 and err[0].startswith(f"{df.PROG}: error: --out {ro}: cannot write"), (
+            err
+        )
+        assert files_under(ro) == {}
 
 
 # ------------------------------------------------------------ a read-only folder
