@@ -1,27 +1,43 @@
 """The drive side of a real-time HIL run, in its own process: the machine
 and its four drives on one bus, stepped by the master's SYNC frames (a
-python-can notifier thread). ``python -m hil.drive_side --bus ... --scenario
-...`` is what hil.realtime starts; at the end it saves the machine's state
-and inputs per cycle to ``--history`` for the controller side's log.
+python-can notifier thread). hil.realtime starts it over SocketCAN as
+``python -m hil.drive_side --bus ... --scenario ... --report-fd N``
+(:class:`DriveProcess`).
+
+The process writes no file: it says it listens, and at the end sends the
+machine's state and inputs per cycle (its history, for the controller side's
+log), through a pipe; what it prints goes through another pipe to the master,
+which keeps it as ``drive_process.log`` in the output folder when there is
+something in it, written whole or not at all (engine.outputs). A full disk
+therefore cannot cut the history the run's log is made of, nor leave a
+half-written file of the drive process.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import io
+import os
+import select
 import signal
+import subprocess
 import sys
 import threading
 import time
+import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import can
 import numpy as np
 from can.typechecking import CanFilter
 
+from engine.outputs import WriteError, print_error, write_bytes_atomic
 from engine.scenario import Scenario, load_scenario
 from hil import protocol as p
 from hil.buses import FdNetwork, ScreenCounts, open_bus, screen
+from hil.configuration import StartupError
 from hil.drive import drive_emulators
 from hil.machine import Machine
 from plant.model import N_INPUTS
@@ -173,16 +189,210 @@ class _ScreenListener(can.Listener):
             screen(side.net, msg, side.screen, side.fd)
 
 
+PROG = "python -m hil.drive_side"
+READY = b"ready\n"
+"""What the drive process sends on its report pipe once its drives listen."""
+LOG_NAME = "drive_process.log"
+LOG_KEEP_BYTES = 1 << 20
+"""The drive process's output kept for its log, at most (the end of it), bytes."""
+READY_WAIT_S = 600.0
+"""Imports and kernels can be slow under emulation."""
+END_WAIT_S = 60.0
+"""How long the drive process may take to send its history and exit, s."""
+
+
+class DriveProcessError(RuntimeError):
+    """The drive process ended without its history, or failed: the plant of the
+    run is unknown. hil.realtime attaches the master's figures and frames
+    (``hil_summary``, ``hil_records``), so that its verdict is still written."""
+
+
+@dataclass
+class DriveHistory:
+    """What the drive process sends at its end."""
+
+    x: np.ndarray
+    """(n + 1, 22): the machine's state at each SYNC."""
+    u: np.ndarray
+    """(n + 1, N_INPUTS): its inputs over each cycle."""
+    holds: list[tuple[int, float, str]]
+    """(node, s from the first SYNC, why) of each fail-safe hold the drives took."""
+    final_states: list[int]
+    """Each drive's device state at the end (hil.protocol STATE_*)."""
+
+
+def encode_history(side: DriveSide) -> bytes:
+    """What the drive process sends at its end (an npz archive of DriveHistory)."""
+    holds = side.fail_safe_events()
+    out = io.BytesIO()
+    np.savez(out, x=side.history_x, u=side.history_u,
+             hold_node=np.array([h[0] for h in holds], dtype=np.int64),
+             hold_t=np.array([h[1] - side.t_first_sync for h in holds]),
+             hold_why=np.array([h[2] for h in holds], dtype=str),
+             final_state=np.array([d.state for d in side.drives], dtype=np.int64))  # fmt: skip
+    return out.getvalue()
+
+
+def decode_history(data: bytes) -> DriveHistory:
+    """The DriveHistory of :func:`encode_history`'s bytes; a DriveProcessError
+    saying what they are otherwise (cut short, or not an npz archive)."""
+    try:
+        with np.load(io.BytesIO(data)) as h:
+            cols = h["hold_node"].tolist(), h["hold_t"].tolist(), h["hold_why"].tolist()
+            return DriveHistory(
+                h["x"], h["u"],
+                [(int(n), float(t), str(w)) for n, t, w in zip(*cols, strict=True)],
+                [int(s) for s in h["final_state"]],
+            )  # fmt: skip
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        why = " ".join(str(exc).split()) or type(exc).__name__
+        raise DriveProcessError(f"{len(data)} bytes: {why}") from None
+
+
+class DriveProcess:
+    """The drive side as its own process (``python -m hil.drive_side``), two
+    pipes to it: its report (READY, then the history at its end) and its
+    output (stdout and stderr, read by a thread into memory as it comes, so
+    that a chatty drive process never blocks on a full pipe)."""
+
+    def __init__(self, scenario: Scenario, bus_spec: str, scenario_file: Path,
+                 fd: bool = False) -> None:  # fmt: skip
+        report_r, report_w = os.pipe()
+        out_r, out_w = os.pipe()
+        args = ["--bus", bus_spec, "--scenario", str(scenario_file),
+                "--rate", str(1 / scenario.period_s), "--duration", str(scenario.duration_s),
+                "--report-fd", str(report_w), *(["--fd"] if fd else [])]  # fmt: skip
+        # The same code as this process's, wherever it is started from (a
+        # relative PYTHONPATH would resolve against another working folder).
+        here = str(Path(__file__).resolve().parents[1])
+        path = os.pathsep.join(x for x in (here, os.environ.get("PYTHONPATH", "")) if x)
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "hil.drive_side", *args], stdin=subprocess.DEVNULL,
+                stdout=out_w, stderr=out_w, pass_fds=(report_w,),
+                env={**os.environ, "PYTHONPATH": path},
+            )  # fmt: skip
+        except BaseException:
+            for f in (report_r, out_r):
+                os.close(f)
+            raise
+        finally:
+            os.close(report_w)
+            os.close(out_w)
+        self._report = report_r
+        self._output = bytearray()
+        self._dropped = 0
+        self._reader = threading.Thread(target=self._read_output, args=(out_r,), daemon=True,
+                                        name="drive-process-output")  # fmt: skip
+        self._reader.start()
+        self.log_error: WriteError | None = None
+        """Why ``drive_process.log`` could not be written (a full disk), if so."""
+
+    def _read_output(self, fd: int) -> None:
+        with os.fdopen(fd, "rb", buffering=0) as f:
+            while chunk := f.read(65536):
+                self._output += chunk
+                if len(self._output) > LOG_KEEP_BYTES:
+                    cut = len(self._output) - LOG_KEEP_BYTES
+                    del self._output[:cut]
+                    self._dropped += cut
+
+    def last_line(self) -> str:
+        """The last line the drive process printed (its error, when it failed)."""
+        lines = bytes(self._output).decode("utf-8", "replace").strip().splitlines()
+        return lines[-1].strip() if lines else "(it printed nothing)"
+
+    def wait_ready(self, timeout_s: float = READY_WAIT_S) -> None:
+        """Until the drive process's drives listen; a StartupError if it ends or hangs first."""
+        got, deadline = b"", time.monotonic() + timeout_s
+        while got != READY:
+            if time.monotonic() > deadline:
+                self.proc.kill()
+                self.proc.wait()
+                self.close()
+                raise StartupError(f"the drive process did not get ready within {timeout_s:g} s")
+            if select.select([self._report], [], [], 0.05)[0]:
+                chunk = os.read(self._report, len(READY) - len(got))
+                if not chunk:  # it exited
+                    status = self.proc.wait()
+                    self.close()
+                    raise StartupError(f"the drive process exited with status {status}: "
+                                       f"{self.last_line()}")  # fmt: skip
+                got += chunk
+
+    def finish(self, log_dir: Path | None = None) -> DriveHistory:
+        """End the drive process (SIGTERM: the run is over) and take its history.
+        Its output, if any, goes to ``log_dir/drive_process.log`` first
+        (``log_error`` says why not); a DriveProcessError if it sent no
+        history or failed."""
+        if self.proc.poll() is None:
+            self.proc.terminate()
+        data, deadline = bytearray(), time.monotonic() + END_WAIT_S
+        while time.monotonic() < deadline:
+            if select.select([self._report], [], [], 0.1)[0]:
+                chunk = os.read(self._report, 1 << 20)
+                if not chunk:
+                    break
+                data += chunk
+        try:  # it closed the pipe: it is exiting (or hangs there)
+            status = self.proc.wait(timeout=max(0.0, deadline - time.monotonic()) + 1.0)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            status = self.proc.wait()
+        self.close()
+        self.log_error = self._save_log(log_dir)
+        kept = log_dir is not None and self._output and self.log_error is None
+        where = f" (its output in {log_dir / LOG_NAME})" if kept and log_dir else ""
+        if status != 0:
+            raise DriveProcessError(
+                f"the drive process failed (exit status {status}): {self.last_line()}{where}"
+            )
+        try:
+            return decode_history(bytes(data))
+        except DriveProcessError as exc:
+            raise DriveProcessError(f"the drive process ended without sending its history "
+                                    f"({exc}){where}") from None  # fmt: skip
+
+    def close(self) -> None:
+        """Close the report pipe and let the output thread finish (the process has ended)."""
+        if self._report >= 0:
+            os.close(self._report)
+            self._report = -1
+        self._reader.join(timeout=5.0)
+
+    def _save_log(self, log_dir: Path | None) -> WriteError | None:
+        if log_dir is None or not self._output:
+            return None
+        head = f"[the first {self._dropped} bytes left out]\n".encode() if self._dropped else b""
+        try:
+            write_bytes_atomic(log_dir / LOG_NAME, head + bytes(self._output))
+        except WriteError as exc:
+            return exc
+        return None
+
+
+def _send(report: io.BufferedWriter, data: bytes) -> bool:
+    """Write to the master's report pipe; False when the master is gone."""
+    try:
+        report.write(data)
+        report.flush()
+        return True
+    except (BrokenPipeError, ValueError):
+        return False
+
+
 def _drives_main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="python -m hil.drive_side")
+    ap = argparse.ArgumentParser(prog=PROG)
     ap.add_argument("--bus", required=True)
     ap.add_argument("--scenario", type=Path)
     ap.add_argument("--rate", type=float, required=True)
     ap.add_argument("--duration", type=float, required=True)
-    ap.add_argument("--history", type=Path, required=True)
-    ap.add_argument("--ready", type=Path, help="file to create once the drives listen")
+    ap.add_argument("--report-fd", type=int, required=True,
+                    help="pipe to the master: READY once the drives listen, the history at "
+                    "the end")  # fmt: skip
     ap.add_argument("--fd", action="store_true", help="a CAN FD bus (its PDO mapping)")
     args = ap.parse_args(argv)
+    report = os.fdopen(args.report_fd, "wb")
     sc, base = load_scenario(args.scenario)
     sc = dataclasses.replace(sc, period_s=1 / args.rate, duration_s=args.duration)
     side = DriveSide(args.bus, sc, str(base), args.fd)
@@ -198,8 +408,7 @@ def _drives_main(argv: list[str]) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, lambda *_: side.done.set())
     side.start()
-    if args.ready:
-        args.ready.touch()
+    _send(report, READY)
     last = time.monotonic()
     seen = 0
     while not side.done.is_set():
@@ -209,16 +418,18 @@ def _drives_main(argv: list[str]) -> int:
         elif time.monotonic() - last > 5.0 and seen > 0:
             break
         elif time.monotonic() - last > 30.0:
-            print("drive process: no SYNC within 30 s", file=sys.stderr)
+            print_error(PROG, "no SYNC within 30 s")
             break
     side.stop()
-    holds = side.fail_safe_events()
-    np.savez(args.history, x=side.history_x, u=side.history_u,
-             hold_node=np.array([h[0] for h in holds], dtype=np.int64),
-             hold_t=np.array([h[1] - side.t_first_sync for h in holds]),
-             hold_why=np.array([h[2] for h in holds], dtype=str),
-             final_state=np.array([d.state for d in side.drives], dtype=np.int64))  # fmt: skip
-    return 0 if side.error is None else 1
+    sent = _send(report, encode_history(side))
+    try:
+        report.close()
+    except OSError:  # the master is gone: nobody to tell
+        sent = False
+    if side.error is not None:
+        print_error(PROG, f"the drive side failed at SYNC {side.k}: {side.error!r}")
+        return 1
+    return 0 if sent else 1
 
 
 if __name__ == "__main__":

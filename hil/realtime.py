@@ -22,11 +22,11 @@ the TPDOs brought, then the controller on the governed reference.
 
 from __future__ import annotations
 
+import contextlib
 import gc
-import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -49,9 +49,9 @@ from engine.signals import STOP, RunStopped
 from hil import protocol as p
 from hil.buses import open_bus, protocol_message
 from hil.busmodel import FrameRecord
-from hil.drive_side import DriveSide
+from hil.drive_side import DriveProcess, DriveProcessError, DriveSide
 from hil.framelog import FrameLog
-from hil.link import CanDriveLink, StartupError
+from hil.link import CanDriveLink, StartupError  # noqa: F401  (callers catch realtime's)
 from hil.plausibility import ParityCheck, PlausibilityLimits
 from plant.model import Plant
 from plant.sensors import N_MEASUREMENTS
@@ -91,6 +91,8 @@ class RealtimeResult:
     on the drive's clock from the first SYNC it received."""
     drive_final_states: list[int]
     """Each drive's device state (hil.protocol STATE_*) when the run ended."""
+    write_errors: list[Any] = field(default_factory=list)
+    """Files of the run the disk refused (engine.outputs.WriteError): the drive process's log."""
 
     def summary(self) -> dict[str, Any]:
         jitter = np.abs(self.t_sync - self.t_sched) * 1e6
@@ -174,10 +176,10 @@ def run_realtime(
     t_grid, ref = reference_samples(scenario, base_dir)
     load_kernels(scenario, kind, base_dir)  # before any socket opens
     drive_side: DriveSide | None = None
-    proc, hist = None, None
+    proc: DriveProcess | None = None
     fd = hil.bus == "fd"
     if bus_spec.startswith("socketcan"):
-        proc, hist = _spawn_drive_process(scenario, bus_spec, scenario_file, out_dir, fd)
+        proc = _spawn_drive_process(scenario, bus_spec, scenario_file, fd)
     else:
         drive_side = DriveSide(bus_spec, scenario, base_dir, fd)
         drive_side.start()
@@ -189,6 +191,11 @@ def run_realtime(
         if live is not None:  # hvsc.live: publishes and applies changes after each cycle
             live.watch_frames(master.records)
         rows = _control_loop(master, controller, scenario, t_grid, ref, drive_side, live)
+    except BaseException:
+        if proc is not None:  # the run failed: end the drive process, keep its output
+            with contextlib.suppress(DriveProcessError):
+                proc.finish(out_dir)
+        raise
     finally:
         gc.enable()
         gc.unfreeze()
@@ -196,15 +203,20 @@ def run_realtime(
         master.raw.shutdown()
         if drive_side is not None:
             drive_side.stop()
-    if proc is not None and hist is not None:
+    write_errors: list[Any] = []
+    if proc is not None:
         # The drive process would wait 5 s for another SYNC: the run is over.
-        proc.terminate()
-        proc.wait(timeout=60)
-        data = np.load(hist)
-        hx, hu = data["x"], data["u"]
-        cols = data["hold_node"].tolist(), data["hold_t"].tolist(), data["hold_why"].tolist()
-        holds = [(int(n), float(t), str(w)) for n, t, w in zip(*cols, strict=True)]
-        final_states = [int(x) for x in data["final_state"]]
+        try:
+            history = proc.finish(out_dir)
+        except DriveProcessError as exc:
+            # No plant to log, but the master's own figures and frames stand:
+            # they go with the error to whoever writes hil.json and frames.log.
+            exc.hil_summary = _result(master, rows, [], []).summary()  # type: ignore[attr-defined]
+            exc.hil_records = master.records  # type: ignore[attr-defined]
+            exc.write_errors = [e for e in (proc.log_error,) if e]  # type: ignore[attr-defined]
+            raise
+        write_errors = [e for e in (proc.log_error,) if e]
+        hx, hu, holds, final_states = history.x, history.u, history.holds, history.final_states
     else:
         assert drive_side is not None
         hx, hu = drive_side.history_x, drive_side.history_u
@@ -216,11 +228,8 @@ def run_realtime(
         if hasattr(log, "set_epoch"):  # log times on candump's clock: the wall clock at t = 0
             log.set_epoch(master.epoch_ns)
         _write_log(log, scenario, master.records, rows, t_grid[:n], ref[:n], hx[:n], hu[:n])
-    result = RealtimeResult(
-        rows.t_sched[:n], rows.t_sync[:n], rows.latency[:n], rows.overrun[:n], master.link, n,
-        np.array(rows.slips), master.records, int(rows.diag[n - 1, D.mode]) if n else 0,
-        sorted(holds, key=lambda h: h[1]), final_states,
-    )  # fmt: skip
+    result = _result(master, rows, holds, final_states)
+    result.write_errors = write_errors
     try:
         STOP.check()  # a requested stop ends here, with the log written
     except RunStopped as exc:
@@ -232,37 +241,25 @@ def run_realtime(
     return result
 
 
+def _result(master: _Master, rows: _Rows, holds: list[tuple[int, float, str]],
+            final_states: list[int]) -> RealtimeResult:  # fmt: skip
+    n = rows.n
+    return RealtimeResult(
+        rows.t_sched[:n], rows.t_sync[:n], rows.latency[:n], rows.overrun[:n], master.link, n,
+        np.array(rows.slips), master.records, int(rows.diag[n - 1, D.mode]) if n else 0,
+        sorted(holds, key=lambda h: h[1]), final_states,
+    )  # fmt: skip
+
+
 def _spawn_drive_process(
-    scenario: Scenario,
-    bus_spec: str,
-    scenario_file: Path | None,
-    out_dir: Path | None,
-    fd: bool = False,
-) -> tuple[subprocess.Popen[bytes], Path]:
+    scenario: Scenario, bus_spec: str, scenario_file: Path | None, fd: bool = False
+) -> DriveProcess:
     """Start the drive process (``python -m hil.drive_side``) and wait until its drives listen."""
     if scenario_file is None:
         raise ValueError("a separate drive process needs the scenario file")
-    hist = (out_dir or Path(".")) / "drive_history.npz"
-    ready = hist.with_suffix(".ready")
-    ready.unlink(missing_ok=True)
-    rate = str(1 / scenario.period_s)
-    args = ["--bus", bus_spec, "--scenario", str(scenario_file), "--rate", rate,
-            "--duration", str(scenario.duration_s), "--history", str(hist),
-            "--ready", str(ready), *(["--fd"] if fd else [])]  # fmt: skip
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.drive_side", *args],
-        stdout=hist.with_suffix(".log").open("w"),
-        stderr=subprocess.STDOUT,
-    )
-    deadline = time.monotonic() + 600  # imports and kernels can be slow under emulation
-    while not ready.exists():
-        if proc.poll() is not None:
-            raise StartupError(f"the drive process exited with status {proc.returncode}")
-        if time.monotonic() > deadline:
-            proc.kill()
-            raise StartupError("the drive process did not get ready within 600 s")
-        time.sleep(0.05)
-    return proc, hist
+    proc = DriveProcess(scenario, bus_spec, scenario_file, fd)
+    proc.wait_ready()
+    return proc
 
 
 @dataclass

@@ -18,7 +18,6 @@ from engine.signals import RunStopped
 from hvsc.live import LiveError, add_live_arguments, start_live
 from hvsc.outputs import (
     WriteError,
-    cannot_write,
     controller_choice,
     one_line,
     out_folder,
@@ -145,6 +144,8 @@ class _HilOutcome:
     error: str | None = None
     stop: RunStopped | None = None
     log_error: LogWriterError | None = None
+    failed: list[WriteError] = field(default_factory=list)
+    """Files of the run the disk refused (the real-time drive process's log)."""
 
 
 def _note_final_hold(summary: dict[str, Any], mode: Any, period_s: float) -> None:
@@ -166,6 +167,7 @@ def _note_final_hold(summary: dict[str, Any], mode: Any, period_s: float) -> Non
 def _run_on_bus(args: argparse.Namespace, plan: _HilPlan, log: Any, out: Path) -> _HilOutcome:
     """The lockstep or real-time run; a failed or stopped run is an outcome."""
     from controller.base import D
+    from hil.drive_side import DriveProcessError
     from hil.link import StartupError
     from hil.run import run_lockstep
 
@@ -194,8 +196,14 @@ def _run_on_bus(args: argparse.Namespace, plan: _HilPlan, log: Any, out: Path) -
                 log.add_channel(EVENTS_TOPIC, EVENTS_SCHEMA)
                 log.write_messages(view.take_events(float("inf")))
             res.summary, res.records, res.final_mode = rt.summary(), rt.records, rt.final_mode
+            res.failed = rt.write_errors
     except LogWriterError as exc:
         res.error, res.log_error = str(exc), exc
+    except DriveProcessError as exc:  # no plant history; the master's verdict is still written
+        res.error = str(exc)
+        res.summary = getattr(exc, "hil_summary", res.summary)
+        res.records = getattr(exc, "hil_records", res.records)
+        res.failed = getattr(exc, "write_errors", res.failed)
     except (SimulationError, StartupError, LiveError) as exc:
         res.error = str(exc)
     except RunStopped as exc:
@@ -268,13 +276,14 @@ def run_hil(args: argparse.Namespace) -> int:
         log.add_scene(SceneSpec.from_scenario(plan.scenario))
         res = _run_on_bus(args, plan, log, out)
         log_error = res.log_error
+        failed += res.failed
         if res.error is None or res.records:
             try:
                 res.summary["candump_frames"] = write_candump(
                     res.records, out / "frames.log", channel, log.epoch_ns / 1e9
                 )
-            except OSError as exc:
-                failed.append(cannot_write(out / "frames.log", exc))
+            except WriteError as exc:
+                failed.append(exc)
         if res.summary:
             log.add_metadata("hil_summary", {"json": json.dumps(res.summary, default=float)})
     except LogWriterError as exc:  # the log failed before the run: the run cannot be logged
@@ -293,7 +302,7 @@ def run_hil(args: argparse.Namespace) -> int:
     except (LogFormatError, OSError) as exc:
         if log_error is not None or failed:  # the disk's failures in their order, each once
             return _fail(report_failure(log_error, res.error, exc, *failed), 1)
-        return _fail(f"{res.error or ''} {exc}".strip(), 1)
+        return _fail(one_line(res.error, exc), 1)
     print_summary(metrics)
     _print_bus_summary(res.summary)
     if log_error is not None or failed:

@@ -379,6 +379,66 @@ def test_linearize_on_a_full_disk(tmp_path, pages):
         numbers_before_plots(left, "o", {"linearization.json"})
 
 
+@FULL
+@given(pages=st.integers(1, 680))
+def test_realtime_hil_on_a_full_disk(tmp_path, short_scenario, pages):
+    """``hvsc hil --mode realtime`` (the drive side a thread on the virtual bus,
+    as on every host): the master's files fail as lockstep's do."""
+    args = lambda d: ["hil", str(short_scenario), "--mode", "realtime", "--out", str(d / "o"),  # noqa: E731
+                      "--no-progress"]  # fmt: skip
+    with on_small_disk(tmp_path, pages, args) as (proc, left, disk):
+        outputs = {"run.mcap", "frames.log", "hil.json", "metrics.json", "report.md", "report.html"}
+        event(f"exit {proc.returncode}")
+        if proc.returncode == 0:
+            assert {f"o/{n}" for n in outputs} <= set(left)
+            return
+        check_failure(proc, left, disk)
+        numbers_before_plots(left, "o", {"metrics.json", "run.mcap"})
+        if "o/hil.json" in left:  # the master's verdict, whole
+            assert "cycles" in json.loads((disk / "o/hil.json").read_text())
+
+
+@full_disks(4)
+@given(pages=st.integers(1, 120))
+def test_the_drive_process_on_a_full_disk_loses_neither_its_history_nor_half_a_log(tmp_path, pages):
+    """The real-time drive process (as over SocketCAN, here on a virtual bus of
+    its own) with its output folder on a small disk, printing more than the
+    disk may hold (Python's import-time profile, about 100 kB): its history
+    reaches the master whatever the disk (it never touches it); its log is
+    written whole, byte for byte what it printed, or not at all, with one line
+    naming it and no temporary left."""
+    import tempfile
+
+    from engine.scenario import load_scenario
+    from hil.drive_side import LOG_NAME, DriveProcess
+    from plant.state import STATE
+
+    from ..small_disk import files_under, small_disk
+
+    scen = tmp_path / "s.toml"
+    scen.write_text("duration_s = 0.2\n")
+    sc, _ = load_scenario(scen)
+    folder = Path(tempfile.mkdtemp(dir=tmp_path))
+    os.environ["PYTHONPROFILEIMPORTTIME"] = "1"
+    try:
+        with small_disk(folder / "disk", pages) as disk:
+            proc = DriveProcess(sc, "virtual", scen)
+            proc.wait_ready()
+            history = proc.finish(disk)
+            assert history.x.shape == (sc.n_cycles + 1, STATE.size)
+            printed = bytes(proc._output)
+            left = files_under(disk)
+            event("log written" if proc.log_error is None else "log refused")
+            if proc.log_error is None:
+                assert left == {LOG_NAME: len(printed)}
+                assert (disk / LOG_NAME).read_bytes() == printed
+            else:
+                assert left == {}, left
+                assert str(proc.log_error) == f"{disk / LOG_NAME}: cannot write ({SPACE})"
+    finally:
+        del os.environ["PYTHONPROFILEIMPORTTIME"]
+
+
 @full_disks(12)
 @given(pages=st.integers(1, 16), old=st.booleans())
 def test_device_files_on_a_full_disk(tmp_path, pages, old):
