@@ -5,6 +5,12 @@ flag or folder): exit status 2 for bad input, 1 for a run that failed,
 130 / 143 for a run stopped by SIGINT / SIGTERM (after its log was
 finished and the report of what was logged written, see engine.signals).
 A traceback only with ``--debug``.
+
+One form for all of them, argparse's own: ``PROG: error: MESSAGE``, PROG
+the command (``hvsc run``, ``hvsc fmu export``; ``hvsc`` before a command is
+known), whether argparse, the command or this module's last resort says it
+(engine.outputs.error_line): a usage error and an error of the run it
+started read alike, and a script can take the message after ``error: ``.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ from typing import NoReturn
 
 from engine.signals import graceful_stop
 from hvsc import __version__
-from hvsc.outputs import OutputError, WriteError
+from hvsc.outputs import OutputError, WriteError, error_line, print_error
 from plant.config import ConfigError, ParameterError
 
 DISK_ERRNOS = frozenset((errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS))
@@ -29,7 +35,18 @@ class _Parser(argparse.ArgumentParser):
     """argparse, but its errors are one line like every other error."""
 
     def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        self.exit(2, error_line(self.prog, f"{message} (see {self.prog} --help)") + "\n")
+
+    def parse_args(self, args: Sequence[str] | None = None,  # type: ignore[override]
+                   namespace: argparse.Namespace | None = None) -> argparse.Namespace:  # fmt: skip
+        """argparse's, but arguments no parser took are the command's error
+        (``hvsc run: error: unrecognized arguments``), not the top parser's."""
+        parsed, extras = self.parse_known_args(args, namespace)
+        if extras:
+            prog = getattr(parsed, "prog", self.prog)
+            self.exit(2, error_line(prog, f"unrecognized arguments: {' '.join(extras)} (see "
+                                    f"{prog} --help)") + "\n")  # fmt: skip
+        return parsed
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,7 +78,19 @@ def build_parser() -> argparse.ArgumentParser:
     sweep_cmd.add_parser(sub)
     tune_cmd.add_parser(sub)
     fmu_cmd.add_parser(sub)
+    _name_commands(parser)
     return parser
+
+
+def _name_commands(parser: argparse.ArgumentParser) -> None:
+    """Each command's parser leaves its prog (``hvsc run``, ``hvsc fmu export``)
+    in the namespace as ``prog``: the name its errors are said in. (A nested
+    command's default is set after its parent's and so wins.)"""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for command in action.choices.values():
+                command.set_defaults(prog=command.prog)
+                _name_commands(command)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -82,32 +111,30 @@ def _main(argv: Sequence[str] | None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version, or a one-line usage error
         return int(exc.code or 0)
+    prog: str = getattr(args, "prog", parser.prog)
     try:
         with graceful_stop():
             return int(args.func(args))
     except WriteError as exc:  # a full disk during a run: the run failed, not its input
-        print(f"hvsc: error: {exc}", file=sys.stderr)
+        print_error(prog, str(exc))
         return 1
     except (ConfigError, ParameterError, OutputError) as exc:
-        print(f"hvsc: error: {exc}", file=sys.stderr)
+        print_error(prog, str(exc))
         return 2
     except KeyboardInterrupt:
-        print("hvsc: interrupted (SIGINT)", file=sys.stderr)
+        print(f"{prog}: interrupted (SIGINT)", file=sys.stderr)
         return 130
     except Exception as exc:
         if args.debug:
             raise
         if isinstance(exc, OSError) and exc.errno in DISK_ERRNOS:
-            # a writer not wrapped in hvsc.outputs: still one line naming the file
+            # a writer not wrapped in engine.outputs: still one line naming the file
             where = f"{exc.filename}: " if exc.filename else ""
-            print(f"hvsc: error: {where}cannot write ({os.strerror(exc.errno)})", file=sys.stderr)
+            print_error(prog, f"{where}cannot write ({os.strerror(exc.errno)})")
             return 1
         what = str(exc).strip().splitlines()
-        print(
-            f"hvsc: error: {type(exc).__name__}: {what[-1] if what else ''} "
-            "(run with --debug for the traceback)",
-            file=sys.stderr,
-        )
+        print_error(prog, f"{type(exc).__name__}: {what[-1] if what else ''} "
+                    "(run with --debug for the traceback)")  # fmt: skip
         return 1
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 
@@ -29,7 +28,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def export(args: argparse.Namespace) -> int:
     from engine.scenario import load_scenario
     from hvsc.fmu.export import FmuExportError, export_plant_fmu
-    from hvsc.outputs import OutputError, prepare_out
+    from hvsc.outputs import OutputError, prepare_out, print_error
     from plant.params import PlantConfig
 
     config = load_scenario(args.config)[0].plant if args.config else PlantConfig()
@@ -40,7 +39,7 @@ def export(args: argparse.Namespace) -> int:
     try:
         export_plant_fmu(config, out)
     except FmuExportError as exc:
-        print(f"hvsc fmu: error: {exc}", file=sys.stderr)
+        print_error(args.prog, str(exc))
         return 1
     print(f"wrote {out} (FMI 2.0 co-simulation, fmpy validation passed)")
     return 0

@@ -22,6 +22,8 @@ from hvsc.outputs import (
     one_line,
     out_folder,
     prepare_out,
+    print_error,
+    print_warning,
     write_text_atomic,
 )
 from hvsc.report import write_report
@@ -60,8 +62,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     h.set_defaults(func=run_hil)
 
 
+PROG = "hvsc hil"
+
+
 def _fail(msg: str, status: int = 2) -> int:
-    print(f"hvsc hil: error: {msg}", file=sys.stderr)
+    print_error(PROG, msg)
     return status
 
 
@@ -90,7 +95,7 @@ def _plan(args: argparse.Namespace) -> _HilPlan | int:
     except ParameterError as exc:
         return _fail(str(exc))
     for warning in scenario.warnings():
-        print(f"hvsc hil: warning: {warning}", file=sys.stderr)
+        print_warning(PROG, warning)
     hil: HilParams = scenario.hil
     rate = hil.rate_hz if args.rate is None else args.rate
     if args.rate is not None:
@@ -175,7 +180,7 @@ def _run_on_bus(args: argparse.Namespace, plan: _HilPlan, log: Any, out: Path) -
     view = None
     try:
         if args.mode == "lockstep":
-            view = start_live(args.live, plan.scenario, log, args.live_fast, "hvsc hil", hil=True)
+            view = start_live(args.live, plan.scenario, log, args.live_fast, PROG, hil=True)
             lock = run_lockstep(plan.scenario, plan.hil, args.bus, kind=args.controller, log=log,
                                 base_dir=str(plan.base_dir),
                                 show_progress=not args.no_progress and view is None,
@@ -188,7 +193,7 @@ def _run_on_bus(args: argparse.Namespace, plan: _HilPlan, log: Any, out: Path) -
             from engine.closed_loop import EVENTS_SCHEMA, EVENTS_TOPIC
             from hil.realtime import run_realtime
 
-            view = start_live(args.live, plan.scenario, log, False, "hvsc hil", hil=True)
+            view = start_live(args.live, plan.scenario, log, False, PROG, hil=True)
             rt = run_realtime(plan.scenario, plan.hil, args.bus, kind=args.controller, log=log,
                               base_dir=str(plan.base_dir), out_dir=out,
                               scenario_file=plan.source, live=view)  # fmt: skip
@@ -240,12 +245,12 @@ def _exit_status(res: _HilOutcome, metrics: dict[str, Any]) -> int:
     from controller.base import MODE_HOLD
 
     if res.stop is not None:
-        print(f"hvsc hil: {res.error}: the log and report cover the run up to then",
+        print(f"{PROG}: {res.error}: the log and report cover the run up to then",
               file=sys.stderr)  # fmt: skip
         return res.stop.exit_status
     if res.error:
         return _fail(res.error, 1)
-    if verdict_status(metrics, "hvsc hil"):
+    if verdict_status(metrics, PROG):
         return 1
     if res.final_mode == MODE_HOLD:
         return _fail("the controller ended in safe hold (see events in hil.json)", 1)

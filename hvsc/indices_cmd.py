@@ -12,7 +12,14 @@ from typing import Any
 import numpy as np
 
 from engine.progress import progress
-from hvsc.outputs import out_folder, prepare_out, save_png, write_atomic, write_text_atomic
+from hvsc.outputs import (
+    out_folder,
+    prepare_out,
+    print_error,
+    save_png,
+    write_atomic,
+    write_text_atomic,
+)
 from hvsc.paper_tables import comparison, comparison_csv, comparison_markdown
 from hvsc.tables import markdown
 from plant.indices import performance_indices
@@ -49,9 +56,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if not (np.isfinite(args.step) and args.step > 0):
-        raise SystemExit(
-            f"hvsc indices: error: --step must be a positive number of degrees, got {args.step}"
-        )
+        print_error(args.prog, f"--step must be a positive number of degrees, got {args.step}")
+        return 2
     cfg = load_plant_config(args.config)
     out: Path = args.out
     out = prepare_out(out)

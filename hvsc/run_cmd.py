@@ -21,9 +21,20 @@ from engine.scene import SceneSpec
 from engine.signals import RunStopped
 from hvsc import __version__
 from hvsc.live import LiveError, add_live_arguments, start_live
-from hvsc.outputs import cannot_write, controller_choice, one_line, out_folder, prepare_out
+from hvsc.outputs import (
+    cannot_write,
+    controller_choice,
+    one_line,
+    out_folder,
+    prepare_out,
+    print_error,
+    print_warning,
+)
 from hvsc.report import write_report
 from plant.model import SimulationError
+
+RUN, REPORT = "hvsc run", "hvsc report"
+"""The commands' names in their messages (argparse's prog of each)."""
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -120,7 +131,7 @@ def execute(
         for name, data in run_metadata(scenario, source, controller).items():
             log.add_metadata(name, data)
         log.add_scene(SceneSpec.from_scenario(scenario))
-        view = start_live(live, scenario, log, live_fast, "hvsc run")
+        view = start_live(live, scenario, log, live_fast, RUN)
         run_closed_loop(
             scenario,
             controller,
@@ -163,7 +174,7 @@ def report_failure(
 def run(args: argparse.Namespace) -> int:
     scenario, base_dir = load_scenario(args.scenario)
     for warning in scenario.warnings() + scenario_envelope_warnings(scenario, str(base_dir)):
-        print(f"hvsc run: warning: {warning}", file=sys.stderr)
+        print_warning(RUN, warning)
     source = args.scenario or default_scenario_path()
     out = prepare_out(args.out)
     path, error, stop, log_error = execute(
@@ -173,12 +184,12 @@ def run(args: argparse.Namespace) -> int:
     try:
         margins = [] if args.no_margins else run_margins(scenario, args.controller, base_dir)
     except (ValueError, ArithmeticError, RuntimeError, SimulationError) as exc:  # the run stands
-        print(f"hvsc run: warning: no stability margins in the report: {exc}", file=sys.stderr)
+        print_warning(RUN, f"no stability margins in the report: {exc}")
         margins = []
     try:
         metrics = write_report([read_run(path)], args.out, margins)
     except (LogFormatError, OSError) as exc:  # a full disk: metrics.json was written first
-        print(f"hvsc run: error: {report_failure(log_error, error, exc)}", file=sys.stderr)
+        print_error(RUN, report_failure(log_error, error, exc))
         return 1
     print_summary(metrics)
     print(
@@ -186,15 +197,12 @@ def run(args: argparse.Namespace) -> int:
         f"{args.out / 'report.html'} and plots in {args.out}/"
     )
     if stop is not None:
-        print(f"hvsc run: {error}: the log and report cover the run up to then", file=sys.stderr)
+        print(f"{RUN}: {error}: the log and report cover the run up to then", file=sys.stderr)
         return stop.exit_status
     if error:
-        print(
-            f"hvsc run: error: {error} (the log and report cover the run up to that point)",
-            file=sys.stderr,
-        )
+        print_error(RUN, f"{error} (the log and report cover the run up to that point)")
         return 1
-    return verdict_status(metrics, "hvsc run")
+    return verdict_status(metrics, RUN)
 
 
 def run_margins(scenario: Scenario, kind: str | None, base_dir: Path) -> list[dict[str, Any]]:
@@ -222,11 +230,8 @@ def verdict_status(metrics: dict[str, Any], prog: str) -> int:
 
     if metrics.get("safety", {}).get("safe", True):
         return 0
-    print(
-        f"{prog}: error: the run was unsafe ({unsafe_reason(metrics)}); see the safety "
-        "section of the report",
-        file=sys.stderr,
-    )
+    print_error(prog, f"the run was unsafe ({unsafe_reason(metrics)}); see the safety "
+                "section of the report")  # fmt: skip
     return 1
 
 
@@ -261,13 +266,13 @@ def report(args: argparse.Namespace) -> int:
                 except OSError as exc:  # its new file did not fit: the old one is untouched
                     raise cannot_write(p, exc) from None
                 state = "was cut; rewritten" if cut else "was complete; rewritten"
-                print(f"hvsc report: {p}: {state} with {kept} messages", file=sys.stderr)
+                print(f"{REPORT}: {p}: {state} with {kept} messages", file=sys.stderr)
             log = read_run(p)
         except LogFormatError as exc:
-            print(f"hvsc report: error: {exc}", file=sys.stderr)
+            print_error(REPORT, str(exc))
             return 2
         for note in log.notes:
-            print(f"hvsc report: {p}: {note}", file=sys.stderr)
+            print(f"{REPORT}: {p}: {note}", file=sys.stderr)
         logs.append(log)
     metrics = write_report(logs, prepare_out(args.out))
     for m in [metrics] if "runs" not in metrics else list(metrics["runs"].values()):

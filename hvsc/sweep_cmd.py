@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from engine.signals import STOP, RunStopped
-from hvsc.outputs import WriteError, copy_atomic, one_line, out_folder, prepare_out
+from hvsc.outputs import WriteError, copy_atomic, one_line, out_folder, prepare_out, print_error
 from hvsc.sweep_spec import MAX_RUNS, SweepSpec, load_sweep, samples, scenario_data
 
 
@@ -73,25 +73,24 @@ def run(args: argparse.Namespace) -> int:
     out = prepare_out(args.out)
     parts = out / "parts"
     if parts.exists() and any(parts.iterdir()) and not args.resume:
-        print(f"hvsc sweep: error: {out} holds a sweep already: --resume it or choose "
-              "another --out", file=sys.stderr)  # fmt: skip
+        print_error(args.prog, f"{out} holds a sweep already: --resume it or choose another --out")
         return 2
     copy_atomic(args.sweep, out / "sweep.toml")
     everything = samples(spec)
     done = done_ids(out) if args.resume else set()
     todo = [s for s in everything if s.sample_id not in done]
-    print(f"hvsc sweep: {len(everything)} runs ({len(done)} done before, {len(todo)} to run)")
+    print(f"{args.prog}: {len(everything)} runs ({len(done)} done before, {len(todo)} to run)")
     t0 = time.monotonic()
     try:
         with dask_client(args.scheduler, args.workers) as client:
             if todo:
                 _run_with_bar(spec, todo, out, client, not args.no_progress)
     except SweepError as exc:
-        print(f"hvsc sweep: error: {exc}", file=sys.stderr)
+        print_error(args.prog, str(exc))
         return 1
     except RunStopped as exc:
         kept = len(done_ids(out))
-        print(f"hvsc sweep: {exc}: {kept} finished runs kept in {parts}; continue with "
+        print(f"{args.prog}: {exc}: {kept} finished runs kept in {parts}; continue with "
               "--resume", file=sys.stderr)  # fmt: skip
         return exc.exit_status
     wall = time.monotonic() - t0
@@ -106,11 +105,11 @@ def run(args: argparse.Namespace) -> int:
         _rerun_worst(spec, worst_rows(ran, params, spec.rerun_worst), out)
         STOP.check()
     except SweepError as exc:
-        print(f"hvsc sweep: error: {exc}", file=sys.stderr)
+        print_error(args.prog, str(exc))
         return 1
     except RunStopped as exc:
         # the table and the summary are written whole (atomically) before the check
-        print(f"hvsc sweep: {exc} after the last run: {out / 'runs.parquet'} and "
+        print(f"{args.prog}: {exc} after the last run: {out / 'runs.parquet'} and "
               f"{out / 'summary.json'} (.md, .html) are complete; {rerun}",
               file=sys.stderr)  # fmt: skip
         return exc.exit_status
@@ -118,8 +117,8 @@ def run(args: argparse.Namespace) -> int:
     finished = pc.sum(pc.is_in(table["status"], pa.array(["ok", "unsafe"]))).as_py() or 0
     if finished == 0:  # nothing to take percentiles of: the sweep failed
         reason = table["reason"][0].as_py() if "reason" in table.column_names else ""
-        print(f"hvsc sweep: error: none of the {table.num_rows} runs finished ({states}); "
-              f"sample 0: {reason}", file=sys.stderr)  # fmt: skip
+        print_error(args.prog, f"none of the {table.num_rows} runs finished ({states}); "
+                    f"sample 0: {reason}")  # fmt: skip
         return 1
     head = summary["metrics"].get(HEADLINE, {})
     nan = float("nan")

@@ -5,12 +5,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 import tempfile
 from pathlib import Path
 
 from engine.scenario import Scenario
-from hvsc.outputs import out_folder, prepare_out, write_text_atomic
+from hvsc.outputs import out_folder, prepare_out, print_error, write_text_atomic
 from hvsc.sweep_cmd import _positive, scheduler_address
 from hvsc.tuning import Limits
 
@@ -78,12 +77,12 @@ def run(args: argparse.Namespace) -> int:
                     ("--max-chattering", limits.chattering_index),
                     ("--min-pressure-mpa", limits.min_pressure_mpa)):  # fmt: skip
         if not v > 0:
-            print(f"hvsc tune: error: {name} must be positive, got {v}", file=sys.stderr)
+            print_error(args.prog, f"{name} must be positive, got {v}")
             return 2
     try:
         plan(args.budget, args.controller, len(scenarios))
     except ValueError as exc:
-        print(f"hvsc tune: error: --budget {exc}", file=sys.stderr)
+        print_error(args.prog, f"--budget {exc}")
         return 2
     out = prepare_out(args.out)
     try:
@@ -95,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
 
             result = tune(scenarios, args.controller, args.budget, limits, dask_map, args.seed)
     except SweepError as exc:
-        print(f"hvsc tune: error: {exc}", file=sys.stderr)
+        print_error(args.prog, str(exc))
         return 1
     names = (
         "the embedded engine/data/tuning.toml and tuning_soft.toml"

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -21,15 +20,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run_vcan(args: argparse.Namespace) -> int:
+    from hvsc.outputs import print_error
     from hvsc.vm.run import VmError, run_in_vm
 
     cmd = list(args.command)
     if cmd and cmd[0] == "--":
         cmd = cmd[1:]
     if not cmd:
-        raise SystemExit("hvsc vcan: error: give a command after --, e.g. hvsc vcan -- ip link")
+        print_error(args.prog, "give a command after --, e.g. hvsc vcan -- ip link")
+        return 2
     try:
         return run_in_vm(cmd, memory=args.memory, timeout_s=args.timeout)
     except VmError as exc:
-        print(f"hvsc vcan: error: {exc}", file=sys.stderr)
-        return 3
+        print_error(args.prog, str(exc))
+        return 3  # the VM failed, not the command (whose own status is returned)

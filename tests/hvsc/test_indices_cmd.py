@@ -84,9 +84,12 @@ def test_indices_bad_config_is_reported(tmp_path, capsys):
     assert "geometry.r_platfrom_m" in err and str(cfg) in err
 
 
-def test_indices_bad_step(tmp_path):
-    with pytest.raises(SystemExit, match="--step"):
-        main(["indices", "--step", "-1", "--out", str(tmp_path)])
+def test_indices_bad_step(tmp_path, capsys):
+    # Bad input: exit 2 in the command's one form (it was SystemExit, exit 1).
+    assert main(["indices", "--step", "-1", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err == ["hvsc indices: error: --step must be a positive number of degrees, got -1.0"]
+    assert not (tmp_path / "o").exists()
 
 
 def test_help_lists_subcommands(capsys):
