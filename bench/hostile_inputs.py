@@ -437,7 +437,10 @@ def main() -> None:
     if args.abuse:
         here = str(Path(_HERE).parent)
         tmp = Path(tempfile.mkdtemp(prefix="hvsc-abuse-"))
-        trees = ([("before", args.before)] if args.before else []) + [("after", here)]
+        # absolute: the cases run with another working folder (a relative tree
+        # would import whatever copy is installed)
+        before = [("before", os.path.abspath(args.before))] if args.before else []
+        trees = [*before, ("after", here)]
         results = {name: abuse(tree, tmp) for name, tree in trees}
         keys = sorted(set().union(*results.values()))
         for key in keys:
