@@ -319,6 +319,11 @@ class DriveProcess:
                     raise StartupError(f"the drive process exited with status {status}: "
                                        f"{self.last_line()}")  # fmt: skip
                 got += chunk
+                if not READY.startswith(got):  # not this process's protocol
+                    self.proc.kill()
+                    self.proc.wait()
+                    self.close()
+                    raise StartupError(f"the drive process sent {got!r}, not {READY!r}")
 
     def finish(self, log_dir: Path | None = None) -> DriveHistory:
         """End the drive process (SIGTERM: the run is over) and take its history.
