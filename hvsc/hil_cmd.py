@@ -18,11 +18,12 @@ from engine.signals import RunStopped
 from hvsc.live import LiveError, add_live_arguments, start_live
 from hvsc.outputs import (
     WriteError,
-    cannot_write,
     controller_choice,
     one_line,
     out_folder,
     prepare_out,
+    print_error,
+    print_warning,
     write_text_atomic,
 )
 from hvsc.report import write_report
@@ -61,8 +62,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     h.set_defaults(func=run_hil)
 
 
+PROG = "hvsc hil"
+
+
 def _fail(msg: str, status: int = 2) -> int:
-    print(f"hvsc hil: error: {msg}", file=sys.stderr)
+    print_error(PROG, msg)
     return status
 
 
@@ -91,7 +95,7 @@ def _plan(args: argparse.Namespace) -> _HilPlan | int:
     except ParameterError as exc:
         return _fail(str(exc))
     for warning in scenario.warnings():
-        print(f"hvsc hil: warning: {warning}", file=sys.stderr)
+        print_warning(PROG, warning)
     hil: HilParams = scenario.hil
     rate = hil.rate_hz if args.rate is None else args.rate
     if args.rate is not None:
@@ -145,6 +149,8 @@ class _HilOutcome:
     error: str | None = None
     stop: RunStopped | None = None
     log_error: LogWriterError | None = None
+    failed: list[WriteError] = field(default_factory=list)
+    """Files of the run the disk refused (the real-time drive process's log)."""
 
 
 def _note_final_hold(summary: dict[str, Any], mode: Any, period_s: float) -> None:
@@ -166,6 +172,7 @@ def _note_final_hold(summary: dict[str, Any], mode: Any, period_s: float) -> Non
 def _run_on_bus(args: argparse.Namespace, plan: _HilPlan, log: Any, out: Path) -> _HilOutcome:
     """The lockstep or real-time run; a failed or stopped run is an outcome."""
     from controller.base import D
+    from hil.drive_side import DriveProcessError
     from hil.link import StartupError
     from hil.run import run_lockstep
 
@@ -173,7 +180,7 @@ def _run_on_bus(args: argparse.Namespace, plan: _HilPlan, log: Any, out: Path) -
     view = None
     try:
         if args.mode == "lockstep":
-            view = start_live(args.live, plan.scenario, log, args.live_fast, "hvsc hil", hil=True)
+            view = start_live(args.live, plan.scenario, log, args.live_fast, PROG, hil=True)
             lock = run_lockstep(plan.scenario, plan.hil, args.bus, kind=args.controller, log=log,
                                 base_dir=str(plan.base_dir),
                                 show_progress=not args.no_progress and view is None,
@@ -186,7 +193,7 @@ def _run_on_bus(args: argparse.Namespace, plan: _HilPlan, log: Any, out: Path) -
             from engine.closed_loop import EVENTS_SCHEMA, EVENTS_TOPIC
             from hil.realtime import run_realtime
 
-            view = start_live(args.live, plan.scenario, log, False, "hvsc hil", hil=True)
+            view = start_live(args.live, plan.scenario, log, False, PROG, hil=True)
             rt = run_realtime(plan.scenario, plan.hil, args.bus, kind=args.controller, log=log,
                               base_dir=str(plan.base_dir), out_dir=out,
                               scenario_file=plan.source, live=view)  # fmt: skip
@@ -194,8 +201,14 @@ def _run_on_bus(args: argparse.Namespace, plan: _HilPlan, log: Any, out: Path) -
                 log.add_channel(EVENTS_TOPIC, EVENTS_SCHEMA)
                 log.write_messages(view.take_events(float("inf")))
             res.summary, res.records, res.final_mode = rt.summary(), rt.records, rt.final_mode
+            res.failed = rt.write_errors
     except LogWriterError as exc:
         res.error, res.log_error = str(exc), exc
+    except DriveProcessError as exc:  # no plant history; the master's verdict is still written
+        res.error = str(exc)
+        res.summary = getattr(exc, "hil_summary", res.summary)
+        res.records = getattr(exc, "hil_records", res.records)
+        res.failed = getattr(exc, "write_errors", res.failed)
     except (SimulationError, StartupError, LiveError) as exc:
         res.error = str(exc)
     except RunStopped as exc:
@@ -232,12 +245,12 @@ def _exit_status(res: _HilOutcome, metrics: dict[str, Any]) -> int:
     from controller.base import MODE_HOLD
 
     if res.stop is not None:
-        print(f"hvsc hil: {res.error}: the log and report cover the run up to then",
+        print(f"{PROG}: {res.error}: the log and report cover the run up to then",
               file=sys.stderr)  # fmt: skip
         return res.stop.exit_status
     if res.error:
         return _fail(res.error, 1)
-    if verdict_status(metrics, "hvsc hil"):
+    if verdict_status(metrics, PROG):
         return 1
     if res.final_mode == MODE_HOLD:
         return _fail("the controller ended in safe hold (see events in hil.json)", 1)
@@ -268,13 +281,14 @@ def run_hil(args: argparse.Namespace) -> int:
         log.add_scene(SceneSpec.from_scenario(plan.scenario))
         res = _run_on_bus(args, plan, log, out)
         log_error = res.log_error
+        failed += res.failed
         if res.error is None or res.records:
             try:
                 res.summary["candump_frames"] = write_candump(
                     res.records, out / "frames.log", channel, log.epoch_ns / 1e9
                 )
-            except OSError as exc:
-                failed.append(cannot_write(out / "frames.log", exc))
+            except WriteError as exc:
+                failed.append(exc)
         if res.summary:
             log.add_metadata("hil_summary", {"json": json.dumps(res.summary, default=float)})
     except LogWriterError as exc:  # the log failed before the run: the run cannot be logged
@@ -293,7 +307,7 @@ def run_hil(args: argparse.Namespace) -> int:
     except (LogFormatError, OSError) as exc:
         if log_error is not None or failed:  # the disk's failures in their order, each once
             return _fail(report_failure(log_error, res.error, exc, *failed), 1)
-        return _fail(f"{res.error or ''} {exc}".strip(), 1)
+        return _fail(one_line(res.error, exc), 1)
     print_summary(metrics)
     _print_bus_summary(res.summary)
     if log_error is not None or failed:

@@ -18,7 +18,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import HealthCheck, Phase, event, given, settings
 from hypothesis import strategies as st
 
 pytestmark = pytest.mark.slow
@@ -377,6 +377,130 @@ def test_linearize_on_a_full_disk(tmp_path, pages):
             return
         check_failure(proc, left, disk)
         numbers_before_plots(left, "o", {"linearization.json"})
+
+
+@FULL
+@given(pages=st.integers(1, 680))
+def test_realtime_hil_on_a_full_disk(tmp_path, short_scenario, pages):
+    """``hvsc hil --mode realtime`` (the drive side a thread on the virtual bus,
+    as on every host): the master's files fail as lockstep's do."""
+    args = lambda d: ["hil", str(short_scenario), "--mode", "realtime", "--out", str(d / "o"),  # noqa: E731
+                      "--no-progress"]  # fmt: skip
+    with on_small_disk(tmp_path, pages, args) as (proc, left, disk):
+        outputs = {"run.mcap", "frames.log", "hil.json", "metrics.json", "report.md", "report.html"}
+        event(f"exit {proc.returncode}")
+        if proc.returncode == 0:
+            assert {f"o/{n}" for n in outputs} <= set(left)
+            return
+        check_failure(proc, left, disk)
+        numbers_before_plots(left, "o", {"metrics.json", "run.mcap"})
+        if "o/hil.json" in left:  # the master's verdict, whole
+            assert "cycles" in json.loads((disk / "o/hil.json").read_text())
+
+
+@full_disks(4)
+@given(pages=st.integers(1, 120))
+def test_the_drive_process_on_a_full_disk_loses_neither_its_history_nor_half_a_log(tmp_path, pages):
+    """The real-time drive process (as over SocketCAN, here on a virtual bus of
+    its own) with its output folder on a small disk, printing more than the
+    disk may hold (Python's import-time profile, about 100 kB): its history
+    reaches the master whatever the disk (it never touches it); its log is
+    written whole, byte for byte what it printed, or not at all, with one line
+    naming it and no temporary left."""
+    import tempfile
+
+    from engine.scenario import load_scenario
+    from hil.drive_side import LOG_NAME, DriveProcess
+    from plant.state import STATE
+
+    from ..small_disk import files_under, small_disk
+
+    scen = tmp_path / "s.toml"
+    scen.write_text("duration_s = 0.2\n")
+    sc, _ = load_scenario(scen)
+    folder = Path(tempfile.mkdtemp(dir=tmp_path))
+    os.environ["PYTHONPROFILEIMPORTTIME"] = "1"
+    try:
+        with small_disk(folder / "disk", pages) as disk:
+            proc = DriveProcess(sc, "virtual", scen)
+            proc.wait_ready()
+            history = proc.finish(disk)
+            assert history.x.shape == (sc.n_cycles + 1, STATE.size)
+            printed = bytes(proc._output)
+            left = files_under(disk)
+            event("log written" if proc.log_error is None else "log refused")
+            if proc.log_error is None:
+                assert left == {LOG_NAME: len(printed)}
+                assert (disk / LOG_NAME).read_bytes() == printed
+            else:
+                assert left == {}, left
+                assert str(proc.log_error) == f"{disk / LOG_NAME}: cannot write ({SPACE})"
+    finally:
+        del os.environ["PYTHONPROFILEIMPORTTIME"]
+
+
+@full_disks(12)
+@given(pages=st.integers(1, 16), old=st.booleans())
+def test_device_files_on_a_full_disk(tmp_path, pages, old):
+    """``python -m hil.device_files --out DISK``: each of the four files is the
+    old one or the whole new one (renamed over it), never half; the refused
+    ones are named in one line (the first in full, the others by name), exit
+    1; nothing hidden left. ``old``: an older set is there first."""
+    import contextlib
+    import io
+    import re
+    import tempfile
+
+    from hil import device_files as df
+
+    from ..small_disk import files_under, small_disk
+
+    new = {df.EDS_NAME: df.eds_text(), df.DBC_NAME: df.dbc_text(),
+           df.EDS_FD_NAME: df.eds_text(fd=True), df.DBC_FD_NAME: df.dbc_text(fd=True)}  # fmt: skip
+    folder = Path(tempfile.mkdtemp(dir=tmp_path))
+    with small_disk(folder / "disk", pages) as disk:
+        before = {}
+        if old:
+            for name in new:
+                with contextlib.suppress(OSError):  # as much of the old set as fits
+                    (disk / name).write_text(f"old {name}\n")
+                    before[name] = f"old {name}\n"
+            for name in set(new) - set(before):
+                (disk / name).unlink(missing_ok=True)
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            status = df.main(["--out", str(disk)])
+        left = files_under(disk)
+        assert not [n for n in left if n.startswith(".")], left
+        refused = [n for n in new if (disk / n).exists() is False or
+                   (disk / n).read_text() != new[n]]  # fmt: skip
+        for name in left:
+            assert (disk / name).read_text() in (new[name], before.get(name)), name
+        event(f"{len(refused)} of 4 refused")
+        if status == 0:
+            assert refused == [] and err.getvalue() == ""
+            return
+        assert status == 1 and refused
+        lines = err.getvalue().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"{df.PROG}: error: "), lines
+        assert lines[0].count(SPACE) == 1
+        first = re.search(r"error: (/\S+): cannot write", lines[0])
+        assert first and Path(first[1]).name == refused[0], (lines, refused)
+        assert all(n in lines[0] for n in refused)
+
+
+def test_device_files_into_a_read_only_folder_is_one_line_naming_it(tmp_path, capsys):
+    from hil import device_files as df
+
+    from ..small_disk import files_under, read_only_folder
+
+    with read_only_folder(tmp_path / "ro") as ro:
+        assert df.main(["--out", str(ro)]) == 2
+        err = capsys.readouterr().err.splitlines()
+        assert len(err) == 1 and err[0].startswith(f"{df.PROG}: error: --out {ro}: cannot write"), (
+            err
+        )
+        assert files_under(ro) == {}
 
 
 # ------------------------------------------------------------ a read-only folder
