@@ -489,10 +489,20 @@ class LogFormatError(ValueError):
     """The file is not a run log this tool can read."""
 
 
+class DamagedChunk(McapError):
+    """A chunk whose compressed bytes do not decompress."""
+
+
 def _records(fh: IO[bytes]) -> Iterator[Any]:
     # The stream reader yields a chunk's records only once the whole chunk has
-    # been read (and its CRC checked), so a cut-off chunk yields nothing.
-    yield from StreamReader(fh, skip_magic=False, validate_crcs=True).records
+    # been read (and its CRC checked), so a cut-off chunk yields nothing. A
+    # damaged LZ4 frame makes lz4.frame raise a bare RuntimeError, no
+    # McapError: named here, so that the log is read up to that chunk as up
+    # to any other damage instead of the command failing on it.
+    try:
+        yield from StreamReader(fh, skip_magic=False, validate_crcs=True).records
+    except RuntimeError as exc:
+        raise DamagedChunk(f"a chunk does not decompress: {exc}") from exc
 
 
 def read_run(path: str | Path) -> RunLog:
@@ -600,4 +610,7 @@ def recover_run(path: str | Path) -> tuple[int, bool]:
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise OSError(exc.errno, exc.strerror, str(p)) from None
+    except BaseException:  # whatever stopped it, no half-written file stays behind
+        tmp.unlink(missing_ok=True)
+        raise
     return kept, cut

@@ -5,17 +5,23 @@ from __future__ import annotations
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
+import lz4.frame
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from controller.base import DIAG, REFERENCE
 from engine.closed_loop import run_closed_loop
 from engine.log_process import BackgroundRunLog
-from engine.mcap_log import CHANNELS, RunLogWriter, read_run
+from engine.mcap_log import CHANNELS, LogFormatError, RunLogWriter, read_run, recover_run
 from plant.state import STATE
 
 from ..mcap_doctor import doctor_errors
@@ -89,8 +95,6 @@ def test_truncated_log_reads_up_to_its_last_complete_chunk(logged_run, tmp_path)
 
 
 def test_not_a_log_is_rejected(tmp_path):
-    from engine.mcap_log import LogFormatError
-
     p = tmp_path / "x.mcap"
     p.write_bytes(b"hello")
     with pytest.raises(LogFormatError):
@@ -212,3 +216,54 @@ def test_set_epoch_moves_t0_of_every_message_and_the_clock_record(tmp_path):
         times = [m.log_time for _, _, m in make_reader(fh).iter_messages()]
     assert times == [1_700_000_000_623_456_789, 1_700_000_001_373_456_789]
     assert read_run(path).metadata["clock"]["start_epoch_ns"] == "1700000000123456789"
+
+
+def chunk_spans(data: bytes) -> list[tuple[int, int, int]]:
+    """(start, end, messages) of each Chunk record's compressed bytes in a log,
+    walking its records by the specification's framing (opcode, u64 length),
+    not by a reader's: the messages counted in the chunk's LZ4 frame."""
+    spans, pos = [], 8
+    while pos + 9 <= len(data) - 8:
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if opcode == 0x06:  # Chunk: 3 u64 and a u32 (times, size, crc), then the compression
+            name_length = struct.unpack_from("<I", data, pos + 9 + 28)[0]
+            start = pos + 9 + 32 + name_length + 8
+            inner, at, n = lz4.frame.decompress(data[start : pos + 9 + length]), 0, 0
+            while at < len(inner):
+                op, size = struct.unpack_from("<BQ", inner, at)
+                n += op == 0x05  # Message
+                at += 9 + size
+            spans.append((start, pos + 9 + length, n))
+        pos += 9 + length
+    return spans
+
+
+@settings(max_examples=20, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_a_damaged_chunk_is_read_and_recovered_up_to_as_a_cut_one(logged_run, tmp_path, data):
+    """A byte of a chunk's compressed bytes flipped: the LZ4 frame then fails
+    to decompress (lz4.frame raises a bare RuntimeError) or gives other bytes
+    (the chunk's CRC fails). Either way the log reads as cut before that chunk,
+    `--recover` keeps exactly the messages of the chunks before it, and no
+    temporary file stays (the RuntimeError failed both, and left one). The
+    first chunk holds the channels: without it the file is no run log."""
+    original = logged_run[0].read_bytes()
+    spans = chunk_spans(original)
+    k = data.draw(st.integers(0, len(spans) - 1), label="chunk")
+    start, end, _ = spans[k]
+    at = data.draw(st.integers(start, end - 1), label="byte")
+    damaged = bytearray(original)
+    damaged[at] ^= data.draw(st.integers(1, 255), label="xor")
+    folder = Path(tempfile.mkdtemp(dir=tmp_path))
+    path = folder / "damaged.mcap"
+    path.write_bytes(bytes(damaged))
+    if k == 0:
+        with pytest.raises(LogFormatError, match="no channels"):
+            read_run(path)
+        return
+    before = sum(n for _, _, n in spans[:k])
+    log = read_run(path)
+    assert log.truncated and log.notes and log.message_count == before
+    assert recover_run(path) == (before, True)
+    assert [p.name for p in folder.iterdir()] == [path.name]
+    assert read_run(path).message_count == before and not read_run(path).truncated
