@@ -9,7 +9,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= out/default
 
-.PHONY: run test lint browser bench coverage mutants clean
+.PHONY: run test lint browser ts-mcap bench coverage mutants clean
 
 $(STAMP): pyproject.toml
 	@test -n "$(PYTHON)" || { echo "make: no Python 3.11 or newer found (set PYTHON=...)"; exit 1; }
@@ -37,10 +37,23 @@ browser:
 	    echo "make: apt-get could not install chromium: the browser test will be skipped"; \
 	  else echo "make: chromium missing and not root: the browser test will be skipped"; fi; }
 
+# The TypeScript MCAP reader the log tests compare with (tools/ts_mcap:
+# Foxglove's @mcap/core and decompressors at the versions its committed lock
+# file pins), installed with the machine's npm from the registry or npm's
+# cache; no install script runs. Without Node.js those tests are skipped, and
+# say why; a failed install fails here.
+TS_MCAP := tools/ts_mcap/node_modules/.package-lock.json
+$(TS_MCAP): tools/ts_mcap/package.json tools/ts_mcap/package-lock.json
+	@if command -v npm >/dev/null 2>&1; then \
+	  npm ci --prefix tools/ts_mcap --prefer-offline --no-audit --no-fund --ignore-scripts \
+	    --loglevel=error; \
+	else echo "make: npm missing: the TypeScript MCAP reader tests will be skipped"; fi
+
+ts-mcap: $(TS_MCAP)
 
 # Three phases, each timed (tools/phases.py): lint, the host tests, the
 # SocketCAN tests (natively where vcan0 exists, else in the VM: hvsc/vm/).
-test: $(STAMP) browser
+test: $(STAMP) browser ts-mcap
 	$(BIN)/python tools/phases.py \
 		"lint=$(MAKE) --no-print-directory lint" \
 		"host=$(BIN)/python -m pytest -n auto -m 'not socketcan'" \
@@ -61,4 +74,4 @@ bench: $(STAMP)
 	for b in bench/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
 
 clean:
-	rm -rf $(VENV) out .pytest_cache .mypy_cache
+	rm -rf $(VENV) out .pytest_cache .mypy_cache tools/ts_mcap/node_modules
