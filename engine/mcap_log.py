@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import heapq
+import io
 import json
 import os
 import struct
@@ -21,7 +22,8 @@ from typing import IO, Any
 
 import numpy as np
 import orjson
-from mcap.exceptions import McapError
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from numpy.typing import NDArray
@@ -493,6 +495,42 @@ class DamagedChunk(McapError):
     """A chunk whose compressed bytes do not decompress."""
 
 
+class RecordOverrun(McapError):
+    """A record whose fields run past its declared length."""
+
+
+class _OneRecord(ReadDataStream):
+    """One record's bytes: reading past them is an overrun, not a short read."""
+
+    def read(self, length: int) -> bytes:
+        data = self._stream.read(length)
+        self._count += len(data)
+        if len(data) < length:
+            raise RecordOverrun("a record's fields run past its declared length")
+        return data
+
+
+class LengthKeptStreamReader(StreamReader):
+    """The mcap library's stream reader, each record parsed from its declared
+    length alone. The library parses a record by its fields: it reads past a
+    declared length that is too short (a damaged length byte) and takes a
+    short read for one that runs past the end of the file, where the
+    TypeScript reader (Foxglove's) keeps to the length and waits for bytes
+    that never come: the two read different files, neither with an error.
+    Here the first is a RecordOverrun and the second the end of the file."""
+
+    def _read_record(self, opcode: int, length: int) -> Any:
+        outer = self._stream
+        body = outer.read(length)
+        if len(body) < length:
+            raise EndOfFile()
+        self._stream = _OneRecord(io.BytesIO(body))
+        try:
+            return super()._read_record(opcode, length)
+        finally:
+            self._stream = outer
+
+
 def _records(fh: IO[bytes]) -> Iterator[Any]:
     # The stream reader yields a chunk's records only once the whole chunk has
     # been read (and its CRC checked), so a cut-off chunk yields nothing. A
@@ -500,7 +538,7 @@ def _records(fh: IO[bytes]) -> Iterator[Any]:
     # McapError: named here, so that the log is read up to that chunk as up
     # to any other damage instead of the command failing on it.
     try:
-        yield from StreamReader(fh, skip_magic=False, validate_crcs=True).records
+        yield from LengthKeptStreamReader(fh, skip_magic=False, validate_crcs=True).records
     except RuntimeError as exc:
         raise DamagedChunk(f"a chunk does not decompress: {exc}") from exc
 

@@ -267,3 +267,39 @@ def test_a_damaged_chunk_is_read_and_recovered_up_to_as_a_cut_one(logged_run, tm
     assert recover_run(path) == (before, True)
     assert [p.name for p in folder.iterdir()] == [path.name]
     assert read_run(path).message_count == before and not read_run(path).truncated
+
+
+@settings(max_examples=10)
+@given(short_by=st.integers(1, 8), before=st.integers(1, 300))
+def test_a_record_shorter_than_its_fields_ends_the_reading_there(tmp_path_factory, short_by,
+                                                                 before):  # fmt: skip
+    """A Metadata record between chunks with its declared length made short
+    of its fields (a damaged length byte): the log reads as cut there, as
+    Foxglove's TypeScript reader reads it (it keeps to the length, finds no
+    record where the next should begin and reads nothing more), and is
+    recovered up to there; the mcap library alone parses past the length and
+    reads the whole file, which the two readers would then show differently."""
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    path = tmp_path_factory.mktemp("short") / "log.mcap"
+    with RunLogWriter(path, chunk_size=1024) as w:
+        w.add_channel("/x", {"type": "object"})
+        w.write_messages([("/x", i * 1e-3, {"t": i * 1e-3}) for i in range(before)])
+        w.add_metadata("between", {"note": "chunks on both sides"})
+        w.write_messages([("/x", i * 1e-3, {"t": i * 1e-3}) for i in range(before, 400)])
+    data = bytearray(path.read_bytes())
+    at = data.index(b"between") - 4 - 9  # the record: opcode, u64 length, then its name
+    assert data[at] == 0x0C
+    kept = sum(n for start, _, n in chunk_spans(bytes(data)) if start < at)
+    length = struct.unpack_from("<Q", data, at + 1)[0]
+    struct.pack_into("<Q", data, at + 1, length - short_by)
+    path.write_bytes(bytes(data))
+    with path.open("rb") as fh:
+        whole = [r for r in StreamReader(fh).records if isinstance(r, Message)]
+    assert len(whole) == 400  # the library's own reader does not notice
+    assert 0 < kept <= before
+    log = read_run(path)
+    assert log.truncated and log.message_count == kept
+    assert "RecordOverrun" in log.notes[0]
+    assert recover_run(path) == (kept, True)
