@@ -499,6 +499,14 @@ class RecordOverrun(McapError):
     """A record whose fields run past its declared length."""
 
 
+class UnknownChannel(McapError):
+    """A message before any Channel record of its channel (the specification
+    puts one first; the TypeScript reader stops there too)."""
+
+    def __init__(self, channel_id: int) -> None:
+        super().__init__(f"a message on channel {channel_id} before its Channel record")
+
+
 class _OneRecord(ReadDataStream):
     """One record's bytes: reading past them is an overrun, not a short read."""
 
@@ -574,7 +582,7 @@ def read_run(path: str | Path) -> RunLog:
                 elif isinstance(rec, Message):
                     topic = topics.get(rec.channel_id)
                     if topic is None:
-                        continue
+                        raise UnknownChannel(rec.channel_id)
                     (scene[topic] if topic in scene else rows[topic]).append(orjson.loads(rec.data))
                     count += 1
                 elif isinstance(rec, Metadata):
@@ -628,16 +636,23 @@ def recover_run(path: str | Path) -> tuple[int, bool]:
         with src, tmp.open("wb") as dst:
             w = ChunkedMcapWriter(dst)  # as a run writes it: no offsets to empty groups
             w.start(profile="", library="hvsc (recovered)")
+            # The log's ids -> the new file's: the summary of a complete log
+            # repeats every schema and channel, each registered once.
+            schema_ids: dict[int, int] = {}
+            channel_ids: dict[int, int] = {}
             try:
                 for rec in _records(src):
-                    if isinstance(rec, Schema):
-                        w.register_schema(rec.name, rec.encoding, rec.data)
-                    elif isinstance(rec, Channel):
-                        w.register_channel(rec.topic, rec.message_encoding, rec.schema_id,
-                                           dict(rec.metadata))  # fmt: skip
+                    if isinstance(rec, Schema) and rec.id not in schema_ids:
+                        schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                    elif isinstance(rec, Channel) and rec.id not in channel_ids:
+                        channel_ids[rec.id] = w.register_channel(
+                            rec.topic, rec.message_encoding, schema_ids.get(rec.schema_id, 0),
+                            dict(rec.metadata))  # fmt: skip
                     elif isinstance(rec, Message):
-                        w.add_message(rec.channel_id, rec.log_time, rec.data, rec.publish_time,
-                                      rec.sequence)  # fmt: skip
+                        if rec.channel_id not in channel_ids:
+                            raise UnknownChannel(rec.channel_id)
+                        w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data,
+                                      rec.publish_time, rec.sequence)  # fmt: skip
                         kept += 1
                     elif isinstance(rec, Metadata):
                         w.add_metadata(rec.name, dict(rec.metadata))

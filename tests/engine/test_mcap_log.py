@@ -303,3 +303,44 @@ def test_a_record_shorter_than_its_fields_ends_the_reading_there(tmp_path_factor
     assert log.truncated and log.message_count == kept
     assert "RecordOverrun" in log.notes[0]
     assert recover_run(path) == (kept, True)
+
+
+def test_recover_of_a_complete_log_keeps_each_schema_and_channel_once(logged_run, tmp_path):
+    """The summary of a complete log repeats its schemas and channels: read
+    again, they were registered a second time (13 channels became 26)."""
+    from mcap.reader import make_reader
+
+    path = tmp_path / "whole.mcap"
+    path.write_bytes(logged_run[0].read_bytes())
+    with logged_run[0].open("rb") as fh:
+        before = make_reader(fh).get_summary()
+    assert recover_run(path) == (read_run(logged_run[0]).message_count, False)
+    with path.open("rb") as fh:
+        after = make_reader(fh).get_summary()
+    assert before is not None and after is not None
+    assert after.channels == before.channels and after.schemas == before.schemas
+    assert after.statistics.channel_message_counts == before.statistics.channel_message_counts  # type: ignore[union-attr]
+    assert doctor_errors(path) == []
+
+
+@settings(max_examples=5, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(opcode=st.integers(0x10, 0xFF))
+def test_messages_before_their_channel_end_the_reading(logged_run, tmp_path, opcode):
+    """The chunk that holds the channel records made a record of an unknown
+    kind (its opcode damaged), which readers skip: every later message then
+    comes before its channel's record (the summary repeats the channels at
+    the end). The specification forbids that and the TypeScript reader stops
+    there; read_run dropped those messages without a word (a log of
+    channels without messages), and --recover wrote them on channels it did
+    not have. Now both stop there: no channel came first, so no run log."""
+    data = bytearray(logged_run[0].read_bytes())
+    first = chunk_spans(bytes(data))[0][0]
+    at = first - (9 + 32 + 3 + 8)  # its opcode: length, times, sizes, crc, "lz4", data size
+    assert data[at] == 0x06 and data[at + 9 + 32 : at + 9 + 35] == b"lz4"
+    data[at] = opcode
+    folder = Path(tempfile.mkdtemp(dir=tmp_path))
+    path = folder / "log.mcap"
+    path.write_bytes(bytes(data))
+    with pytest.raises(LogFormatError, match="no channels"):
+        read_run(path)
+    assert recover_run(path) == (0, True)

@@ -71,13 +71,14 @@ pytestmark = pytest.mark.skipif(_WHY is not None, reason=str(_WHY))
 
 SCENE = [PLATFORM_TF, REFERENCE_TF, ENTITIES, STRUCTURE]
 DECODE = ["/platform/state", "/allocation/forces", "/cylinder/2", *SCENE, FRAMES_TOPIC, BUS_TOPIC]
-KINDS = ["run", "hil", "recovered"]
+KINDS = ["run", "hil", "recovered", "rewritten"]
 
 
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory) -> dict[str, Path]:
-    """The logs of `hvsc run` and `hvsc hil` (0.3 s each) and a cut copy of
-    the first made whole by `hvsc report --recover`. The reports keep their
+    """The logs of `hvsc run` and `hvsc hil` (0.3 s each), a cut copy of the
+    first made whole by `hvsc report --recover`, and a whole copy rewritten
+    by it (its summary repeats the channels). The reports keep their
     metrics and leave out their plots (seconds each): the log is written and
     closed before the report begins."""
     from hvsc import hil_cmd, run_cmd
@@ -99,8 +100,11 @@ def logs(tmp_path_factory) -> dict[str, Path]:
         recovered = d / "recovered.mcap"
         shutil.copy(cut, recovered)
         assert main(["report", "--recover", str(recovered), "--out", str(d / "report")]) == 0
+        rewritten = d / "rewritten.mcap"
+        rewritten.write_bytes(data)
+        assert main(["report", "--recover", str(rewritten), "--out", str(d / "report2")]) == 0
     return {"run": d / "run" / "run.mcap", "hil": d / "hil" / "run.mcap",
-            "recovered": recovered, "cut": cut}  # fmt: skip
+            "recovered": recovered, "rewritten": rewritten, "cut": cut}  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +146,11 @@ def test_what_typescript_reads_is_the_log_that_was_written(logs, views, kind):
     ts = views[kind]["ts"]["indexed"]
     assert messages(ts) == messages(views[kind]["ts"]["stream"])
     assert ts["compressions"] == ["lz4"]
-    assert ts["header"]["library"] == ("hvsc (recovered)" if kind == "recovered" else "hvsc")
+    recovered = kind in ("recovered", "rewritten")
+    assert ts["header"]["library"] == ("hvsc (recovered)" if recovered else "hvsc")
+    if kind == "rewritten":  # the run's log again, every channel once
+        run = views["run"]["ts"]["indexed"]
+        assert ts["channels"] == run["channels"] and messages(ts) == messages(run)
     schema_name = {s["id"]: (s["name"], s["encoding"]) for s in ts["schemas"]}
     topics = {c["topic"]: schema_name[c["schema_id"]] for c in ts["channels"]}
     assert set(topics) >= set(CHANNELS) | set(SCENE_CHANNELS)
