@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import errno
 import heapq
+import io
 import json
 import os
 import struct
@@ -21,7 +22,8 @@ from typing import IO, Any
 
 import numpy as np
 import orjson
-from mcap.exceptions import McapError
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from numpy.typing import NDArray
@@ -489,10 +491,64 @@ class LogFormatError(ValueError):
     """The file is not a run log this tool can read."""
 
 
+class DamagedChunk(McapError):
+    """A chunk whose compressed bytes do not decompress."""
+
+
+class RecordOverrun(McapError):
+    """A record whose fields run past its declared length."""
+
+
+class UnknownChannel(McapError):
+    """A message before any Channel record of its channel (the specification
+    puts one first; the TypeScript reader stops there too)."""
+
+    def __init__(self, channel_id: int) -> None:
+        super().__init__(f"a message on channel {channel_id} before its Channel record")
+
+
+class _OneRecord(ReadDataStream):
+    """One record's bytes: reading past them is an overrun, not a short read."""
+
+    def read(self, length: int) -> bytes:
+        data = self._stream.read(length)
+        self._count += len(data)
+        if len(data) < length:
+            raise RecordOverrun("a record's fields run past its declared length")
+        return data
+
+
+class LengthKeptStreamReader(StreamReader):
+    """The mcap library's stream reader, each record parsed from its declared
+    length alone. The library parses a record by its fields: it reads past a
+    declared length that is too short (a damaged length byte) and takes a
+    short read for one that runs past the end of the file, where the
+    TypeScript reader (Foxglove's) keeps to the length and waits for bytes
+    that never come: the two read different files, neither with an error.
+    Here the first is a RecordOverrun and the second the end of the file."""
+
+    def _read_record(self, opcode: int, length: int) -> Any:
+        outer = self._stream
+        body = outer.read(length)
+        if len(body) < length:
+            raise EndOfFile()
+        self._stream = _OneRecord(io.BytesIO(body))
+        try:
+            return super()._read_record(opcode, length)
+        finally:
+            self._stream = outer
+
+
 def _records(fh: IO[bytes]) -> Iterator[Any]:
     # The stream reader yields a chunk's records only once the whole chunk has
-    # been read (and its CRC checked), so a cut-off chunk yields nothing.
-    yield from StreamReader(fh, skip_magic=False, validate_crcs=True).records
+    # been read (and its CRC checked), so a cut-off chunk yields nothing. A
+    # damaged LZ4 frame makes lz4.frame raise a bare RuntimeError, no
+    # McapError: named here, so that the log is read up to that chunk as up
+    # to any other damage instead of the command failing on it.
+    try:
+        yield from LengthKeptStreamReader(fh, skip_magic=False, validate_crcs=True).records
+    except RuntimeError as exc:
+        raise DamagedChunk(f"a chunk does not decompress: {exc}") from exc
 
 
 def read_run(path: str | Path) -> RunLog:
@@ -526,7 +582,7 @@ def read_run(path: str | Path) -> RunLog:
                 elif isinstance(rec, Message):
                     topic = topics.get(rec.channel_id)
                     if topic is None:
-                        continue
+                        raise UnknownChannel(rec.channel_id)
                     (scene[topic] if topic in scene else rows[topic]).append(orjson.loads(rec.data))
                     count += 1
                 elif isinstance(rec, Metadata):
@@ -580,16 +636,23 @@ def recover_run(path: str | Path) -> tuple[int, bool]:
         with src, tmp.open("wb") as dst:
             w = ChunkedMcapWriter(dst)  # as a run writes it: no offsets to empty groups
             w.start(profile="", library="hvsc (recovered)")
+            # The log's ids -> the new file's: the summary of a complete log
+            # repeats every schema and channel, each registered once.
+            schema_ids: dict[int, int] = {}
+            channel_ids: dict[int, int] = {}
             try:
                 for rec in _records(src):
-                    if isinstance(rec, Schema):
-                        w.register_schema(rec.name, rec.encoding, rec.data)
-                    elif isinstance(rec, Channel):
-                        w.register_channel(rec.topic, rec.message_encoding, rec.schema_id,
-                                           dict(rec.metadata))  # fmt: skip
+                    if isinstance(rec, Schema) and rec.id not in schema_ids:
+                        schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                    elif isinstance(rec, Channel) and rec.id not in channel_ids:
+                        channel_ids[rec.id] = w.register_channel(
+                            rec.topic, rec.message_encoding, schema_ids.get(rec.schema_id, 0),
+                            dict(rec.metadata))  # fmt: skip
                     elif isinstance(rec, Message):
-                        w.add_message(rec.channel_id, rec.log_time, rec.data, rec.publish_time,
-                                      rec.sequence)  # fmt: skip
+                        if rec.channel_id not in channel_ids:
+                            raise UnknownChannel(rec.channel_id)
+                        w.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data,
+                                      rec.publish_time, rec.sequence)  # fmt: skip
                         kept += 1
                     elif isinstance(rec, Metadata):
                         w.add_metadata(rec.name, dict(rec.metadata))
@@ -600,4 +663,7 @@ def recover_run(path: str | Path) -> tuple[int, bool]:
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise OSError(exc.errno, exc.strerror, str(p)) from None
+    except BaseException:  # whatever stopped it, no half-written file stays behind
+        tmp.unlink(missing_ok=True)
+        raise
     return kept, cut

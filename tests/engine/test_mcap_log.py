@@ -5,17 +5,23 @@ from __future__ import annotations
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
+import lz4.frame
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from controller.base import DIAG, REFERENCE
 from engine.closed_loop import run_closed_loop
 from engine.log_process import BackgroundRunLog
-from engine.mcap_log import CHANNELS, RunLogWriter, read_run
+from engine.mcap_log import CHANNELS, LogFormatError, RunLogWriter, read_run, recover_run
 from plant.state import STATE
 
 from ..mcap_doctor import doctor_errors
@@ -89,8 +95,6 @@ def test_truncated_log_reads_up_to_its_last_complete_chunk(logged_run, tmp_path)
 
 
 def test_not_a_log_is_rejected(tmp_path):
-    from engine.mcap_log import LogFormatError
-
     p = tmp_path / "x.mcap"
     p.write_bytes(b"hello")
     with pytest.raises(LogFormatError):
@@ -212,3 +216,131 @@ def test_set_epoch_moves_t0_of_every_message_and_the_clock_record(tmp_path):
         times = [m.log_time for _, _, m in make_reader(fh).iter_messages()]
     assert times == [1_700_000_000_623_456_789, 1_700_000_001_373_456_789]
     assert read_run(path).metadata["clock"]["start_epoch_ns"] == "1700000000123456789"
+
+
+def chunk_spans(data: bytes) -> list[tuple[int, int, int]]:
+    """(start, end, messages) of each Chunk record's compressed bytes in a log,
+    walking its records by the specification's framing (opcode, u64 length),
+    not by a reader's: the messages counted in the chunk's LZ4 frame."""
+    spans, pos = [], 8
+    while pos + 9 <= len(data) - 8:
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if opcode == 0x06:  # Chunk: 3 u64 and a u32 (times, size, crc), then the compression
+            name_length = struct.unpack_from("<I", data, pos + 9 + 28)[0]
+            start = pos + 9 + 32 + name_length + 8
+            inner, at, n = lz4.frame.decompress(data[start : pos + 9 + length]), 0, 0
+            while at < len(inner):
+                op, size = struct.unpack_from("<BQ", inner, at)
+                n += op == 0x05  # Message
+                at += 9 + size
+            spans.append((start, pos + 9 + length, n))
+        pos += 9 + length
+    return spans
+
+
+@settings(max_examples=20, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_a_damaged_chunk_is_read_and_recovered_up_to_as_a_cut_one(logged_run, tmp_path, data):
+    """A byte of a chunk's compressed bytes flipped: the LZ4 frame then fails
+    to decompress (lz4.frame raises a bare RuntimeError) or gives other bytes
+    (the chunk's CRC fails). Either way the log reads as cut before that chunk,
+    `--recover` keeps exactly the messages of the chunks before it, and no
+    temporary file stays (the RuntimeError failed both, and left one). The
+    first chunk holds the channels: without it the file is no run log."""
+    original = logged_run[0].read_bytes()
+    spans = chunk_spans(original)
+    k = data.draw(st.integers(0, len(spans) - 1), label="chunk")
+    start, end, _ = spans[k]
+    at = data.draw(st.integers(start, end - 1), label="byte")
+    damaged = bytearray(original)
+    damaged[at] ^= data.draw(st.integers(1, 255), label="xor")
+    folder = Path(tempfile.mkdtemp(dir=tmp_path))
+    path = folder / "damaged.mcap"
+    path.write_bytes(bytes(damaged))
+    if k == 0:
+        with pytest.raises(LogFormatError, match="no channels"):
+            read_run(path)
+        return
+    before = sum(n for _, _, n in spans[:k])
+    log = read_run(path)
+    assert log.truncated and log.notes and log.message_count == before
+    assert recover_run(path) == (before, True)
+    assert [p.name for p in folder.iterdir()] == [path.name]
+    assert read_run(path).message_count == before and not read_run(path).truncated
+
+
+@settings(max_examples=10)
+@given(short_by=st.integers(1, 8), before=st.integers(1, 300))
+def test_a_record_shorter_than_its_fields_ends_the_reading_there(tmp_path_factory, short_by,
+                                                                 before):  # fmt: skip
+    """A Metadata record between chunks with its declared length made short
+    of its fields (a damaged length byte): the log reads as cut there, as
+    Foxglove's TypeScript reader reads it (it keeps to the length, finds no
+    record where the next should begin and reads nothing more), and is
+    recovered up to there; the mcap library alone parses past the length and
+    reads the whole file, which the two readers would then show differently."""
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    path = tmp_path_factory.mktemp("short") / "log.mcap"
+    with RunLogWriter(path, chunk_size=1024) as w:
+        w.add_channel("/x", {"type": "object"})
+        w.write_messages([("/x", i * 1e-3, {"t": i * 1e-3}) for i in range(before)])
+        w.add_metadata("between", {"note": "chunks on both sides"})
+        w.write_messages([("/x", i * 1e-3, {"t": i * 1e-3}) for i in range(before, 400)])
+    data = bytearray(path.read_bytes())
+    at = data.index(b"between") - 4 - 9  # the record: opcode, u64 length, then its name
+    assert data[at] == 0x0C
+    kept = sum(n for start, _, n in chunk_spans(bytes(data)) if start < at)
+    length = struct.unpack_from("<Q", data, at + 1)[0]
+    struct.pack_into("<Q", data, at + 1, length - short_by)
+    path.write_bytes(bytes(data))
+    with path.open("rb") as fh:
+        whole = [r for r in StreamReader(fh).records if isinstance(r, Message)]
+    assert len(whole) == 400  # the library's own reader does not notice
+    assert 0 < kept <= before
+    log = read_run(path)
+    assert log.truncated and log.message_count == kept
+    assert "RecordOverrun" in log.notes[0]
+    assert recover_run(path) == (kept, True)
+
+
+def test_recover_of_a_complete_log_keeps_each_schema_and_channel_once(logged_run, tmp_path):
+    """The summary of a complete log repeats its schemas and channels: read
+    again, they were registered a second time (13 channels became 26)."""
+    from mcap.reader import make_reader
+
+    path = tmp_path / "whole.mcap"
+    path.write_bytes(logged_run[0].read_bytes())
+    with logged_run[0].open("rb") as fh:
+        before = make_reader(fh).get_summary()
+    assert recover_run(path) == (read_run(logged_run[0]).message_count, False)
+    with path.open("rb") as fh:
+        after = make_reader(fh).get_summary()
+    assert before is not None and after is not None
+    assert after.channels == before.channels and after.schemas == before.schemas
+    assert after.statistics.channel_message_counts == before.statistics.channel_message_counts  # type: ignore[union-attr]
+    assert doctor_errors(path) == []
+
+
+@settings(max_examples=5, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(opcode=st.integers(0x10, 0xFF))
+def test_messages_before_their_channel_end_the_reading(logged_run, tmp_path, opcode):
+    """The chunk that holds the channel records made a record of an unknown
+    kind (its opcode damaged), which readers skip: every later message then
+    comes before its channel's record (the summary repeats the channels at
+    the end). The specification forbids that and the TypeScript reader stops
+    there; read_run dropped those messages without a word (a log of
+    channels without messages), and --recover wrote them on channels it did
+    not have. Now both stop there: no channel came first, so no run log."""
+    data = bytearray(logged_run[0].read_bytes())
+    first = chunk_spans(bytes(data))[0][0]
+    at = first - (9 + 32 + 3 + 8)  # its opcode: length, times, sizes, crc, "lz4", data size
+    assert data[at] == 0x06 and data[at + 9 + 32 : at + 9 + 35] == b"lz4"
+    data[at] = opcode
+    folder = Path(tempfile.mkdtemp(dir=tmp_path))
+    path = folder / "log.mcap"
+    path.write_bytes(bytes(data))
+    with pytest.raises(LogFormatError, match="no channels"):
+        read_run(path)
+    assert recover_run(path) == (0, True)
