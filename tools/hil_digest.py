@@ -25,6 +25,11 @@ legs hold, not the three-leg solution) changed three cases on purpose
 and log; the other six cases were still equal), and again for the
 re-derived VSC defaults of issue 21 (every case's rows, frames and log)
 together with the master's fault-reset record in hil.json (every summary).
+It was written again when the log digest came to hash each message's time
+by value (``repr(float(t))``; before, ``repr(t)``, which spells a numpy
+scalar ``np.float64(0.6)`` and a float ``0.6``), on 6479bfc's code: only
+the log digests changed, rows, frames and summary of all nine cases stayed
+(the lockstep's times became Python floats, the same numbers, in issue 26).
 """
 
 from __future__ import annotations
@@ -79,7 +84,9 @@ class _DigestLog:
     def write_messages(self, msgs: list[tuple[str, float, Any]]) -> None:
         for topic, t, msg in msgs:
             # The bytes engine.mcap_log writes for the message (key order counts).
-            self.log.update(f"{topic} {t!r} ".encode())
+            # The time by value (as the MCAP's log time is): a numpy scalar and
+            # a float of one number are one time (repr tells them apart).
+            self.log.update(f"{topic} {float(t)!r} ".encode())
             self.log.update(orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY))
 
 
