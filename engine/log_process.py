@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from engine.log_encoding import load_kernel
-from engine.mcap_log import LogBlock, RunLogWriter
+from engine.mcap_log import DeferredMessages, LogBlock, LogMessage, RunLogWriter, message_list
 from engine.scene import SceneSpec
 
 
@@ -66,7 +66,7 @@ def _serve(
             elif kind == "scene":
                 writer.add_scene(item[1])
             elif kind == "msgs":
-                for topic, t, msg in item[1]:
+                for topic, t, msg in message_list(item[1]):
                     writer.write(topic, t, msg)
             elif kind == "close":
                 break
@@ -152,11 +152,13 @@ class BackgroundRunLog:
         self._send(("scene", spec))
 
     def write_block(
-        self, block: LogBlock, extra: list[tuple[str, float, dict[str, Any]]] | None = None
+        self, block: LogBlock, extra: list[LogMessage] | DeferredMessages | None = None
     ) -> None:
+        """The block and its ``extra`` messages (DeferredMessages are built in
+        the writer process: engine.mcap_log.message_list)."""
         self._send(("block", block, extra))
 
-    def write_messages(self, msgs: list[tuple[str, float, dict[str, Any]]]) -> None:
+    def write_messages(self, msgs: list[LogMessage] | DeferredMessages) -> None:
         self._send(("msgs", msgs))
 
     def close(self) -> None:

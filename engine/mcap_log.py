@@ -17,7 +17,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 import numpy as np
 import orjson
@@ -195,6 +195,27 @@ class _WholeWrites:
         self._raw.close()
 
 
+LogMessage = tuple[str, float, dict[str, Any]]
+"""(topic, simulation time s, message) of a message outside the rows."""
+
+
+class DeferredMessages(Protocol):
+    """Messages a log builds where it writes them (for example a HIL run's
+    frames, hil.framelog.FrameBatch: the run hands over compact records, and
+    the writer process of engine.log_process builds the messages)."""
+
+    def messages(self) -> list[LogMessage]: ...
+
+
+def message_list(msgs: list[LogMessage] | DeferredMessages | None) -> list[LogMessage]:
+    """The messages of a log's ``extra`` or ``write_messages`` argument:
+    a list as it is, a :class:`DeferredMessages` built now."""
+    if msgs is None:
+        return []
+    build = getattr(msgs, "messages", None)
+    return build() if build is not None else msgs  # type: ignore[return-value]
+
+
 class RunLogWriter:
     """Writes one run's channels, metadata and (optionally) extra channels."""
 
@@ -272,8 +293,8 @@ class RunLogWriter:
             self.add_channel(topic, schema, schema["title"])
         self._scene = Scene(spec)
 
-    def write_messages(self, msgs: list[tuple[str, float, dict[str, Any]]]) -> None:
-        for topic, t, msg in msgs:
+    def write_messages(self, msgs: list[LogMessage] | DeferredMessages) -> None:
+        for topic, t, msg in message_list(msgs):
             self.write(topic, t, msg)
         self._fh.flush()
 
@@ -300,11 +321,12 @@ class RunLogWriter:
         self._writer.add_message(cid, log_time=ns, publish_time=ns, data=data, sequence=seq)
 
     def write_block(
-        self, b: LogBlock, extra: list[tuple[str, float, dict[str, Any]]] | None = None
+        self, b: LogBlock, extra: list[LogMessage] | DeferredMessages | None = None
     ) -> None:
-        """Write a block of rows; ``extra`` messages (sorted by time) are
-        interleaved so that the file stays in time order: each goes before
-        the first row later than it.
+        """Write a block of rows; ``extra`` messages (sorted by time; or
+        :class:`DeferredMessages` that build them) are interleaved so that
+        the file stays in time order: each goes before the first row later
+        than it.
 
         The rows go through :func:`channels_of_rows` (the one mapping of rows
         onto channels) and are encoded a block at a time in compiled code
@@ -312,7 +334,7 @@ class RunLogWriter:
         fields would spell it.
         """
         channels = channels_of_rows(b)
-        extra = extra or []
+        extra = message_list(extra)
         if self._scene is not None:
             scene = self._scene.messages_of_block(self.epoch_ns, b)
             extra = list(heapq.merge(extra, scene, key=lambda m: m[1]))

@@ -100,7 +100,12 @@ class FrameRecord:
     @property
     def on_wire(self) -> bool:
         """Whether the frame was transmitted (a record of a lost frame is not)."""
-        return not self.fate.startswith(("dropped", "silent", "bus_off", "babble", "overrun"))
+        return fate_on_wire(self.fate)
+
+
+def fate_on_wire(fate: str) -> bool:
+    """Whether a frame of this fate was transmitted (FrameRecord.on_wire)."""
+    return not fate.startswith(("dropped", "silent", "bus_off", "babble", "overrun"))
 
 
 def node_of(cob_id: int, from_controller: bool) -> int:

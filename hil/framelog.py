@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import operator
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
-from hil.busmodel import FrameRecord
+from hil.busmodel import FrameRecord, fate_on_wire
 
 FRAMES_TOPIC = "/can/frames"
 CAN_ERR_FLAG = 0x20000000  # linux/can.h: an error frame's identifier flag
@@ -74,28 +74,43 @@ def function_of(cob_id: int) -> str:
     return "heartbeat" if code == 14 else "other"
 
 
+FRAME_FIELDS = operator.attrgetter(
+    "t_start", "t_end", "cob_id", "data", "dlc", "node", "fate", "extended", "remote", "fd",
+    "error",
+)  # fmt: skip
+"""A FrameRecord as the tuple a :class:`FrameBatch` carries (one C call a record)."""
+_T_START, _T_END_AT, _ID, _DATA, _DLC, _NODE, _FATE, _EXT, _RTR, _FD, _ERR = range(11)
+
+
 def bus_message(recs: list[FrameRecord], t0: float, t1: float) -> dict[str, Any]:
     """The bus in [t0, t1): its load (bus time of the frames on the wire
     over the interval) and the frames by CANopen function and by fate."""
+    return bus_message_of_rows(list(map(FRAME_FIELDS, recs)), t0, t1)
+
+
+def bus_message_of_rows(rows: list[tuple[Any, ...]], t0: float, t1: float) -> dict[str, Any]:
+    """:func:`bus_message` of records as :data:`FRAME_FIELDS` tuples."""
     span = max(t1 - t0, 1e-12)
     on_wire = _ON_WIRE
     busy = 0.0
-    for r in recs:
-        wire = on_wire.get(r.fate)
+    for r in rows:
+        fate = r[_FATE]
+        wire = on_wire.get(fate)
         if wire is None:
-            wire = on_wire[r.fate] = r.on_wire
+            wire = on_wire[fate] = fate_on_wire(fate)
         if wire:
-            busy += r.t_end - r.t_start
+            busy += r[_T_END_AT] - r[_T_START]
     msg: dict[str, Any] = {"t": t1, "interval_s": span, "load_pct": 100.0 * busy / span,
-                           "frames": len(recs)}  # fmt: skip
+                           "frames": len(rows)}  # fmt: skip
     msg.update({f"{k}_frames": 0 for k in FUNCTIONS})
     msg.update({f"{k}_fate": 0 for k in FATES})
-    for r in recs:
-        key = "other_frames" if r.extended else _FUNCTION_KEY.get(r.cob_id)
+    for r in rows:
+        cob_id = r[_ID]
+        key = "other_frames" if r[_EXT] else _FUNCTION_KEY.get(cob_id)
         if key is None:
-            key = _FUNCTION_KEY[r.cob_id] = f"{function_of(r.cob_id)}_frames"
+            key = _FUNCTION_KEY[cob_id] = f"{function_of(cob_id)}_frames"
         msg[key] += 1
-        msg[_FATE_KEY.get(r.fate, "other_fate")] += 1
+        msg[_FATE_KEY.get(r[_FATE], "other_fate")] += 1
     return msg
 
 
@@ -106,9 +121,43 @@ _ON_WIRE: dict[str, bool] = {}
 """Fate -> FrameRecord.on_wire (filled as fates come)."""
 
 
+class FrameBatch(NamedTuple):
+    """A block's frames for the log, as the run hands them to it: records as
+    :data:`FRAME_FIELDS` tuples, the block's interval and the block's other
+    messages. The log builds the messages (:meth:`messages`) where it writes
+    them: in the writer process of engine.log_process, so that the run's
+    process only takes the tuples and pickles them (measured, 27 000
+    records: 20 ms against 60 ms for the messages as dictionaries, and the
+    sort and the bus message move too)."""
+
+    rows: list[tuple[Any, ...]]
+    span: tuple[float, float] | None
+    """[t0, t1) of the block's rows (its /can/bus message); None: no rows."""
+    extra: list[tuple[str, float, dict[str, Any]]]
+    in_time_order: bool = True
+    """Sort the frames and messages by time (a block's); False: the records'
+    order (the frames left at the end of a run, FrameLog.flush_frames)."""
+
+    def messages(self) -> list[tuple[str, float, dict[str, Any]]]:
+        """The frames (/can/frames) in time order with the extra messages and
+        the bus over the block (/can/bus), all in time order (stable)."""
+        if not self.in_time_order:
+            return [(FRAMES_TOPIC, r[_T_END_AT], frame_message_of_row(r)) for r in self.rows]
+        rows = sorted(self.rows, key=_ROW_T_END)
+        msgs = [(FRAMES_TOPIC, r[_T_END_AT], frame_message_of_row(r)) for r in rows]
+        msgs += self.extra
+        if self.span is not None:
+            t0, t1 = self.span
+            inside = [r for r in rows if t0 <= r[_T_END_AT] < t1]
+            msgs.append((BUS_TOPIC, t1, bus_message_of_rows(inside, t0, t1)))
+        msgs.sort(key=_TIME)  # stable: the file stays in time order
+        return msgs
+
+
 class FrameLog:
     """Wraps a run log: after each block, the frames recorded since go to
-    /can/frames, and the bus over the block to /can/bus."""
+    /can/frames, and the bus over the block to /can/bus (as a
+    :class:`FrameBatch`, which every run log expands: engine.mcap_log.message_list)."""
 
     def __init__(self, log: Any, records: list[FrameRecord]) -> None:
         self.log = log
@@ -123,40 +172,43 @@ class FrameLog:
     def write_block(self, block: Any, extra: list[tuple[str, float, Any]] | None = None) -> None:
         """The block's rows with the frames recorded since (and ``extra``
         messages), in time order."""
-        recs = sorted(self.records[self.sent :], key=_T_END)
-        self.sent += len(recs)
-        msgs = [(FRAMES_TOPIC, r.t_end, frame_message(r)) for r in recs] + list(extra or [])
+        rows = list(map(FRAME_FIELDS, self.records[self.sent :]))
+        self.sent += len(rows)
+        span = None
         if len(block.t):
             period = float(block.t[1] - block.t[0]) if len(block.t) > 1 else 0.0
-            t0, t1 = float(block.t[0]), float(block.t[-1]) + period
-            inside = [r for r in recs if t0 <= r.t_end < t1]
-            msgs.append((BUS_TOPIC, t1, bus_message(inside, t0, t1)))
-        msgs.sort(key=_TIME)  # stable: the file stays in time order
-        self.log.write_block(block, msgs)
+            span = float(block.t[0]), float(block.t[-1]) + period
+        self.log.write_block(block, FrameBatch(rows, span, list(extra or [])))
 
     def flush_frames(self) -> None:
-        recs = self.records[self.sent :]
-        self.sent += len(recs)
-        if recs:
-            self.log.write_messages([(FRAMES_TOPIC, r.t_end, frame_message(r)) for r in recs])
+        rows = list(map(FRAME_FIELDS, self.records[self.sent :]))
+        self.sent += len(rows)
+        if rows:
+            self.log.write_messages(FrameBatch(rows, None, [], in_time_order=False))
 
 
-_T_END = operator.attrgetter("t_end")
+_ROW_T_END = operator.itemgetter(_T_END_AT)
 _TIME = operator.itemgetter(1)
 
 
 def frame_message(r: FrameRecord) -> dict[str, Any]:
+    return frame_message_of_row(FRAME_FIELDS(r))
+
+
+def frame_message_of_row(r: tuple[Any, ...]) -> dict[str, Any]:
+    """:func:`frame_message` of a record as a :data:`FRAME_FIELDS` tuple."""
+    data, dlc = r[_DATA], r[_DLC]
     return {
-        "t": r.t_end,
-        "id": r.cob_id,
-        "data": r.data.hex(),
-        "dlc": len(r.data) if r.dlc < 0 else r.dlc,  # FrameRecord.length_code
-        "node": r.node,
-        "fate": r.fate,
-        "extended": r.extended,
-        "remote": r.remote,
-        "fd": r.fd,
-        "error": r.error,
+        "t": r[_T_END_AT],
+        "id": r[_ID],
+        "data": data.hex(),
+        "dlc": len(data) if dlc < 0 else dlc,  # FrameRecord.length_code
+        "node": r[_NODE],
+        "fate": r[_FATE],
+        "extended": r[_EXT],
+        "remote": r[_RTR],
+        "fd": r[_FD],
+        "error": r[_ERR],
     }
 
 

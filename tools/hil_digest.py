@@ -74,15 +74,17 @@ class _DigestLog:
     def add_channel(self, topic: str, schema: dict[str, Any]) -> None:
         self.log.update(json.dumps([topic, schema], sort_keys=True).encode())
 
-    def write_block(self, block: Any, extra: list[tuple[str, float, Any]] | None = None) -> None:
+    def write_block(self, block: Any, extra: Any = None) -> None:
         for f in dataclasses.fields(block):
             if f.name != "cycle_time_us":
                 self.rows.update(f.name.encode())
                 self.rows.update(getattr(block, f.name).tobytes())
-        self.write_messages(extra or [])
+        self.write_messages(extra)
 
-    def write_messages(self, msgs: list[tuple[str, float, Any]]) -> None:
-        for topic, t, msg in msgs:
+    def write_messages(self, msgs: Any) -> None:
+        from engine.mcap_log import message_list  # (a HIL run's frames come as a FrameBatch)
+
+        for topic, t, msg in message_list(msgs):
             # The bytes engine.mcap_log writes for the message (key order counts).
             # The time by value (as the MCAP's log time is): a numpy scalar and
             # a float of one number are one time (repr tells them apart).
