@@ -208,7 +208,8 @@ class ReadingJudge:
         last STEP_RECENT_S, when it alone did (dropped here as a sensor
         fault; the caller takes its health), else UNKNOWN_LEG (a safe hold
         is the caller's). None otherwise."""
-        if not all_fresh or not (health > 0).all():
+        # (Python's comparisons, not numpy's on four numbers: 1 us, not 5)
+        if not all_fresh or not all(map((0.0).__lt__, health.tolist())):
             self.parity_bad = 0
             return None
         self.residual_m = self.parity_check.residual(positions_m)

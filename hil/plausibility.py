@@ -24,6 +24,7 @@ import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from itertools import islice
 
 import numpy as np
 
@@ -256,6 +257,11 @@ class SpoolFollowWindow:
     """Readings in a row taken from the drive while ACTIVE and followed."""
     failed: int = 0
     """Readings in a row beyond the tolerance."""
+    _window_of: tuple[SpoolFollowCheck, float] | None = field(
+        default=None, repr=False, compare=False
+    )
+    _window: int = field(default=0, repr=False, compare=False)
+    """SpoolFollowCheck.window_cycles of the (check, period) last judged with."""
 
     def push(self, setpoint: float) -> None:
         self.setpoints.append(max(-1.0, min(1.0, setpoint)))
@@ -268,11 +274,13 @@ class SpoolFollowWindow:
     def step(self, check: SpoolFollowCheck, spool: float, period_s: float) -> bool:
         """Fold in one accepted reading; True once SpoolFollowCheck.fails in
         a row lay beyond the tolerance."""
-        n = check.window_cycles(period_s)
+        if self._window_of != (check, period_s):  # (every cycle, four drives)
+            self._window_of, self._window = (check, period_s), check.window_cycles(period_s)
+        n = self._window
         self.judged += 1
         if self.judged <= n or len(self.setpoints) < n:
             return False  # (a window beyond SPOOL_HISTORY never fills)
-        recent = [self.setpoints[-1 - j] for j in range(n)]
+        recent = list(islice(reversed(self.setpoints), n))  # the last n, the last first
         bad = check.excess(spool, recent) > check.tolerance
         self.failed = self.failed + 1 if bad else 0
         return self.failed >= check.fails
@@ -360,13 +368,15 @@ class ParityCheck:
 
     def residual(self, positions_m: F64) -> float:
         """Least-squares residual of the four lengths; the pose found seeds the next call."""
-        self._ln[:] = self.home + positions_m
+        # Every cycle: no temporaries, and the finiteness of three numbers
+        # in Python (numpy's all/isfinite on them cost 7 us of 16).
+        np.add(self.home, positions_m, out=self._ln)
         q = self._q.copy()
         _, res, _ = fk_into(self.base, self.plat, self._ln, self._w, q, 1e-12, 8, self._scratch)
-        if not math.isfinite(res) or not np.all(np.isfinite(q)):
+        if not math.isfinite(res) or not all(map(math.isfinite, q.tolist())):
             self._q[:] = 0.0
             return math.inf
-        self._q[:] = q
+        self._q = q
         return float(res)
 
     def detectable_offset_m(self, leg: int, q: F64 | None = None) -> float:
