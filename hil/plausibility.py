@@ -20,6 +20,7 @@ over 50 ms windows), whatever the status word says.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from collections.abc import Sequence
@@ -194,6 +195,23 @@ def valve_step_response(frequency_hz: float, damping: float, t_s: F64) -> F64:
     return 1 - (p2 * np.exp(-p1 * t) - p1 * np.exp(-p2 * t)) / (p2 - p1)
 
 
+@functools.lru_cache(maxsize=64)
+def spool_settling(frequency_hz: float, damping: float) -> tuple[float, float]:
+    """(SpoolFollowCheck.settle_s, .excursion) of a spool of this natural
+    frequency and damping, from its step response on 400 001 points (30-50
+    ms of numpy: kept per valve, every HIL run builds the check anew)."""
+    f, z = frequency_hz, damping
+    w = 2 * math.pi * f
+    slowest = z * w if z < 1 else w * (z - math.sqrt(z * z - 1))
+    t = np.linspace(0.0, 40.0 / slowest, 400_001)
+    moves = np.abs(np.diff(valve_step_response(f, z, t)))
+    # The variation still to come after each instant (the impulse
+    # response's L1 norm from there on) bounds what earlier inputs add.
+    to_come = np.cumsum(moves[::-1])[::-1]
+    settled = int(np.argmax(to_come <= SPOOL_FOLLOW_SETTLED))
+    return float(t[settled]), max(float(moves.sum()) - 1, 0.0) / 2
+
+
 @dataclass(frozen=True)
 class SpoolFollowCheck:
     """Whether an ACTIVE drive's spool reading follows its setpoints.
@@ -220,18 +238,10 @@ class SpoolFollowCheck:
 
     @classmethod
     def for_valve(cls, cyl: CylinderParams, sensors: SensorParams) -> SpoolFollowCheck:
-        f, z = cyl.spool_frequency_hz, cyl.spool_damping
-        w = 2 * math.pi * f
-        slowest = z * w if z < 1 else w * (z - math.sqrt(z * z - 1))
-        t = np.linspace(0.0, 40.0 / slowest, 400_001)
-        moves = np.abs(np.diff(valve_step_response(f, z, t)))
-        # The variation still to come after each instant (the impulse
-        # response's L1 norm from there on) bounds what earlier inputs add.
-        to_come = np.cumsum(moves[::-1])[::-1]
-        settled = int(np.argmax(to_come <= SPOOL_FOLLOW_SETTLED))
+        settle_s, excursion = spool_settling(cyl.spool_frequency_hz, cyl.spool_damping)
         return cls(
-            settle_s=float(t[settled]),
-            excursion=max(float(moves.sum()) - 1, 0.0) / 2,
+            settle_s=settle_s,
+            excursion=excursion,
             tolerance=SPOOL_FOLLOW_TOLERANCE + 6 * sensors.spool_noise,
             supply_pa=cyl.supply_pressure_pa,
         )
