@@ -399,7 +399,7 @@ class DriveEmulator:
             self._count_malformed()
             return
         if self.node.nmt._state == p.NMT_OPERATIONAL:
-            self._take_setpoint(*p.unpack_rpdo1(bytes(data)))
+            self._take_setpoint(*p.unpack_rpdo1(data))  # (struct reads the bytearray as it is)
 
     def on_setpoints_fd(self, can_id: int, data: bytearray, timestamp: float) -> None:
         """This drive's slot of the master's FD setpoint frame, after its E2E check."""

@@ -190,12 +190,19 @@ def decode_spool(counts: int) -> float:
 
 
 def pack_rpdo1(control_word: int, spool: float) -> bytes:
-    return RPDO1.pack(control_word & 0xFFFF, encode_spool(spool))
+    sp = round(spool * SPOOL_FULL_SCALE)  # encode_spool, inline (four setpoints a cycle)
+    sp = 32767 if sp > 32767 else -32768 if sp < -32768 else sp
+    return RPDO1.pack(control_word & 0xFFFF, sp)
+
+
+_INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 
 
 def pack_tpdo1(status_word: int, position_m: float, spool: float) -> bytes:
-    pos = clamp_int(position_m / POSITION_UNIT_M, -(2**31), 2**31 - 1)
-    sp = round(spool * SPOOL_FULL_SCALE)  # encode_spool, inline (four drives a SYNC)
+    # clamp_int and encode_spool, inline (four drives a SYNC)
+    pos = round(position_m / POSITION_UNIT_M)
+    pos = _INT32_MAX if pos > _INT32_MAX else _INT32_MIN if pos < _INT32_MIN else pos
+    sp = round(spool * SPOOL_FULL_SCALE)
     sp = 32767 if sp > 32767 else -32768 if sp < -32768 else sp
     return TPDO1.pack(status_word & 0xFFFF, pos, sp)
 
@@ -221,19 +228,25 @@ class Tpdo2(NamedTuple):
     p_b_pa: float
 
 
+# The master unpacks eight TPDOs a cycle, the drives four RPDOs: the tuples
+# are built by tuple.__new__ (a NamedTuple's own __new__ is Python code) and
+# decode_spool is inline.
+_new_tuple = tuple.__new__
+
+
 def unpack_tpdo1(data: bytes) -> Tpdo1:
     sw, pos, sp = TPDO1.unpack(data)
-    return Tpdo1(sw, pos * POSITION_UNIT_M, decode_spool(sp))
+    return _new_tuple(Tpdo1, (sw, pos * POSITION_UNIT_M, sp / SPOOL_FULL_SCALE))
 
 
 def unpack_tpdo2(data: bytes) -> Tpdo2:
     pa, pb = TPDO2.unpack(data)
-    return Tpdo2(pa * PRESSURE_UNIT_PA, pb * PRESSURE_UNIT_PA)
+    return _new_tuple(Tpdo2, (pa * PRESSURE_UNIT_PA, pb * PRESSURE_UNIT_PA))
 
 
-def unpack_rpdo1(data: bytes) -> tuple[int, float]:
+def unpack_rpdo1(data: bytes | bytearray) -> tuple[int, float]:
     cw, sp = RPDO1.unpack(data)
-    return cw, decode_spool(sp)
+    return cw, sp / SPOOL_FULL_SCALE
 
 
 def quantise_measurements(meas: list[float] | tuple[float, ...], n_legs: int = 4) -> list[float]:

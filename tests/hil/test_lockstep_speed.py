@@ -90,6 +90,26 @@ def test_inline_packing_is_clamp_int(sw, x, spool, pa, pb):
     assert p.pack_tpdo2(pa, pb) == struct.pack("<hh", *ref)
 
 
+@settings(max_examples=300, deadline=None)
+@given(cw=st.integers(0, 0x3FFFF), spool=FINITE)
+def test_inline_rpdo_packing_is_encode_spool(cw, spool):
+    assert p.pack_rpdo1(cw, spool) == struct.pack("<Hh", cw & 0xFFFF, p.encode_spool(spool))
+
+
+@settings(max_examples=300, deadline=None)
+@given(t1=st.binary(min_size=8, max_size=8), t2=st.binary(min_size=4, max_size=4))
+def test_inline_unpacking_is_the_named_tuples_of_the_mapping(t1, t2):
+    sw, pos, sp = struct.unpack("<Hih", t1)
+    got1 = p.unpack_tpdo1(t1)
+    assert type(got1) is p.Tpdo1 and got1 == p.Tpdo1(sw, pos * 1e-6, p.decode_spool(sp))
+    assert got1.status_word == sw and got1.spool == p.decode_spool(sp)
+    pa, pb = struct.unpack("<hh", t2)
+    got2 = p.unpack_tpdo2(t2)
+    assert type(got2) is p.Tpdo2 and got2 == p.Tpdo2(pa * 1e3, pb * 1e3)
+    cw, sp = struct.unpack("<Hh", t2)
+    assert p.unpack_rpdo1(bytearray(t2)) == (cw, p.decode_spool(sp))
+
+
 @pytest.mark.parametrize("v", [0.5, 1.5, 2.5, -0.5, -1.5, 40000.0, -40000.0, 32767.5, -32768.5])
 def test_clamp_int_rounds_half_to_even_and_clamps(v):
     assert p.clamp_int(v, -32768, 32767) == int(max(-32768, min(32767, round(v))))
