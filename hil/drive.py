@@ -310,10 +310,14 @@ class DriveEmulator:
         """The time-based watchdogs of an ACTIVE drive (every tick)."""
         if self.state != p.STATE_ACTIVE or self.node.nmt._state != p.NMT_OPERATIONAL:
             return
-        if self.timeout_s > 0 and self.now - self.last_setpoint_t > self.timeout_s + EPS_S:
+        now = self.now
+        if self.timeout_s > 0 and now - self.last_setpoint_t > self.timeout_s + EPS_S:
             self.timed_out = True
             self._hold(p.EMCY_SETPOINT_TIMEOUT, "setpoint timeout")
-        elif not self.master_alive():
+            return
+        # master_alive, inline (twice a cycle per drive)
+        t_hb, limit = self.master_heartbeat_t, self.consumer_s
+        if not (limit <= 0 or t_hb < 0 or now - t_hb <= limit + EPS_S):
             self._hold(p.EMCY_HEARTBEAT, "master heartbeat lost")
 
     def _hold(self, code: int, why: str) -> None:
@@ -383,7 +387,8 @@ class DriveEmulator:
         sw = self.state & p.SW_STATE_MASK
         if self.timed_out:
             sw |= p.SW_SETPOINT_TIMEOUT
-        if not self.master_alive():
+        t_hb, limit = self.master_heartbeat_t, self.consumer_s  # master_alive, inline
+        if not (limit <= 0 or t_hb < 0 or self.now - t_hb <= limit + EPS_S):
             sw |= p.SW_MASTER_LOST
         if self.second_producer:
             sw |= p.SW_SECOND_PRODUCER

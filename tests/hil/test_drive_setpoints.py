@@ -127,3 +127,30 @@ def test_no_fault_reset_while_the_masters_heartbeat_is_missing(bench):
     bench.rpdo(p.CW_RESET_FAULT, 0.0)
     bench.sync()
     assert drive.state == p.STATE_DISABLED
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    consumer_s=st.sampled_from([0.0, -1.0, 0.1, 0.05, 1e-9]),
+    heard=st.floats(-1.0, 0.5, allow_nan=False),
+    now=st.floats(0.0, 1.0, allow_nan=False),
+)
+def test_the_watchdog_and_status_word_judge_the_master_as_master_alive(consumer_s, heard, now):
+    """status_word's master-lost bit and _watch's hold (both with the check
+    written out, hil.drive) say what master_alive() says, at the edges too."""
+    b = _Bench()
+    try:
+        drive = b.drive
+        drive._actuate(ENABLE_ACTIVE, 0.1)
+        drive.consumer_node, drive.consumer_s = p.MASTER_NODE_ID, consumer_s
+        drive.master_heartbeat_t = -1.0 if heard < 0 else heard
+        drive.now = drive.last_setpoint_t = now  # no setpoint timeout
+        if heard >= 0 and consumer_s > 0:  # just inside and just beyond the consumer time
+            drive.now = drive.last_setpoint_t = heard + consumer_s + 1e-9 + (now - 0.5) * 1e-9
+        alive = drive.master_alive()
+        assert bool(drive.status_word() & p.SW_MASTER_LOST) == (not alive)
+        drive._watch()
+        assert (drive.state == p.STATE_ACTIVE) == alive
+        assert (drive.emcy_sent[-1:] == [(drive.now, p.EMCY_HEARTBEAT)]) == (not alive)
+    finally:
+        b.bus.shutdown()
