@@ -172,6 +172,8 @@ def restart_due(link: CanDriveLink) -> None:
             w.restart_at = -1.0
             w.last_restart_t = link.now
             link.configure_node(nid)
+        if w.fault != "confirmed" and w.reset_at == -1.0 and not w.reset_sent:
+            continue  # fault_reset would do nothing, and leave w as it is (every cycle)
         fault_reset(link, nid, w)
 
 
