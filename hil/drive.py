@@ -41,6 +41,9 @@ canopen's.
 
 from __future__ import annotations
 
+import functools
+import os
+import pickle
 from typing import Literal
 
 import canopen
@@ -71,6 +74,22 @@ SDO_BLOCK_DOWNLOAD = 0xC0
 """Client command specifier (bits 5-7 of byte 0) of an SDO block download (CiA 301)."""
 SDO_ABORT_COMMAND_SPECIFIER = 0x05040001
 """CiA 301 abort code: client/server command specifier not valid or unknown."""
+
+
+def object_dictionary(path: os.PathLike[str] | str, node_id: int) -> canopen.ObjectDictionary:
+    """The EDS's object dictionary for ``node_id``, a drive's own copy: the
+    file is parsed once per node id (7.7 ms; four drives a HIL run) and each
+    drive gets it unpickled (0.3 ms), as canopen.import_od would build it."""
+    st = os.stat(path)
+    od = pickle.loads(_pickled_od(os.fspath(path), node_id, st.st_mtime_ns, st.st_size))
+    assert isinstance(od, canopen.ObjectDictionary)
+    return od
+
+
+@functools.lru_cache(maxsize=16)
+def _pickled_od(path: str, node_id: int, mtime_ns: int, size: int) -> bytes:
+    del mtime_ns, size  # (the key: a file written anew is parsed anew)
+    return pickle.dumps(canopen.import_od(path, node_id))
 
 
 class _SimTimeNmtSlave(NmtSlave):
@@ -135,7 +154,9 @@ class DriveEmulator:
         self.fault_code = 0
         """EMCY code of the fault the drive is in (0: none)."""
         self.resets_refused = 0
-        node = canopen.LocalNode(node_id, str(DATA_DIR / (EDS_FD_NAME if fd else EDS_NAME)))
+        node = canopen.LocalNode(
+            node_id, object_dictionary(DATA_DIR / (EDS_FD_NAME if fd else EDS_NAME), node_id)
+        )
         nmt = _SimTimeNmtSlave(node_id, node)
         node._write_callbacks = [cb for cb in node._write_callbacks if cb != node.nmt.on_write]
         node.nmt = nmt

@@ -127,3 +127,55 @@ def test_a_hostile_bus_run_is_bit_identical_to_main():
     spec.loader.exec_module(tool)
     stored = json.loads((ROOT / "tests" / "hil" / "lockstep_digests.json").read_text())
     assert tool.digests("hil_hostile_bus.toml") == stored["hil_hostile_bus.toml"]
+
+
+def _structure(o: object, seen: dict[int, int] | None = None) -> str:
+    """Everything an object dictionary holds, as text (shared objects as references)."""
+    seen = {} if seen is None else seen
+    if isinstance(o, (int, float, str, bytes, bool, type(None))):
+        return f"{type(o).__name__}{o!r}"
+    if isinstance(o, (set, frozenset)):
+        return f"set{sorted(o)!r}"
+    if id(o) in seen:
+        return f"<ref {seen[id(o)]}>"
+    seen[id(o)] = len(seen)
+    if isinstance(o, dict):
+        return (
+            "{"
+            + ",".join(f"{_structure(k, seen)}:{_structure(v, seen)}" for k, v in o.items())
+            + "}"
+        )
+    if isinstance(o, (list, tuple)):
+        return f"{type(o).__name__}[" + ",".join(_structure(v, seen) for v in o) + "]"
+    fields = getattr(o, "__dict__", None)
+    return type(o).__name__ + (repr(o) if fields is None else _structure(fields, seen))
+
+
+@settings(max_examples=20, deadline=None)
+@given(node_id=st.integers(1, 127), fd=st.booleans())
+def test_a_drives_object_dictionary_is_the_eds_parsed_for_it(node_id, fd):
+    """hil.drive.object_dictionary (the file parsed once, a copy per drive)
+    gives what canopen.import_od parses, and each drive its own."""
+    import canopen
+
+    from hil.device_files import DATA_DIR, EDS_FD_NAME, EDS_NAME
+    from hil.drive import object_dictionary
+
+    path = DATA_DIR / (EDS_FD_NAME if fd else EDS_NAME)
+    first, second = object_dictionary(path, node_id), object_dictionary(path, node_id)
+    assert _structure(first) == _structure(canopen.import_od(str(path), node_id))
+    assert first is not second and first[0x1017] is not second[0x1017]
+    first[0x1017].default = 12345  # one drive's copy changed: not the next one's
+    assert object_dictionary(path, node_id)[0x1017].default != 12345
+
+
+def test_an_eds_written_anew_is_parsed_anew(tmp_path):
+    from hil.device_files import DATA_DIR, EDS_NAME
+    from hil.drive import object_dictionary
+
+    path = tmp_path / EDS_NAME
+    text = (DATA_DIR / EDS_NAME).read_text()
+    path.write_text(text)
+    before = object_dictionary(path, 1).device_information.product_name
+    path.write_text(text.replace(f"ProductName={before}", "ProductName=another drive"))
+    assert object_dictionary(path, 1).device_information.product_name == "another drive"
