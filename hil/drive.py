@@ -41,6 +41,9 @@ canopen's.
 
 from __future__ import annotations
 
+import functools
+import os
+import pickle
 from typing import Literal
 
 import canopen
@@ -71,6 +74,22 @@ SDO_BLOCK_DOWNLOAD = 0xC0
 """Client command specifier (bits 5-7 of byte 0) of an SDO block download (CiA 301)."""
 SDO_ABORT_COMMAND_SPECIFIER = 0x05040001
 """CiA 301 abort code: client/server command specifier not valid or unknown."""
+
+
+def object_dictionary(path: os.PathLike[str] | str, node_id: int) -> canopen.ObjectDictionary:
+    """The EDS's object dictionary for ``node_id``, a drive's own copy: the
+    file is parsed once per node id (7.7 ms; four drives a HIL run) and each
+    drive gets it unpickled (0.3 ms), as canopen.import_od would build it."""
+    st = os.stat(path)
+    od = pickle.loads(_pickled_od(os.fspath(path), node_id, st.st_mtime_ns, st.st_size))
+    assert isinstance(od, canopen.ObjectDictionary)
+    return od
+
+
+@functools.lru_cache(maxsize=16)
+def _pickled_od(path: str, node_id: int, mtime_ns: int, size: int) -> bytes:
+    del mtime_ns, size  # (the key: a file written anew is parsed anew)
+    return pickle.dumps(canopen.import_od(path, node_id))
 
 
 class _SimTimeNmtSlave(NmtSlave):
@@ -135,7 +154,9 @@ class DriveEmulator:
         self.fault_code = 0
         """EMCY code of the fault the drive is in (0: none)."""
         self.resets_refused = 0
-        node = canopen.LocalNode(node_id, str(DATA_DIR / (EDS_FD_NAME if fd else EDS_NAME)))
+        node = canopen.LocalNode(
+            node_id, object_dictionary(DATA_DIR / (EDS_FD_NAME if fd else EDS_NAME), node_id)
+        )
         nmt = _SimTimeNmtSlave(node_id, node)
         node._write_callbacks = [cb for cb in node._write_callbacks if cb != node.nmt.on_write]
         node.nmt = nmt
@@ -310,10 +331,14 @@ class DriveEmulator:
         """The time-based watchdogs of an ACTIVE drive (every tick)."""
         if self.state != p.STATE_ACTIVE or self.node.nmt._state != p.NMT_OPERATIONAL:
             return
-        if self.timeout_s > 0 and self.now - self.last_setpoint_t > self.timeout_s + EPS_S:
+        now = self.now
+        if self.timeout_s > 0 and now - self.last_setpoint_t > self.timeout_s + EPS_S:
             self.timed_out = True
             self._hold(p.EMCY_SETPOINT_TIMEOUT, "setpoint timeout")
-        elif not self.master_alive():
+            return
+        # master_alive, inline (twice a cycle per drive)
+        t_hb, limit = self.master_heartbeat_t, self.consumer_s
+        if not (limit <= 0 or t_hb < 0 or now - t_hb <= limit + EPS_S):
             self._hold(p.EMCY_HEARTBEAT, "master heartbeat lost")
 
     def _hold(self, code: int, why: str) -> None:
@@ -383,7 +408,8 @@ class DriveEmulator:
         sw = self.state & p.SW_STATE_MASK
         if self.timed_out:
             sw |= p.SW_SETPOINT_TIMEOUT
-        if not self.master_alive():
+        t_hb, limit = self.master_heartbeat_t, self.consumer_s  # master_alive, inline
+        if not (limit <= 0 or t_hb < 0 or self.now - t_hb <= limit + EPS_S):
             sw |= p.SW_MASTER_LOST
         if self.second_producer:
             sw |= p.SW_SECOND_PRODUCER
@@ -399,7 +425,7 @@ class DriveEmulator:
             self._count_malformed()
             return
         if self.node.nmt._state == p.NMT_OPERATIONAL:
-            self._take_setpoint(*p.unpack_rpdo1(bytes(data)))
+            self._take_setpoint(*p.unpack_rpdo1(data))  # (struct reads the bytearray as it is)
 
     def on_setpoints_fd(self, can_id: int, data: bytearray, timestamp: float) -> None:
         """This drive's slot of the master's FD setpoint frame, after its E2E check."""

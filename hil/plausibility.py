@@ -20,10 +20,12 @@ over 50 ms windows), whatever the status word says.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from itertools import islice
 
 import numpy as np
 
@@ -193,6 +195,23 @@ def valve_step_response(frequency_hz: float, damping: float, t_s: F64) -> F64:
     return 1 - (p2 * np.exp(-p1 * t) - p1 * np.exp(-p2 * t)) / (p2 - p1)
 
 
+@functools.lru_cache(maxsize=64)
+def spool_settling(frequency_hz: float, damping: float) -> tuple[float, float]:
+    """(SpoolFollowCheck.settle_s, .excursion) of a spool of this natural
+    frequency and damping, from its step response on 400 001 points (30-50
+    ms of numpy: kept per valve, every HIL run builds the check anew)."""
+    f, z = frequency_hz, damping
+    w = 2 * math.pi * f
+    slowest = z * w if z < 1 else w * (z - math.sqrt(z * z - 1))
+    t = np.linspace(0.0, 40.0 / slowest, 400_001)
+    moves = np.abs(np.diff(valve_step_response(f, z, t)))
+    # The variation still to come after each instant (the impulse
+    # response's L1 norm from there on) bounds what earlier inputs add.
+    to_come = np.cumsum(moves[::-1])[::-1]
+    settled = int(np.argmax(to_come <= SPOOL_FOLLOW_SETTLED))
+    return float(t[settled]), max(float(moves.sum()) - 1, 0.0) / 2
+
+
 @dataclass(frozen=True)
 class SpoolFollowCheck:
     """Whether an ACTIVE drive's spool reading follows its setpoints.
@@ -219,18 +238,10 @@ class SpoolFollowCheck:
 
     @classmethod
     def for_valve(cls, cyl: CylinderParams, sensors: SensorParams) -> SpoolFollowCheck:
-        f, z = cyl.spool_frequency_hz, cyl.spool_damping
-        w = 2 * math.pi * f
-        slowest = z * w if z < 1 else w * (z - math.sqrt(z * z - 1))
-        t = np.linspace(0.0, 40.0 / slowest, 400_001)
-        moves = np.abs(np.diff(valve_step_response(f, z, t)))
-        # The variation still to come after each instant (the impulse
-        # response's L1 norm from there on) bounds what earlier inputs add.
-        to_come = np.cumsum(moves[::-1])[::-1]
-        settled = int(np.argmax(to_come <= SPOOL_FOLLOW_SETTLED))
+        settle_s, excursion = spool_settling(cyl.spool_frequency_hz, cyl.spool_damping)
         return cls(
-            settle_s=float(t[settled]),
-            excursion=max(float(moves.sum()) - 1, 0.0) / 2,
+            settle_s=settle_s,
+            excursion=excursion,
             tolerance=SPOOL_FOLLOW_TOLERANCE + 6 * sensors.spool_noise,
             supply_pa=cyl.supply_pressure_pa,
         )
@@ -256,6 +267,11 @@ class SpoolFollowWindow:
     """Readings in a row taken from the drive while ACTIVE and followed."""
     failed: int = 0
     """Readings in a row beyond the tolerance."""
+    _window_of: tuple[SpoolFollowCheck, float] | None = field(
+        default=None, repr=False, compare=False
+    )
+    _window: int = field(default=0, repr=False, compare=False)
+    """SpoolFollowCheck.window_cycles of the (check, period) last judged with."""
 
     def push(self, setpoint: float) -> None:
         self.setpoints.append(max(-1.0, min(1.0, setpoint)))
@@ -268,11 +284,13 @@ class SpoolFollowWindow:
     def step(self, check: SpoolFollowCheck, spool: float, period_s: float) -> bool:
         """Fold in one accepted reading; True once SpoolFollowCheck.fails in
         a row lay beyond the tolerance."""
-        n = check.window_cycles(period_s)
+        if self._window_of != (check, period_s):  # (every cycle, four drives)
+            self._window_of, self._window = (check, period_s), check.window_cycles(period_s)
+        n = self._window
         self.judged += 1
         if self.judged <= n or len(self.setpoints) < n:
             return False  # (a window beyond SPOOL_HISTORY never fills)
-        recent = [self.setpoints[-1 - j] for j in range(n)]
+        recent = list(islice(reversed(self.setpoints), n))  # the last n, the last first
         bad = check.excess(spool, recent) > check.tolerance
         self.failed = self.failed + 1 if bad else 0
         return self.failed >= check.fails
@@ -360,13 +378,15 @@ class ParityCheck:
 
     def residual(self, positions_m: F64) -> float:
         """Least-squares residual of the four lengths; the pose found seeds the next call."""
-        self._ln[:] = self.home + positions_m
+        # Every cycle: no temporaries, and the finiteness of three numbers
+        # in Python (numpy's all/isfinite on them cost 7 us of 16).
+        np.add(self.home, positions_m, out=self._ln)
         q = self._q.copy()
         _, res, _ = fk_into(self.base, self.plat, self._ln, self._w, q, 1e-12, 8, self._scratch)
-        if not math.isfinite(res) or not np.all(np.isfinite(q)):
+        if not math.isfinite(res) or not all(map(math.isfinite, q.tolist())):
             self._q[:] = 0.0
             return math.inf
-        self._q[:] = q
+        self._q = q
         return float(res)
 
     def detectable_offset_m(self, leg: int, q: F64 | None = None) -> float:

@@ -30,6 +30,13 @@ position out of the rate (issues 20, 22): the four cases with a locked leg
 (hil_bus_faults, hil_hostile_bus, hil_attack_rpdo_injection: rows, frames
 and log; hil_attack_nmt_stop_then_start_all: rows, the safe hold's
 diagnostics only); the other five were still equal.
+It was written again when the log digest came to hash each message's time
+by value (``repr(float(t))``; before, ``repr(t)``, which spells a numpy
+scalar ``np.float64(0.6)`` and a float ``0.6``), first on 6479bfc's code
+(only the log digests changed; rows, frames and summary of all nine cases
+stayed: the lockstep's times became Python floats, the same numbers, in
+issue 26), then on the merge of both changes: each case's rows, frames and
+summary are those of the estimator's rewrite, its log digest the new hash.
 """
 
 from __future__ import annotations
@@ -74,17 +81,21 @@ class _DigestLog:
     def add_channel(self, topic: str, schema: dict[str, Any]) -> None:
         self.log.update(json.dumps([topic, schema], sort_keys=True).encode())
 
-    def write_block(self, block: Any, extra: list[tuple[str, float, Any]] | None = None) -> None:
+    def write_block(self, block: Any, extra: Any = None) -> None:
         for f in dataclasses.fields(block):
             if f.name != "cycle_time_us":
                 self.rows.update(f.name.encode())
                 self.rows.update(getattr(block, f.name).tobytes())
-        self.write_messages(extra or [])
+        self.write_messages(extra)
 
-    def write_messages(self, msgs: list[tuple[str, float, Any]]) -> None:
-        for topic, t, msg in msgs:
+    def write_messages(self, msgs: Any) -> None:
+        from engine.mcap_log import message_list  # (a HIL run's frames come as a FrameBatch)
+
+        for topic, t, msg in message_list(msgs):
             # The bytes engine.mcap_log writes for the message (key order counts).
-            self.log.update(f"{topic} {t!r} ".encode())
+            # The time by value (as the MCAP's log time is): a numpy scalar and
+            # a float of one number are one time (repr tells them apart).
+            self.log.update(f"{topic} {float(t)!r} ".encode())
             self.log.update(orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY))
 
 

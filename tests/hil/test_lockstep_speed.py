@@ -90,6 +90,26 @@ def test_inline_packing_is_clamp_int(sw, x, spool, pa, pb):
     assert p.pack_tpdo2(pa, pb) == struct.pack("<hh", *ref)
 
 
+@settings(max_examples=300, deadline=None)
+@given(cw=st.integers(0, 0x3FFFF), spool=FINITE)
+def test_inline_rpdo_packing_is_encode_spool(cw, spool):
+    assert p.pack_rpdo1(cw, spool) == struct.pack("<Hh", cw & 0xFFFF, p.encode_spool(spool))
+
+
+@settings(max_examples=300, deadline=None)
+@given(t1=st.binary(min_size=8, max_size=8), t2=st.binary(min_size=4, max_size=4))
+def test_inline_unpacking_is_the_named_tuples_of_the_mapping(t1, t2):
+    sw, pos, sp = struct.unpack("<Hih", t1)
+    got1 = p.unpack_tpdo1(t1)
+    assert type(got1) is p.Tpdo1 and got1 == p.Tpdo1(sw, pos * 1e-6, p.decode_spool(sp))
+    assert got1.status_word == sw and got1.spool == p.decode_spool(sp)
+    pa, pb = struct.unpack("<hh", t2)
+    got2 = p.unpack_tpdo2(t2)
+    assert type(got2) is p.Tpdo2 and got2 == p.Tpdo2(pa * 1e3, pb * 1e3)
+    cw, sp = struct.unpack("<Hh", t2)
+    assert p.unpack_rpdo1(bytearray(t2)) == (cw, p.decode_spool(sp))
+
+
 @pytest.mark.parametrize("v", [0.5, 1.5, 2.5, -0.5, -1.5, 40000.0, -40000.0, 32767.5, -32768.5])
 def test_clamp_int_rounds_half_to_even_and_clamps(v):
     assert p.clamp_int(v, -32768, 32767) == int(max(-32768, min(32767, round(v))))
@@ -107,3 +127,55 @@ def test_a_hostile_bus_run_is_bit_identical_to_main():
     spec.loader.exec_module(tool)
     stored = json.loads((ROOT / "tests" / "hil" / "lockstep_digests.json").read_text())
     assert tool.digests("hil_hostile_bus.toml") == stored["hil_hostile_bus.toml"]
+
+
+def _structure(o: object, seen: dict[int, int] | None = None) -> str:
+    """Everything an object dictionary holds, as text (shared objects as references)."""
+    seen = {} if seen is None else seen
+    if isinstance(o, (int, float, str, bytes, bool, type(None))):
+        return f"{type(o).__name__}{o!r}"
+    if isinstance(o, (set, frozenset)):
+        return f"set{sorted(o)!r}"
+    if id(o) in seen:
+        return f"<ref {seen[id(o)]}>"
+    seen[id(o)] = len(seen)
+    if isinstance(o, dict):
+        return (
+            "{"
+            + ",".join(f"{_structure(k, seen)}:{_structure(v, seen)}" for k, v in o.items())
+            + "}"
+        )
+    if isinstance(o, (list, tuple)):
+        return f"{type(o).__name__}[" + ",".join(_structure(v, seen) for v in o) + "]"
+    fields = getattr(o, "__dict__", None)
+    return type(o).__name__ + (repr(o) if fields is None else _structure(fields, seen))
+
+
+@settings(max_examples=20, deadline=None)
+@given(node_id=st.integers(1, 127), fd=st.booleans())
+def test_a_drives_object_dictionary_is_the_eds_parsed_for_it(node_id, fd):
+    """hil.drive.object_dictionary (the file parsed once, a copy per drive)
+    gives what canopen.import_od parses, and each drive its own."""
+    import canopen
+
+    from hil.device_files import DATA_DIR, EDS_FD_NAME, EDS_NAME
+    from hil.drive import object_dictionary
+
+    path = DATA_DIR / (EDS_FD_NAME if fd else EDS_NAME)
+    first, second = object_dictionary(path, node_id), object_dictionary(path, node_id)
+    assert _structure(first) == _structure(canopen.import_od(str(path), node_id))
+    assert first is not second and first[0x1017] is not second[0x1017]
+    first[0x1017].default = 12345  # one drive's copy changed: not the next one's
+    assert object_dictionary(path, node_id)[0x1017].default != 12345
+
+
+def test_an_eds_written_anew_is_parsed_anew(tmp_path):
+    from hil.device_files import DATA_DIR, EDS_NAME
+    from hil.drive import object_dictionary
+
+    path = tmp_path / EDS_NAME
+    text = (DATA_DIR / EDS_NAME).read_text()
+    path.write_text(text)
+    before = object_dictionary(path, 1).device_information.product_name
+    path.write_text(text.replace(f"ProductName={before}", "ProductName=another drive"))
+    assert object_dictionary(path, 1).device_information.product_name == "another drive"
