@@ -89,10 +89,11 @@ def test_an_interrupted_realtime_run_logs_what_it_ran_on_the_wall_clock(tmp_path
     assert f"| cycle-start latency p50 / p99 / max [us] | {figs} |" in md
     assert 0 <= summary["cycle_latency_p50_us"] <= summary["cycle_latency_max_us"]
     # Overruns per minute of the run's schedule, which spans at least its
-    # cycles' periods (more when an overrun skipped a period under load).
-    assert (
-        summary["overruns_per_min"] <= 60 * summary["overruns"] / (summary["cycles"] * 0.01) + 1e-9
-    )
+    # cycles' periods (more when an overrun skipped a period under load);
+    # relative slack for the schedule's float sum (222.2222222236 against
+    # 222.2222222222 was seen under load).
+    bound = 60 * summary["overruns"] / (summary["cycles"] * 0.01)
+    assert summary["overruns_per_min"] <= bound * (1 + 1e-9)
     assert (summary["overruns_per_min"] > 0) == (summary["overruns"] > 0)
 
 
