@@ -42,6 +42,7 @@ import math
 import queue
 import threading
 import time
+from bisect import bisect_left
 from dataclasses import replace
 from typing import Any
 
@@ -135,6 +136,10 @@ class LiveView:
         self.block_cycles = interval * (1 if pace else FAST_BLOCKS)
         """Cycles per block (each ends one cycle after a multiple of it)."""
         self._last_sent = -math.inf
+        self._row_cpu_s = 0.0
+        """Fast mode: CPU time (s) the last row sent took (the next one's estimate)."""
+        self._scene_t: Any = None
+        self._scene_list: list[int] = []
         self.skipped = 0
         """Fast mode: scene rows not sent (less than 1 / rate_hz of wall time
         apart, or over the CPU budget)."""
@@ -232,26 +237,42 @@ class LiveView:
             if ahead > 0:
                 time.sleep(ahead)  # the row goes out when its time has come
         self._publish(rows, a, b)
-        while True:
-            try:
-                kind, args, source = self.requests.get_nowait()
-            except queue.Empty:
-                break
+        self._apply_requests(control)
+
+    def _apply_requests(self, control: LiveControl) -> None:
+        """Apply the changes clients asked for since the last call (this
+        thread alone takes from the queue: not empty means a get succeeds)."""
+        while not self.requests.empty():
+            kind, args, source = self.requests.get()
             self._apply(kind, args, source, control)
 
+    def _scene_picks(self, t: Any, a: int, b: int) -> list[int]:
+        """The scene rows among rows ``a`` .. ``b``-1 of the run's time grid
+        ``t`` (engine.scene.scene_rows, picked once per grid: a run hands
+        the view the same array, known up front, with every block; numpy on
+        each block's slice cost ~100 us a block after a compiled block had
+        the caches, the fast view's hook most of its CPU)."""
+        if t is not self._scene_t:
+            self._scene_t = t
+            self._scene_list = scene_rows(t, self.scenario.period_s, self.rate_hz).tolist()
+        found = self._scene_list
+        return found[bisect_left(found, a) : bisect_left(found, b)]
+
     def _publish(self, rows: LogBlock, a: int, b: int) -> None:
-        pick = scene_rows(rows.t[a:b], self.scenario.period_s, self.rate_hz)
-        if len(pick) == 0:
+        pick = self._scene_picks(rows.t, a, b)
+        if not pick:
             return
         if self.pace:
-            self._publish_rows(rows, a + pick)
+            self._publish_rows(rows, pick)
             return
         # As fast as possible: the block's last scene row, if it is its turn.
         self.skipped += len(pick) - 1
         if not self._fast_turn():
             self.skipped += 1
             return
-        self._publish_rows(rows, a + pick[-1:])
+        c0 = time.thread_time()
+        self._publish_rows(rows, pick[-1:])
+        self._row_cpu_s = time.thread_time() - c0
 
     def _fast_turn(self) -> bool:
         """As fast as possible: whether this block's last scene row may go
@@ -263,26 +284,29 @@ class LiveView:
         now = time.perf_counter()
         if now - self._last_sent < 1.0 / self.rate_hz:
             return False
-        loop, other = time.thread_time(), time.process_time() - time.thread_time()
+        loop = time.thread_time()
+        other = time.process_time() - loop
         if self._cpu0 is None:
             self._cpu0 = (loop, other)
             self._last_sent = now
             return True
         own = loop - self._cpu0[0] - self.cpu_hook_s
         spent = self.cpu_hook_s + other - self._cpu0[1]
-        if self.cpu_budget is not None and spent > self.cpu_budget * own:
+        # With the row it would send (costed as the last one sent): the
+        # budget is a bound, not a level crossed by one row each time.
+        if self.cpu_budget is not None and spent + self._row_cpu_s > self.cpu_budget * own:
             return False
         self._last_sent = now
         return True
 
-    def _publish_rows(self, rows: LogBlock, picked: Any) -> None:
+    def _publish_rows(self, rows: LogBlock, picked: list[int]) -> None:
         """Every channel's message of the rows ``picked`` (scene rows), in time order."""
         watched = {t for t, ch in self.channels.items() if ch.has_sinks()}
         if not watched:
             return  # nobody subscribed: nothing to encode
         scene = bool(watched.intersection(SCENE_CHANNELS))
         out: list[tuple[str, float, dict[str, Any]]] = []
-        for p in picked.tolist():
+        for p in picked:
             row = LogBlock(**{k: v[p : p + 1] for k, v in vars(rows).items()})  # views
             tj = float(row.t[0])
             out += [(t, tj, {k: v[0] for k, v in f.items()})
@@ -321,12 +345,7 @@ class LiveView:
                          cycle_time_us=rows.cycle_us[k : k + 1])  # fmt: skip
         self._publish(block, 0, 1)
         self._rt.t = float(t[k + 1]) if k + 1 < len(t) else float(t[k] + self.scenario.period_s)
-        while True:
-            try:
-                kind, args, source = self.requests.get_nowait()
-            except queue.Empty:
-                break
-            self._apply(kind, args, source, self._rt)
+        self._apply_requests(self._rt)
 
     def watch_frames(self, records: list[Any]) -> None:
         """The HIL run's frame records (hil.busmodel.FrameRecord, appended as
