@@ -28,7 +28,12 @@ Definitions (per axis unless stated):
 * safety: how far the platform went beyond its workspace (deg, per axis and
   worst), the smallest piston distance to an end stop (mm), and ``safe``:
   within the workspace + 0.5 deg, off the end stops, every chamber within
-  [0.5 MPa, relief).
+  [0.5 MPa, relief) (a failed leg's, after its fault: above cavitation).
+
+A change a live client made (``/live/events``, hvsc.live) and the run took
+counts as the scenario's would: a drive fault as a fault of that leg from
+its time (its chambers judged as a failed leg's), the first torque step as
+the disturbance (when the scenario has none).
 """
 
 from __future__ import annotations
@@ -103,25 +108,55 @@ def compute_metrics(log: RunLog) -> dict[str, Any]:
         }
     if ref.get("kind") == "steps":
         out["steps"] = _step_metrics(t, q, ref)
+    live = live_events(log)
+    taken = [ev for ev in live if "refused" not in ev["detail"]]
     dist = sc.get("disturbance", {})
+    steps = [ev["t_s"] for ev in taken if ev["kind"] == "torque_step"
+             and any(abs(v) > 0 for v in ev["detail"].get("tau_nm", []))]  # fmt: skip
     if any(abs(v) > 0 for v in dist.get("torque_step_nm", [])):
         out["disturbance"] = _disturbance_metrics(t, e, float(dist["torque_step_time_s"]))
+    elif steps:
+        out["disturbance"] = {**_disturbance_metrics(t, e, steps[0]), "source": "live"}
+    faults = _faults(sc, taken)
     out["governor"] = _governor(log, t)
     out["effort"] = _effort(log, sc, t)
     out["pressures"] = _pressures(log)
     out["allocation"] = _allocation(log)
     out["timing"] = _timing(log)
-    out["safety"] = _safety(log, sc, q, out["pressures"])
-    if sc.get("fault", {}).get("leg"):
-        out["fault"] = _fault(sc["fault"])
-    live = log.channels.get("/live/events", {})
-    if len(live.get("t", [])):
-        out["live_events"] = [
-            {"t_s": float(t), "kind": str(k), "detail": json.loads(str(d)), "source": str(s)}
-            for t, k, d, s in zip(live["t"], live["kind"], live["detail"], live["source"],
-                                  strict=True)
-        ]  # fmt: skip
+    out["safety"] = _safety(log, sc, q, out["pressures"], faults)
+    if faults:
+        out["fault"] = faults[0]
+        if len(faults) > 1:
+            out["faults"] = faults
+    if live:
+        out["live_events"] = live
     return out
+
+
+def live_events(log: RunLog) -> list[dict[str, Any]]:
+    """The live changes logged on /live/events (hvsc.live), detail decoded."""
+    live = log.channels.get("/live/events", {})
+    return [
+        {"t_s": float(t), "kind": str(k), "detail": json.loads(str(d)), "source": str(s)}
+        for t, k, d, s in zip(live.get("t", []), live.get("kind", []), live.get("detail", []),
+                              live.get("source", []), strict=True)
+    ]  # fmt: skip
+
+
+def _faults(sc: dict[str, Any], taken: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The run's drive faults in time order (see :func:`_fault`): the
+    scenario's, and each live ``drive_fault`` the run took (``source``)."""
+    out = []
+    if sc.get("fault", {}).get("leg"):
+        out.append({**_fault(sc["fault"]), "source": "scenario"})
+    hold = bool(sc.get("fault", {}).get("load_holding", False))  # the drives' build
+    for ev in taken:
+        d = ev["detail"]
+        if ev["kind"] == "drive_fault" and d.get("leg") in (1, 2, 3, 4):
+            live = {"leg": d["leg"], "time_s": ev["t_s"], "valve": d.get("fail_safe", "default"),
+                    "load_holding": hold}  # fmt: skip
+            out.append({**_fault(live), "source": "live"})
+    return sorted((f for f in out if f.get("leg")), key=lambda f: float(f["time_s"]))
 
 
 def _governor(log: RunLog, t: np.ndarray) -> dict[str, Any]:
@@ -382,8 +417,9 @@ def _force_loop(a: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
 
 
 def _safety(
-    log: RunLog, sc: dict[str, Any], q: np.ndarray, pressures: dict[str, Any]
-) -> dict[str, Any]:
+    log: RunLog, sc: dict[str, Any], q: np.ndarray, pressures: dict[str, Any],
+    faults: list[dict[str, Any]],
+) -> dict[str, Any]:  # fmt: skip
     from plant.workspace import Workspace
 
     try:
@@ -407,7 +443,7 @@ def _safety(
     )  # fmt: skip
     res["beyond_workspace_deg"] = worst
     res["end_stop_margin_mm"] = margin
-    active, failed = _chamber_minima(log, sc)
+    active, failed = _chamber_minima(log, faults)
     res["active_chamber_min_mpa"] = active
     res["failed_leg_chamber_min_mpa"] = failed
     relief_mpa = cyl.relief_pressure_pa / 1e6
@@ -423,24 +459,30 @@ def _safety(
     return res
 
 
-def _chamber_minima(log: RunLog, sc: dict[str, Any]) -> tuple[float, float]:
+def _chamber_minima(log: RunLog, faults: list[dict[str, Any]]) -> tuple[float, float]:
     """Lowest chamber pressure (MPa) of the legs in service, and of the failed
-    leg after its fault (NaN without a fault). A failed leg is exempt from the
-    0.5 MPa margin: floating, its chambers are open to the tank by design; it
-    must still not cavitate."""
-    fault = sc.get("fault", {})
-    leg, t_f = int(fault.get("leg", 0) or 0), float(fault.get("time_s", 0.0))
+    legs after their faults (NaN without a fault; ``faults`` as
+    :func:`_faults`). A failed leg is exempt from the 0.5 MPa margin:
+    floating, its chambers are open to the tank by design; it must still
+    not cavitate."""
+    failed_at: dict[int, float] = {}
+    for f in faults:  # (in time order: a leg's first fault)
+        failed_at.setdefault(int(f["leg"]), float(f["time_s"]))
     active, failed = math.inf, math.nan
     for i in range(1, 5):
         c = log.channels.get(f"/cylinder/{i}", {})
         if not c:
             continue
         p = np.minimum(c["p_A"], c["p_B"]) / 1e6
-        after = c["t"] >= t_f - 1e-12 if leg == i else np.zeros(len(p), dtype=bool)
+        if i in failed_at:
+            after = c["t"] >= failed_at[i] - 1e-12
+        else:
+            after = np.zeros(len(p), dtype=bool)
         if (~after).any():
             active = min(active, float(p[~after].min()))
         if after.any():
-            failed = float(p[after].min())
+            low = float(p[after].min())
+            failed = low if math.isnan(failed) else min(failed, low)
     return active, failed
 
 

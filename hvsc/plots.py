@@ -2,8 +2,9 @@
 lines, target bands, limit lines, per-run colours for overlays, and saving.
 
 Events come from the log alone: the disturbance and the drive fault of the
-scenario (metadata), structure changes and drive losses and recoveries
-(from the /controller/sliding_surface channel's ``mode`` and ``health``).
+scenario (metadata) and those a live client made (/live/events), structure
+changes and drive losses and recoveries (from the /controller/sliding_surface
+channel's ``mode`` and ``health``).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from engine.mcap_log import RunLog  # noqa: E402
-from engine.metrics import scenario_of  # noqa: E402
+from engine.metrics import live_events, scenario_of  # noqa: E402
 from hvsc.outputs import save_png  # noqa: E402
 
 MODE_LABELS = {0: "four legs", 1: "three legs", 2: "safe hold", 3: "locked leg", 4: "tension"}
@@ -62,6 +63,16 @@ def run_events(log: RunLog) -> list[Event]:
                 float(fault["time_s"]), "fault", f"leg {fault['leg']} fails ({_fail_safe(fault)})"
             )
         )
+    for e in live_events(log):  # the ones the run took
+        d = e["detail"]
+        if "refused" in d:
+            continue
+        if e["kind"] == "torque_step":
+            tau = ", ".join(f"{v:g}" for v in d.get("tau_nm", []))
+            ev.append(Event(e["t_s"], "disturbance", f"live torque step [{tau}] N m"))
+        elif e["kind"] == "drive_fault":
+            ev.append(Event(e["t_s"], "fault", f"live: leg {d.get('leg')} fails "
+                            f"({d.get('fail_safe')})"))  # fmt: skip
     s = log.channels.get("/controller/sliding_surface", {})
     if s and "mode" in s:
         t, mode = s["t"], s["mode"].astype(int)

@@ -189,14 +189,16 @@ def _disturbance(d: dict[str, Any]) -> Section:
 
 def _safety(m: dict[str, Any]) -> Section:
     """The drive fault (fail-safe, axes it left without control) and the safety checks."""
-    f, s = m.get("fault", {}), m.get("safety", {})
+    s = m.get("safety", {})
     rows: list[list[Any]] = []
-    if f:
+    for f in m.get("faults") or ([m["fault"]] if m.get("fault") else []):
         free = ", ".join(f.get("uncontrollable_axes", [])) or "none"
+        live = " (live)" if f.get("source") == "live" else ""
         rows += [
-            ["drive fault", f"leg {f['leg']} at {f['time_s']:g} s, fail-safe {f['fail_safe']}"],
+            ["drive fault" + live,
+             f"leg {f['leg']} at {f['time_s']:g} s, fail-safe {f['fail_safe']}"],
             ["axes the fault leaves without control", free],
-        ]
+        ]  # fmt: skip
     if s:
         rows += [
             ["beyond the workspace, worst axis [deg]", s.get("beyond_workspace_deg")],

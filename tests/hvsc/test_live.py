@@ -182,6 +182,58 @@ def test_live_changes_are_logged_applied_and_refused_out_of_range(live_run, defa
     assert events[0]["detail"] == {"name": "boundary_layer_rad_s", "value": [0.08] * 3}
 
 
+def test_a_live_drive_fault_is_judged_as_the_scenarios(tmp_path, default_scenario):
+    """A client fails drive 2 (float) during a direct run: the run is, to the
+    bit, the offline run with that fault in its scenario at the logged time,
+    and its report judges it alike: the same fault and safety sections (the
+    floating leg's chambers at tank exempt from the 0.5 MPa margin, so both
+    safe), the only difference where the fault came from."""
+    from engine.closed_loop import make_controller
+    from engine.scenario import FaultConfig
+    from hvsc.run_cmd import run_metadata
+
+    def metadata(log, scenario):  # type: ignore[no-untyped-def]
+        """As hvsc run logs it: the scenario the metrics judge by."""
+        for name, data in run_metadata(scenario, tmp_path / "none.toml",
+                                       make_controller(scenario)).items():  # fmt: skip
+            log.add_metadata(name, data)
+
+    sc = _scenario(default_scenario, 1.0)
+    view = _WaitingView("127.0.0.1", 0, sc, EPOCH_NS)
+    client = FoxgloveClient(f"ws://127.0.0.1:{view.port}").start()
+
+    def fail_later():  # while the run goes: after 20 states (0.4 s)
+        if _wait(lambda: sum(m.topic == "/platform/state" for m in client.messages) >= 20,
+                 GUARD_S):  # fmt: skip
+            client.call("/drive_fault", {"leg": 2, "fail_safe": "float"}, call_id=1)
+
+    try:
+        assert view.wait_for_subscriptions(len(view.channels), GUARD_S)
+        assert _wait(lambda: "/drive_fault" in client.services, GUARD_S)
+        threading.Thread(target=fail_later, daemon=True).start()
+        with RunLogWriter(tmp_path / "live.mcap", epoch_ns=EPOCH_NS) as log:
+            metadata(log, sc)
+            live = run_closed_loop(sc, log=log, live=view, show_progress=False)
+    finally:
+        view.close()
+        client.close()
+    m_live = compute_metrics(read_run(tmp_path / "live.mcap"))
+    (event,) = m_live["live_events"]
+    assert event["kind"] == "drive_fault" and "refused" not in event["detail"]
+    t_fault = event["t_s"]
+    assert 0.4 <= t_fault < sc.duration_s
+    offline = dataclasses.replace(sc, fault=FaultConfig(leg=2, time_s=t_fault, valve="float"))
+    with RunLogWriter(tmp_path / "offline.mcap", epoch_ns=EPOCH_NS) as log:
+        metadata(log, offline)
+        rows = run_closed_loop(offline, log=log, show_progress=False).rows
+    np.testing.assert_array_equal(live.rows.x, rows.x)
+    m_off = compute_metrics(read_run(tmp_path / "offline.mcap"))
+    assert m_live["fault"] == {**m_off["fault"], "source": "live"}
+    assert m_off["fault"]["source"] == "scenario" and m_off["fault"]["time_s"] == t_fault
+    assert m_live["safety"] == m_off["safety"] and m_live["safety"]["safe"]
+    assert m_live["safety"]["failed_leg_chamber_min_mpa"] < 0.5  # judged active: unsafe
+
+
 def test_live_view_without_changes_leaves_the_run_unchanged(default_scenario):
     sc = _scenario(default_scenario, 0.3)
     view = LiveView("127.0.0.1", 0, sc, EPOCH_NS, pace=False)
