@@ -9,9 +9,11 @@ the protocol's frame. Every frame for the emulated drives passes
 
 from __future__ import annotations
 
+import copy
 import os
 import re
 import socket
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,10 +30,13 @@ class BusSpecError(ValueError):
 def open_bus(spec: str, fd: bool = False) -> can.BusABC:
     """``virtual`` / ``virtual:NAME`` or ``socketcan:CHANNEL``; ``fd``: a CAN FD
     bus (a SocketCAN socket opened for FD frames; the virtual bus carries them
-    anyway)."""
+    anyway). For tests, not the command line: ``udp:PORT``, a bus between
+    processes of this host without a CAN interface (:class:`HostUdpBus`)."""
     kind, _, channel = spec.partition(":")
     if kind == "virtual":
         return can.Bus(interface="virtual", channel=channel or "hvsc", preserve_timestamps=True)
+    if kind == "udp":
+        return HostUdpBus(int(channel), fd)
     if kind == "socketcan":
         if not channel:
             raise BusSpecError("socketcan needs a channel, e.g. --bus socketcan:vcan0")
@@ -44,6 +49,40 @@ def open_bus(spec: str, fd: bool = False) -> can.BusABC:
         _enlarge_receive_queue(bus)
         return bus
     raise BusSpecError(f"unknown bus {spec!r}: use virtual[:NAME] or socketcan:CHANNEL")
+
+
+def _udp_base() -> type:
+    from can.interfaces.udp_multicast import UdpMulticastBus
+
+    return UdpMulticastBus
+
+
+class HostUdpBus(_udp_base()):  # type: ignore[misc]
+    """python-can's UDP multicast bus kept on this host (TTL 0) and made to
+    behave to its users as a SocketCAN socket does: it does not hear its own
+    frames (python-can's hears them: each frame is tagged with its sender
+    and the sender drops its own). So a real-time run's master and its drive
+    process (two processes, as over vcan0) can be tested where no CAN
+    interface exists; receive times are the kernel's, on the wall clock."""
+
+    def __init__(self, port: int, fd: bool = False) -> None:
+        super().__init__(channel=self.DEFAULT_GROUP_IPv4, port=port, hop_limit=0, fd=fd)
+        self._tag = f"hvsc-{os.getpid()}-{id(self):x}"
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        tagged = copy.copy(msg)
+        tagged.channel = self._tag
+        super().send(tagged, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        end = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None if end is None else max(0.0, end - time.monotonic())
+            msg, filtered = super()._recv_internal(left)
+            if msg is None or msg.channel != self._tag:  # (own frames skipped, then the next)
+                if msg is not None:
+                    msg.channel = None
+                return msg, filtered
 
 
 RECEIVE_QUEUE_BYTES = 8 << 20

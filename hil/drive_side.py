@@ -9,17 +9,22 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import os
+import queue
+import select
 import signal
 import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
 from can.typechecking import CanFilter
 
-from engine.scenario import Scenario, load_scenario
+from engine.scenario import EVENT_TOL_S, Scenario, load_scenario
 from hil import protocol as p
 from hil.buses import FdNetwork, ScreenCounts, open_bus, screen
 from hil.drive import drive_emulators
@@ -29,11 +34,19 @@ from plant.state import STATE
 
 
 class DriveSide:
-    """Machine and drives on one bus, driven by SYNC frames (notifier thread)."""
+    """Machine and drives on one bus, driven by SYNC frames (notifier thread).
+
+    ``history``: the arrays (n + 1, STATE.size) and (n + 1, N_INPUTS) to
+    record the machine's state and inputs per cycle into (a live view's
+    shared memory when the drive side is its own process), else its own.
+    ``changes_fd``: a pipe the live changes come on, one JSON object a
+    line (see :meth:`live_change`), read at each SYNC.
+    """
 
     def __init__(
-        self, bus_spec: str, scenario: Scenario, base_dir: str | None = None, fd: bool = False
-    ) -> None:
+        self, bus_spec: str, scenario: Scenario, base_dir: str | None = None, fd: bool = False,
+        history: tuple[np.ndarray, np.ndarray] | None = None, changes_fd: int | None = None,
+    ) -> None:  # fmt: skip
         self.scenario = scenario
         self.fd = fd
         """A CAN FD bus (``[hil] bus = "fd"``): the FD PDO mapping (hil.protocol)."""
@@ -59,8 +72,29 @@ class DriveSide:
         self.drives = drive_emulators(
             self.net, self.machine, scenario.plant.cylinder.stroke_m, scenario.fault, fd
         )
-        self.history_x = np.zeros((n + 1, STATE.size))
-        self.history_u = np.zeros((n + 1, N_INPUTS))
+        # A cycle's inputs are recorded when its setpoints arrive, which is
+        # after its SYNC (the drives applied the previous ones then) and
+        # before the next on the bus: the right row, however late this side
+        # runs (the master recording them from its own thread hit the row
+        # before whenever this side was a SYNC behind, and left zeros).
+        for cob_id in p.setpoint_ids((1, 2, 3, 4), fd):
+            self.net.subscribe(cob_id, self._on_setpoints)
+        if history is None:
+            history = np.zeros((n + 1, STATE.size)), np.zeros((n + 1, N_INPUTS))
+        self.history_x: np.ndarray = history[0]
+        self.history_u: np.ndarray = history[1]
+        self.changes: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
+        """Live changes handed over in this process (:meth:`live_change`)."""
+        self._changes_fd = changes_fd
+        self._changes_buf = b""
+        self._pending: list[dict[str, Any]] = []
+        self._live_torque: np.ndarray | None = None
+        """A live torque step's torque (N m, 3), from when it applied on."""
+        self._live_faults: list[int] = []
+        """Legs a live fault latched, in the order they failed."""
+        self.live_applied: list[dict[str, Any]] = []
+        """Each live change as it applied: the request and ``t_applied`` (s,
+        the time of the SYNC that applied it)."""
         self.k = 0
         self.n = n
         self.done = threading.Event()
@@ -115,13 +149,17 @@ class DriveSide:
             else:
                 self.t_first_sync = self.clock()
             t = k * sc.period_s
-            self.machine.set_torque(np.asarray(sc.disturbance.torque_nm(t)))
+            self._take_changes(t)
+            tau = self._live_torque
+            self.machine.set_torque(np.asarray(sc.disturbance.torque_nm(t)) if tau is None else tau)
             if sc.supply.pressure_pa:  # a drop scheduled
                 self.machine.set_supply(
                     sc.supply.pressure_at(t, sc.plant.cylinder.supply_pressure_pa)
                 )
             if sc.fault.failed_leg(t):
                 self.drives[sc.fault.failed_leg(t) - 1].inject_fault()
+            for leg in self._live_faults:  # latched as the scenario's fault is
+                self.drives[leg - 1].inject_fault()
             self.machine.sample(k)
             self.history_x[k] = self.machine.x
             now = self._last_tick = self.clock()
@@ -132,9 +170,64 @@ class DriveSide:
             self.error = exc
             self.done.set()
 
-    def record_inputs(self) -> None:
+    def live_change(self, change: dict[str, Any]) -> str | None:
+        """A change a live client asked for (hvsc.live, through hil.realtime),
+        from the first SYNC at or after ``change["t"]`` (s) on:
+
+        * ``{"kind": "torque_step", "tau_nm": [x, y, z]}``: the external
+          torque (fixed frame, N m) replaces the scenario's;
+        * ``{"kind": "drive_fault", "leg": 1..4}``: an internal fault of that
+          drive, latched as the scenario's ``[fault]`` is (FAULT with its
+          EMCY, its built fail-safe; every reset refused).
+
+        This is the rig's own injection, on the drive side: the master learns
+        of a fault from the bus alone, as of a real one. Applied at the SYNC
+        (its thread), so a change handed over before that SYNC was sent
+        applies at it."""
+        self.changes.put(change)
+        return None
+
+    def _take_changes(self, t: float) -> None:
+        """Take the changes handed over (and on the pipe: written before this
+        SYNC was sent, they are in it now) and apply those due by ``t``."""
+        while not self.changes.empty():
+            self._pending.append(self.changes.get())
+        fd = self._changes_fd
+        while fd is not None and select.select([fd], [], [], 0.0)[0]:
+            chunk = os.read(fd, 1 << 16)
+            if not chunk:  # the master closed its end
+                self._changes_fd = fd = None
+                break
+            *lines, self._changes_buf = (self._changes_buf + chunk).split(b"\n")
+            self._pending += [json.loads(line) for line in lines if line.strip()]
+        due = [t >= float(c["t"]) - EVENT_TOL_S for c in self._pending]
+        if not any(due):
+            return
+        now = [c for c, d in zip(self._pending, due, strict=True) if d]
+        self._pending = [c for c, d in zip(self._pending, due, strict=True) if not d]
+        for c in now:
+            if c["kind"] == "torque_step":
+                self._live_torque = np.asarray(c["tau_nm"], dtype=float)
+            elif c["kind"] == "drive_fault":
+                self._live_faults.append(int(c["leg"]))
+            self.live_applied.append({**c, "t_applied": t})
+
+    def _on_setpoints(self, can_id: int, data: bytearray, ts: float) -> None:
         if self.k > 0:
             self.history_u[self.k - 1] = self.machine.inputs
+
+    def caught_up(self, k: int, timeout_s: float) -> bool:
+        """Wait until this side has taken SYNC ``k`` (every row before it
+        recorded whole), at most ``timeout_s``; whether it has."""
+        end = time.monotonic() + timeout_s
+        while self.k <= k and not self.done.is_set() and time.monotonic() < end:
+            time.sleep(0.001)
+        return self.k > k
+
+    @staticmethod
+    def known_row(k: int, got: bool) -> int | None:
+        """See :func:`known_row`."""
+        return known_row(k, got)
 
     def stop(self) -> None:
         self.done.set()
@@ -154,6 +247,29 @@ def acceptance_filters(drive_ids: tuple[int, ...], fd: bool = False) -> list[Can
     ids += p.setpoint_ids(drive_ids, fd)
     ids += [p.SDO_RX_BASE + n for n in drive_ids]
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]  # exact, 11-bit
+
+
+def known_row(k: int, got: bool) -> int | None:
+    """The newest row of a drive side's history a live view may read once
+    the master has cycle ``k``'s TPDOs (``got``): row k - 1. The drive side
+    records a row's state at its SYNC, before its drives answer it, and its
+    inputs when that cycle's setpoints arrive, which is before the next SYNC
+    on the bus; with the TPDOs of k in, row k - 1 is whole (row k's inputs
+    may not be yet). None without them."""
+    return k - 1 if got and k > 0 else None
+
+
+def history_arrays(buf: Any, n_cycles: int) -> tuple[np.ndarray, np.ndarray]:
+    """The state (n + 1, STATE.size) and inputs (n + 1, N_INPUTS) a drive
+    side records, as views of one buffer (float64, state rows first) of
+    :func:`history_bytes` bytes: a shared memory block both processes map."""
+    x = np.ndarray((n_cycles + 1, STATE.size), dtype=np.float64, buffer=buf)
+    u = np.ndarray((n_cycles + 1, N_INPUTS), dtype=np.float64, buffer=buf, offset=x.nbytes)
+    return x, u
+
+
+def history_bytes(n_cycles: int) -> int:
+    return 8 * (n_cycles + 1) * (STATE.size + N_INPUTS)
 
 
 TICK_S = 0.01
@@ -182,16 +298,26 @@ def _drives_main(argv: list[str]) -> int:
     ap.add_argument("--history", type=Path, required=True)
     ap.add_argument("--ready", type=Path, help="file to create once the drives listen")
     ap.add_argument("--fd", action="store_true", help="a CAN FD bus (its PDO mapping)")
+    ap.add_argument("--live-shm", metavar="NAME",
+                    help="a live view's run: record the history into this shared memory "
+                    "(history_arrays' layout) and take live changes from stdin")  # fmt: skip
     args = ap.parse_args(argv)
     sc, base = load_scenario(args.scenario)
     sc = dataclasses.replace(sc, period_s=1 / args.rate, duration_s=args.duration)
-    side = DriveSide(args.bus, sc, str(base), args.fd)
+    shm = None
+    if args.live_shm:
+        from multiprocessing import resource_tracker, shared_memory
 
-    def record(can_id: int, data: bytearray, ts: float) -> None:
-        side.record_inputs()
+        shm = shared_memory.SharedMemory(args.live_shm)
+        # Python 3.11 registers a block it attaches to as if this process had
+        # made it, and would unlink it at exit: the master owns it.
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+    side = DriveSide(
+        args.bus, sc, str(base), args.fd,
+        history=None if shm is None else history_arrays(shm.buf, sc.n_cycles),
+        changes_fd=sys.stdin.fileno() if shm is not None else None,
+    )  # fmt: skip
 
-    for cob_id in p.setpoint_ids((1, 2, 3, 4), args.fd):
-        side.net.subscribe(cob_id, record)
     # The master ends the run: a Ctrl-C reaches the whole process group, and
     # the master, stopping between two cycles, still wants the history so
     # far; it asks with SIGTERM.
@@ -217,8 +343,10 @@ def _drives_main(argv: list[str]) -> int:
              hold_node=np.array([h[0] for h in holds], dtype=np.int64),
              hold_t=np.array([h[1] - side.t_first_sync for h in holds]),
              hold_why=np.array([h[2] for h in holds], dtype=str),
-             final_state=np.array([d.state for d in side.drives], dtype=np.int64))  # fmt: skip
-    return 0 if side.error is None else 1
+             final_state=np.array([d.state for d in side.drives], dtype=np.int64),
+             live_applied=np.array([json.dumps(c) for c in side.live_applied],
+                                   dtype=str))  # fmt: skip
+    return 0 if side.error is None else 1  # (the block is unmapped at exit)
 
 
 if __name__ == "__main__":

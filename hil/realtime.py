@@ -23,10 +23,11 @@ the TPDOs brought, then the controller on the governed reference.
 from __future__ import annotations
 
 import gc
+import json
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +50,7 @@ from engine.signals import STOP, RunStopped
 from hil import protocol as p
 from hil.buses import open_bus, protocol_message
 from hil.busmodel import FrameRecord
-from hil.drive_side import DriveSide
+from hil.drive_side import DriveSide, known_row
 from hil.framelog import FrameLog
 from hil.link import CanDriveLink, StartupError
 from hil.plausibility import ParityCheck, PlausibilityLimits
@@ -91,6 +92,9 @@ class RealtimeResult:
     on the drive's clock from the first SYNC it received."""
     drive_final_states: list[int]
     """Each drive's device state (hil.protocol STATE_*) when the run ended."""
+    drive_live_changes: list[dict[str, Any]] = field(default_factory=list)
+    """Each live change the drive side applied (hil.drive_side.DriveSide.live_change):
+    the request with ``t`` (s, when asked to apply) and ``t_applied`` (its SYNC's time)."""
 
     def summary(self) -> dict[str, Any]:
         jitter = np.abs(self.t_sync - self.t_sched) * 1e6
@@ -127,7 +131,9 @@ class RealtimeResult:
             **self.link.summary(),
             "drive_fail_safe": [{"node": n, "t": t, "why": w} for n, t, w in self.drive_holds],
             "drive_final_states": self.drive_final_states,
-        }
+            **({"live_changes_at_drives": self.drive_live_changes}
+               if self.drive_live_changes else {}),
+        }  # fmt: skip
 
 
 def cycle_start_latency_us(t_start: np.ndarray, t_sched: np.ndarray) -> np.ndarray:
@@ -174,10 +180,12 @@ def run_realtime(
     t_grid, ref = reference_samples(scenario, base_dir)
     load_kernels(scenario, kind, base_dir)  # before any socket opens
     drive_side: DriveSide | None = None
-    proc, hist = None, None
+    proc, hist, remote = None, None, None
     fd = hil.bus == "fd"
-    if bus_spec.startswith("socketcan"):
-        proc, hist = _spawn_drive_process(scenario, bus_spec, scenario_file, out_dir, fd)
+    if not bus_spec.startswith("virtual"):  # (python-can's virtual bus is in-process)
+        proc, hist, remote = _spawn_drive_process(
+            scenario, bus_spec, scenario_file, out_dir, fd, live=live is not None
+        )
     else:
         drive_side = DriveSide(bus_spec, scenario, base_dir, fd)
         drive_side.start()
@@ -188,7 +196,8 @@ def run_realtime(
         master.start_up()
         if live is not None:  # hvsc.live: publishes and applies changes after each cycle
             live.watch_frames(master.records)
-        rows = _control_loop(master, controller, scenario, t_grid, ref, drive_side, live)
+        rows = _control_loop(master, controller, scenario, t_grid, ref, drive_side, live,
+                             remote)  # fmt: skip
     finally:
         gc.enable()
         gc.unfreeze()
@@ -196,6 +205,8 @@ def run_realtime(
         master.raw.shutdown()
         if drive_side is not None:
             drive_side.stop()
+        if remote is not None:
+            remote.close()
     if proc is not None and hist is not None:
         # The drive process would wait 5 s for another SYNC: the run is over.
         proc.terminate()
@@ -205,12 +216,14 @@ def run_realtime(
         cols = data["hold_node"].tolist(), data["hold_t"].tolist(), data["hold_why"].tolist()
         holds = [(int(n), float(t), str(w)) for n, t, w in zip(*cols, strict=True)]
         final_states = [int(x) for x in data["final_state"]]
+        applied = [json.loads(str(c)) for c in data["live_applied"]]
     else:
         assert drive_side is not None
         hx, hu = drive_side.history_x, drive_side.history_u
         t_sync = drive_side.t_first_sync
         holds = [(n, t - t_sync, w) for n, t, w in drive_side.fail_safe_events()]
         final_states = [d.state for d in drive_side.drives]
+        applied = drive_side.live_applied
     n = rows.n
     if log is not None:
         if hasattr(log, "set_epoch"):  # log times on candump's clock: the wall clock at t = 0
@@ -219,7 +232,7 @@ def run_realtime(
     result = RealtimeResult(
         rows.t_sched[:n], rows.t_sync[:n], rows.latency[:n], rows.overrun[:n], master.link, n,
         np.array(rows.slips), master.records, int(rows.diag[n - 1, D.mode]) if n else 0,
-        sorted(holds, key=lambda h: h[1]), final_states,
+        sorted(holds, key=lambda h: h[1]), final_states, applied,
     )  # fmt: skip
     try:
         STOP.check()  # a requested stop ends here, with the log written
@@ -238,31 +251,100 @@ def _spawn_drive_process(
     scenario_file: Path | None,
     out_dir: Path | None,
     fd: bool = False,
-) -> tuple[subprocess.Popen[bytes], Path]:
-    """Start the drive process (``python -m hil.drive_side``) and wait until its drives listen."""
+    live: bool = False,
+) -> tuple[subprocess.Popen[bytes], Path, DriveProcess | None]:
+    """Start the drive process (``python -m hil.drive_side``) and wait until
+    its drives listen; ``live``: with its history in shared memory and its
+    live changes on a pipe (:class:`DriveProcess`)."""
     if scenario_file is None:
         raise ValueError("a separate drive process needs the scenario file")
     hist = (out_dir or Path(".")) / "drive_history.npz"
     ready = hist.with_suffix(".ready")
     ready.unlink(missing_ok=True)
     rate = str(1 / scenario.period_s)
+    shm = None
+    if live:
+        from multiprocessing import shared_memory
+
+        from hil.drive_side import history_bytes
+
+        shm = shared_memory.SharedMemory(create=True, size=history_bytes(scenario.n_cycles))
     args = ["--bus", bus_spec, "--scenario", str(scenario_file), "--rate", rate,
             "--duration", str(scenario.duration_s), "--history", str(hist),
-            "--ready", str(ready), *(["--fd"] if fd else [])]  # fmt: skip
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.drive_side", *args],
-        stdout=hist.with_suffix(".log").open("w"),
-        stderr=subprocess.STDOUT,
-    )
+            "--ready", str(ready), *(["--fd"] if fd else []),
+            *(["--live-shm", shm.name] if shm is not None else [])]  # fmt: skip
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "hil.drive_side", *args],
+            stdin=subprocess.PIPE if live else None,
+            stdout=hist.with_suffix(".log").open("w"),
+            stderr=subprocess.STDOUT,
+        )
+    except BaseException:
+        if shm is not None:
+            shm.close()
+            shm.unlink()
+        raise
+    remote = DriveProcess(proc, shm, scenario.n_cycles) if shm is not None else None
     deadline = time.monotonic() + 600  # imports and kernels can be slow under emulation
     while not ready.exists():
-        if proc.poll() is not None:
-            raise StartupError(f"the drive process exited with status {proc.returncode}")
-        if time.monotonic() > deadline:
+        if proc.poll() is not None or time.monotonic() > deadline:
+            late = proc.poll() is None
             proc.kill()
-            raise StartupError("the drive process did not get ready within 600 s")
+            if remote is not None:
+                remote.close()
+            if late:
+                raise StartupError("the drive process did not get ready within 600 s")
+            raise StartupError(f"the drive process exited with status {proc.returncode}")
         time.sleep(0.05)
-    return proc, hist
+    return proc, hist, remote
+
+
+class DriveProcess:
+    """A live view's reach into the drive process (hil.drive_side in its own
+    process): the history it records, in shared memory, and the pipe to its
+    stdin its live changes go on (hil.drive_side.DriveSide.live_change).
+    The same calls as an in-process DriveSide's."""
+
+    def __init__(self, proc: subprocess.Popen[bytes], shm: Any, n_cycles: int) -> None:
+        from hil.drive_side import history_arrays
+
+        self.proc, self.shm = proc, shm
+        self.history_x, self.history_u = history_arrays(shm.buf, n_cycles)
+
+    def live_change(self, change: dict[str, Any]) -> str | None:
+        """Written whole (one line, far below PIPE_BUF) before the next SYNC
+        goes out: the drive process reads it at that SYNC. A one-line error
+        when the drive process is gone."""
+        assert self.proc.stdin is not None
+        try:
+            self.proc.stdin.write(json.dumps(change).encode() + b"\n")
+            self.proc.stdin.flush()
+        except (OSError, ValueError) as exc:  # a broken pipe, or closed already
+            return f"{change['kind']}: the drive process does not take it ({exc})"
+        return None
+
+    @staticmethod
+    def known_row(k: int, got: bool) -> int | None:
+        """As an in-process drive side's (hil.drive_side.known_row)."""
+        return known_row(k, got)
+
+    def close(self) -> None:
+        """Close the pipe and free the block (the drive process has its own
+        mapping until it exits)."""
+        if self.proc.stdin is not None and not self.proc.stdin.closed:
+            try:
+                self.proc.stdin.close()
+            except OSError:  # the drive process is gone
+                pass
+        if self.shm is not None:
+            self.history_x = self.history_u = np.zeros((0, 0))  # release the views
+            try:
+                self.shm.close()
+            except BufferError:  # a view still held: unmapped when it goes
+                pass
+            self.shm.unlink()
+            self.shm = None
 
 
 @dataclass
@@ -337,6 +419,7 @@ def _control_loop(
     ref: np.ndarray,
     drive_side: DriveSide | None,
     live: Any = None,
+    remote: DriveProcess | None = None,
 ) -> _Rows:
     """SYNC on an absolute schedule, TPDOs in, controller, setpoints out."""
     n, period, link = scenario.n_cycles, scenario.period_s, master.link
@@ -375,16 +458,16 @@ def _control_loop(
         link.collect(meas, health)
         rows.cycle_us[k] = step(k, meas, health, u, diag, rows.governor[k])
         link.send_setpoints(u)
-        if drive_side is not None:
-            drive_side.record_inputs()
         rows.meas[k], rows.diag[k], rows.health[k] = meas, diag, health
         rows.overrun[k] = (not got) or time.perf_counter() > rows.t_sched[k] + period
-        if live is not None:
-            live.realtime_cycle(k, t_grid, ref, rows, drive_side, master, controller)
+        if live is not None:  # the drive side's history and live changes, wherever it runs
+            live.realtime_cycle(k, t_grid, ref, rows, drive_side or remote, master, controller)
         if drive_side is not None and drive_side.error is not None:
             raise RuntimeError(f"drive side failed: {drive_side.error!r}")
     link.sync()  # the drives advance the plant over the last cycle
     time.sleep(5 * period)
+    if drive_side is not None:  # (a drive process is asked to end: it saves its rows first)
+        drive_side.caught_up(rows.n, timeout_s=1.0)  # the last row's inputs recorded
     return rows
 
 

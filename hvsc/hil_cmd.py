@@ -99,12 +99,8 @@ def _plan(args: argparse.Namespace) -> _HilPlan | int:
             hil = dataclasses.replace(hil, rate_hz=rate)
         except ParameterError as exc:
             return _fail(f"--rate {args.rate:g}: {exc.message}")
-    if args.live is not None and args.mode == "realtime":
-        if not args.bus.startswith("virtual"):
-            return _fail("--live with --mode realtime needs --bus virtual (the plant of a "
-                         "drive process is out of reach until its end)")  # fmt: skip
-        if args.live_fast:
-            return _fail("--live-fast: a real-time run is paced by its own clock")
+    if args.live is not None and args.mode == "realtime" and args.live_fast:
+        return _fail("--live-fast: a real-time run is paced by its own clock")
     if args.duration is not None and not (0 < args.duration <= 3600):
         return _fail(f"--duration {args.duration:g}: must be in (0, 3600] s")
     try:

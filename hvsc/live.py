@@ -29,6 +29,16 @@ to :meth:`LiveView.after_block`, which
   takes effect at the next block and is logged as an event
   (``/live/events`` in the MCAP, the report's "Live changes").
 
+Real-time HIL (hil.realtime, :meth:`LiveView.realtime_cycle`) is paced by
+its SYNC schedule: after each cycle the view publishes the scene rows the
+drive side has recorded whole (its history: in this process on the
+virtual bus, in shared memory from the drive process over SocketCAN), and a
+torque step or a drive fault goes to the drive side (hil.drive_side
+``live_change``: its machine's torque, its drive's internal fault, at the
+next SYNC), never to the master, which learns of a fault from the bus as of
+a real one. A drive's fail-safe is its build: a fault asking for the other
+one is refused.
+
 The server sends from its own threads and drops the oldest data messages
 of a client whose queue is full (the SDK's message backlog), so a slow or
 vanished client never blocks the loop: publishing is a non-blocking call.
@@ -170,6 +180,8 @@ class LiveView:
         self._channel(EVENTS_TOPIC, "live.events", EVENTS_SCHEMA)
         self.hil = hil
         self._rt: _RealtimeControl | None = None
+        self._rt_next = 0
+        """Real time: the first row not yet looked at for publishing."""
         self._frames: list[Any] | None = None
         self._frames_sent = 0
         self.frames_dropped = 0
@@ -324,28 +336,42 @@ class LiveView:
             if self._record:
                 self.published.append((topic, ns, time.time_ns()))
 
-    def realtime_cycle(self, k: int, t: Any, ref: Any, rows: Any, drive_side: Any, master: Any,
+    def realtime_cycle(self, k: int, t: Any, ref: Any, rows: Any, drives: Any, master: Any,
                        controller: Any) -> None:  # fmt: skip
         """Real-time HIL (hil.realtime), after cycle ``k``: the loop is paced
-        by its SYNC schedule; publish the row if it is a scene row (the plant
-        as the in-process drive side recorded it), then apply the changes
-        asked for (gains, ``nmt`` on the master's socket; a torque step or a
-        drive fault is refused: the drive side owns the plant)."""
+        by its SYNC schedule; publish the scene rows the drive side has
+        recorded whole since the last call (``drives``: an in-process
+        hil.drive_side.DriveSide, or the drive process's
+        hil.realtime.DriveProcess; its ``known_row``), then apply the changes
+        asked for: gains, ``nmt`` on the master's socket, a torque step and a
+        drive fault handed to the drive side (from the next cycle on)."""
         if self._rt is None:
-            self._rt = _RealtimeControl(controller, self.scenario, master)
+            self._rt = _RealtimeControl(controller, self.scenario, master, drives)
             self.epoch_ns = master.epoch_ns  # the log's t = 0 (hil.realtime sets it so)
-        x = drive_side.history_x[k : k + 1]
-        hu = drive_side.history_u[k : k + 1]
-        legs = np.zeros((1, LEGS.size))
-        self._rt.plant.leg_motion_into(x[0], legs[0])
-        block = LogBlock(t=t[k : k + 1], x=x, ref=ref[k : k + 1], meas=rows.meas[k : k + 1],
-                         diag=rows.diag[k : k + 1], u=hu[:, INPUTS.slice("valve")],
-                         tau_ext=hu[:, INPUTS.slice("tau")], bypass=hu[:, INPUTS.slice("bypass")],
-                         health=rows.health[k : k + 1], legs=legs,
-                         cycle_time_us=rows.cycle_us[k : k + 1])  # fmt: skip
-        self._publish(block, 0, 1)
+        known = drives.known_row(k, bool(np.isfinite(rows.latency[k])))
+        if known is not None and known >= self._rt_next:
+            pick = self._scene_picks(t, self._rt_next, known + 1)
+            self._rt_next = known + 1
+            if pick:
+                self._publish_rows(self._realtime_block(pick, t, ref, rows, drives),
+                                   list(range(len(pick))))  # fmt: skip
         self._rt.t = float(t[k + 1]) if k + 1 < len(t) else float(t[k] + self.scenario.period_s)
         self._apply_requests(self._rt)
+
+    def _realtime_block(self, pick: list[int], t: Any, ref: Any, rows: Any,
+                        drives: Any) -> LogBlock:  # fmt: skip
+        """Rows ``pick`` as the log will have them: the plant as the drive
+        side recorded it (copied: it may be another process's memory)."""
+        assert self._rt is not None
+        x, hu = drives.history_x[pick], drives.history_u[pick]
+        legs = np.zeros((len(pick), LEGS.size))
+        for j in range(len(pick)):
+            self._rt.plant.leg_motion_into(x[j], legs[j])
+        return LogBlock(t=t[pick], x=x, ref=ref[pick], meas=rows.meas[pick],
+                        diag=rows.diag[pick], u=hu[:, INPUTS.slice("valve")],
+                        tau_ext=hu[:, INPUTS.slice("tau")], bypass=hu[:, INPUTS.slice("bypass")],
+                        health=rows.health[pick], legs=legs, cycle_time_us=rows.cycle_us[pick],
+                        governor=rows.governor[pick])  # fmt: skip
 
     def watch_frames(self, records: list[Any]) -> None:
         """The HIL run's frame records (hil.busmodel.FrameRecord, appended as
@@ -559,15 +585,16 @@ def start_live(address: tuple[str, int] | None, scenario: Any, log: Any, fast: b
 
 class _RealtimeControl(LiveControl):
     """:class:`LiveControl` of a real-time HIL run: gains as in any run, an
-    NMT command on the master's socket; the plant (torque, drive faults) is
-    the drive side's, out of the controller's reach."""
+    NMT command on the master's socket; a torque step and a drive fault go
+    to the drive side, which owns the plant (``drives.live_change``: its
+    machine's torque, a drive's internal fault), never through the master."""
 
-    def __init__(self, controller: Any, scenario: Any, master: Any) -> None:
+    def __init__(self, controller: Any, scenario: Any, master: Any, drives: Any) -> None:
         from plant.model import Plant
 
-        torque = [np.zeros(3), np.zeros(1)]  # never read: torque_step is refused
+        torque = [np.zeros(3), np.zeros(1)]  # never read: the drive side holds the torque
         super().__init__(controller, scenario, None, self, torque)  # type: ignore[arg-type]
-        self.master, self.plant = master, Plant(scenario.plant)
+        self.master, self.drives, self.plant = master, drives, Plant(scenario.plant)
 
     def live_nmt(self, command: int, node: int, t: float) -> str | None:
         from hil import protocol as p
@@ -576,10 +603,26 @@ class _RealtimeControl(LiveControl):
         return None
 
     def drive_fault(self, leg: int, fail_safe: str) -> str | None:
-        return "drive_fault: not in a real-time HIL run (the drive side owns the plant)"
+        """Drive ``leg`` faults internally from the next cycle on. Its
+        fail-safe is its build (the master read it at start-up): a request
+        for the other one is refused."""
+        if not (isinstance(leg, int) and 1 <= leg <= 4) or fail_safe not in ("float", "block"):
+            return "drive_fault: leg 1-4 and fail_safe float or block"
+        built = self.scenario.fault.fail_safe(leg)
+        if fail_safe != built:
+            return (f"drive_fault: drive {leg} is built to {built} on a fault (its fault "
+                    f"reaction, read by the master at start-up), not to {fail_safe}")  # fmt: skip
+        change = {"kind": "drive_fault", "leg": leg, "t": self.t}
+        error: str | None = self.drives.live_change(change)
+        return error
 
     def torque_step(self, tau_nm: list[float]) -> str | None:
-        return "torque_step: not in a real-time HIL run (the drive side owns the plant)"
+        tau = np.asarray(tau_nm, dtype=float)
+        if tau.shape != (3,) or not np.all(np.isfinite(tau)) or np.abs(tau).max() > 1e6:
+            return "torque_step: tau_nm must be 3 finite values within 1e6 N m"
+        change = {"kind": "torque_step", "tau_nm": tau.tolist(), "t": self.t}
+        error: str | None = self.drives.live_change(change)
+        return error
 
 
 class LiveError(RuntimeError):

@@ -278,7 +278,7 @@ def test_live_address_defaults_to_loopback():
     assert live_address("0.0.0.0:9000") == ("0.0.0.0", 9000)
 
 
-def test_cli_runs_live_and_refuses_live_realtime_hil(tmp_path, capsys):
+def test_cli_runs_live_and_refuses_live_fast_realtime_hil(tmp_path, capsys):
     from hvsc.cli import main
 
     scen = tmp_path / "short.toml"
@@ -290,8 +290,12 @@ def test_cli_runs_live_and_refuses_live_realtime_hil(tmp_path, capsys):
     log = read_run(out / "run.mcap")
     assert log.metadata["live"]["paced"] == "False"
     hil = ["hil", "--mode", "realtime", "--live", "9", "--out", str(tmp_path / "h")]
-    assert main([*hil, "--bus", "socketcan:vcan0"]) == 2
-    assert "--live with --mode realtime needs --bus virtual" in capsys.readouterr().err
+    # Live over SocketCAN is a live run like any (its drive process's history
+    # in shared memory: tests/hvsc/test_live_realtime.py): only the bus check
+    # refuses a CAN interface this machine does not have.
+    assert main([*hil, "--bus", "socketcan:hvsc-no-such0"]) == 2
+    err = capsys.readouterr().err
+    assert "no CAN interface 'hvsc-no-such0'" in err and "--live" not in err
     assert main([*hil, "--live-fast"]) == 2
     assert "paced by its own clock" in capsys.readouterr().err
 
@@ -412,8 +416,8 @@ def test_nmt_over_a_live_real_time_hil_run(tmp_path, default_scenario):
     """The real-time mode live (on the wall clock, so only what the log
     says is asserted): a client sees the state and the raw frames, its NMT
     stop goes out on the master's socket after the logged event and drive 2
-    answers no SYNC from then until the master has restarted it; a torque step
-    is refused (the drive side owns the plant)."""
+    answers no SYNC from then until the master has restarted it (a torque
+    step and a drive fault: tests/hvsc/test_live_realtime.py)."""
     from engine.hil_params import HilParams
     from hil import protocol as p
     from hil.framelog import BUS_TOPIC, FRAMES_TOPIC
@@ -428,7 +432,6 @@ def test_nmt_over_a_live_real_time_hil_run(tmp_path, default_scenario):
 
     def stop_later():
         if _wait(lambda: sum(m.topic == "/platform/state" for m in client.messages) >= 5, GUARD_S):
-            client.call("/torque_step", {"tau_nm": TAU}, call_id=1)
             client.call("/nmt", {"command": "stop", "node": 2}, call_id=2)
 
     caller = threading.Thread(target=stop_later, daemon=True)
@@ -444,10 +447,8 @@ def test_nmt_over_a_live_real_time_hil_run(tmp_path, default_scenario):
         client.close()
     log = read_run(path)
     ev = log.channels[EVENTS_TOPIC]
-    details = [json.loads(d) for d in ev["detail"]]
     if "nmt" not in list(ev["kind"]):
         pytest.skip("the run ended before the client's call arrived (a loaded machine)")
-    assert "refused" in details[list(ev["kind"]).index("torque_step")]
     t_nmt = float(ev["t"][list(ev["kind"]).index("nmt")])
     frames = log.channels["/can/frames"]
     t, ids, data = frames["t"], frames["id"], list(frames["data"])
