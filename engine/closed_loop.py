@@ -157,10 +157,14 @@ class LiveControl:
         hold = self.scenario.fault.load_holding  # the drives' build
         fault = FaultConfig(leg=leg, time_s=self.t, valve=fail_safe, diagnosis_delay_s=delay_s,  # type: ignore[arg-type,unused-ignore]
                             load_holding=hold)  # fmt: skip
-        if isinstance(self.drive, DirectLink):
-            self.drive.fault = fault
-        else:
-            return "drive_fault: only for the direct link (over CAN, a drive fails on its bus)"
+        if not isinstance(self.drive, DirectLink):
+            # Over CAN (hil.lockstep): the drive faults, the master learns it on the bus.
+            on_bus = getattr(self.drive, "live_drive_fault", None)
+            if on_bus is None:
+                return "drive_fault: not over this link"
+            error: str | None = on_bus(leg, fail_safe, self.t)
+            return error
+        self.drive.fault = fault
         if self.events is not None:
             self.events[EV.fault_leg], self.events[EV.fault_t] = leg, self.t - 1e-9
             self.events[EV.fault_float] = 1.0 if fail_safe == "float" else 0.0

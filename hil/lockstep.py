@@ -32,7 +32,7 @@ import can
 import canopen
 
 from engine.hil_params import HilParams
-from engine.scenario import FaultConfig
+from engine.scenario import EVENT_TOL_S, FaultConfig
 from hil import protocol as p
 from hil.buses import ScreenCounts, open_bus, screen
 from hil.busmodel import OUTSIDE_NODE, Arbiter, BusParams, WireFrame, heard_record
@@ -154,6 +154,8 @@ class LockstepSegment:
             fd=fd_bus,
         )
         self.fault = fault or FaultConfig()
+        self.live_faults: list[tuple[int, float]] = []
+        """(leg, from t s) of each fault a live client asked for (:meth:`live_drive_fault`)."""
         self.drive_screen = ScreenCounts()
         # Frames each side still has to receive (SocketCAN): key -> their times on the wire.
         self._expect: dict[str, dict[tuple[int, bytes, bool], deque[float]]] = {
@@ -351,6 +353,19 @@ class LockstepSegment:
         self.arbiter.submit(None, msg, t, OUTSIDE_NODE)
         return None
 
+    def live_drive_fault(self, leg: int, fail_safe: str, t: float) -> str | None:
+        """An internal fault of drive ``leg`` from ``t`` on (a live client,
+        engine.closed_loop.LiveControl.drive_fault), latched as the
+        scenario's is: the master learns of it from the bus. The drive's
+        fail-safe is its build (the master read it at start-up): a request
+        for the other one is refused."""
+        built = self.drives[leg - 1].fail_safe
+        if fail_safe != built:
+            return (f"drive_fault: drive {leg} is built to {built} on a fault (its fault "
+                    f"reaction, read by the master at start-up), not to {fail_safe}")  # fmt: skip
+        self.live_faults.append((leg, t))
+        return None
+
     # -- DriveLink -------------------------------------------------------
     def read(self, x: F64, k: int, t: float, meas_out: F64, health_out: F64) -> None:
         self.k = k
@@ -359,6 +374,9 @@ class LockstepSegment:
         leg = self.fault.failed_leg(t)
         if leg:
             self.drives[leg - 1].inject_fault()
+        for leg, t_on in self.live_faults:
+            if t >= t_on - EVENT_TOL_S:
+                self.drives[leg - 1].inject_fault()
         for d in self.drives:
             d.tick(t)
         self.link.begin_cycle(t)

@@ -182,21 +182,24 @@ def test_live_changes_are_logged_applied_and_refused_out_of_range(live_run, defa
     assert events[0]["detail"] == {"name": "boundary_layer_rad_s", "value": [0.08] * 3}
 
 
+def _log_scenario(log, scenario):  # type: ignore[no-untyped-def]
+    """The run's metadata as hvsc run logs it: the scenario the metrics judge by."""
+    from pathlib import Path
+
+    from engine.closed_loop import make_controller
+    from hvsc.run_cmd import run_metadata
+
+    for name, data in run_metadata(scenario, Path("none.toml"), make_controller(scenario)).items():
+        log.add_metadata(name, data)
+
+
 def test_a_live_drive_fault_is_judged_as_the_scenarios(tmp_path, default_scenario):
     """A client fails drive 2 (float) during a direct run: the run is, to the
     bit, the offline run with that fault in its scenario at the logged time,
     and its report judges it alike: the same fault and safety sections (the
     floating leg's chambers at tank exempt from the 0.5 MPa margin, so both
     safe), the only difference where the fault came from."""
-    from engine.closed_loop import make_controller
     from engine.scenario import FaultConfig
-    from hvsc.run_cmd import run_metadata
-
-    def metadata(log, scenario):  # type: ignore[no-untyped-def]
-        """As hvsc run logs it: the scenario the metrics judge by."""
-        for name, data in run_metadata(scenario, tmp_path / "none.toml",
-                                       make_controller(scenario)).items():  # fmt: skip
-            log.add_metadata(name, data)
 
     sc = _scenario(default_scenario, 1.0)
     view = _WaitingView("127.0.0.1", 0, sc, EPOCH_NS)
@@ -212,7 +215,7 @@ def test_a_live_drive_fault_is_judged_as_the_scenarios(tmp_path, default_scenari
         assert _wait(lambda: "/drive_fault" in client.services, GUARD_S)
         threading.Thread(target=fail_later, daemon=True).start()
         with RunLogWriter(tmp_path / "live.mcap", epoch_ns=EPOCH_NS) as log:
-            metadata(log, sc)
+            _log_scenario(log, sc)
             live = run_closed_loop(sc, log=log, live=view, show_progress=False)
     finally:
         view.close()
@@ -224,7 +227,7 @@ def test_a_live_drive_fault_is_judged_as_the_scenarios(tmp_path, default_scenari
     assert 0.4 <= t_fault < sc.duration_s
     offline = dataclasses.replace(sc, fault=FaultConfig(leg=2, time_s=t_fault, valve="float"))
     with RunLogWriter(tmp_path / "offline.mcap", epoch_ns=EPOCH_NS) as log:
-        metadata(log, offline)
+        _log_scenario(log, offline)
         rows = run_closed_loop(offline, log=log, show_progress=False).rows
     np.testing.assert_array_equal(live.rows.x, rows.x)
     m_off = compute_metrics(read_run(tmp_path / "offline.mcap"))
@@ -410,6 +413,47 @@ def test_nmt_stop_over_a_live_hil_run_stops_the_drive(tmp_path, default_scenario
     fault = BusFault(kind="nmt", command=0x02, target=2, start_s=t_nmt)
     offline = run_lockstep(sc, HilParams(faults=(fault,)), show_progress=False)
     np.testing.assert_array_equal(live.run.rows.x, offline.run.rows.x)
+
+
+def test_a_live_drive_fault_over_a_lockstep_hil_run_is_the_scenarios(tmp_path, default_scenario):
+    """A client fails drive 2 in a lockstep run (and asks drive 4, built to
+    block, to float: refused, with the reason): the drive faults on its own,
+    the master learns it from the bus; the run is, to the bit, the offline
+    run with that [fault] at the logged time, and is judged alike."""
+    from engine.hil_params import HilParams
+    from engine.scenario import FaultConfig
+    from hil.run import run_lockstep, with_rate
+
+    sc = dataclasses.replace(default_scenario, duration_s=0.6, disturbance=DisturbanceConfig())
+    sc = with_rate(sc, HilParams().rate_hz)
+    view = _NmtView("127.0.0.1", 0, sc, EPOCH_NS, pace=False, hil=True)
+    client = FoxgloveClient(f"ws://127.0.0.1:{view.port}").start()
+    try:
+        assert view.wait_for_subscriptions(len(view.channels), GUARD_S)
+        assert _wait(lambda: "/drive_fault" in client.services, GUARD_S)
+        client.call("/drive_fault", {"leg": 4, "fail_safe": "float"}, call_id=1)
+        client.call("/drive_fault", {"leg": 2, "fail_safe": "float"}, call_id=2)
+        assert _wait(lambda: len(client.responses) == 2, GUARD_S)
+        with RunLogWriter(tmp_path / "live.mcap", epoch_ns=EPOCH_NS) as log:
+            _log_scenario(log, sc)
+            live = run_lockstep(sc, HilParams(), log=log, live=view, show_progress=False)
+    finally:
+        view.close()
+        client.close()
+    m_live = compute_metrics(read_run(tmp_path / "live.mcap"))
+    refused, taken = sorted(m_live["live_events"], key=lambda e: e["detail"]["leg"], reverse=True)
+    assert "built to block" in refused["detail"]["refused"] and "refused" not in taken["detail"]
+    t_fault = taken["t_s"]
+    assert 0.3 <= t_fault < sc.duration_s
+    offline_sc = dataclasses.replace(sc, fault=FaultConfig(leg=2, time_s=t_fault, valve="float"))
+    with RunLogWriter(tmp_path / "offline.mcap", epoch_ns=EPOCH_NS) as log:
+        _log_scenario(log, offline_sc)
+        offline = run_lockstep(offline_sc, HilParams(), log=log, show_progress=False)
+    np.testing.assert_array_equal(live.run.rows.x, offline.run.rows.x)
+    assert live.summary()["emcy"] == offline.summary()["emcy"] != []  # the drive's own report
+    m_off = compute_metrics(read_run(tmp_path / "offline.mcap"))
+    assert m_live["fault"] == {**m_off["fault"], "source": "live"}
+    assert m_live["safety"] == m_off["safety"]
 
 
 def test_nmt_over_a_live_real_time_hil_run(tmp_path, default_scenario):
