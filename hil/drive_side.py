@@ -36,16 +36,18 @@ from plant.state import STATE
 class DriveSide:
     """Machine and drives on one bus, driven by SYNC frames (notifier thread).
 
-    ``history``: the arrays (n + 1, STATE.size) and (n + 1, N_INPUTS) to
-    record the machine's state and inputs per cycle into (a live view's
-    shared memory when the drive side is its own process), else its own.
+    ``history``: the arrays to record the machine's state (n + 1,
+    STATE.size) and inputs (n + 1, N_INPUTS) per cycle into, and the SYNCs
+    taken so far (1,) (:func:`history_arrays`: a live view's shared memory
+    when the drive side is its own process), else its own.
     ``changes_fd``: a pipe the live changes come on, one JSON object a
     line (see :meth:`live_change`), read at each SYNC.
     """
 
     def __init__(
         self, bus_spec: str, scenario: Scenario, base_dir: str | None = None, fd: bool = False,
-        history: tuple[np.ndarray, np.ndarray] | None = None, changes_fd: int | None = None,
+        history: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        changes_fd: int | None = None,
     ) -> None:  # fmt: skip
         self.scenario = scenario
         self.fd = fd
@@ -80,9 +82,12 @@ class DriveSide:
         for cob_id in p.setpoint_ids((1, 2, 3, 4), fd):
             self.net.subscribe(cob_id, self._on_setpoints)
         if history is None:
-            history = np.zeros((n + 1, STATE.size)), np.zeros((n + 1, N_INPUTS))
+            history = history_arrays(bytearray(history_bytes(n)), n)
         self.history_x: np.ndarray = history[0]
         self.history_u: np.ndarray = history[1]
+        self.progress: np.ndarray = history[2]
+        """SYNCs taken so far (1,), set after each one's row is recorded
+        (:func:`known_row`)."""
         self.changes: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
         """Live changes handed over in this process (:meth:`live_change`)."""
         self._changes_fd = changes_fd
@@ -166,6 +171,7 @@ class DriveSide:
             for d in self.drives:
                 d.tick(now)
             self.k = k + 1
+            self.progress[0] = self.k
         except BaseException as exc:  # a broken drive side must not hang the run
             self.error = exc
             self.done.set()
@@ -224,10 +230,9 @@ class DriveSide:
             time.sleep(0.001)
         return self.k > k
 
-    @staticmethod
-    def known_row(k: int, got: bool) -> int | None:
+    def known_row(self) -> int | None:
         """See :func:`known_row`."""
-        return known_row(k, got)
+        return known_row(self.progress)
 
     def stop(self) -> None:
         self.done.set()
@@ -249,27 +254,43 @@ def acceptance_filters(drive_ids: tuple[int, ...], fd: bool = False) -> list[Can
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]  # exact, 11-bit
 
 
-def known_row(k: int, got: bool) -> int | None:
-    """The newest row of a drive side's history a live view may read once
-    the master has cycle ``k``'s TPDOs (``got``): row k - 1. The drive side
-    records a row's state at its SYNC, before its drives answer it, and its
-    inputs when that cycle's setpoints arrive, which is before the next SYNC
-    on the bus; with the TPDOs of k in, row k - 1 is whole (row k's inputs
-    may not be yet). None without them."""
-    return k - 1 if got and k > 0 else None
+def known_row(progress: np.ndarray) -> int | None:
+    """The newest row of a drive side's history that is whole, given the
+    SYNCs it has taken (``progress``, (1,)): a row's state is recorded at its
+    SYNC and its inputs when that cycle's setpoints arrive, which is before
+    the next SYNC on the bus; so after SYNC j every row before j is whole
+    (row j's inputs may not be yet). None before that. (The master having
+    all the TPDOs of a cycle proves nothing: a cycle's may be late ones of
+    the cycle before, from a drive side a SYNC behind.)"""
+    row = int(progress[0]) - 2
+    return row if row >= 0 else None
 
 
-def history_arrays(buf: Any, n_cycles: int) -> tuple[np.ndarray, np.ndarray]:
+def logged_states(x: np.ndarray, vapour_pressure_pa: float) -> np.ndarray:
+    """States of a drive side's history as a log has them (a copy): the
+    chambers' pressures, not their pressure states; a chamber with a vapour
+    void is at the vapour pressure, as engine.closed_loop logs it (logged
+    raw, a real-time run's chambers read down to -30 MPa at 100 Hz)."""
+    from plant.model import S, chamber_pressures
+
+    out = np.array(x, dtype=np.float64)
+    out[:, S.pa : S.pb + 4] = chamber_pressures(out, vapour_pressure_pa)
+    return out
+
+
+def history_arrays(buf: Any, n_cycles: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The state (n + 1, STATE.size) and inputs (n + 1, N_INPUTS) a drive
-    side records, as views of one buffer (float64, state rows first) of
-    :func:`history_bytes` bytes: a shared memory block both processes map."""
+    side records and the SYNCs it has taken (1,), as views of one buffer of
+    :func:`history_bytes` bytes (state rows, input rows as float64, then the
+    count as int64): a shared memory block both processes map."""
     x = np.ndarray((n_cycles + 1, STATE.size), dtype=np.float64, buffer=buf)
     u = np.ndarray((n_cycles + 1, N_INPUTS), dtype=np.float64, buffer=buf, offset=x.nbytes)
-    return x, u
+    taken = np.ndarray((1,), dtype=np.int64, buffer=buf, offset=x.nbytes + u.nbytes)
+    return x, u, taken
 
 
 def history_bytes(n_cycles: int) -> int:
-    return 8 * (n_cycles + 1) * (STATE.size + N_INPUTS)
+    return 8 * ((n_cycles + 1) * (STATE.size + N_INPUTS) + 1)
 
 
 TICK_S = 0.01

@@ -50,7 +50,7 @@ from engine.signals import STOP, RunStopped
 from hil import protocol as p
 from hil.buses import open_bus, protocol_message
 from hil.busmodel import FrameRecord
-from hil.drive_side import DriveSide, known_row
+from hil.drive_side import DriveSide, known_row, logged_states
 from hil.framelog import FrameLog
 from hil.link import CanDriveLink, StartupError
 from hil.plausibility import ParityCheck, PlausibilityLimits
@@ -310,7 +310,7 @@ class DriveProcess:
         from hil.drive_side import history_arrays
 
         self.proc, self.shm = proc, shm
-        self.history_x, self.history_u = history_arrays(shm.buf, n_cycles)
+        self.history_x, self.history_u, self.progress = history_arrays(shm.buf, n_cycles)
 
     def live_change(self, change: dict[str, Any]) -> str | None:
         """Written whole (one line, far below PIPE_BUF) before the next SYNC
@@ -324,10 +324,9 @@ class DriveProcess:
             return f"{change['kind']}: the drive process does not take it ({exc})"
         return None
 
-    @staticmethod
-    def known_row(k: int, got: bool) -> int | None:
+    def known_row(self) -> int | None:
         """As an in-process drive side's (hil.drive_side.known_row)."""
-        return known_row(k, got)
+        return known_row(self.progress)
 
     def close(self) -> None:
         """Close the pipe and free the block (the drive process has its own
@@ -338,7 +337,7 @@ class DriveProcess:
             except OSError:  # the drive process is gone
                 pass
         if self.shm is not None:
-            self.history_x = self.history_u = np.zeros((0, 0))  # release the views
+            self.history_x = self.history_u = self.progress = np.zeros((0, 0))  # release the views
             try:
                 self.shm.close()
             except BufferError:  # a view still held: unmapped when it goes
@@ -484,6 +483,7 @@ def _write_log(
     """The run's rows (the plant as the drive side recorded it) and its frames."""
     n = rows.n
     plant = Plant(scenario.plant)
+    hx = logged_states(hx, scenario.plant.cylinder.vapour_pressure_pa)
     legs = np.zeros((n, LEGS.size))
     for k in range(n):
         plant.leg_motion_into(hx[k], legs[k])

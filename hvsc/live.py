@@ -348,7 +348,7 @@ class LiveView:
         if self._rt is None:
             self._rt = _RealtimeControl(controller, self.scenario, master, drives)
             self.epoch_ns = master.epoch_ns  # the log's t = 0 (hil.realtime sets it so)
-        known = drives.known_row(k, bool(np.isfinite(rows.latency[k])))
+        known = drives.known_row()
         if known is not None and known >= self._rt_next:
             pick = self._scene_picks(t, self._rt_next, known + 1)
             self._rt_next = known + 1
@@ -362,8 +362,11 @@ class LiveView:
                         drives: Any) -> LogBlock:  # fmt: skip
         """Rows ``pick`` as the log will have them: the plant as the drive
         side recorded it (copied: it may be another process's memory)."""
+        from hil.drive_side import logged_states
+
         assert self._rt is not None
-        x, hu = drives.history_x[pick], drives.history_u[pick]
+        x = logged_states(drives.history_x[pick], self.scenario.plant.cylinder.vapour_pressure_pa)
+        hu = drives.history_u[pick]
         legs = np.zeros((len(pick), LEGS.size))
         for j in range(len(pick)):
             self._rt.plant.leg_motion_into(x[j], legs[j])

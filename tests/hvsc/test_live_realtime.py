@@ -5,9 +5,9 @@ master; each is an event in the MCAP and the report, and the run's verdict
 judges the fault as a scenario's.
 
 The run is on the wall clock, on a shared machine: only what the log and
-the drive side record is asserted, never a wall-clock figure (at 100 Hz, a
-loaded machine still overruns cycles and may lose drives; the changes apply
-at their SYNC whatever the load). The waits are guards against a hung
+the drive side record is asserted, never a wall-clock figure (at 500 Hz, a
+loaded machine overruns cycles and may lose drives; the changes apply at
+their SYNC whatever the load). The waits are guards against a hung
 server.
 """
 
@@ -31,8 +31,9 @@ from hvsc.report import sections
 from .foxglove_client import FoxgloveClient
 from .test_live import GUARD_S, TAU, _same_frames_as_the_log, _wait
 
-RATE_HZ = 100.0
-"""Slow enough for a loaded 2-core machine (the silent-master test's rate)."""
+RATE_HZ = 500.0
+"""The default [hil] rate (below it the default VSC drives chambers to their
+vapour pressure even in a direct run: no verdict to follow)."""
 SCENARIO = "duration_s = 2.5\n[disturbance]\ntorque_step_nm = [0, 0, 0]\n"
 
 
@@ -116,6 +117,12 @@ def _check_changes(path, summary, client, period_s):  # type: ignore[no-untyped-
     assert m["safety"]["failed_leg_chamber_min_mpa"] == failed
     assert m["safety"]["active_chamber_min_mpa"] == active
     assert failed < 0.5  # floating: judged as an active leg, this run would be unsafe on it
+    # Chamber pressures as a direct run logs them: a void is at the vapour pressure.
+    vapour_mpa = (
+        json.loads(log.metadata["scenario"]["json"])["plant"]["cylinder"]["vapour_pressure_pa"]
+        / 1e6
+    )
+    assert min(float(v.min()) for v in low.values()) >= vapour_mpa
     assert m["disturbance"]["time_s"] == t_step and m["disturbance"]["source"] == "live"
     # ... and the report lists the changes and the fault.
     report = dict(sections(m))
