@@ -18,7 +18,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import io
+import json
 import os
+import queue
 import select
 import signal
 import subprocess
@@ -26,15 +28,16 @@ import sys
 import threading
 import time
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
 from can.typechecking import CanFilter
 
 from engine.outputs import WriteError, print_error, write_bytes_atomic
-from engine.scenario import Scenario, load_scenario
+from engine.scenario import EVENT_TOL_S, Scenario, load_scenario
 from hil import protocol as p
 from hil.buses import FdNetwork, ScreenCounts, open_bus, screen
 from hil.configuration import StartupError
@@ -45,11 +48,21 @@ from plant.state import STATE
 
 
 class DriveSide:
-    """Machine and drives on one bus, driven by SYNC frames (notifier thread)."""
+    """Machine and drives on one bus, driven by SYNC frames (notifier thread).
+
+    ``history``: the arrays to record the machine's state (n + 1,
+    STATE.size) and inputs (n + 1, N_INPUTS) per cycle into, and the SYNCs
+    taken so far (1,) (:func:`history_arrays`: a live view's shared memory
+    when the drive side is its own process), else its own.
+    ``changes_fd``: a pipe the live changes come on, one JSON object a
+    line (see :meth:`live_change`), read at each SYNC.
+    """
 
     def __init__(
-        self, bus_spec: str, scenario: Scenario, base_dir: str | None = None, fd: bool = False
-    ) -> None:
+        self, bus_spec: str, scenario: Scenario, base_dir: str | None = None, fd: bool = False,
+        history: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        changes_fd: int | None = None,
+    ) -> None:  # fmt: skip
         self.scenario = scenario
         self.fd = fd
         """A CAN FD bus (``[hil] bus = "fd"``): the FD PDO mapping (hil.protocol)."""
@@ -75,8 +88,32 @@ class DriveSide:
         self.drives = drive_emulators(
             self.net, self.machine, scenario.plant.cylinder.stroke_m, scenario.fault, fd
         )
-        self.history_x = np.zeros((n + 1, STATE.size))
-        self.history_u = np.zeros((n + 1, N_INPUTS))
+        # A cycle's inputs are recorded when its setpoints arrive, which is
+        # after its SYNC (the drives applied the previous ones then) and
+        # before the next on the bus: the right row, however late this side
+        # runs (the master recording them from its own thread hit the row
+        # before whenever this side was a SYNC behind, and left zeros).
+        for cob_id in p.setpoint_ids((1, 2, 3, 4), fd):
+            self.net.subscribe(cob_id, self._on_setpoints)
+        if history is None:
+            history = history_arrays(bytearray(history_bytes(n)), n)
+        self.history_x: np.ndarray = history[0]
+        self.history_u: np.ndarray = history[1]
+        self.progress: np.ndarray = history[2]
+        """SYNCs taken so far (1,), set after each one's row is recorded
+        (:func:`known_row`)."""
+        self.changes: queue.SimpleQueue[dict[str, Any]] = queue.SimpleQueue()
+        """Live changes handed over in this process (:meth:`live_change`)."""
+        self._changes_fd = changes_fd
+        self._changes_buf = b""
+        self._pending: list[dict[str, Any]] = []
+        self._live_torque: np.ndarray | None = None
+        """A live torque step's torque (N m, 3), from when it applied on."""
+        self._live_faults: list[int] = []
+        """Legs a live fault latched, in the order they failed."""
+        self.live_applied: list[dict[str, Any]] = []
+        """Each live change as it applied: the request and ``t_applied`` (s,
+        the time of the SYNC that applied it)."""
         self.k = 0
         self.n = n
         self.done = threading.Event()
@@ -131,26 +168,85 @@ class DriveSide:
             else:
                 self.t_first_sync = self.clock()
             t = k * sc.period_s
-            self.machine.set_torque(np.asarray(sc.disturbance.torque_nm(t)))
+            self._take_changes(t)
+            tau = self._live_torque
+            self.machine.set_torque(np.asarray(sc.disturbance.torque_nm(t)) if tau is None else tau)
             if sc.supply.pressure_pa:  # a drop scheduled
                 self.machine.set_supply(
                     sc.supply.pressure_at(t, sc.plant.cylinder.supply_pressure_pa)
                 )
             if sc.fault.failed_leg(t):
                 self.drives[sc.fault.failed_leg(t) - 1].inject_fault()
+            for leg in self._live_faults:  # latched as the scenario's fault is
+                self.drives[leg - 1].inject_fault()
             self.machine.sample(k)
             self.history_x[k] = self.machine.x
             now = self._last_tick = self.clock()
             for d in self.drives:
                 d.tick(now)
             self.k = k + 1
+            self.progress[0] = self.k
         except BaseException as exc:  # a broken drive side must not hang the run
             self.error = exc
             self.done.set()
 
-    def record_inputs(self) -> None:
+    def live_change(self, change: dict[str, Any]) -> str | None:
+        """A change a live client asked for (hvsc.live, through hil.realtime),
+        from the first SYNC at or after ``change["t"]`` (s) on:
+
+        * ``{"kind": "torque_step", "tau_nm": [x, y, z]}``: the external
+          torque (fixed frame, N m) replaces the scenario's;
+        * ``{"kind": "drive_fault", "leg": 1..4}``: an internal fault of that
+          drive, latched as the scenario's ``[fault]`` is (FAULT with its
+          EMCY, its built fail-safe; every reset refused).
+
+        This is the rig's own injection, on the drive side: the master learns
+        of a fault from the bus alone, as of a real one. Applied at the SYNC
+        (its thread), so a change handed over before that SYNC was sent
+        applies at it."""
+        self.changes.put(change)
+        return None
+
+    def _take_changes(self, t: float) -> None:
+        """Take the changes handed over (and on the pipe: written before this
+        SYNC was sent, they are in it now) and apply those due by ``t``."""
+        while not self.changes.empty():
+            self._pending.append(self.changes.get())
+        fd = self._changes_fd
+        while fd is not None and select.select([fd], [], [], 0.0)[0]:
+            chunk = os.read(fd, 1 << 16)
+            if not chunk:  # the master closed its end
+                self._changes_fd = fd = None
+                break
+            *lines, self._changes_buf = (self._changes_buf + chunk).split(b"\n")
+            self._pending += [json.loads(line) for line in lines if line.strip()]
+        due = [t >= float(c["t"]) - EVENT_TOL_S for c in self._pending]
+        if not any(due):
+            return
+        now = [c for c, d in zip(self._pending, due, strict=True) if d]
+        self._pending = [c for c, d in zip(self._pending, due, strict=True) if not d]
+        for c in now:
+            if c["kind"] == "torque_step":
+                self._live_torque = np.asarray(c["tau_nm"], dtype=float)
+            elif c["kind"] == "drive_fault":
+                self._live_faults.append(int(c["leg"]))
+            self.live_applied.append({**c, "t_applied": t})
+
+    def _on_setpoints(self, can_id: int, data: bytearray, ts: float) -> None:
         if self.k > 0:
             self.history_u[self.k - 1] = self.machine.inputs
+
+    def caught_up(self, k: int, timeout_s: float) -> bool:
+        """Wait until this side has taken SYNC ``k`` (every row before it
+        recorded whole), at most ``timeout_s``; whether it has."""
+        end = time.monotonic() + timeout_s
+        while self.k <= k and not self.done.is_set() and time.monotonic() < end:
+            time.sleep(0.001)
+        return self.k > k
+
+    def known_row(self) -> int | None:
+        """See :func:`known_row`."""
+        return known_row(self.progress)
 
     def stop(self) -> None:
         self.done.set()
@@ -170,6 +266,45 @@ def acceptance_filters(drive_ids: tuple[int, ...], fd: bool = False) -> list[Can
     ids += p.setpoint_ids(drive_ids, fd)
     ids += [p.SDO_RX_BASE + n for n in drive_ids]
     return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]  # exact, 11-bit
+
+
+def known_row(progress: np.ndarray) -> int | None:
+    """The newest row of a drive side's history that is whole, given the
+    SYNCs it has taken (``progress``, (1,)): a row's state is recorded at its
+    SYNC and its inputs when that cycle's setpoints arrive, which is before
+    the next SYNC on the bus; so after SYNC j every row before j is whole
+    (row j's inputs may not be yet). None before that. (The master having
+    all the TPDOs of a cycle proves nothing: a cycle's may be late ones of
+    the cycle before, from a drive side a SYNC behind.)"""
+    row = int(progress[0]) - 2
+    return row if row >= 0 else None
+
+
+def logged_states(x: np.ndarray, vapour_pressure_pa: float) -> np.ndarray:
+    """States of a drive side's history as a log has them (a copy): the
+    chambers' pressures, not their pressure states; a chamber with a vapour
+    void is at the vapour pressure, as engine.closed_loop logs it (logged
+    raw, a real-time run's chambers read down to -30 MPa at 100 Hz)."""
+    from plant.model import S, chamber_pressures
+
+    out = np.array(x, dtype=np.float64)
+    out[:, S.pa : S.pb + 4] = chamber_pressures(out, vapour_pressure_pa)
+    return out
+
+
+def history_arrays(buf: Any, n_cycles: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The state (n + 1, STATE.size) and inputs (n + 1, N_INPUTS) a drive
+    side records and the SYNCs it has taken (1,), as views of one buffer of
+    :func:`history_bytes` bytes (state rows, input rows as float64, then the
+    count as int64): a shared memory block both processes map."""
+    x = np.ndarray((n_cycles + 1, STATE.size), dtype=np.float64, buffer=buf)
+    u = np.ndarray((n_cycles + 1, N_INPUTS), dtype=np.float64, buffer=buf, offset=x.nbytes)
+    taken = np.ndarray((1,), dtype=np.int64, buffer=buf, offset=x.nbytes + u.nbytes)
+    return x, u, taken
+
+
+def history_bytes(n_cycles: int) -> int:
+    return 8 * ((n_cycles + 1) * (STATE.size + N_INPUTS) + 1)
 
 
 TICK_S = 0.01
@@ -219,6 +354,8 @@ class DriveHistory:
     """(node, s from the first SYNC, why) of each fail-safe hold the drives took."""
     final_states: list[int]
     """Each drive's device state at the end (hil.protocol STATE_*)."""
+    live_applied: list[dict[str, Any]] = field(default_factory=list)
+    """Each live change as it applied (DriveSide.live_applied)."""
 
 
 def encode_history(side: DriveSide) -> bytes:
@@ -229,7 +366,9 @@ def encode_history(side: DriveSide) -> bytes:
              hold_node=np.array([h[0] for h in holds], dtype=np.int64),
              hold_t=np.array([h[1] - side.t_first_sync for h in holds]),
              hold_why=np.array([h[2] for h in holds], dtype=str),
-             final_state=np.array([d.state for d in side.drives], dtype=np.int64))  # fmt: skip
+             final_state=np.array([d.state for d in side.drives], dtype=np.int64),
+             live_applied=np.array([json.dumps(c) for c in side.live_applied],
+                                   dtype=str))  # fmt: skip
     return out.getvalue()
 
 
@@ -243,6 +382,7 @@ def decode_history(data: bytes) -> DriveHistory:
                 h["x"], h["u"],
                 [(int(n), float(t), str(w)) for n, t, w in zip(*cols, strict=True)],
                 [int(s) for s in h["final_state"]],
+                [json.loads(str(c)) for c in h["live_applied"]],
             )  # fmt: skip
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
         why = " ".join(str(exc).split()) or type(exc).__name__
@@ -256,19 +396,24 @@ class DriveProcess:
     that a chatty drive process never blocks on a full pipe)."""
 
     def __init__(self, scenario: Scenario, bus_spec: str, scenario_file: Path,
-                 fd: bool = False) -> None:  # fmt: skip
+                 fd: bool = False, shm_name: str | None = None) -> None:  # fmt: skip
+        """``shm_name``: a live view's run, the history recorded into that
+        shared memory (:func:`history_arrays`) and live changes taken from
+        the process's stdin (``self.proc.stdin``)."""
         report_r, report_w = os.pipe()
         out_r, out_w = os.pipe()
         args = ["--bus", bus_spec, "--scenario", str(scenario_file),
                 "--rate", str(1 / scenario.period_s), "--duration", str(scenario.duration_s),
-                "--report-fd", str(report_w), *(["--fd"] if fd else [])]  # fmt: skip
+                "--report-fd", str(report_w), *(["--fd"] if fd else []),
+                *(["--live-shm", shm_name] if shm_name is not None else [])]  # fmt: skip
         # The same code as this process's, wherever it is started from (a
         # relative PYTHONPATH would resolve against another working folder).
         here = str(Path(__file__).resolve().parents[1])
         path = os.pathsep.join(x for x in (here, os.environ.get("PYTHONPATH", "")) if x)
         try:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "hil.drive_side", *args], stdin=subprocess.DEVNULL,
+                [sys.executable, "-m", "hil.drive_side", *args],
+                stdin=subprocess.DEVNULL if shm_name is None else subprocess.PIPE,
                 stdout=out_w, stderr=out_w, pass_fds=(report_w,),
                 env={**os.environ, "PYTHONPATH": path},
             )  # fmt: skip
@@ -396,17 +541,27 @@ def _drives_main(argv: list[str]) -> int:
                     help="pipe to the master: READY once the drives listen, the history at "
                     "the end")  # fmt: skip
     ap.add_argument("--fd", action="store_true", help="a CAN FD bus (its PDO mapping)")
+    ap.add_argument("--live-shm", metavar="NAME",
+                    help="a live view's run: record the history into this shared memory "
+                    "(history_arrays' layout) and take live changes from stdin")  # fmt: skip
     args = ap.parse_args(argv)
     report = os.fdopen(args.report_fd, "wb")
     sc, base = load_scenario(args.scenario)
     sc = dataclasses.replace(sc, period_s=1 / args.rate, duration_s=args.duration)
-    side = DriveSide(args.bus, sc, str(base), args.fd)
+    shm = None
+    if args.live_shm:
+        from multiprocessing import resource_tracker, shared_memory
 
-    def record(can_id: int, data: bytearray, ts: float) -> None:
-        side.record_inputs()
+        shm = shared_memory.SharedMemory(args.live_shm)
+        # Python 3.11 registers a block it attaches to as if this process had
+        # made it, and would unlink it at exit: the master owns it.
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+    side = DriveSide(
+        args.bus, sc, str(base), args.fd,
+        history=None if shm is None else history_arrays(shm.buf, sc.n_cycles),
+        changes_fd=sys.stdin.fileno() if shm is not None else None,
+    )  # fmt: skip
 
-    for cob_id in p.setpoint_ids((1, 2, 3, 4), args.fd):
-        side.net.subscribe(cob_id, record)
     # The master ends the run: a Ctrl-C reaches the whole process group, and
     # the master, stopping between two cycles, still wants the history so
     # far; it asks with SIGTERM.
@@ -434,7 +589,7 @@ def _drives_main(argv: list[str]) -> int:
     if side.error is not None:
         print_error(PROG, f"the drive side failed at SYNC {side.k}: {side.error!r}")
         return 1
-    return 0 if sent else 1
+    return 0 if sent else 1  # (the live view's block is unmapped at exit)
 
 
 if __name__ == "__main__":

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import json
+import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -49,7 +51,7 @@ from engine.signals import STOP, RunStopped
 from hil import protocol as p
 from hil.buses import open_bus, protocol_message
 from hil.busmodel import FrameRecord
-from hil.drive_side import DriveProcess, DriveProcessError, DriveSide
+from hil.drive_side import DriveProcess, DriveProcessError, DriveSide, known_row, logged_states
 from hil.framelog import FrameLog
 from hil.link import CanDriveLink, StartupError  # noqa: F401  (callers catch realtime's)
 from hil.plausibility import ParityCheck, PlausibilityLimits
@@ -93,6 +95,9 @@ class RealtimeResult:
     """Each drive's device state (hil.protocol STATE_*) when the run ended."""
     write_errors: list[Any] = field(default_factory=list)
     """Files of the run the disk refused (engine.outputs.WriteError): the drive process's log."""
+    drive_live_changes: list[dict[str, Any]] = field(default_factory=list)
+    """Each live change the drive side applied (hil.drive_side.DriveSide.live_change):
+    the request with ``t`` (s, when asked to apply) and ``t_applied`` (its SYNC's time)."""
 
     def summary(self) -> dict[str, Any]:
         jitter = np.abs(self.t_sync - self.t_sched) * 1e6
@@ -129,7 +134,9 @@ class RealtimeResult:
             **self.link.summary(),
             "drive_fail_safe": [{"node": n, "t": t, "why": w} for n, t, w in self.drive_holds],
             "drive_final_states": self.drive_final_states,
-        }
+            **({"live_changes_at_drives": self.drive_live_changes}
+               if self.drive_live_changes else {}),
+        }  # fmt: skip
 
 
 def cycle_start_latency_us(t_start: np.ndarray, t_sched: np.ndarray) -> np.ndarray:
@@ -177,9 +184,12 @@ def run_realtime(
     load_kernels(scenario, kind, base_dir)  # before any socket opens
     drive_side: DriveSide | None = None
     proc: DriveProcess | None = None
+    remote: RemoteDriveSide | None = None
     fd = hil.bus == "fd"
-    if bus_spec.startswith("socketcan"):
-        proc = _spawn_drive_process(scenario, bus_spec, scenario_file, fd)
+    if not bus_spec.startswith("virtual"):  # (python-can's virtual bus is in-process)
+        proc, remote = _spawn_drive_process(
+            scenario, bus_spec, scenario_file, fd, live=live is not None
+        )
     else:
         drive_side = DriveSide(bus_spec, scenario, base_dir, fd)
         drive_side.start()
@@ -190,7 +200,8 @@ def run_realtime(
         master.start_up()
         if live is not None:  # hvsc.live: publishes and applies changes after each cycle
             live.watch_frames(master.records)
-        rows = _control_loop(master, controller, scenario, t_grid, ref, drive_side, live)
+        rows = _control_loop(master, controller, scenario, t_grid, ref, drive_side, live,
+                             remote)  # fmt: skip
     except BaseException:
         if proc is not None:  # the run failed: end the drive process, keep its output
             with contextlib.suppress(DriveProcessError):
@@ -203,6 +214,8 @@ def run_realtime(
         master.raw.shutdown()
         if drive_side is not None:
             drive_side.stop()
+        if remote is not None:
+            remote.close()
     write_errors: list[Any] = []
     if proc is not None:
         # The drive process would wait 5 s for another SYNC: the run is over.
@@ -217,18 +230,20 @@ def run_realtime(
             raise
         write_errors = [e for e in (proc.log_error,) if e]
         hx, hu, holds, final_states = history.x, history.u, history.holds, history.final_states
+        applied = history.live_applied
     else:
         assert drive_side is not None
         hx, hu = drive_side.history_x, drive_side.history_u
         t_sync = drive_side.t_first_sync
         holds = [(n, t - t_sync, w) for n, t, w in drive_side.fail_safe_events()]
         final_states = [d.state for d in drive_side.drives]
+        applied = drive_side.live_applied
     n = rows.n
     if log is not None:
         if hasattr(log, "set_epoch"):  # log times on candump's clock: the wall clock at t = 0
             log.set_epoch(master.epoch_ns)
         _write_log(log, scenario, master.records, rows, t_grid[:n], ref[:n], hx[:n], hu[:n])
-    result = _result(master, rows, holds, final_states)
+    result = _result(master, rows, holds, final_states, applied)
     result.write_errors = write_errors
     try:
         STOP.check()  # a requested stop ends here, with the log written
@@ -242,24 +257,97 @@ def run_realtime(
 
 
 def _result(master: _Master, rows: _Rows, holds: list[tuple[int, float, str]],
-            final_states: list[int]) -> RealtimeResult:  # fmt: skip
+            final_states: list[int],
+            applied: list[dict[str, Any]] | None = None) -> RealtimeResult:  # fmt: skip
     n = rows.n
     return RealtimeResult(
         rows.t_sched[:n], rows.t_sync[:n], rows.latency[:n], rows.overrun[:n], master.link, n,
         np.array(rows.slips), master.records, int(rows.diag[n - 1, D.mode]) if n else 0,
-        sorted(holds, key=lambda h: h[1]), final_states,
+        sorted(holds, key=lambda h: h[1]), final_states, drive_live_changes=applied or [],
     )  # fmt: skip
 
 
 def _spawn_drive_process(
-    scenario: Scenario, bus_spec: str, scenario_file: Path | None, fd: bool = False
-) -> DriveProcess:
-    """Start the drive process (``python -m hil.drive_side``) and wait until its drives listen."""
+    scenario: Scenario,
+    bus_spec: str,
+    scenario_file: Path | None,
+    fd: bool = False,
+    live: bool = False,
+) -> tuple[DriveProcess, RemoteDriveSide | None]:
+    """Start the drive process (``python -m hil.drive_side``) and wait until
+    its drives listen; ``live``: with its history in shared memory and its
+    live changes on a pipe to its stdin (:class:`RemoteDriveSide`)."""
     if scenario_file is None:
         raise ValueError("a separate drive process needs the scenario file")
-    proc = DriveProcess(scenario, bus_spec, scenario_file, fd)
-    proc.wait_ready()
-    return proc
+    shm = None
+    if live:
+        from multiprocessing import shared_memory
+
+        from hil.drive_side import history_bytes
+
+        shm = shared_memory.SharedMemory(create=True, size=history_bytes(scenario.n_cycles))
+    try:
+        proc = DriveProcess(scenario, bus_spec, scenario_file, fd,
+                            shm_name=None if shm is None else shm.name)  # fmt: skip
+        remote = None if shm is None else RemoteDriveSide(proc.proc, shm, scenario.n_cycles)
+    except BaseException:
+        if shm is not None:
+            shm.close()
+            shm.unlink()
+        raise
+    try:
+        proc.wait_ready()
+    except BaseException:
+        if remote is not None:
+            remote.close()
+        raise
+    return proc, remote
+
+
+class RemoteDriveSide:
+    """A live view's reach into the drive process (hil.drive_side in its own
+    process): the history it records, in shared memory, and the pipe to its
+    stdin its live changes go on (hil.drive_side.DriveSide.live_change).
+    The same calls as an in-process DriveSide's."""
+
+    def __init__(self, proc: subprocess.Popen[bytes], shm: Any, n_cycles: int) -> None:
+        from hil.drive_side import history_arrays
+
+        self.proc, self.shm = proc, shm
+        self.history_x, self.history_u, self.progress = history_arrays(shm.buf, n_cycles)
+
+    def live_change(self, change: dict[str, Any]) -> str | None:
+        """Written whole (one line, far below PIPE_BUF) before the next SYNC
+        goes out: the drive process reads it at that SYNC. A one-line error
+        when the drive process is gone."""
+        assert self.proc.stdin is not None
+        try:
+            self.proc.stdin.write(json.dumps(change).encode() + b"\n")
+            self.proc.stdin.flush()
+        except (OSError, ValueError) as exc:  # a broken pipe, or closed already
+            return f"{change['kind']}: the drive process does not take it ({exc})"
+        return None
+
+    def known_row(self) -> int | None:
+        """As an in-process drive side's (hil.drive_side.known_row)."""
+        return known_row(self.progress)
+
+    def close(self) -> None:
+        """Close the pipe and free the block (the drive process has its own
+        mapping until it exits)."""
+        if self.proc.stdin is not None and not self.proc.stdin.closed:
+            try:
+                self.proc.stdin.close()
+            except OSError:  # the drive process is gone
+                pass
+        if self.shm is not None:
+            self.history_x = self.history_u = self.progress = np.zeros((0, 0))  # release the views
+            try:
+                self.shm.close()
+            except BufferError:  # a view still held: unmapped when it goes
+                pass
+            self.shm.unlink()
+            self.shm = None
 
 
 @dataclass
@@ -334,6 +422,7 @@ def _control_loop(
     ref: np.ndarray,
     drive_side: DriveSide | None,
     live: Any = None,
+    remote: RemoteDriveSide | None = None,
 ) -> _Rows:
     """SYNC on an absolute schedule, TPDOs in, controller, setpoints out."""
     n, period, link = scenario.n_cycles, scenario.period_s, master.link
@@ -372,16 +461,16 @@ def _control_loop(
         link.collect(meas, health)
         rows.cycle_us[k] = step(k, meas, health, u, diag, rows.governor[k])
         link.send_setpoints(u)
-        if drive_side is not None:
-            drive_side.record_inputs()
         rows.meas[k], rows.diag[k], rows.health[k] = meas, diag, health
         rows.overrun[k] = (not got) or time.perf_counter() > rows.t_sched[k] + period
-        if live is not None:
-            live.realtime_cycle(k, t_grid, ref, rows, drive_side, master, controller)
+        if live is not None:  # the drive side's history and live changes, wherever it runs
+            live.realtime_cycle(k, t_grid, ref, rows, drive_side or remote, master, controller)
         if drive_side is not None and drive_side.error is not None:
             raise RuntimeError(f"drive side failed: {drive_side.error!r}")
     link.sync()  # the drives advance the plant over the last cycle
     time.sleep(5 * period)
+    if drive_side is not None:  # (a drive process is asked to end: it saves its rows first)
+        drive_side.caught_up(rows.n, timeout_s=1.0)  # the last row's inputs recorded
     return rows
 
 
@@ -398,6 +487,7 @@ def _write_log(
     """The run's rows (the plant as the drive side recorded it) and its frames."""
     n = rows.n
     plant = Plant(scenario.plant)
+    hx = logged_states(hx, scenario.plant.cylinder.vapour_pressure_pa)
     legs = np.zeros((n, LEGS.size))
     for k in range(n):
         plant.leg_motion_into(hx[k], legs[k])

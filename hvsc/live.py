@@ -29,6 +29,16 @@ to :meth:`LiveView.after_block`, which
   takes effect at the next block and is logged as an event
   (``/live/events`` in the MCAP, the report's "Live changes").
 
+Real-time HIL (hil.realtime, :meth:`LiveView.realtime_cycle`) is paced by
+its SYNC schedule: after each cycle the view publishes the scene rows the
+drive side has recorded whole (its history: in this process on the
+virtual bus, in shared memory from the drive process over SocketCAN), and a
+torque step or a drive fault goes to the drive side (hil.drive_side
+``live_change``: its machine's torque, its drive's internal fault, at the
+next SYNC), never to the master, which learns of a fault from the bus as of
+a real one. A drive's fail-safe is its build: a fault asking for the other
+one is refused.
+
 The server sends from its own threads and drops the oldest data messages
 of a client whose queue is full (the SDK's message backlog), so a slow or
 vanished client never blocks the loop: publishing is a non-blocking call.
@@ -42,6 +52,7 @@ import math
 import queue
 import threading
 import time
+from bisect import bisect_left
 from dataclasses import replace
 from typing import Any
 
@@ -135,6 +146,10 @@ class LiveView:
         self.block_cycles = interval * (1 if pace else FAST_BLOCKS)
         """Cycles per block (each ends one cycle after a multiple of it)."""
         self._last_sent = -math.inf
+        self._row_cpu_s = 0.0
+        """Fast mode: CPU time (s) the last row sent took (the next one's estimate)."""
+        self._scene_t: Any = None
+        self._scene_list: list[int] = []
         self.skipped = 0
         """Fast mode: scene rows not sent (less than 1 / rate_hz of wall time
         apart, or over the CPU budget)."""
@@ -165,6 +180,8 @@ class LiveView:
         self._channel(EVENTS_TOPIC, "live.events", EVENTS_SCHEMA)
         self.hil = hil
         self._rt: _RealtimeControl | None = None
+        self._rt_next = 0
+        """Real time: the first row not yet looked at for publishing."""
         self._frames: list[Any] | None = None
         self._frames_sent = 0
         self.frames_dropped = 0
@@ -232,26 +249,42 @@ class LiveView:
             if ahead > 0:
                 time.sleep(ahead)  # the row goes out when its time has come
         self._publish(rows, a, b)
-        while True:
-            try:
-                kind, args, source = self.requests.get_nowait()
-            except queue.Empty:
-                break
+        self._apply_requests(control)
+
+    def _apply_requests(self, control: LiveControl) -> None:
+        """Apply the changes clients asked for since the last call (this
+        thread alone takes from the queue: not empty means a get succeeds)."""
+        while not self.requests.empty():
+            kind, args, source = self.requests.get()
             self._apply(kind, args, source, control)
 
+    def _scene_picks(self, t: Any, a: int, b: int) -> list[int]:
+        """The scene rows among rows ``a`` .. ``b``-1 of the run's time grid
+        ``t`` (engine.scene.scene_rows, picked once per grid: a run hands
+        the view the same array, known up front, with every block; numpy on
+        each block's slice cost ~100 us a block after a compiled block had
+        the caches, the fast view's hook most of its CPU)."""
+        if t is not self._scene_t:
+            self._scene_t = t
+            self._scene_list = scene_rows(t, self.scenario.period_s, self.rate_hz).tolist()
+        found = self._scene_list
+        return found[bisect_left(found, a) : bisect_left(found, b)]
+
     def _publish(self, rows: LogBlock, a: int, b: int) -> None:
-        pick = scene_rows(rows.t[a:b], self.scenario.period_s, self.rate_hz)
-        if len(pick) == 0:
+        pick = self._scene_picks(rows.t, a, b)
+        if not pick:
             return
         if self.pace:
-            self._publish_rows(rows, a + pick)
+            self._publish_rows(rows, pick)
             return
         # As fast as possible: the block's last scene row, if it is its turn.
         self.skipped += len(pick) - 1
         if not self._fast_turn():
             self.skipped += 1
             return
-        self._publish_rows(rows, a + pick[-1:])
+        c0 = time.thread_time()
+        self._publish_rows(rows, pick[-1:])
+        self._row_cpu_s = time.thread_time() - c0
 
     def _fast_turn(self) -> bool:
         """As fast as possible: whether this block's last scene row may go
@@ -263,26 +296,29 @@ class LiveView:
         now = time.perf_counter()
         if now - self._last_sent < 1.0 / self.rate_hz:
             return False
-        loop, other = time.thread_time(), time.process_time() - time.thread_time()
+        loop = time.thread_time()
+        other = time.process_time() - loop
         if self._cpu0 is None:
             self._cpu0 = (loop, other)
             self._last_sent = now
             return True
         own = loop - self._cpu0[0] - self.cpu_hook_s
         spent = self.cpu_hook_s + other - self._cpu0[1]
-        if self.cpu_budget is not None and spent > self.cpu_budget * own:
+        # With the row it would send (costed as the last one sent): the
+        # budget is a bound, not a level crossed by one row each time.
+        if self.cpu_budget is not None and spent + self._row_cpu_s > self.cpu_budget * own:
             return False
         self._last_sent = now
         return True
 
-    def _publish_rows(self, rows: LogBlock, picked: Any) -> None:
+    def _publish_rows(self, rows: LogBlock, picked: list[int]) -> None:
         """Every channel's message of the rows ``picked`` (scene rows), in time order."""
         watched = {t for t, ch in self.channels.items() if ch.has_sinks()}
         if not watched:
             return  # nobody subscribed: nothing to encode
         scene = bool(watched.intersection(SCENE_CHANNELS))
         out: list[tuple[str, float, dict[str, Any]]] = []
-        for p in picked.tolist():
+        for p in picked:
             row = LogBlock(**{k: v[p : p + 1] for k, v in vars(rows).items()})  # views
             tj = float(row.t[0])
             out += [(t, tj, {k: v[0] for k, v in f.items()})
@@ -300,33 +336,45 @@ class LiveView:
             if self._record:
                 self.published.append((topic, ns, time.time_ns()))
 
-    def realtime_cycle(self, k: int, t: Any, ref: Any, rows: Any, drive_side: Any, master: Any,
+    def realtime_cycle(self, k: int, t: Any, ref: Any, rows: Any, drives: Any, master: Any,
                        controller: Any) -> None:  # fmt: skip
         """Real-time HIL (hil.realtime), after cycle ``k``: the loop is paced
-        by its SYNC schedule; publish the row if it is a scene row (the plant
-        as the in-process drive side recorded it), then apply the changes
-        asked for (gains, ``nmt`` on the master's socket; a torque step or a
-        drive fault is refused: the drive side owns the plant)."""
+        by its SYNC schedule; publish the scene rows the drive side has
+        recorded whole since the last call (``drives``: an in-process
+        hil.drive_side.DriveSide, or the drive process's
+        hil.realtime.DriveProcess; its ``known_row``), then apply the changes
+        asked for: gains, ``nmt`` on the master's socket, a torque step and a
+        drive fault handed to the drive side (from the next cycle on)."""
         if self._rt is None:
-            self._rt = _RealtimeControl(controller, self.scenario, master)
+            self._rt = _RealtimeControl(controller, self.scenario, master, drives)
             self.epoch_ns = master.epoch_ns  # the log's t = 0 (hil.realtime sets it so)
-        x = drive_side.history_x[k : k + 1]
-        hu = drive_side.history_u[k : k + 1]
-        legs = np.zeros((1, LEGS.size))
-        self._rt.plant.leg_motion_into(x[0], legs[0])
-        block = LogBlock(t=t[k : k + 1], x=x, ref=ref[k : k + 1], meas=rows.meas[k : k + 1],
-                         diag=rows.diag[k : k + 1], u=hu[:, INPUTS.slice("valve")],
-                         tau_ext=hu[:, INPUTS.slice("tau")], bypass=hu[:, INPUTS.slice("bypass")],
-                         health=rows.health[k : k + 1], legs=legs,
-                         cycle_time_us=rows.cycle_us[k : k + 1])  # fmt: skip
-        self._publish(block, 0, 1)
+        known = drives.known_row()
+        if known is not None and known >= self._rt_next:
+            pick = self._scene_picks(t, self._rt_next, known + 1)
+            self._rt_next = known + 1
+            if pick:
+                self._publish_rows(self._realtime_block(pick, t, ref, rows, drives),
+                                   list(range(len(pick))))  # fmt: skip
         self._rt.t = float(t[k + 1]) if k + 1 < len(t) else float(t[k] + self.scenario.period_s)
-        while True:
-            try:
-                kind, args, source = self.requests.get_nowait()
-            except queue.Empty:
-                break
-            self._apply(kind, args, source, self._rt)
+        self._apply_requests(self._rt)
+
+    def _realtime_block(self, pick: list[int], t: Any, ref: Any, rows: Any,
+                        drives: Any) -> LogBlock:  # fmt: skip
+        """Rows ``pick`` as the log will have them: the plant as the drive
+        side recorded it (copied: it may be another process's memory)."""
+        from hil.drive_side import logged_states
+
+        assert self._rt is not None
+        x = logged_states(drives.history_x[pick], self.scenario.plant.cylinder.vapour_pressure_pa)
+        hu = drives.history_u[pick]
+        legs = np.zeros((len(pick), LEGS.size))
+        for j in range(len(pick)):
+            self._rt.plant.leg_motion_into(x[j], legs[j])
+        return LogBlock(t=t[pick], x=x, ref=ref[pick], meas=rows.meas[pick],
+                        diag=rows.diag[pick], u=hu[:, INPUTS.slice("valve")],
+                        tau_ext=hu[:, INPUTS.slice("tau")], bypass=hu[:, INPUTS.slice("bypass")],
+                        health=rows.health[pick], legs=legs, cycle_time_us=rows.cycle_us[pick],
+                        governor=rows.governor[pick])  # fmt: skip
 
     def watch_frames(self, records: list[Any]) -> None:
         """The HIL run's frame records (hil.busmodel.FrameRecord, appended as
@@ -540,15 +588,16 @@ def start_live(address: tuple[str, int] | None, scenario: Any, log: Any, fast: b
 
 class _RealtimeControl(LiveControl):
     """:class:`LiveControl` of a real-time HIL run: gains as in any run, an
-    NMT command on the master's socket; the plant (torque, drive faults) is
-    the drive side's, out of the controller's reach."""
+    NMT command on the master's socket; a torque step and a drive fault go
+    to the drive side, which owns the plant (``drives.live_change``: its
+    machine's torque, a drive's internal fault), never through the master."""
 
-    def __init__(self, controller: Any, scenario: Any, master: Any) -> None:
+    def __init__(self, controller: Any, scenario: Any, master: Any, drives: Any) -> None:
         from plant.model import Plant
 
-        torque = [np.zeros(3), np.zeros(1)]  # never read: torque_step is refused
+        torque = [np.zeros(3), np.zeros(1)]  # never read: the drive side holds the torque
         super().__init__(controller, scenario, None, self, torque)  # type: ignore[arg-type]
-        self.master, self.plant = master, Plant(scenario.plant)
+        self.master, self.drives, self.plant = master, drives, Plant(scenario.plant)
 
     def live_nmt(self, command: int, node: int, t: float) -> str | None:
         from hil import protocol as p
@@ -557,10 +606,26 @@ class _RealtimeControl(LiveControl):
         return None
 
     def drive_fault(self, leg: int, fail_safe: str) -> str | None:
-        return "drive_fault: not in a real-time HIL run (the drive side owns the plant)"
+        """Drive ``leg`` faults internally from the next cycle on. Its
+        fail-safe is its build (the master read it at start-up): a request
+        for the other one is refused."""
+        if not (isinstance(leg, int) and 1 <= leg <= 4) or fail_safe not in ("float", "block"):
+            return "drive_fault: leg 1-4 and fail_safe float or block"
+        built = self.scenario.fault.fail_safe(leg)
+        if fail_safe != built:
+            return (f"drive_fault: drive {leg} is built to {built} on a fault (its fault "
+                    f"reaction, read by the master at start-up), not to {fail_safe}")  # fmt: skip
+        change = {"kind": "drive_fault", "leg": leg, "t": self.t}
+        error: str | None = self.drives.live_change(change)
+        return error
 
     def torque_step(self, tau_nm: list[float]) -> str | None:
-        return "torque_step: not in a real-time HIL run (the drive side owns the plant)"
+        tau = np.asarray(tau_nm, dtype=float)
+        if tau.shape != (3,) or not np.all(np.isfinite(tau)) or np.abs(tau).max() > 1e6:
+            return "torque_step: tau_nm must be 3 finite values within 1e6 N m"
+        change = {"kind": "torque_step", "tau_nm": tau.tolist(), "t": self.t}
+        error: str | None = self.drives.live_change(change)
+        return error
 
 
 class LiveError(RuntimeError):

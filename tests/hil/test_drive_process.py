@@ -126,10 +126,10 @@ def test_a_lost_drive_history_keeps_the_masters_figures_and_frames(hil_scenario,
     sc = dataclasses.replace(hil_scenario, duration_s=0.2)
     open_bus = realtime.open_bus
 
-    def spawn(scenario, bus_spec, scenario_file, fd=False):  # type: ignore[no-untyped-def]
+    def spawn(scenario, bus_spec, scenario_file, fd=False, live=False):  # type: ignore[no-untyped-def]
         side = DriveSide("virtual:lost-history", scenario, None, fd)
         side.start()
-        return _LostHistory(side)
+        return _LostHistory(side), None
 
     monkeypatch.setattr(realtime, "_spawn_drive_process", spawn)
     monkeypatch.setattr(
@@ -199,12 +199,15 @@ def test_the_history_round_trips_and_any_cut_of_it_is_one_line(seed, holds, cut)
         history_x=rng.normal(size=(7, STATE.size)), history_u=rng.normal(size=(7, N_INPUTS)),
         t_first_sync=0.25, fail_safe_events=lambda: holds,
         drives=[SimpleNamespace(state=int(s)) for s in rng.integers(0, 6, size=4)],
+        live_applied=[{"kind": "torque_step", "t": float(t), "tau_nm": [float(t), 0.0, -1.0],
+                       "t_applied": float(t) + 0.002} for t in rng.uniform(0, 9, size=seed % 3)],
     )  # fmt: skip
     data = encode_history(side)  # type: ignore[arg-type]
     h = decode_history(data)
     assert np.array_equal(h.x, side.history_x) and np.array_equal(h.u, side.history_u)
     assert h.holds == [(n, t - 0.25, w) for n, t, w in holds]
     assert h.final_states == [d.state for d in side.drives]
+    assert h.live_applied == side.live_applied
     n = int(cut * len(data))
     with pytest.raises(DriveProcessError) as err:
         decode_history(data[:n])

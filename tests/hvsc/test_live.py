@@ -182,6 +182,61 @@ def test_live_changes_are_logged_applied_and_refused_out_of_range(live_run, defa
     assert events[0]["detail"] == {"name": "boundary_layer_rad_s", "value": [0.08] * 3}
 
 
+def _log_scenario(log, scenario):  # type: ignore[no-untyped-def]
+    """The run's metadata as hvsc run logs it: the scenario the metrics judge by."""
+    from pathlib import Path
+
+    from engine.closed_loop import make_controller
+    from hvsc.run_cmd import run_metadata
+
+    for name, data in run_metadata(scenario, Path("none.toml"), make_controller(scenario)).items():
+        log.add_metadata(name, data)
+
+
+def test_a_live_drive_fault_is_judged_as_the_scenarios(tmp_path, default_scenario):
+    """A client fails drive 2 (float) during a direct run: the run is, to the
+    bit, the offline run with that fault in its scenario at the logged time,
+    and its report judges it alike: the same fault and safety sections (the
+    floating leg's chambers at tank exempt from the 0.5 MPa margin, so both
+    safe), the only difference where the fault came from."""
+    from engine.scenario import FaultConfig
+
+    sc = _scenario(default_scenario, 1.0)
+    view = _WaitingView("127.0.0.1", 0, sc, EPOCH_NS)
+    client = FoxgloveClient(f"ws://127.0.0.1:{view.port}").start()
+
+    def fail_later():  # while the run goes: after 20 states (0.4 s)
+        if _wait(lambda: sum(m.topic == "/platform/state" for m in client.messages) >= 20,
+                 GUARD_S):  # fmt: skip
+            client.call("/drive_fault", {"leg": 2, "fail_safe": "float"}, call_id=1)
+
+    try:
+        assert view.wait_for_subscriptions(len(view.channels), GUARD_S)
+        assert _wait(lambda: "/drive_fault" in client.services, GUARD_S)
+        threading.Thread(target=fail_later, daemon=True).start()
+        with RunLogWriter(tmp_path / "live.mcap", epoch_ns=EPOCH_NS) as log:
+            _log_scenario(log, sc)
+            live = run_closed_loop(sc, log=log, live=view, show_progress=False)
+    finally:
+        view.close()
+        client.close()
+    m_live = compute_metrics(read_run(tmp_path / "live.mcap"))
+    (event,) = m_live["live_events"]
+    assert event["kind"] == "drive_fault" and "refused" not in event["detail"]
+    t_fault = event["t_s"]
+    assert 0.4 <= t_fault < sc.duration_s
+    offline = dataclasses.replace(sc, fault=FaultConfig(leg=2, time_s=t_fault, valve="float"))
+    with RunLogWriter(tmp_path / "offline.mcap", epoch_ns=EPOCH_NS) as log:
+        _log_scenario(log, offline)
+        rows = run_closed_loop(offline, log=log, show_progress=False).rows
+    np.testing.assert_array_equal(live.rows.x, rows.x)
+    m_off = compute_metrics(read_run(tmp_path / "offline.mcap"))
+    assert m_live["fault"] == {**m_off["fault"], "source": "live"}
+    assert m_off["fault"]["source"] == "scenario" and m_off["fault"]["time_s"] == t_fault
+    assert m_live["safety"] == m_off["safety"] and m_live["safety"]["safe"]
+    assert m_live["safety"]["failed_leg_chamber_min_mpa"] < 0.5  # judged active: unsafe
+
+
 def test_live_view_without_changes_leaves_the_run_unchanged(default_scenario):
     sc = _scenario(default_scenario, 0.3)
     view = LiveView("127.0.0.1", 0, sc, EPOCH_NS, pace=False)
@@ -226,7 +281,7 @@ def test_live_address_defaults_to_loopback():
     assert live_address("0.0.0.0:9000") == ("0.0.0.0", 9000)
 
 
-def test_cli_runs_live_and_refuses_live_realtime_hil(tmp_path, capsys):
+def test_cli_runs_live_and_refuses_live_fast_realtime_hil(tmp_path, capsys):
     from hvsc.cli import main
 
     scen = tmp_path / "short.toml"
@@ -238,8 +293,12 @@ def test_cli_runs_live_and_refuses_live_realtime_hil(tmp_path, capsys):
     log = read_run(out / "run.mcap")
     assert log.metadata["live"]["paced"] == "False"
     hil = ["hil", "--mode", "realtime", "--live", "9", "--out", str(tmp_path / "h")]
-    assert main([*hil, "--bus", "socketcan:vcan0"]) == 2
-    assert "--live with --mode realtime needs --bus virtual" in capsys.readouterr().err
+    # Live over SocketCAN is a live run like any (its drive process's history
+    # in shared memory: tests/hvsc/test_live_realtime.py): only the bus check
+    # refuses a CAN interface this machine does not have.
+    assert main([*hil, "--bus", "socketcan:hvsc-no-such0"]) == 2
+    err = capsys.readouterr().err
+    assert "no CAN interface 'hvsc-no-such0'" in err and "--live" not in err
     assert main([*hil, "--live-fast"]) == 2
     assert "paced by its own clock" in capsys.readouterr().err
 
@@ -356,12 +415,53 @@ def test_nmt_stop_over_a_live_hil_run_stops_the_drive(tmp_path, default_scenario
     np.testing.assert_array_equal(live.run.rows.x, offline.run.rows.x)
 
 
+def test_a_live_drive_fault_over_a_lockstep_hil_run_is_the_scenarios(tmp_path, default_scenario):
+    """A client fails drive 2 in a lockstep run (and asks drive 4, built to
+    block, to float: refused, with the reason): the drive faults on its own,
+    the master learns it from the bus; the run is, to the bit, the offline
+    run with that [fault] at the logged time, and is judged alike."""
+    from engine.hil_params import HilParams
+    from engine.scenario import FaultConfig
+    from hil.run import run_lockstep, with_rate
+
+    sc = dataclasses.replace(default_scenario, duration_s=0.6, disturbance=DisturbanceConfig())
+    sc = with_rate(sc, HilParams().rate_hz)
+    view = _NmtView("127.0.0.1", 0, sc, EPOCH_NS, pace=False, hil=True)
+    client = FoxgloveClient(f"ws://127.0.0.1:{view.port}").start()
+    try:
+        assert view.wait_for_subscriptions(len(view.channels), GUARD_S)
+        assert _wait(lambda: "/drive_fault" in client.services, GUARD_S)
+        client.call("/drive_fault", {"leg": 4, "fail_safe": "float"}, call_id=1)
+        client.call("/drive_fault", {"leg": 2, "fail_safe": "float"}, call_id=2)
+        assert _wait(lambda: len(client.responses) == 2, GUARD_S)
+        with RunLogWriter(tmp_path / "live.mcap", epoch_ns=EPOCH_NS) as log:
+            _log_scenario(log, sc)
+            live = run_lockstep(sc, HilParams(), log=log, live=view, show_progress=False)
+    finally:
+        view.close()
+        client.close()
+    m_live = compute_metrics(read_run(tmp_path / "live.mcap"))
+    refused, taken = sorted(m_live["live_events"], key=lambda e: e["detail"]["leg"], reverse=True)
+    assert "built to block" in refused["detail"]["refused"] and "refused" not in taken["detail"]
+    t_fault = taken["t_s"]
+    assert 0.3 <= t_fault < sc.duration_s
+    offline_sc = dataclasses.replace(sc, fault=FaultConfig(leg=2, time_s=t_fault, valve="float"))
+    with RunLogWriter(tmp_path / "offline.mcap", epoch_ns=EPOCH_NS) as log:
+        _log_scenario(log, offline_sc)
+        offline = run_lockstep(offline_sc, HilParams(), log=log, show_progress=False)
+    np.testing.assert_array_equal(live.run.rows.x, offline.run.rows.x)
+    assert live.summary()["emcy"] == offline.summary()["emcy"] != []  # the drive's own report
+    m_off = compute_metrics(read_run(tmp_path / "offline.mcap"))
+    assert m_live["fault"] == {**m_off["fault"], "source": "live"}
+    assert m_live["safety"] == m_off["safety"]
+
+
 def test_nmt_over_a_live_real_time_hil_run(tmp_path, default_scenario):
     """The real-time mode live (on the wall clock, so only what the log
     says is asserted): a client sees the state and the raw frames, its NMT
     stop goes out on the master's socket after the logged event and drive 2
-    answers no SYNC from then until the master has restarted it; a torque step
-    is refused (the drive side owns the plant)."""
+    answers no SYNC from then until the master has restarted it (a torque
+    step and a drive fault: tests/hvsc/test_live_realtime.py)."""
     from engine.hil_params import HilParams
     from hil import protocol as p
     from hil.framelog import BUS_TOPIC, FRAMES_TOPIC
@@ -376,7 +476,6 @@ def test_nmt_over_a_live_real_time_hil_run(tmp_path, default_scenario):
 
     def stop_later():
         if _wait(lambda: sum(m.topic == "/platform/state" for m in client.messages) >= 5, GUARD_S):
-            client.call("/torque_step", {"tau_nm": TAU}, call_id=1)
             client.call("/nmt", {"command": "stop", "node": 2}, call_id=2)
 
     caller = threading.Thread(target=stop_later, daemon=True)
@@ -392,10 +491,8 @@ def test_nmt_over_a_live_real_time_hil_run(tmp_path, default_scenario):
         client.close()
     log = read_run(path)
     ev = log.channels[EVENTS_TOPIC]
-    details = [json.loads(d) for d in ev["detail"]]
     if "nmt" not in list(ev["kind"]):
         pytest.skip("the run ended before the client's call arrived (a loaded machine)")
-    assert "refused" in details[list(ev["kind"]).index("torque_step")]
     t_nmt = float(ev["t"][list(ev["kind"]).index("nmt")])
     frames = log.channels["/can/frames"]
     t, ids, data = frames["t"], frames["id"], list(frames["data"])
