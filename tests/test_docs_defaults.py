@@ -492,3 +492,32 @@ def test_readme_fail_safes_pid_loop_and_mutant_count_are_the_codes() -> None:
     finally:
         del sys.modules[spec.name]
     assert f"make mutants # {len(mutants.MUTANTS)} deliberate mutations" in text
+
+
+def test_readme_live_view_and_scene_rates_are_the_codes() -> None:
+    from engine.scene import SCENE_RATE_HZ
+    from hvsc.live import FAST_BLOCKS, FAST_CPU_BUDGET, LIVE_GAINS
+
+    text = _flat(README)
+    assert f"The 3D scene (engine/scene.py) rides along at {_g(SCENE_RATE_HZ)} Hz" in text
+    assert f"the loop runs in blocks of one {_g(SCENE_RATE_HZ)} Hz interval" in text
+    block_ms = FAST_BLOCKS / SCENE_RATE_HZ * 1e3
+    assert f"as possible in {_g(block_ms)} ms blocks" in text
+    assert f"stays within {_g(FAST_CPU_BUDGET * 100)} % of the loop's own" in text
+    assert "Foxglove parameters " + " and ".join(f"`vsc.{g}`" for g in LIVE_GAINS) in text
+
+
+def test_readme_emcy_codes_and_heartbeats_are_the_protocols() -> None:
+    from hil import protocol as p
+
+    codes = (
+        f"0x{p.EMCY_OVER_PRESSURE:04X} over-pressure, 0x{p.EMCY_END_STOP:04X} end stop, "
+        f"0x{p.EMCY_SETPOINT_TIMEOUT:04X} setpoint timeout, 0x{p.EMCY_HEARTBEAT:04X} master "
+        f"heartbeat lost, 0x{p.EMCY_SECOND_PRODUCER:04X} second setpoint producer"
+    )
+    heartbeats = (
+        f"every 0x1017 ms ({p.HEARTBEAT_MS} ms as configured); the master's "
+        f"0x{0x700 + p.MASTER_NODE_ID:03X} every {p.MASTER_HEARTBEAT_MS} ms"
+    )
+    assert f"| EMCY | 0x080+n | 8 | {codes} |" in README
+    assert f"| heartbeat | 0x700+n | 1 | NMT state, {heartbeats} |" in README
