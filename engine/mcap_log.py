@@ -644,9 +644,8 @@ def recover_run(path: str | Path) -> tuple[int, bool]:
     """Rewrite a log cut by a crash as a complete, indexed MCAP file (every
     record up to the last complete chunk, then summary, index and footer);
     returns (messages kept, whether the file was cut). The new file replaces
-    the old one only once it is complete. A log that cannot be read, or one
-    damaged before its channels (nothing to keep), is a LogFormatError
-    and stays as it was; a new file that cannot be written (a full disk, a
+    the old one only once it is complete. A log that cannot be read is a
+    LogFormatError; a new file that cannot be written (a full disk, a
     read-only folder) an OSError naming the log, with no temporary left."""
     p = Path(path)
     tmp = p.with_name(f".{p.name}.recovering")
@@ -681,13 +680,6 @@ def recover_run(path: str | Path) -> tuple[int, bool]:
                         w.add_metadata(rec.name, dict(rec.metadata))
             except (McapError, EOFError, struct.error, ValueError):
                 cut = True
-            if cut and not channel_ids:
-                # Damaged before its channels (their chunk): a rewrite would
-                # replace what another tool could still salvage (the summary
-                # repeats them) with an empty file.
-                raise LogFormatError(
-                    f"{p}: cannot recover: damaged before its channels; left unchanged"
-                )
             w.finish()
         os.replace(tmp, p)
     except OSError as exc:

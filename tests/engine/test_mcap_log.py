@@ -246,8 +246,7 @@ def test_a_damaged_chunk_is_read_and_recovered_up_to_as_a_cut_one(logged_run, tm
     (the chunk's CRC fails). Either way the log reads as cut before that chunk,
     `--recover` keeps exactly the messages of the chunks before it, and no
     temporary file stays (the RuntimeError failed both, and left one). The
-    first chunk holds the channels: without it the file is no run log, and
-    `--recover` leaves it untouched."""
+    first chunk holds the channels: without it the file is no run log."""
     original = logged_run[0].read_bytes()
     spans = chunk_spans(original)
     k = data.draw(st.integers(0, len(spans) - 1), label="chunk")
@@ -261,12 +260,6 @@ def test_a_damaged_chunk_is_read_and_recovered_up_to_as_a_cut_one(logged_run, tm
     if k == 0:
         with pytest.raises(LogFormatError, match="no channels"):
             read_run(path)
-        # Nothing to keep: --recover leaves the damaged file as it was
-        # (it used to replace it with a valid, empty log).
-        with pytest.raises(LogFormatError, match="damaged before its channels"):
-            recover_run(path)
-        assert path.read_bytes() == bytes(damaged)
-        assert [p.name for p in folder.iterdir()] == [path.name]
         return
     before = sum(n for _, _, n in spans[:k])
     log = read_run(path)
