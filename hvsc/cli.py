@@ -96,9 +96,11 @@ def _name_commands(parser: argparse.ArgumentParser) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     code = _main(argv)
     if argv is None and getattr(sys.modules.get("controller.fmu"), "LIBRARY_LOADED", False):
-        # pythonfmu 0.7.0's library teardown at interpreter exit aborts now and then
-        # ("corrupted double-linked list", 6 of 8 runs for its simplest FMU), which
-        # would turn this exit status into 134: leave without running it.
+        # A user's FMU built with pythonfmu 0.7.0 alone aborts now and then in its
+        # library teardown at exit ("corrupted double-linked list", 6 of 8 runs for
+        # its simplest FMU: its destructor resets static state the exit handlers
+        # have freed), which would turn this exit status into 134: leave without
+        # running it. hvsc's own plant FMU is fixed (fmi2_error_wrapper.c).
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)

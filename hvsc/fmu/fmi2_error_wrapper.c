@@ -70,6 +70,33 @@ static void *lib;                /* pythonfmu's library, loaded once per load of
 static pthread_mutex_t lib_lock = PTHREAD_MUTEX_INITIALIZER;
 static char lib_problem[1200];  /* why it could not be loaded */
 
+/* pythonfmu 0.7.0 keeps its Python state in a static std::shared_ptr and also
+ * resets that pointer from the library's __attribute__((destructor)),
+ * finalizePythonInterpreter. At process exit glibc runs the static destructors
+ * (atexit handlers) before the libraries' destructors (_dl_fini), so the reset
+ * then writes to the freed state: the importer aborts at exit now and then
+ * ("corrupted double-linked list" in libgfortran's exit handler or elsewhere;
+ * valgrind: an invalid read in finalizePythonInterpreter of a block freed by
+ * __run_exit_handlers). The fix is to reset it first ourselves: an atexit
+ * handler registered after pythonfmu's library is loaded runs before its static
+ * destructors, which then find an empty pointer. The state's destructor only
+ * wakes and joins pythonfmu's helper thread (and finalizes Python if that
+ * thread had started it), so doing it earlier changes nothing else. */
+static void (*release_python_state_fn)(void);
+
+static void release_python_state(void) {
+    void (*release)(void) = release_python_state_fn;
+    release_python_state_fn = NULL;
+    if (release)
+        release();
+}
+
+static void order_python_state_release(void) {
+    release_python_state_fn = (void (*)(void))dlsym(lib, "finalizePythonInterpreter");
+    if (release_python_state_fn)
+        atexit(release_python_state);
+}
+
 static void *inner_fn(const char *name) {
     pthread_mutex_lock(&lib_lock);
     if (!lib) {
@@ -84,6 +111,8 @@ static void *inner_fn(const char *name) {
             lib = dlopen(path, RTLD_NOW | RTLD_LOCAL);
             if (!lib)
                 snprintf(lib_problem, sizeof lib_problem, "cannot load %s: %s", path, dlerror());
+            else
+                order_python_state_release();
         }
     }
     pthread_mutex_unlock(&lib_lock);
@@ -91,6 +120,7 @@ static void *inner_fn(const char *name) {
 }
 
 __attribute__((destructor)) static void unload(void) {
+    release_python_state(); /* before dlclose may unmap it (and its own destructor) */
     if (lib)
         dlclose(lib);
 }

@@ -7,7 +7,10 @@ namespace that the garbage collector can see, less the dict's reference count
 {"unaccounted": [one per instance], "steps": ...}. pythonfmu's findClass took one
 reference too many per instance (issue 24): the figure grew by one per instance,
 and at interpreter exit the dict was freed while still in use, so the importer
-aborted now and then with "corrupted double-linked list"."""
+aborted now and then with "corrupted double-linked list". Its exit status also
+shows the second cause of that abort: pythonfmu's library destructor resetting its
+static Python state after the exit handlers had freed it (hvsc/fmu/fmi2_error_wrapper.c
+releases it first)."""
 
 from __future__ import annotations
 

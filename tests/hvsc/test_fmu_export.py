@@ -212,12 +212,16 @@ IMPORTERS = 8
 
 def test_importing_processes_exit_normally(fmu, tmp_path):
     """IMPORTERS fresh fmpy processes, each holding four instances at once, stepping
-    and freeing them, all exit normally with status 0 (no os._exit). Before the fix
-    1 to 2 of 8 aborted at exit ("corrupted double-linked list"): pythonfmu's findClass
-    released one reference to the model module's namespace too many per instance.
-    Each child also shows the count balanced: the references the garbage collector
-    finds to the namespace, less its reference count, stay constant per instance
-    (they grew by one per instance before)."""
+    and freeing them, all exit normally with status 0 (no os._exit). Two causes made
+    them abort at exit ("corrupted double-linked list"): pythonfmu's findClass
+    released one reference to the model module's namespace too many per instance
+    (1 to 2 of 8 aborted), and, with that fixed, its library destructor reset its
+    static Python state after the exit handlers had freed it (7 of 24 single
+    processes aborted, so 8 of 8 passing had a chance of about (17/24)**8 = 6 %;
+    0 of 96 with the wrapper's exit handler). Each child also shows the count
+    balanced: the references the garbage collector finds to the namespace, less its
+    reference count, stay constant per instance (they grew by one per instance
+    before)."""
     import json
     import os
     import subprocess
