@@ -49,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from controller import pythonfmu_guard
 from controller.base import D, SampledController
 from controller.estimator import E_SIZE
 from plant.config import ConfigError, read_toml
@@ -155,6 +156,7 @@ class FmuController(SampledController):
                         modelIdentifier=cs.modelIdentifier, instanceName="controller")  # fmt: skip
         try:
             fmu.instantiate()
+            pythonfmu_guard.after_instantiate(self._unzipped, fmu.dll._name)
             fmu.setupExperiment(startTime=0.0)
             fmu.enterInitializationMode()
             for vr, value in self._params:
