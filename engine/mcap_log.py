@@ -29,7 +29,7 @@ from mcap.stream_reader import StreamReader
 from numpy.typing import NDArray
 
 from engine.log_encoding import Channels, Template, encode_block, make_template, signature_of
-from engine.mcap_writer import ChunkedMcapWriter, message_record
+from engine.mcap_writer import MAGIC, ChunkedMcapWriter, message_record
 from engine.scene import SCENE_CHANNELS, Scene, SceneSpec
 from plant.layout import Layout
 from plant.types import F64, I64
@@ -640,22 +640,67 @@ def _trim_to_common_time(channels: dict[str, dict[str, np.ndarray]]) -> None:
                 c[k] = c[k][keep]
 
 
-def recover_run(path: str | Path) -> tuple[int, bool]:
+@dataclass(frozen=True)
+class Recovered:
+    """What :func:`recover_run` kept: ``messages`` written to the new file,
+    whether the old one was ``cut`` (read only up to a damage or its end), and
+    where the old one was kept (``original``, None when nothing readable was
+    left out)."""
+
+    messages: int
+    cut: bool
+    original: Path | None = None
+
+
+def _has_footer(src: IO[bytes]) -> bool:
+    """Whether the file ends as a finished MCAP file does (its closing magic):
+    then whatever the reading stopped at was damage, not a crash's cut."""
+    size = src.seek(0, os.SEEK_END)
+    finished = False
+    if size >= 2 * len(MAGIC):
+        src.seek(-len(MAGIC), os.SEEK_END)
+        finished = src.read(len(MAGIC)) == MAGIC
+    src.seek(0)
+    return finished
+
+
+def keep_original(p: Path) -> Path:
+    """Keep the log ``p`` as it was under the first free name ``NAME.orig``,
+    ``NAME.orig.1``, ... (not ``*.mcap``, so that it is not taken for a run
+    log), as a second link to the same bytes: no space is needed, so even a
+    full disk keeps it. A file system without hard links renames it instead
+    (the new file takes its place right after)."""
+    k = 0
+    while (kept := p.with_name(f"{p.name}.orig" + (f".{k}" if k else ""))).exists():
+        k += 1
+    try:
+        os.link(p, kept)
+    except OSError:
+        os.replace(p, kept)
+    return kept
+
+
+def recover_run(path: str | Path) -> Recovered:
     """Rewrite a log cut by a crash as a complete, indexed MCAP file (every
     record up to the last complete chunk, then summary, index and footer);
-    returns (messages kept, whether the file was cut). The new file replaces
-    the old one only once it is complete. A log that cannot be read is a
+    returns what was kept (:class:`Recovered`). The new file replaces the old
+    one only once it is complete; when it leaves out records a reader might
+    still find (the log was complete, or nothing could be kept: a damaged
+    chunk, not a crash's unfinished one), the file as it was stays beside it
+    (:func:`keep_original`). A log that cannot be read is a
     LogFormatError; a new file that cannot be written (a full disk, a
     read-only folder) an OSError naming the log, with no temporary left."""
     p = Path(path)
     tmp = p.with_name(f".{p.name}.recovering")
     kept, cut = 0, False
+    original: Path | None = None
     try:
         src = p.open("rb")
     except OSError as exc:
         raise LogFormatError(f"{p}: cannot recover: {exc.strerror or exc}") from None
     try:
         with src, tmp.open("wb") as dst:
+            finished = _has_footer(src)  # read first: the reading closes src
             w = ChunkedMcapWriter(dst)  # as a run writes it: no offsets to empty groups
             w.start(profile="", library="hvsc (recovered)")
             # The log's ids -> the new file's: the summary of a complete log
@@ -681,6 +726,8 @@ def recover_run(path: str | Path) -> tuple[int, bool]:
             except (McapError, EOFError, struct.error, ValueError):
                 cut = True
             w.finish()
+        if cut and (kept == 0 or finished):
+            original = keep_original(p)
         os.replace(tmp, p)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
@@ -688,4 +735,4 @@ def recover_run(path: str | Path) -> tuple[int, bool]:
     except BaseException:  # whatever stopped it, no half-written file stays behind
         tmp.unlink(missing_ok=True)
         raise
-    return kept, cut
+    return Recovered(kept, cut, original)

@@ -73,7 +73,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--recover",
         action="store_true",
-        help="first rewrite each log cut by a crash as a complete, indexed MCAP file",
+        help="first rewrite each log cut by a crash as a complete, indexed MCAP file "
+        "(a damaged log that loses readable records is kept as it was, as NAME.orig)",
     )
     r.add_argument("--out", type=out_folder, default=Path("out/report"), help="output folder")
     r.set_defaults(func=report)
@@ -262,11 +263,13 @@ def report(args: argparse.Namespace) -> int:
         try:
             if args.recover:
                 try:
-                    kept, cut = recover_run(p)
+                    done = recover_run(p)
                 except OSError as exc:  # its new file did not fit: the old one is untouched
                     raise cannot_write(p, exc) from None
-                state = "was cut; rewritten" if cut else "was complete; rewritten"
-                print(f"{REPORT}: {p}: {state} with {kept} messages", file=sys.stderr)
+                state = "was cut; rewritten" if done.cut else "was complete; rewritten"
+                kept = f"; the file as it was is kept as {done.original}" if done.original else ""
+                print(f"{REPORT}: {p}: {state} with {done.messages} messages{kept}",
+                      file=sys.stderr)  # fmt: skip
             log = read_run(p)
         except LogFormatError as exc:
             print_error(REPORT, str(exc))

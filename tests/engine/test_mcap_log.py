@@ -21,7 +21,14 @@ from hypothesis import strategies as st
 from controller.base import DIAG, REFERENCE
 from engine.closed_loop import run_closed_loop
 from engine.log_process import BackgroundRunLog
-from engine.mcap_log import CHANNELS, LogFormatError, RunLogWriter, read_run, recover_run
+from engine.mcap_log import (
+    CHANNELS,
+    LogFormatError,
+    Recovered,
+    RunLogWriter,
+    read_run,
+    recover_run,
+)
 from plant.state import STATE
 
 from ..mcap_doctor import doctor_errors
@@ -151,7 +158,10 @@ def test_recover_rewrites_a_cut_log_as_a_complete_indexed_file(logged_run, tmp_p
         with pytest.raises(Exception):  # noqa: B017
             _ = make_reader(fh).get_summary().statistics  # type: ignore[union-attr]
     assert main(["report", "--recover", str(cut), "--out", str(tmp_path / "r")]) == 0
-    assert "was cut; rewritten" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "was cut; rewritten" in err and "kept as" not in err
+    # a crash's cut tail is not kept: nothing a reader could find in it
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.mcap", "r"]
     with cut.open("rb") as fh:
         reader = make_reader(fh)
         stats = reader.get_summary().statistics  # type: ignore[union-attr]
@@ -246,7 +256,11 @@ def test_a_damaged_chunk_is_read_and_recovered_up_to_as_a_cut_one(logged_run, tm
     (the chunk's CRC fails). Either way the log reads as cut before that chunk,
     `--recover` keeps exactly the messages of the chunks before it, and no
     temporary file stays (the RuntimeError failed both, and left one). The
-    first chunk holds the channels: without it the file is no run log."""
+    file as it was stays beside the new one, byte for byte: the chunks after
+    the damaged one are left out, and another tool may still read them. The
+    first chunk holds the channels: without it the file is no run log, and
+    --recover keeps it as it was too (it used to leave a valid, empty log in
+    its place and nothing else)."""
     original = logged_run[0].read_bytes()
     spans = chunk_spans(original)
     k = data.draw(st.integers(0, len(spans) - 1), label="chunk")
@@ -257,15 +271,19 @@ def test_a_damaged_chunk_is_read_and_recovered_up_to_as_a_cut_one(logged_run, tm
     folder = Path(tempfile.mkdtemp(dir=tmp_path))
     path = folder / "damaged.mcap"
     path.write_bytes(bytes(damaged))
+    original = folder / "damaged.mcap.orig"
     if k == 0:
         with pytest.raises(LogFormatError, match="no channels"):
             read_run(path)
+        assert recover_run(path) == Recovered(0, True, original)
+        assert original.read_bytes() == bytes(damaged)
         return
     before = sum(n for _, _, n in spans[:k])
     log = read_run(path)
     assert log.truncated and log.notes and log.message_count == before
-    assert recover_run(path) == (before, True)
-    assert [p.name for p in folder.iterdir()] == [path.name]
+    assert recover_run(path) == Recovered(before, True, original)
+    assert sorted(p.name for p in folder.iterdir()) == [path.name, original.name]
+    assert original.read_bytes() == bytes(damaged)
     assert read_run(path).message_count == before and not read_run(path).truncated
 
 
@@ -302,7 +320,7 @@ def test_a_record_shorter_than_its_fields_ends_the_reading_there(tmp_path_factor
     log = read_run(path)
     assert log.truncated and log.message_count == kept
     assert "RecordOverrun" in log.notes[0]
-    assert recover_run(path) == (kept, True)
+    assert recover_run(path) == Recovered(kept, True, path.with_name("log.mcap.orig"))
 
 
 def test_recover_of_a_complete_log_keeps_each_schema_and_channel_once(logged_run, tmp_path):
@@ -314,7 +332,7 @@ def test_recover_of_a_complete_log_keeps_each_schema_and_channel_once(logged_run
     path.write_bytes(logged_run[0].read_bytes())
     with logged_run[0].open("rb") as fh:
         before = make_reader(fh).get_summary()
-    assert recover_run(path) == (read_run(logged_run[0]).message_count, False)
+    assert recover_run(path) == Recovered(read_run(logged_run[0]).message_count, False)
     with path.open("rb") as fh:
         after = make_reader(fh).get_summary()
     assert before is not None and after is not None
@@ -343,4 +361,32 @@ def test_messages_before_their_channel_end_the_reading(logged_run, tmp_path, opc
     path.write_bytes(bytes(data))
     with pytest.raises(LogFormatError, match="no channels"):
         read_run(path)
-    assert recover_run(path) == (0, True)
+    assert recover_run(path) == Recovered(0, True, path.with_name("log.mcap.orig"))
+    assert path.with_name("log.mcap.orig").read_bytes() == bytes(data)
+
+
+def test_a_damaged_log_recovered_again_keeps_each_original_under_its_own_name(
+    logged_run, tmp_path, capsys
+):
+    """Each --recover that leaves out readable records keeps the file as it was
+    under the first free name (NAME.orig, NAME.orig.1), and says where; the
+    earlier original is never overwritten."""
+    from hvsc.cli import main
+
+    original = logged_run[0].read_bytes()
+    spans = chunk_spans(original)
+    k = len(spans) // 2
+    start, end, _ = spans[k]
+    path = tmp_path / "run.mcap"
+    copies = []
+    for n in range(2):
+        damaged = bytearray(original)
+        damaged[(start + end) // 2 + n] ^= 0xFF
+        copies.append(bytes(damaged))
+        path.write_bytes(copies[-1])
+        assert main(["report", "--recover", str(path), "--out", str(tmp_path / "r")]) == 0
+        kept = tmp_path / ("run.mcap.orig" + (f".{n}" if n else ""))
+        assert f"the file as it was is kept as {kept}" in capsys.readouterr().err
+    assert (tmp_path / "run.mcap.orig").read_bytes() == copies[0]
+    assert (tmp_path / "run.mcap.orig.1").read_bytes() == copies[1]
+    assert read_run(path).message_count == sum(n for _, _, n in spans[:k])
