@@ -278,6 +278,10 @@ LOCKED_MIN_FORCE_N = 1000.0
 """Compression (N) a locked leg is kept at when the internal force can load
 it: its cross-piston leakage equalises its chambers at p = f / (A_A - A_B),
 so a locked leg without load drains towards vapour (1 kN: about 1 MPa)."""
+LOCKED_SHIFT_SLEW_N_PER_S = 250e3
+"""Fastest change of that shift: 500 N a cycle at 500 Hz (its 15 kN in 60 ms).
+The free legs' force targets move by about 0.58 of it (the null vector's
+share on legs 1-3)."""
 LOCKED_PRELOAD_SHIFT_N = 15000.0
 """Largest shift of the internal preload from its target that loading a
 locked leg may ask for (a locked leg 4 has a lever only as the platform yaws)."""
@@ -286,24 +290,36 @@ locked leg may ask for (a locked leg 4 has a lever only as the platform yaws).""
 @njit(cache=True)
 def load_locked_leg(
     je: F64, health: F64, tau: F64, f_min: F64, f_max: F64, preload_n: float, status: int,
-    lam: float, f_out: F64, n_out: F64, work33: F64, work3: F64,
-) -> tuple[int, float]:  # fmt: skip
+    lam: float, f_out: F64, n_out: F64, work33: F64, work3: F64, shift_n: float,
+    max_step_n: float,
+) -> tuple[int, float, float]:  # fmt: skip
     """Re-allocate with the preload that keeps the locked leg (health < 0) in
     LOCKED_MIN_FORCE_N of compression, if its share f_out is below that and
     the null vector reaches it; the preload moves by at most
-    LOCKED_PRELOAD_SHIFT_N and stays in the feasible interval. Returns the
-    (status, lambda) of the allocation in ``f_out``."""
+    LOCKED_PRELOAD_SHIFT_N and stays in the feasible interval. The shift
+    (N, from the allocation's lambda) moves from the last cycle's ``shift_n``
+    towards that by at most ``max_step_n``: where the null vector barely
+    reaches the leg (a locked leg 4 near zero yaw: n_4 ~ 0.03) the shift
+    needed goes from none to the full 15 kN while the leg's share moves by
+    0.5 kN, which it crosses within a cycle as the yaw torque changes sign,
+    and the free legs' force targets jumped by 9 kN with it. Returns the
+    (status, lambda) of the allocation in ``f_out`` and the shift."""
     j = -1
     for i in range(4):
         if health[i] < 0.0:
             j = i
-    if j < 0 or f_out[j] >= LOCKED_MIN_FORCE_N or abs(n_out[j]) < 1e-6:
-        return status, lam
-    target = lam + (LOCKED_MIN_FORCE_N - f_out[j]) / n_out[j]
+    wanted = 0.0
+    if j >= 0 and f_out[j] < LOCKED_MIN_FORCE_N and abs(n_out[j]) >= 1e-6:
+        wanted = (LOCKED_MIN_FORCE_N - f_out[j]) / n_out[j]
+    wanted = min(LOCKED_PRELOAD_SHIFT_N, max(-LOCKED_PRELOAD_SHIFT_N, wanted))
+    shift = shift_n + min(max_step_n, max(-max_step_n, wanted - shift_n))
+    if shift == 0.0:
+        return status, lam, 0.0
     target = min(preload_n + LOCKED_PRELOAD_SHIFT_N,
-                 max(preload_n - LOCKED_PRELOAD_SHIFT_N, target))  # fmt: skip
+                 max(preload_n - LOCKED_PRELOAD_SHIFT_N, lam + shift))  # fmt: skip
     ones = np.ones(4)
-    return allocate_into(je, ones, tau, f_min, f_max, target, f_out, n_out, work33, work3)
+    status, lam = allocate_into(je, ones, tau, f_min, f_max, target, f_out, n_out, work33, work3)
+    return status, lam, shift
 
 
 def allocate(

@@ -39,6 +39,7 @@ from controller.allocation import (
     ALLOC_RANK_DEFICIENT,
     ALLOC_SATURATED,
     FLOAT_TENSION_N,
+    LOCKED_SHIFT_SLEW_N_PER_S,
     allocate_into,
     allocate_tension_into,
     load_locked_leg,
@@ -73,6 +74,9 @@ class HoldFields(NamedTuple):
     blend: int = entries(1, "1", "remaining fraction of a rejoin or lock-entry blend")
     blend_leg: int = entries(
         1, "", "the leg that rejoins (0-3); BLEND_HELD: all, from the forces held"
+    )
+    locked_shift: int = entries(
+        1, "N", "preload shift loading a locked leg (slew-limited; 0 when none is locked)"
     )
 
 
@@ -329,6 +333,9 @@ def allocate_and_drive(
     n = np.zeros(4)
     status, lam = ALLOC_RANK_DEFICIENT, 0.0
     ff_share = 1.0  # of the feed-forwards (velocity, friction): less out of a hold
+    shift = hold_index + H.locked_shift
+    if mode != MODE_LOCKED:
+        state[shift] = 0.0  # a later lock starts its shift from none
     if mode == MODE_TENSION:
         dropped = 0
         for i in range(4):
@@ -353,9 +360,10 @@ def allocate_and_drive(
             f_d, n, w33, w3,
         )  # fmt: skip
         if mode == MODE_LOCKED and status == ALLOC_OK:
-            status, lam = load_locked_leg(
+            status, lam, state[shift] = load_locked_leg(
                 je, health, tau, model[M.fmin : M.fmin + 4], model[M.fmax : M.fmax + 4],
-                preload_n, status, lam, f_d, n, w33, w3,
+                preload_n, status, lam, f_d, n, w33, w3, state[shift],
+                LOCKED_SHIFT_SLEW_N_PER_S * period_s,
             )  # fmt: skip
         if status == ALLOC_RANK_DEFICIENT:
             mode = MODE_HOLD

@@ -37,6 +37,14 @@ scalar ``np.float64(0.6)`` and a float ``0.6``), first on 6479bfc's code
 stayed: the lockstep's times became Python floats, the same numbers, in
 issue 26), then on the merge of both changes: each case's rows, frames and
 summary are those of the estimator's rewrite, its log digest the new hash.
+On a fresh installation the next day (numpy 2.4.6, scipy 1.17.1, numba
+0.68.1, llvmlite 0.50.0, a znver5 CPU) every case's rows differed on the
+same commit while frames, log and summary were equal (see EXACT_ONLY): the
+file now records its environment, and was written again in this one for the
+slew-limited shift that loads a locked leg (issue 20), which changed the
+five cases with a locked leg (hil_bus_faults, hil_hostile_bus,
+hil_attack_rpdo_injection and both hidden_locked_leg4: rows, frames and
+log); the other four cases' frames, log and summary were still equal.
 """
 
 from __future__ import annotations
@@ -127,6 +135,46 @@ def digests(name: str) -> dict[str, str]:
     }
 
 
+KINDS = ("rows", "frames", "log", "summary")
+"""The digests of a case (:func:`digests`)."""
+EXACT_ONLY = ("rows",)
+"""Digests of floating-point values, bit for bit: they hold across commits on
+one installation, not across installations. On this project's CI machines
+the rows of every case came out different the day after they were written,
+on the same commit, with frames, log and summary (quantised into CAN
+payloads) still equal: a fresh install (newer numpy, scipy, numba or
+llvmlite) or another CPU (numba compiles for the host) rounds differently.
+So the file records the :func:`environment` it was written in, and rows are
+compared only under the same one."""
+
+
+def environment() -> dict[str, str]:
+    """What floating-point results depend on besides the code: Python, the
+    numerical packages' versions, the CPU numba compiles for."""
+    import platform
+    from importlib.metadata import version
+
+    import llvmlite.binding as llvm
+
+    env = {"python": platform.python_version(), "machine": platform.machine(),
+           "cpu": llvm.get_host_cpu_name()}  # fmt: skip
+    for package in ("numpy", "scipy", "numba", "llvmlite"):
+        env[package] = version(package)
+    return env
+
+
+def compared(stored_env: dict[str, str] | None) -> tuple[tuple[str, ...], str]:
+    """The digests that can be compared with ones written in ``stored_env``
+    and, when rows cannot, why (the entries that differ)."""
+    here = environment()
+    if stored_env == here:
+        return KINDS, ""
+    differ = ", ".join(f"{k} {(stored_env or {}).get(k, '?')} there, {v} here"
+                       for k, v in here.items() if (stored_env or {}).get(k) != v)  # fmt: skip
+    why = f"rows not compared: written in another environment ({differ})"
+    return tuple(k for k in KINDS if k not in EXACT_ONLY), why
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("names", nargs="*", help=f"cases (default: all of {', '.join(CASES)})")
@@ -136,6 +184,7 @@ def main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     names = args.names or list(CASES)
     stored: dict[str, dict[str, str]] = {}
+    kinds: tuple[str, ...] = ()
     if args.check is not None:
         try:
             stored = json.loads(args.check.read_text())
@@ -146,6 +195,9 @@ def main(argv: list[str]) -> int:
         if missing:
             print(f"--check {args.check}: no digests for {', '.join(missing)}", file=sys.stderr)
             return 2
+        kinds, why = compared(stored.get("environment"))
+        if why:
+            print(f"--check {args.check}: {why}", file=sys.stderr)
     got: dict[str, dict[str, str]] = {}
     bad: list[str] = []
     for name in names:
@@ -155,14 +207,15 @@ def main(argv: list[str]) -> int:
         got[name] = d = digests(name)
         print(f"{name}: " + " ".join(f"{k}={v[:16]}" for k, v in d.items()), flush=True)
         if args.check is not None:
-            bad += [f"{name} {k}" for k, v in d.items() if stored[name].get(k) != v]
+            bad += [f"{name} {k}" for k, v in d.items() if k in kinds and stored[name].get(k) != v]
     if args.write is not None:
-        args.write.write_text(json.dumps(got, indent=1, sort_keys=True) + "\n")
+        written = {"environment": environment(), **got}
+        args.write.write_text(json.dumps(written, indent=1, sort_keys=True) + "\n")
     if bad:
         print("digests differ: " + ", ".join(bad), file=sys.stderr)
         return 1
     if args.check is not None:
-        print(f"all {len(names)} cases identical to {args.check}")
+        print(f"all {len(names)} cases identical to {args.check} ({', '.join(kinds)})")
     return 0
 
 

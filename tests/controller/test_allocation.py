@@ -140,12 +140,74 @@ def test_a_locked_leg_is_loaded_into_compression_by_the_preload(rng, geometry, l
         tau = rng.normal(0, 1000, 3)
         f, n, status, lam = allocate(je, tau, LO, HI, preload_n=5000.0)
         f = f.copy()
-        status2, lam2 = load_locked_leg(
-            je, health, tau, LO, HI, 5000.0, status, lam, f, n, np.empty((3, 3)), np.empty(3)
-        )
+        status2, lam2, _ = load_locked_leg(
+            je,
+            health,
+            tau,
+            LO,
+            HI,
+            5000.0,
+            status,
+            lam,
+            f,
+            n,
+            np.empty((3, 3)),
+            np.empty(3),
+            0.0,
+            np.inf,
+        )  # fmt: skip (no slew limit: the shift is the one wanted)
         np.testing.assert_allclose(je.T @ f, tau, atol=1e-6)
         assert np.all(f >= LO - 1e-6) and np.all(f <= HI + 1e-6)
         if abs(lam2 - 5000.0) < 15000.0 - 1e-6 and status2 == ALLOC_OK:
             assert f[locked] >= LOCKED_MIN_FORCE_N - 1e-6
             checked += 1
     assert checked > 10
+
+
+def test_loading_a_locked_leg_4_moves_the_preload_at_its_slew_and_then_holds(geometry):
+    """Leg 4 locked near zero yaw, where the null vector reaches it by ~0.03:
+    as the yaw torque sweeps its share through the 1 kN minimum, cycle by
+    cycle with the shift carried over, the preload never moves by more than
+    the slew allows a cycle (unlimited, it went from 15 kN to none within
+    0.5 kN of share: the free legs' force targets jumped by 9 kN, a 0.053
+    command step on entering the lock), reaches the wanted shift when the
+    sweep dwells, leg 4's share then at the minimum, and returns to the
+    preload at the slew once the share is above it; tau stays exact."""
+    from controller.allocation import (
+        LOCKED_MIN_FORCE_N,
+        LOCKED_SHIFT_SLEW_N_PER_S,
+        load_locked_leg,
+    )
+
+    step = LOCKED_SHIFT_SLEW_N_PER_S * 0.002
+    health = np.array([1.0, 1.0, 1.0, -1.0])
+    je = jacobian_rates(geometry, np.radians([1.6, 1.7, 2.5]))
+
+    def share_4(tau_z: float) -> float:
+        return float(allocate(je, np.array([-200.0, 250.0, tau_z]), LO, HI, 5000.0)[0][3])
+
+    # dwell where leg 4 lacks 300 N, within what the 15 kN shift can give it
+    per_nm = share_4(1000.0) - share_4(0.0)
+    dwell = (LOCKED_MIN_FORCE_N - 300.0 - share_4(0.0)) / per_nm * 1000.0
+    far = dwell + 3.0 * LOCKED_MIN_FORCE_N / per_nm * 1000.0
+    sweep = np.concatenate([np.full(200, dwell), np.linspace(dwell, far, 50), np.full(100, far)])
+    shift, preloads, shares = 0.0, [], []
+    for tau_z in sweep:
+        tau = np.array([-200.0, 250.0, tau_z])
+        f, n, status, lam = allocate(je, tau, LO, HI, preload_n=5000.0)
+        assert lam == 5000.0 and abs(n[3]) < 0.05  # the case: n barely reaches leg 4
+        shares.append(f[3])
+        f = f.copy()
+        w33, w3 = np.empty((3, 3)), np.empty(3)
+        status, lam, shift = load_locked_leg(
+            je, health, tau, LO, HI, 5000.0, status, lam, f, n, w33, w3, shift, step
+        )
+        np.testing.assert_allclose(je.T @ f, tau, atol=1e-6)
+        preloads.append(lam)
+        if len(preloads) == 200:
+            assert f[3] == pytest.approx(LOCKED_MIN_FORCE_N)  # dwelling: loaded to the minimum
+    preloads, shares = np.array(preloads), np.array(shares)
+    assert shares[0] < LOCKED_MIN_FORCE_N < shares[-1]  # the sweep crosses it
+    assert np.abs(np.diff(np.concatenate([[5000.0], preloads]))).max() <= step + 1e-9
+    assert abs(preloads[199] - 5000.0) > 10 * step  # a shift far beyond one cycle's
+    assert preloads[-1] == 5000.0  # back once loaded by the torque alone

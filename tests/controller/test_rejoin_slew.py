@@ -112,23 +112,15 @@ def test_a_rejoin_after_the_stale_reading_the_master_held_stays_within_the_bound
     assert du[K_BACK - 3 :].max() <= bumpless_step_bound(scenario)
 
 
-@pytest.mark.parametrize(
-    "leg",
-    [
-        0,
-        1,
-        2,
-        pytest.param(3, marks=pytest.mark.xfail(strict=True, reason=(
-            "open (issue 20): locked leg 4, the only leg that sees yaw, steps a free "
-            "leg's command by 0.053 on entry"
-        ))),
-    ],
-)  # fmt: skip
+@pytest.mark.parametrize("leg", [0, 1, 2, 3])
 def test_entering_the_locked_leg_structure_stays_within_the_bound(scenario, leg):
     """The force targets blend in from the held forces (LOCK_ENTRY_S):
-    legs 1 / 2 / 3 locked, the free legs' largest command step in the first
-    0.1 s 0.013 / 0.030 / 0.009 against 0.037 (without the blend 0.104 /
-    0.268 / 0.025, force targets jumping to 15.9 / 20.5 / 6.2 kN); leg 4
-    locked 0.053, over it (open)."""
+    legs 1 / 2 / 3 / 4 locked, the free legs' largest command step in the
+    first 0.1 s 0.013 / 0.030 / 0.009 / 0.008 against 0.037 (without the
+    blend 0.104 / 0.268 / 0.025, force targets jumping to 15.9 / 20.5 /
+    6.2 kN). Leg 4 locked gave 0.053 before the preload shift that loads a
+    locked leg was slew-limited (controller.allocation.LOCKED_SHIFT_SLEW_N_PER_S):
+    the null vector reaches leg 4 by 0.03 near zero yaw, and the shift jumped
+    from 15 kN to none as the leg's share crossed 1 kN."""
     worst = steps(scenario, leg, stale=False)[1][K_LOCK - 1 : K_LOCK + 50].max()
     assert worst <= bumpless_step_bound(scenario)
