@@ -24,8 +24,8 @@ import numpy as np
 import orjson
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, McapError
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, DataEnd, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader
 from numpy.typing import NDArray
 
 from engine.log_encoding import Channels, Template, encode_block, make_template, signature_of
@@ -573,6 +573,19 @@ def _records(fh: IO[bytes]) -> Iterator[Any]:
         raise DamagedChunk(f"a chunk does not decompress: {exc}") from exc
 
 
+def _crc_failure(exc: CRCValidationError) -> tuple[bool, str]:
+    """(whether the log was read only in part, its note) for a failed CRC: a
+    chunk's ends the reading there; the data section's is found at its end,
+    everything read, and names what changed (a record outside the chunks:
+    header, schema, channel or metadata; each chunk passed its own CRC)."""
+    if isinstance(exc.record, DataEnd):
+        return False, (
+            "the data section fails its CRC: a record outside the chunks (header, schema, "
+            "channel or metadata) was changed; every chunk passed its own CRC and was read"
+        )
+    return True, "log ends early (CRCValidationError); read up to the last complete chunk"
+
+
 def read_run(path: str | Path) -> RunLog:
     """Read a run log; a truncated file is read up to its last complete chunk."""
     p = Path(path)
@@ -609,6 +622,9 @@ def read_run(path: str | Path) -> RunLog:
                     count += 1
                 elif isinstance(rec, Metadata):
                     metadata[rec.name] = dict(rec.metadata)
+        except CRCValidationError as exc:
+            truncated, note = _crc_failure(exc)
+            notes.append(note)
         except (McapError, EOFError, struct.error, ValueError, orjson.JSONDecodeError) as exc:
             truncated = True
             notes.append(

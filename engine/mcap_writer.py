@@ -127,6 +127,7 @@ class ChunkedMcapWriter:
             raise ValueError(f"compression {compression!r}: this writer knows 'lz4' and ''")
         self._stream = stream
         self._pos = 0
+        self._crc = 0
         self._chunk_size = chunk_size
         self._compression = compression
         self._schemas: list[Schema] = []
@@ -148,6 +149,7 @@ class ChunkedMcapWriter:
     def _emit(self, data: bytes) -> None:
         self._stream.write(data)
         self._pos += len(data)
+        self._crc = zlib.crc32(data, self._crc)  # the data section's, until its DataEnd
 
     @staticmethod
     def _serialise(*records: object) -> bytes:
@@ -280,7 +282,9 @@ class ChunkedMcapWriter:
     def finish(self) -> None:
         """Close the open chunk; write the data end, summary, footer and magic."""
         self._finish_chunk()
-        self._emit(self._serialise(DataEnd(0)))
+        # CRC-32 of every byte before the DataEnd record, magic included (as
+        # the mcap library's writer with enable_data_crcs and its readers do).
+        self._emit(self._serialise(DataEnd(self._crc)))
         summary_start = self._pos
         groups: list[tuple[Opcode, list[Any]]] = [
             (Opcode.SCHEMA, self._schemas),

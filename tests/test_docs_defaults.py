@@ -353,10 +353,8 @@ def test_model_md_structure_switching_constants_are_the_controllers() -> None:
     assert f"below {_g(a.LOCKED_MIN_FORCE_N / 1e3)} kN of compression" in text
     assert f"(by at most {_g(a.LOCKED_PRELOAD_SHIFT_N / 1e3)} kN, within" in text
     slew = a.LOCKED_SHIFT_SLEW_N_PER_S
-    assert (
-        f"moves at most {_g(slew / 1e3)} kN/s (`LOCKED_SHIFT_SLEW_N_PER_S`, {_g(slew * 0.002)} N a cycle at 500 Hz)"
-        in text
-    )  # noqa: E501
+    per_cycle = f"{_g(slew * 0.002)} N a cycle at 500 Hz"
+    assert f"moves at most {_g(slew / 1e3)} kN/s (`LOCKED_SHIFT_SLEW_N_PER_S`, {per_cycle})" in text
     window = f"{_g(s.RETURN_MIN_S)}-{_g(s.RETURN_MAX_S)} s"
     assert f"T = |c|∞ / {_g(s.RETURN_RATE_RAD_S)} rad/s within {window}" in text
 

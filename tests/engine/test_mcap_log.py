@@ -390,3 +390,34 @@ def test_a_damaged_log_recovered_again_keeps_each_original_under_its_own_name(
     assert (tmp_path / "run.mcap.orig").read_bytes() == copies[0]
     assert (tmp_path / "run.mcap.orig.1").read_bytes() == copies[1]
     assert read_run(path).message_count == sum(n for _, _, n in spans[:k])
+
+
+@settings(max_examples=10)
+@given(data=st.data())
+def test_a_changed_byte_outside_the_chunks_fails_the_data_section_crc(tmp_path_factory, data):
+    """A byte of the metadata record between two chunks changed (no chunk CRC
+    covers it): the mcap library's reader with CRCs checked finds the data
+    section's CRC wrong at its DataEnd (the writer now fills it in; 0 before,
+    which no reader checks), and read_run keeps every message, does not call
+    the log cut, and says what was changed. The same file unchanged: no note."""
+    from mcap.records import Message
+    from mcap.stream_reader import CRCValidationError, StreamReader
+
+    path = tmp_path_factory.mktemp("crc") / "log.mcap"
+    with RunLogWriter(path, chunk_size=1024) as w:
+        w.add_channel("/x", {"type": "object"})
+        w.write_messages([("/x", i * 1e-3, {"t": i * 1e-3}) for i in range(150)])
+        w.add_metadata("between", {"note": "chunks on both sides"})
+        w.write_messages([("/x", i * 1e-3, {"t": i * 1e-3}) for i in range(150, 300)])
+    clean = read_run(path)
+    assert clean.message_count == 300 and not clean.notes
+    raw = bytearray(path.read_bytes())
+    value = raw.index(b"chunks on both sides")
+    at = value + data.draw(st.integers(0, len("chunks on both sides") - 1), label="byte")
+    raw[at] ^= data.draw(st.sampled_from([0x01, 0x02, 0x04, 0x08, 0x10, 0x20]), label="xor")
+    path.write_bytes(bytes(raw))
+    with path.open("rb") as fh, pytest.raises(CRCValidationError, match="DataEnd"):
+        sum(1 for r in StreamReader(fh, validate_crcs=True).records if isinstance(r, Message))
+    log = read_run(path)
+    assert log.message_count == 300 and not log.truncated
+    assert len(log.notes) == 1 and "data section fails its CRC" in log.notes[0]

@@ -319,8 +319,14 @@ def test_damaged_copies_make_typescript_fail_or_agree_with_pythons_recovery(logs
                 ids = {str(c["id"]) for c in py["channels"]}
                 known = sum(m["count"] for cid, m in py["messages"].items() if cid in ids)
                 assert log.message_count <= known
-                assert log.truncated or (py["ok"] and log.message_count == known)
-                assert py["ok"] or log.truncated
+                # A record outside the chunks changed: the data section's CRC
+                # fails at its end, after every message; read whole, with a note.
+                data_crc = not py["ok"] and "DataEnd" in str(py["error"])
+                if data_crc:
+                    assert any("data section fails its CRC" in n for n in log.notes), log.notes
+                whole_read = (py["ok"] or data_crc) and log.message_count == known
+                assert log.truncated or whole_read
+                assert py["ok"] or log.truncated or data_crc
             whole, whole_py = ts_all[len(batch) + i], python_views(recovered[i])
             for path in ("indexed", "stream"):
                 assert whole[path]["ok"] and whole[path]["complete"], whole[path]["error"]

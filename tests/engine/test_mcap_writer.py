@@ -113,8 +113,12 @@ def _packed(msgs):  # type: ignore[no-untyped-def]
 def test_writer_lays_out_the_file_as_the_mcap_library_does(chunk_size, lz4, profile, operations):
     ours_stream, theirs_stream = io.BytesIO(), io.BytesIO()
     ours = ChunkedMcapWriter(ours_stream, chunk_size, "lz4" if lz4 else "")
-    theirs = Writer(theirs_stream, chunk_size=chunk_size,
-                    compression=CompressionType.LZ4 if lz4 else CompressionType.NONE)  # fmt: skip
+    theirs = Writer(
+        theirs_stream,
+        chunk_size=chunk_size,
+        compression=CompressionType.LZ4 if lz4 else CompressionType.NONE,
+        enable_data_crcs=True,
+    )  # fmt: skip (so the DataEnd CRCs must agree too)
     for w in (ours, theirs):
         w.start(profile, "test")
         sid = w.register_schema("s", "jsonschema", b"{}")
@@ -200,7 +204,9 @@ def _reference_log(path, rows, chunk_size, epoch_ns, extra, metadata_after):  # 
     """The run log as the mcap library's Writer writes it, a message at a
     time with orjson (how this project wrote it before the bulk writer)."""
     with path.open("wb") as fh:
-        w = Writer(fh, chunk_size=chunk_size, compression=CompressionType.LZ4)
+        w = Writer(
+            fh, chunk_size=chunk_size, compression=CompressionType.LZ4, enable_data_crcs=True
+        )
         w.start(profile="", library="hvsc")
         clock = "start_epoch_ns + simulation time t (s) * 1e9"
         w.add_metadata("clock", {"start_epoch_ns": str(epoch_ns), "log_time": clock})
