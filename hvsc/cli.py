@@ -96,11 +96,11 @@ def _name_commands(parser: argparse.ArgumentParser) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     code = _main(argv)
     if argv is None and getattr(sys.modules.get("controller.fmu"), "LIBRARY_LOADED", False):
-        # A user's FMU built with pythonfmu 0.7.0 alone aborts now and then in its
-        # library teardown at exit ("corrupted double-linked list", 6 of 8 runs for
-        # its simplest FMU: its destructor resets static state the exit handlers
-        # have freed), which would turn this exit status into 134: leave without
-        # running it. hvsc's own plant FMU is fixed (fmi2_error_wrapper.c).
+        # A controller FMU's library teardown at exit can abort the process and
+        # turn this exit status into 134: pythonfmu 0.7.0's did ("corrupted
+        # double-linked list", 6 of 8 runs for its simplest FMU), which
+        # controller.pythonfmu_guard now prevents; FMUs of other tools are not
+        # known to be safe, so leave without running their teardown.
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)
