@@ -132,6 +132,10 @@ class TpdoIntake:
         timed after the master, or a frame late on a full bus. Either way,
         as with two in one cycle, the next cycle's readings are not trusted
         (before, begin_cycle forgot it and a producer timed so went unseen)."""
+        if r.late_tpdo:
+            # One late cycle of readings is one event: a classic drive's
+            # TPDO1 and TPDO2 count once, as its one FD TPDO does.
+            return "implausible"
         r.late_tpdo = True
         self.stats.count("second_tpdo_in_cycle")
         if self.stats.counters["second_tpdo_in_cycle"] <= 10:

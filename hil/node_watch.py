@@ -32,6 +32,11 @@ class LinkStats:
     (the drive's next status left FAULT), refused (still in FAULT) or
     pending (no answer seen: the drive went down, or the run ended)."""
     counters: dict[str, int] = field(default_factory=dict)
+    """What the master counted, by name. ``second_tpdo_in_cycle`` counts
+    drive-cycles, not frames: one for a drive whose cycle had two TPDOs on
+    one identifier, one for a drive whose TPDOs came after the cycle's
+    readings were taken (its two classic TPDOs count once, as its one FD
+    TPDO does)."""
     safe_hold_at: float | None = None
     """When the master asked for a safe hold (sensors inconsistent)."""
 

@@ -150,9 +150,9 @@ def test_a_tpdo_after_the_readings_were_taken_spoils_the_next_cycle_only(fd):
     assert set(one_cycle()) == {"valid"}
     assert it.take(nid, r) is not None
     it.close(r)
-    late = one_cycle()
-    assert set(late) == {"implausible"}  # after the readings: each one counted
-    assert it.stats.counters["second_tpdo_in_cycle"] == len(late) == len(events)
+    late = one_cycle() + one_cycle()
+    assert set(late) == {"implausible"}  # after the readings: the cycle counted once
+    assert it.stats.counters["second_tpdo_in_cycle"] == 1 == len(events)
     assert {n for n, _ in events} == {nid}
     it.begin_cycle()
     assert set(one_cycle()) == {"valid"}  # unique and in limits...
@@ -166,10 +166,50 @@ def test_a_tpdo_after_the_readings_were_taken_spoils_the_next_cycle_only(fd):
 def test_late_and_doubled_tpdos_are_noted_ten_times_and_counted_always():
     it, events = intake()
     r = it.readings[1]
-    it.close(r)
     for _ in range(15):
+        it.begin_cycle()
+        it.close(r)
         send(it, p.TPDO1_BASE + 1, p.pack_tpdo1(p.STATE_ACTIVE, 0.0, 0.0))
     assert it.stats.counters["second_tpdo_in_cycle"] == 15 and len(events) == 10
+
+
+def send_readings(it: TpdoIntake, nid: int, fd: bool) -> None:
+    """One set of a drive's readings: its TPDO1 and TPDO2, or its FD TPDO."""
+    if fd:
+        cob = p.TPDO_FD_BASE + nid
+        send(it, cob, p.pack_tpdo_fd(cob, p.STATE_ACTIVE, 0.0, 0.0, 8e6, 9e6, 0), fd=True)
+    else:
+        send(it, p.TPDO1_BASE + nid, p.pack_tpdo1(p.STATE_ACTIVE, 0.0, 0.0))
+        send(it, p.TPDO2_BASE + nid, p.pack_tpdo2(8e6, 9e6))
+
+
+# A drive's cycles: how many sets of readings come before the master takes
+# them, and how many after (late).
+cycle_plans = st.lists(st.tuples(st.integers(0, 3), st.integers(0, 3)), min_size=1, max_size=8)
+
+
+@given(nodes, cycle_plans)
+def test_classic_and_fd_count_the_same_spoiled_cycles(nid, plan):
+    """The same schedule of a drive's readings, once as classic TPDO pairs
+    and once as FD TPDOs (one frame carrying both), gives the same count,
+    events and trusted cycles; the count is the cycles with a doubled set of
+    readings plus those with a late one, counted by hand from the plan."""
+    outcomes = []
+    for fd in (False, True):
+        it, events = intake()
+        r, trusted = it.readings[nid], []
+        for before, after in plan:
+            it.begin_cycle()
+            for _ in range(before):
+                send_readings(it, nid, fd)
+            trusted.append(it.take(nid, r) is not None)
+            it.close(r)
+            for _ in range(after):
+                send_readings(it, nid, fd)
+        outcomes.append((it.stats.counters.get("second_tpdo_in_cycle", 0), len(events), trusted))
+    assert outcomes[0] == outcomes[1]
+    expected = sum(before > 1 for before, _ in plan) + sum(after > 0 for _, after in plan)
+    assert outcomes[0][0] == expected
 
 
 def test_limits_from_the_plant_are_the_ones_applied():
