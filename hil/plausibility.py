@@ -29,6 +29,7 @@ from itertools import islice
 
 import numpy as np
 
+from hil.protocol import PRESSURE_UNIT_PA
 from plant.geometry import Geometry
 from plant.hydraulics import CylinderParams, valve_flows
 from plant.kinematics import fk_into, jacobian_rates, leg_lengths, make_scratch
@@ -36,6 +37,11 @@ from plant.sensors import SensorParams
 from plant.types import F64
 
 FROZEN_CYCLES = 3
+FROZEN_NOISE_FLOOR_PA = 3 * PRESSURE_UNIT_PA
+"""Readings bit-identical for FROZEN_CYCLES cycles are a frozen (stuck or
+replayed) stream. It is judged only where the pressure sensors' noise is at
+least three TPDO counts: with quieter sensors a steady drive's quantised
+readings can repeat by themselves."""
 
 
 RESPONSE_WINDOW_S = 0.05
@@ -339,7 +345,9 @@ class PlausibilityLimits:
             velocity_max_m_per_s=1.5 * q_max / cyl.area_b_m2,
             step_margin_m=20 * sensors.position_resolution_m + 6 * sensors.position_noise_m + 1e-4,
             spool_tolerance=0.2 + 6 * sensors.spool_noise,
-            frozen_cycles=FROZEN_CYCLES if sensors.pressure_noise_pa >= 3e3 else 0,
+            frozen_cycles=(
+                FROZEN_CYCLES if sensors.pressure_noise_pa >= FROZEN_NOISE_FLOOR_PA else 0
+            ),
             response=ResponseCheck.for_cylinder(cyl),
             spool_follow=SpoolFollowCheck.for_valve(cyl, sensors),
         )

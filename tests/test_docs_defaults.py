@@ -16,6 +16,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 MODEL = (ROOT / "docs" / "model.md").read_text()
+CAN_FD = (ROOT / "docs" / "can_fd.md").read_text()
 
 
 def _flat(text: str) -> str:
@@ -185,7 +186,7 @@ def test_readme_state_table_and_input_size_are_the_plants_layouts() -> None:
 
 def test_readme_over_pressure_trip_and_stuck_readings_are_the_drives() -> None:
     from hil.drive import OVER_PRESSURE_SHARE, over_pressure_limit_pa
-    from hil.plausibility import FROZEN_CYCLES
+    from hil.plausibility import FROZEN_CYCLES, FROZEN_NOISE_FLOOR_PA
     from plant.hydraulics import CylinderParams
 
     text = _flat(README)
@@ -196,6 +197,20 @@ def test_readme_over_pressure_trip_and_stuck_readings_are_the_drives() -> None:
         f"({_g(limit)} MPa by default)"
     ) in text
     assert f"readings repeat bit for bit for {FROZEN_CYCLES} cycles" in text
+    floor_kpa = _g(FROZEN_NOISE_FLOOR_PA * 1e-3)
+    assert f"below the frozen-readings check's {floor_kpa} kPa" in text
+    assert f"for sensors quieter than {floor_kpa} kPa" in _flat(CAN_FD)
+
+
+def test_check_valve_cracking_pressure_is_the_cylinders() -> None:
+    from plant.hydraulics import CylinderParams
+
+    crack, r = CylinderParams().check_cracking_pa, CylinderParams.RANGES["check_cracking_pa"]
+    assert f"`[cylinder] check_cracking_pa`, {_g(crack * 1e-6)} MPa;" in _flat(README)
+    assert (
+        f"`[cylinder] check_cracking_pa`, default {_g(crack * 1e-6)} MPa, "
+        f"range {_g(r.lo * 1e-6)}–{_g(r.hi * 1e-6)} MPa)"
+    ) in _flat(MODEL)
 
 
 def test_can_fd_md_frame_times_and_loads_are_the_protocols() -> None:

@@ -126,10 +126,10 @@ def test_killed_run_leaves_a_readable_log(tmp_path):
         start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
     )  # fmt: skip
     log_path = out / "run.mcap"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if log_path.exists() and log_path.stat().st_size > 300_000:
-            break
+    # Until the log holds some chunks, however slow the machine (pytest's
+    # timeout bounds the wait): a wall-clock deadline failed under load.
+    while not (log_path.exists() and log_path.stat().st_size > 300_000):
+        assert proc.poll() is None, f"the 600 s run ended early: {proc.stderr.read()!r}"
         time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGKILL)  # the run and its log writer, no clean-up
     proc.wait()
