@@ -346,19 +346,21 @@ def run_closed_loop(
     x = initial_state(plant, ctl, q0) if x0 is None else np.array(x0, dtype=float)
     state = start_controller(ctl, scenario, ref)
 
+    # Zeros, not np.empty: a run that fails logs the failing cycle's row,
+    # and no part of a logged row may be whatever the memory held before.
     rows = LogBlock(
         t=t,
-        x=np.empty((n, STATE.size)),
+        x=np.zeros((n, STATE.size)),
         ref=ref,
-        meas=np.empty((n, N_MEASUREMENTS)),
-        diag=np.empty((n, N_DIAG)),
-        u=np.empty((n, 4)),
-        tau_ext=np.empty((n, 3)),
-        bypass=np.empty((n, 4)),
-        health=np.empty((n, 4)),
-        legs=np.empty((n, LEGS.size)),
-        cycle_time_us=np.empty(n),
-        governor=np.empty((n, gov.GOVERNOR_ROW.size)),
+        meas=np.zeros((n, N_MEASUREMENTS)),
+        diag=np.zeros((n, N_DIAG)),
+        u=np.zeros((n, 4)),
+        tau_ext=np.zeros((n, 3)),
+        bypass=np.zeros((n, 4)),
+        health=np.zeros((n, 4)),
+        legs=np.zeros((n, LEGS.size)),
+        cycle_time_us=np.zeros(n),
+        governor=np.zeros((n, gov.GOVERNOR_ROW.size)),
     )
     governed = governor_args(scenario, ref)
     u_cmd = np.zeros(4)
@@ -508,7 +510,20 @@ def _python_blocks(
                 cycle(k)
             except SimulationError as exc:
                 exc.cycle = k
+                log_row(k)  # the failing cycle's row is logged: what it had got to
                 raise
+
+    def log_row(k: int) -> None:
+        """Row k from the cycle's buffers. A cycle that failed in its step
+        (a controller FMU's error) leaves in them its own reading, and the
+        commands, diagnostics and torque of the cycle before (a failed step
+        sends no commands)."""
+        rows.meas[k] = meas
+        rows.diag[k] = diag
+        rows.u[k] = valve
+        rows.bypass[k] = bypass
+        rows.health[k] = health
+        rows.tau_ext[k] = u_in[INPUTS.slice("tau")]
 
     def cycle(k: int) -> None:
         tk = t[k]
@@ -528,12 +543,7 @@ def _python_blocks(
         else:
             drive.write(u_cmd, tk, valve, bypass, hold)
         u_in[INPUTS.slice("tau")] = torque[0] if tk >= torque[1][0] else dist.torque_nm(tk)
-        rows.meas[k] = meas
-        rows.diag[k] = diag
-        rows.u[k] = valve
-        rows.bypass[k] = bypass
-        rows.health[k] = health
-        rows.tau_ext[k] = u_in[INPUTS.slice("tau")]
+        log_row(k)
         if supply.pressure_pa:  # a drop scheduled: as engine.compiled_loop
             plant.constants[C.ps] = supply.pressure_at(tk, ps0)
         plant.advance_in_place(x, u_in, steps, tk)

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from controller.fmu import ControllerStepError, FmuController
 from engine.closed_loop import make_controller, run_closed_loop
+from engine.mcap_log import read_run
 from engine.scenario import load_scenario
 from hvsc.cli import main
 from plant.config import ConfigError
@@ -136,6 +137,27 @@ def test_a_failing_step_stops_the_run_with_its_log_and_report(fmus, tmp_path, ca
     assert code == 1 and "step at t = 0.250000 s failed" in err
     m = json.loads((out / "metrics.json").read_text())
     assert m["log"]["cycles"] == 251  # cycles 0..250: the failing one is logged too
+    # Against the same run that does not fail: every row agrees up to the
+    # failing cycle, whose row holds its own state and reading and the
+    # commands of the cycle before (its step sent none). It was np.empty's
+    # garbage: with a cold numba cache a NaN preload broke the report.
+    later = tmp_path / "later.toml"
+    later.write_text("[parameters]\nfail_after_s = 10.0\n")
+    assert main(["run", str(scen), "--controller", f"fmu:{fmus['pid']},{later}", "--out",
+                 str(tmp_path / "whole"), "--no-progress"]) == 0  # fmt: skip
+    failed, whole = read_run(out / "run.mcap"), read_run(tmp_path / "whole" / "run.mcap")
+    k = 250
+    same = [
+        ("/platform/state", "q"), ("/cylinder/2", "p_A_measured"),
+        ("/cylinder/3", "position_measured"), ("/controller/sliding_surface", "health"),
+    ]  # fmt: skip
+    for topic, name in same:
+        np.testing.assert_array_equal(failed.field(topic, name), whole.field(topic, name)[: k + 1])
+    for i in range(1, 5):
+        command = failed.field(f"/cylinder/{i}", "command")
+        np.testing.assert_array_equal(command[:k], whole.field(f"/cylinder/{i}", "command")[:k])
+        assert command[k] == command[k - 1]
+    assert np.isfinite(failed.field("/allocation/forces", "lambda").astype(float)).all()
     with pytest.raises(ControllerStepError):
         sc = dataclasses.replace(load_scenario(scen)[0])
         run_closed_loop(sc, make_controller(sc, f"fmu:{fmus['pid']},{mapping}"),
