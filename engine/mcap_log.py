@@ -12,6 +12,7 @@ import errno
 import heapq
 import io
 import json
+import math
 import os
 import struct
 import time
@@ -637,10 +638,71 @@ def read_run(path: str | Path) -> RunLog:
         if not msgs:
             channels[topic] = {}
             continue
-        channels[topic] = {k: np.array([m[k] for m in msgs]) for k in msgs[0]}
+        channels[topic] = _columns(p, topic, msgs)
     if truncated:
         _trim_to_common_time(channels)
     return RunLog(p, channels, metadata, channel_schema, truncated, count, notes, scene)
+
+
+def _columns(path: Path, topic: str, msgs: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """A channel's messages as one array per field. A run log's own channels
+    (CHANNELS) must hold, in every message, each field as a finite number or
+    array of its size: anything else (a ``null``, which the writer spells
+    for NaN and infinity, a string, a missing field, a wrong length) is a
+    log this tool did not write intact, refused with a LogFormatError that
+    names the channel, the field and the first message wrong."""
+    spec = CHANNELS.get(topic, {})
+    out: dict[str, np.ndarray] = {}
+    names = dict.fromkeys(msgs[0])  # in the messages' order; a field of some only is refused
+    names.update(dict.fromkeys(k for m in msgs for k in m))
+    for name in names:
+        missing = next((i for i, m in enumerate(msgs) if name not in m), None)
+        if missing is not None:
+            raise LogFormatError(f"{path}: {topic} message {missing} has no field {name!r}")
+        column = [m[name] for m in msgs]
+        if name not in spec:
+            out[name] = np.array(column, dtype=object if _ragged(column) else None)
+            continue
+        size = spec[name][0]
+        shape = (len(msgs),) if size == 0 else (len(msgs), size)
+        try:
+            values = np.array(column)
+        except ValueError:  # lists of different lengths
+            values = np.array(None)
+        ok = values.shape == shape and values.dtype.kind in "biuf"
+        if not ok or (values.dtype.kind == "f" and not np.isfinite(values).all()):
+            raise LogFormatError(f"{path}: {topic} {name} {_first_wrong(column, size, msgs)}")
+        out[name] = values
+    return out
+
+
+def _ragged(column: list[Any]) -> bool:
+    try:
+        np.array(column)
+    except ValueError:  # numpy refuses lists of different lengths
+        return True
+    return False
+
+
+def _first_wrong(column: list[Any], size: int, msgs: list[dict[str, Any]]) -> str:
+    """What is wrong with the first message whose value is not a finite
+    number (size 0) or a list of ``size`` of them."""
+    for i, v in enumerate(column):
+        items = v if isinstance(v, list) and size else [v]
+        finite = all(
+            isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+            for x in items
+        )
+        if finite and (len(items) == size if size else not isinstance(v, list)):
+            continue
+        at = msgs[i].get("t")
+        when = f"t = {at:.6f} s" if isinstance(at, int | float) else f"message {i}"
+        want = f"a list of {size} finite numbers" if size else "a finite number"
+        text = json.dumps(v)
+        text = text if len(text) <= 40 else text[:37] + "..."
+        null = " (the writer's null: NaN or infinity)" if None in items else ""
+        return f"is {text} at {when}, not {want}{null}"
+    return "has messages of different shapes"
 
 
 def _trim_to_common_time(channels: dict[str, dict[str, np.ndarray]]) -> None:

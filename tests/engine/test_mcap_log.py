@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -18,7 +19,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from controller.base import DIAG, REFERENCE
+from controller.base import DIAG, REFERENCE, D
 from engine.closed_loop import run_closed_loop
 from engine.log_process import BackgroundRunLog
 from engine.mcap_log import (
@@ -421,3 +422,88 @@ def test_a_changed_byte_outside_the_chunks_fails_the_data_section_crc(tmp_path_f
     log = read_run(path)
     assert log.message_count == 300 and not log.truncated
     assert len(log.notes) == 1 and "data section fails its CRC" in log.notes[0]
+
+
+def rewrite_with_one_message_changed(src: Path, dst: Path, topic: str, index: int,
+                                     change) -> None:  # type: ignore[no-untyped-def]  # fmt: skip
+    """A copy of ``src`` written by the mcap library's own writer, with the
+    ``index``-th message of ``topic`` replaced by ``change(message)``."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with src.open("rb") as fh, dst.open("wb") as out:
+        w = Writer(out)
+        w.start()
+        ids: dict[int, int] = {}
+        seen = 0
+        for schema, channel, message in make_reader(fh).iter_messages(log_time_order=False):
+            if channel.id not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sid)
+            data = message.data
+            if channel.topic == topic:
+                if seen == index:
+                    data = json.dumps(change(json.loads(data))).encode()
+                seen += 1
+            w.add_message(ids[channel.id], message.log_time, data, message.publish_time)
+        w.finish()
+
+
+not_a_number = st.one_of(
+    st.none(), st.text(max_size=5), st.lists(st.floats(allow_nan=False), max_size=4),
+    st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
+)  # fmt: skip
+
+
+@settings(
+    max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    topic=st.sampled_from(REQUIRED), data=st.data(), index=st.integers(0, 200),
+    bad=not_a_number, drop=st.booleans(),
+)  # fmt: skip
+def test_a_core_field_that_is_not_its_numbers_is_refused_by_name(
+    logged_run, tmp_path_factory, topic, data, index, bad, drop
+):
+    """A null (the writer's NaN or infinity), a string, a list of the wrong
+    length or a missing field in one message of a run log's own channel: the
+    log is refused with one line naming the channel and the field (before:
+    an object array, and the report failed in numpy's sum, or a KeyError)."""
+    path, _ = logged_run
+    name = data.draw(st.sampled_from(sorted(CHANNELS[topic])))
+    size = CHANNELS[topic][name][0]
+    if not drop and isinstance(bad, list) and size and len(bad) == size:
+        bad = [*bad, 0.0]  # a list of the right length of finite numbers is no defect
+    dst = tmp_path_factory.mktemp("bad") / "run.mcap"
+
+    def change(msg):  # type: ignore[no-untyped-def]
+        if drop:
+            del msg[name]
+        else:
+            msg[name] = bad
+        return msg
+
+    rewrite_with_one_message_changed(path, dst, topic, index, change)
+    read_run(path)  # the unchanged log reads
+    with pytest.raises(LogFormatError) as caught:
+        read_run(dst)
+    text = str(caught.value)
+    assert (topic in text and repr(name) in text) if drop else (f"{topic} {name} " in text)
+    assert "\n" not in text
+
+
+def test_a_nan_written_into_a_run_log_is_refused_at_its_time(logged_run, tmp_path, capsys):
+    """The writer spells NaN as null (JSON has no NaN): `hvsc report` names
+    the channel, the field and the time, in one line, exit 2."""
+    from hvsc.cli import main
+
+    rows = logged_run[1].rows
+    rows = dataclasses.replace(rows, diag=rows.diag.copy())  # the fixture's stay as they are
+    rows.diag[17, D.lambda_] = np.nan
+    path = tmp_path / "nan.mcap"
+    with RunLogWriter(path, chunk_size=4096) as log:
+        log.write_block(rows)
+    assert main(["report", str(path), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0
+    assert f"/allocation/forces lambda is null at t = {rows.t[17]:.6f} s" in err
