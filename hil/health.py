@@ -7,34 +7,31 @@ from hil import protocol as p
 from hil.node_watch import NodeWatch
 
 
-def dropped_drive_is_locked(w: NodeWatch, dropped_for_s: float, watchdog_s: float) -> bool:
-    """Whether a drive the master has not followed for ``dropped_for_s``
-    holds its cylinder (health -1) rather than letting it float (0).
+def dropped_drive_is_locked(w: NodeWatch) -> bool:
+    """Whether a drive the master has dropped holds its cylinder (health -1)
+    rather than letting it float (0).
 
     Every state of a drive but FAULT centres its spool. A drive in FAULT
     (suspected or confirmed) floats unless its fault reaction (0x2002, read
-    at configuration) is to block. Otherwise the drive is locked at once
-    when the master knows its spool is centred: it reports HOLD or DISABLED,
-    it has left OPERATIONAL (a boot, a reconfiguration), or it was dropped
-    for its sensor while alive (it obeys the centred setpoints a dropped leg
-    gets). A drive that merely went quiet is locked once it has been quiet
-    for its setpoint watchdog time (0x2000, ``watchdog_s``): by then it
-    either still hears those centred setpoints or its watchdog has put it
-    in HOLD.
+    at configuration) is to block; one dropped for its response floats when
+    its chambers were near tank. Any other dropped drive is locked from the
+    cycle it is dropped, whatever the reason (HOLD or DISABLED, a boot, its
+    sensor, or merely quiet): the master commands a dropped leg 0 (centred)
+    and a drive that no longer hears its setpoints centres its spool within
+    its watchdog time (0x2000). A drive that faults to float while none of
+    its frames reach the master cannot be told from a centred one.
 
-    Before that a quiet drive is reported passive: pushing against the
-    centred leg for a few cycles costs less than switching to the
-    constrained structure and back for each burst of lost frames, but not
-    for longer (measured, node 2 quiet for 0.5 s: a chamber at vapour
-    pressure within 50 ms when taken as passive throughout).
+    Before (issue 22), a quiet drive was reported passive for its watchdog
+    time: with frames of node 2 dropped at p 0.56 it flickered between lost
+    and back for 0.6 s, passive two thirds of the time, and the other three
+    legs compressed the centred leg to 21.6 MPa (22.5 MPa trip) and drew a
+    chamber to 0.01 MPa; locked at once, 17.3 MPa, chambers >= 3.6 MPa.
     """
     if w.response_fault != "none":
         return w.response_fault == "blocked"
     if w.fault != "none":
         return w.blocks_on_fault
-    centred = (w.status & p.SW_STATE_MASK) in (p.STATE_HOLD, p.STATE_DISABLED)
-    known = w.sensor_fault or w.phase != "up" or centred
-    return known or dropped_for_s >= watchdog_s - 1e-9
+    return True
 
 
 def drive_alive(w: NodeWatch, now: float, heartbeat_limit_s: float) -> bool:

@@ -235,14 +235,7 @@ class CanDriveLink:
             w = self.nodes[nid]
             all_fresh = self._accept(k, nid, w) and all_fresh
             healthy = drive_healthy(w, self.now, hb_limit, self.miss_limit)
-            if healthy:
-                w.dropped_at = -1.0
-            elif w.dropped_at < 0.0:
-                w.dropped_at = self.now
-            locked = dropped_drive_is_locked(
-                w, self.now - w.dropped_at, self.setpoint_timeout_ms / 1000.0
-            )
-            self._set_health(k, nid, healthy, locked=locked)
+            self._set_health(k, nid, healthy, locked=dropped_drive_is_locked(w))
         self._check_parity(all_fresh)
         self._restart_due()
         if self.hold_requested:

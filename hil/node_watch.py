@@ -93,8 +93,6 @@ class NodeWatch:
     last_restart_t: float = -1e9
     following: bool = True
     """Whether the master follows the drive (its last health was 1)."""
-    dropped_at: float = -1.0
-    """When the master stopped following the drive (s; -1 while it follows)."""
     reset_at: float = -1.0
     """When the master sends the next fault reset (s; -1: none planned; hil.recovery)."""
     reset_backoff_s: float = 0.0

@@ -150,7 +150,7 @@ def test_model_md_can_timing_and_frame_bits_are_the_protocols() -> None:
         f"one every {p.MASTER_HEARTBEAT_MS} ms)"
     ) in text
     assert f"per node every {p.AUDIT_HEARTBEATS * p.HEARTBEAT_MS} ms" in text
-    assert f"after the watchdog time ({p.SETPOINT_TIMEOUT_MS} ms)" in text
+    assert f"its watchdog puts it in HOLD within {p.SETPOINT_TIMEOUT_MS} ms" in text
     assert f"spool setpoint 0x6300.1 ({p.SPOOL_FULL_SCALE} = 100 %)" in MODEL
     # the bit-length formula the doc writes, for every classic length
     for n in range(9):

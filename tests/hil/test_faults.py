@@ -14,8 +14,6 @@ from controller.base import (
     MODE_FOUR_LEGS,
     MODE_HOLD,
     MODE_LOCKED,
-    MODE_TENSION,
-    MODE_THREE_LEGS,
     REFERENCE,
     D,
 )
@@ -54,15 +52,15 @@ def test_silent_node_is_detected_locked_and_recovers(hil_scenario):
     # Back with its next heartbeat (it proves the node OPERATIONAL again).
     back = s["recovered_at_s"]["2"]
     assert 1.0 <= back <= 1.0 + p.HEARTBEAT_MS / 1000 + 2 * sc.period_s
-    # Quiet: passive for the drive's watchdog time, then a locked leg (it is
-    # centred either way), so the other legs stop pushing against it.
-    assert np.all(mode[cycle(sc, lost) : cycle(sc, lost + WATCHDOG_S) - 1] == MODE_THREE_LEGS)
-    assert np.all(mode[cycle(sc, lost + WATCHDOG_S) + 1 : cycle(sc, 0.99)] == MODE_LOCKED)
+    # Quiet: a locked leg from the cycle it is dropped (it hears the
+    # master's centred setpoints), so the other legs never push against it.
+    assert np.all(mode[cycle(sc, lost) + 1 : cycle(sc, 0.99)] == MODE_LOCKED)
     assert np.all(mode[cycle(sc, back) + 1 :] == MODE_FOUR_LEGS)
     # Taken as passive throughout, the other legs drew a chamber to vapour
     # pressure. Then the lowest was one cycle at 0.28 MPa during the rejoin
     # at 1.08 s, blended from the three-leg solution; blended from the forces
-    # the legs hold, 2.07 MPa (at 0.54 s, while it is taken as passive).
+    # the legs hold, 2.07 MPa (at 0.54 s, while it was taken as passive for
+    # the watchdog time); locked at once, 2.60 MPa (0.53 s).
     assert chamber_min_mpa(r) > 0.5
     assert err < 1.5 and s["fault_counts"]["silent"] > 0
 
@@ -72,7 +70,7 @@ def test_bus_off_for_a_period(hil_scenario):
     r, s, mode, err = run(sc, BusFault(kind="bus_off", node=3, start_s=0.5, end_s=0.8))
     lost = s["lost_at_s"]["3"]
     assert lost - 0.5 <= 3 * sc.period_s
-    assert np.all(mode[cycle(sc, lost + WATCHDOG_S) + 1 : cycle(sc, 0.79)] == MODE_LOCKED)
+    assert np.all(mode[cycle(sc, lost) + 1 : cycle(sc, 0.79)] == MODE_LOCKED)
     assert mode[-1] == MODE_FOUR_LEGS and err < 0.75 and chamber_min_mpa(r) > 0.5
 
 
@@ -80,10 +78,10 @@ def test_losing_leg_4_on_the_bus_locks_it_and_legs_1_to_3_go_on(hil_scenario):
     sc = hil_scenario
     r, s, mode, err = run(sc, BusFault(kind="silent", node=4, start_s=0.5))
     lost = s["lost_at_s"]["4"]
-    # Passive for the watchdog time (legs 1-3 hold yaw by their common
-    # tension), then a locked leg: roll and pitch go on along its constraint.
-    assert np.all(mode[cycle(sc, lost) : cycle(sc, lost + WATCHDOG_S) - 1] == MODE_TENSION)
-    assert np.all(mode[cycle(sc, lost + WATCHDOG_S) + 1 :] == MODE_LOCKED)
+    # A locked leg from the cycle it is dropped (before: passive for the
+    # watchdog time, legs 1-3 holding yaw by their common tension): roll
+    # and pitch go on along its constraint.
+    assert np.all(mode[cycle(sc, lost) + 1 :] == MODE_LOCKED)
     assert np.any(r.run.rows.u[cycle(sc, 0.6) :, :3] != 0.0)  # legs 1-3 still driven
     assert chamber_min_mpa(r) > 0.5
     # Yaw stays where the locked leg holds it (so err, against the scenario's
@@ -124,7 +122,10 @@ def test_dropped_frames_are_survived(hil_scenario):
     r, s, mode, err = run(hil_scenario, BusFault(kind="drop", cob_id=0x181, probability=0.2,
                                                  burst=2))  # fmt: skip
     assert s["fault_counts"]["dropped"] > 100
-    assert err < 0.1  # leg 1 drops in and out; tracking holds
+    # Leg 1 drops in and out (78 cycles), a locked leg each time: 0.239 deg
+    # (0.036 when the other legs pushed it for the first 20 ms of each,
+    # peak 19.0 MPa against 16.9 now), the chambers >= 1.76 MPa.
+    assert err < 0.3 and chamber_min_mpa(r) > 1.0
 
 
 def test_corrupted_payloads_are_screened(hil_scenario):
@@ -144,8 +145,10 @@ def test_wrong_dlc_frames_are_counted_never_fatal(hil_scenario, node):
     counted = s["malformed_at_drives"] if node == 0 else s["malformed_at_controller"]
     assert counted == s["fault_counts"]["wrong_dlc"] > 100
     # Two heartbeats of a drive lost in a row (9 % each) drop it for 75 ms as
-    # a locked leg: 0.65 deg measured with node 2.
-    assert err < 0.75
+    # a locked leg, as do three TPDOs lost in a row: 0.995 deg measured with
+    # node 2 (0.709 when it was passive for its first 20 ms; peak pressure
+    # 22.0 MPa then, 17.4 now, largest command step 1.13 then, 0.19 now).
+    assert err < (0.75 if node == 0 else 1.1)
 
 
 def test_delay_and_jitter_raise_latency(hil_scenario):
@@ -189,20 +192,21 @@ quiet_faults = st.builds(
 )
 def test_the_master_says_locked_only_of_legs_the_drives_hold(hil_scenario, fault, valve):
     """Against what the emulated drives do (the plant's bypass and spool):
-    a leg reported locked (-1) is held, never floating; a floating leg is
-    reported passive within a few cycles; a leg quiet for longer than the
-    watchdog time is reported locked. The same drive then faults on a clean
-    bus: a drive that faults while none of its frames get through cannot be
-    told from one that is still centred (it is reported locked).
+    a leg reported locked (-1) is held, never floating; a leg reported
+    passive (0) has its bypass open; a floating leg is reported passive
+    within a few cycles; a dropped leg whose bypass is shut is reported
+    locked from the cycle it is dropped. The same drive then faults on a
+    clean bus: a drive that faults while none of its frames get through
+    cannot be told from one that is still centred (it is reported locked).
 
     Found by hypothesis (drop p 0.56 on node 2 from 0.40 to 1.0 s, float):
-    the flickering leg, held centred while dropped, is compressed by the
-    other three to its over-pressure trip (22.6 MPa at 0.944 s; 23 MPa at the
-    former VSC gains too), whose float fail-safe opens the bypass the cycle
-    the master still reports it locked. Since the estimator leaves a locked
-    leg's refreshed held position out of the rate it peaks at 21.6 MPa
-    (0.948 s) without tripping: 0.9 MPa under the 22.5 MPa trip, not a
-    cure (a chamber still reaches 0.01 MPa at 0.506 s)."""
+    the flickering leg, held centred while dropped but reported passive for
+    its first 20 ms (the watchdog time), was compressed by the other three
+    to its over-pressure trip (22.6 MPa at 0.944 s), whose float fail-safe
+    opens the bypass the cycle the master still reports it locked; after
+    the estimator left a locked leg's held position out of the rate, 21.6
+    MPa (0.948 s) and a chamber at 0.01 MPa (0.506 s). Reported locked from
+    the cycle it is dropped: test_a_flickering_leg_is_locked_not_compressed."""
     drive_fault = FaultConfig(leg=fault.node, time_s=1.2, valve=valve)
     sc = dataclasses.replace(hil_scenario, duration_s=1.35, fault=drive_fault)
     r = run_lockstep(sc, HilParams(faults=(fault,)), show_progress=False)
@@ -219,14 +223,78 @@ def test_the_master_says_locked_only_of_legs_the_drives_hold(hil_scenario, fault
     assert (len(opened) > 0) == (valve == "float")
     if len(opened):
         assert np.all(health[cycle(sc, drive_fault.time_s) + opened[0] + grace :, leg] == 0.0)
+    for k in range(4):
+        assert np.all(bypass[health[:, k] == 0.0, k] > 0.0)  # passive: floating indeed
+        dropped = (health[:, k] != 1.0) & (bypass[:, k] == 0.0)
+        assert np.all(health[dropped, k] == -1.0)  # dropped and shut: locked at once
     settle = int(round(0.02 / sc.period_s))  # the spool's own lag after the last command
     for k in range(4):
         held = np.convolve(health[:, k] == -1.0, np.ones(settle), "valid") == settle
         assert np.all(np.abs(spool[settle - 1 :, k][held]) < 0.05)
     if fault.kind in ("silent", "bus_off") and fault.end_s - fault.start_s > 0.1:
         lost = r.summary()["lost_at_s"][str(fault.node)]
-        quiet = slice(cycle(sc, lost + WATCHDOG_S) + 1, cycle(sc, fault.end_s))
+        quiet = slice(cycle(sc, lost), cycle(sc, fault.end_s))
         assert np.all(health[quiet, leg] == -1.0)
+
+
+FLICKER = BusFault(kind="drop", node=2, start_s=0.3984375, end_s=1.0, probability=0.5625, burst=1)
+
+
+def over_pressure_trips(r):  # type: ignore[no-untyped-def]
+    return [
+        (d.leg, t) for d in r.segment.drives for t, c in d.emcy_sent if c == p.EMCY_OVER_PRESSURE
+    ]
+
+
+def test_a_flickering_leg_is_locked_not_compressed(hil_scenario):
+    """The hypothesis example above, without the drive fault: node 2's frames
+    dropped at p 0.56 from 0.40 to 1.0 s, so the leg flickers between lost
+    and back (three cycles without its TPDOs drop it, one cycle with them
+    takes it back). Dropped, it is commanded 0 and its spool is centred:
+    reported locked from that cycle (before: passive for 20 ms, two thirds
+    of its dropped cycles), the other legs no longer compress it. Measured
+    (before -> after): leg 2's peak 21.61 -> 17.26 MPa (trip 22.5; 15.75
+    on a clean bus), lowest chamber 0.01 -> 3.57 MPa, largest command step
+    0.963 -> 0.198 (the rejoining leg's own)."""
+    sc = dataclasses.replace(hil_scenario, duration_s=1.2)
+    r = run_lockstep(sc, HilParams(faults=(FLICKER,)), show_progress=False)
+    rows = r.run.rows
+    health = rows.health[:, 1]
+    assert np.sum(health == -1.0) > 100 and np.all(health != 0.0)  # it did flicker
+    assert not over_pressure_trips(r) and not np.any(rows.bypass)
+    assert rows.x[:, STATE.slice("pa", "pb")].max() < 20e6
+    assert chamber_min_mpa(r) > 0.5
+    assert np.abs(np.diff(rows.u, axis=0)).max() < 0.25
+
+
+drops = st.builds(
+    BusFault,
+    kind=st.just("drop"),
+    node=st.integers(1, 4),
+    start_s=st.floats(0.2, 0.6),
+    end_s=st.floats(0.7, 1.1),
+    probability=st.floats(0.3, 0.9),
+    burst=st.integers(1, 4),
+)
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(fault=drops)
+def test_a_leg_dropped_for_lost_frames_is_reported_locked(hil_scenario, fault):
+    """Any share of a drive's frames lost over any window: every cycle the
+    master drops the leg it reports it locked (-1), as the plant has it (its
+    bypass shut; its spool centred once the last command has settled), never
+    passive; no drive trips on over-pressure and no leg floats."""
+    sc = dataclasses.replace(hil_scenario, duration_s=fault.end_s + 0.1)
+    r = run_lockstep(sc, HilParams(faults=(fault,)), show_progress=False)
+    rows, leg = r.run.rows, fault.node - 1
+    health, spool = rows.health, rows.x[:, STATE.slice("y")]
+    assert not over_pressure_trips(r) and not np.any(rows.bypass)
+    assert np.all(health != 0.0)  # dropped and shut: locked, never passive
+    settle = int(round(0.02 / sc.period_s))
+    held = np.convolve(health[:, leg] == -1.0, np.ones(settle), "valid") == settle
+    assert np.all(np.abs(spool[settle - 1 :, leg][held]) < 0.05)
+    assert np.all(health[: cycle(sc, fault.start_s), :] == 1.0)
 
 
 def beyond_workspace_deg(sc, rows):  # type: ignore[no-untyped-def]

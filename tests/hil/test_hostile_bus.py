@@ -610,9 +610,9 @@ def test_a_second_tpdo_producer_is_seen_at_any_phase_of_the_cycle(hil_scenario, 
     after them and its setpoints (before: begin_cycle reset the count and a
     producer timed after the master went unseen). Either way the readings
     around it are not trusted: drive 1 is lost within the miss limit and,
-    alive on centred setpoints, taken as locked once its watchdog time has
-    passed (link.dropped_drive_is_locked); the forged length never reaches
-    the controller."""
+    alive on centred setpoints, taken as locked from the cycle it is
+    dropped (hil.health.dropped_drive_is_locked); the forged length never
+    reaches the controller."""
     sc = dataclasses.replace(hil_scenario, duration_s=0.8)
     spoof = BusFault(kind="spoof", cob_id=0x181, period_s=sc.period_s, start_s=0.5 + phase_s,
                      spoof_field="position_m", offset=0.01)  # fmt: skip
@@ -620,9 +620,8 @@ def test_a_second_tpdo_producer_is_seen_at_any_phase_of_the_cycle(hil_scenario, 
     assert s["master_counters"]["second_tpdo_in_cycle"] >= 140
     assert 0.5 <= s["lost_at_s"]["1"] <= 0.5 + 4 * sc.period_s
     k = int(round(s["lost_at_s"]["1"] / sc.period_s))
-    locked = k + int(round(p.SETPOINT_TIMEOUT_MS / 1000 / sc.period_s))
-    assert np.all(rows.health[k:, 0] <= 0.0) and np.all(rows.health[locked:, 0] == -1.0)
-    assert np.all(rows.diag[locked + 1 :, D.mode] == MODE_LOCKED)
+    assert np.all(rows.health[k:, 0] == -1.0)
+    assert np.all(rows.diag[k + 1 :, D.mode] == MODE_LOCKED)
     leg1 = rows.meas[:, MEASUREMENTS.at.x]
     assert np.abs(np.diff(leg1)).max() < 1e-3  # no 10 mm jump ever accepted
     assert angles_deg(rows) < WORKSPACE_DEG

@@ -52,11 +52,11 @@ def test_a_heartbeat_older_than_one_and_a_half_periods_loses_the_drive():
     _, h = cycle(link, limit - 1e-4)
     assert np.all(h == 1.0)  # TPDOs fine, heartbeat just in time
     _, h = cycle(link, limit + 1e-4)
-    assert np.all(h == 0.0)  # lost: passive for the drives' setpoint watchdog time,
-    _, h = cycle(link, limit + 1e-4 + p.SETPOINT_TIMEOUT_MS / 1000 - 2e-3)
-    assert np.all(h == 0.0)
+    # Lost, and locked at once: centred by the master's setpoints to a
+    # dropped leg, or in HOLD by its watchdog if it no longer hears them.
+    assert np.all(h == -1.0)
     _, h = cycle(link, limit + 1e-4 + p.SETPOINT_TIMEOUT_MS / 1000)
-    assert np.all(h == -1.0)  # then locked: centred by the master's setpoints or in HOLD
+    assert np.all(h == -1.0)
 
 
 @pytest.mark.parametrize(
