@@ -284,7 +284,15 @@ def test_a_leg_dropped_for_lost_frames_is_reported_locked(hil_scenario, fault):
     """Any share of a drive's frames lost over any window: every cycle the
     master drops the leg it reports it locked (-1), as the plant has it (its
     bypass shut; its spool centred once the last command has settled), never
-    passive; no drive trips on over-pressure and no leg floats."""
+    passive; no drive trips on over-pressure, no leg floats, and no chamber
+    of the other legs falls below 0.5 MPa. Measured on 16 seeded draws of
+    these ranges (before -> after): 5 -> 0 with a chamber below 0.5 MPa
+    (lowest 0.01 -> 3.14), 2 -> 0 over-pressure trips, highest pressure 23.0
+    -> 19.4 MPa; 80 more drawn here passed. The dropped leg's own piston
+    chamber can still reach vapour when it flickers fast: found by this
+    test, drop p 0.31 on node 2 from 0.28 to 1.0 s, 0.01 MPa at 0.56 s (the
+    same, at 0.55 s, when it was passive for 20 ms; highest 20.6 -> 17.6
+    MPa, largest command step 0.90 -> 0.16)."""
     sc = dataclasses.replace(hil_scenario, duration_s=fault.end_s + 0.1)
     r = run_lockstep(sc, HilParams(faults=(fault,)), show_progress=False)
     rows, leg = r.run.rows, fault.node - 1
@@ -295,6 +303,9 @@ def test_a_leg_dropped_for_lost_frames_is_reported_locked(hil_scenario, fault):
     held = np.convolve(health[:, leg] == -1.0, np.ones(settle), "valid") == settle
     assert np.all(np.abs(spool[settle - 1 :, leg][held]) < 0.05)
     assert np.all(health[: cycle(sc, fault.start_s), :] == 1.0)
+    others = [k for k in range(4) if k != leg]
+    pa, pb = rows.x[:, STATE.slice("pa")], rows.x[:, STATE.slice("pb")]
+    assert min(pa[:, others].min(), pb[:, others].min()) > 0.5e6
 
 
 def beyond_workspace_deg(sc, rows):  # type: ignore[no-untyped-def]
