@@ -52,7 +52,9 @@ class BusFault:
     * ``spoof``: a drive frame ``cob_id`` with ``field`` set to ``value``
       or moved by ``offset``; with ``period_s`` > 0 a second producer sends
       the forged copy every period, with ``period_s`` = 0 every real frame
-      is altered on its way (a faulty sensor or a man in the middle).
+      is altered on its way (a faulty sensor or a man in the middle);
+      ``spoof_copy = "setpoint"`` makes a forged TPDO1's spool the master's
+      last setpoint to the drive as well.
     """
 
     kind: FaultKind = "drop"
@@ -91,6 +93,10 @@ class BusFault:
     """spoof: added to the field (SI units)."""
     spoof_field: str = ""
     """spoof: the field of the frame to forge (see SPOOF_FIELDS)."""
+    spoof_copy: str = ""
+    """spoof of a TPDO1 with ``period_s`` > 0: ``"setpoint"`` also puts the
+    master's last setpoint to that drive, as heard on the bus, into the
+    forged spool (a replay whose spool follows its setpoints); "": not."""
 
     RANGES: ClassVar[dict[str, Range]] = {
         "start_s": Range(0.0, 3600.0, "s", "within the longest run"),
@@ -177,6 +183,14 @@ class BusFault:
             )
         if self.value is not None and not math.isfinite(self.value):
             raise ParameterError("value", "must be finite")
+        if self.spoof_copy not in ("", "setpoint"):
+            raise ParameterError("spoof_copy", f'must be "" or "setpoint", got {self.spoof_copy!r}')
+        if self.spoof_copy and ("spool" not in fields or self.period_s <= 0):
+            raise ParameterError(
+                "spoof_copy",
+                "copies the setpoint into the spool of a TPDO1 that a second producer sends"
+                " (period_s > 0)",
+            )
 
     def applies(self, t: float, node: int, cob_id: int) -> bool:
         return (

@@ -29,6 +29,7 @@ a frame reaches the other side only when the arbiter flushes (at once with
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import random
 from dataclasses import dataclass, field
@@ -425,10 +426,29 @@ class Arbiter:
         if real is None:
             return None
         fd = self._fd and f.cob_id in p.FD_IDS
+        if f.spoof_copy == "setpoint":
+            setpoint = self._heard_setpoint(f.cob_id & 0x7F)
+            if setpoint is None:
+                return None
+            copy = dataclasses.replace(f, spoof_field="spool", value=setpoint, offset=0.0)
+            real = forge(f.cob_id, real, copy)
         return can.Message(
             arbitration_id=f.cob_id, data=forge(f.cob_id, real, f), is_extended_id=False,
             is_fd=fd, bitrate_switch=fd,
         )  # fmt: skip
+
+    def _heard_setpoint(self, node: int) -> float | None:
+        """The master's last setpoint to drive ``node`` on the wire (classic
+        RPDO1, or its slot of the FD setpoint frame), None before the first."""
+        if self._fd:
+            data = self._last_payload.get(p.SETPOINTS_FD_ID)
+            if data is None or len(data) != p.SETPOINTS_FD.size:
+                return None
+            return p.unpack_setpoint_fd(data, node)[1]
+        data = self._last_payload.get(p.RPDO1_BASE + node)
+        if data is None or len(data) != p.RPDO1.size:
+            return None
+        return p.unpack_rpdo1(data)[1]
 
     def _babble(self, f: BusFault, now: float, until: float) -> None:
         if not f.applies(now, f.node if f.node >= 0 else 0, f.babble_id):
