@@ -142,6 +142,12 @@ def started(link: CanDriveLink, nid: int) -> None:
     if w.sensor_fault:
         w.sensor_fault, w.x_accepted, w.step_rejects, w.frozen = False, None, 0, 0
         link.event(nid, "sensor fault re-checked after its restart")
+    # So is a flow fault (hil.judge.ReadingJudge.flows): readings that still
+    # contradict the valve's flow drop the leg again within a window and
+    # FLOW_FAILS readings, while a healthy drive is followed again.
+    if w.flow_fault:
+        w.flow_fault, w.response_fault = False, "none"
+        link.event(nid, "flow fault re-checked after its restart")
     w.audit_next = link.now + link.heartbeat_ms / 1000.0
     link.event(nid, "configured and started")
 

@@ -5,7 +5,8 @@ their response.
 Against the limits of hil.plausibility, per drive: the FD TPDO's E2E
 check, the position step since the last accepted reading, the spool
 against its recent setpoints and its following them, readings repeated
-bit for bit, the chambers' response to the valve command; and the four
+bit for bit, the chambers' response to the valve command, position and
+pressures against the valve's flow under the reported spool; and the four
 positions together (parity).
 What the master knows of each drive is its ``NodeWatch`` (hil.node_watch),
 which the judge reads and updates; the judge keeps only the parity's run.
@@ -141,6 +142,7 @@ class ReadingJudge:
         """No readings taken this cycle: the response windows start again."""
         w.response.restart()
         w.spool_follow.restart()
+        w.flow.restart()
         w.misses += 1
         if w.misses > self.miss_limit and w.step_rejects == 0:
             w.x_accepted = None  # silent for long: the next reading is the new reference
@@ -193,6 +195,28 @@ class ReadingJudge:
         if w.spool_follow.step(check, t1.spool, period_s):
             self._drop_unresponsive(nid, w, t2, check.supply_pa, "spool_not_following",
                                     "spool does not follow its setpoints")  # fmt: skip
+
+    def flows(self, nid: int, w: NodeWatch, t1: p.Tpdo1, t2: p.Tpdo2, period_s: float) -> bool:
+        """A followed, ACTIVE drive's position and pressures must obey its
+        valve's flow under its spool (plausibility.FlowCheck): a replay whose
+        spool copies the setpoints while its position and pressures stay
+        put. True when the leg is dropped now: the caller restarts the
+        drive, and its readings are judged anew once it is up again (the
+        verdict does not latch: forged readings that pass every other check
+        drop a healthy drive only while they come)."""
+        check = self.limits.flow
+        if check is None or not self._followed_and_active(w):
+            w.flow.restart()
+            return False
+        if w.response_fault != "none":
+            return False
+        if not w.flow.step(check, t1.position_m, t2.p_a_pa, t2.p_b_pa, t1.spool, period_s):
+            return False
+        w.flow_fault = True
+        w.flow.restart()
+        self._drop_unresponsive(nid, w, t2, check.supply_pa, "flow_inconsistent",
+                                "position and pressures do not obey the valve's flow")  # fmt: skip
+        return True
 
     def parity(
         self,

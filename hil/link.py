@@ -269,6 +269,8 @@ class CanDriveLink:
             meas[MEAS.pa + k], meas[MEAS.pb + k] = t2.p_a_pa, t2.p_b_pa
             judge.response(nid, w, t1, t2, self.period_s)
             judge.spool_follows(nid, w, t1, t2, self.period_s)
+            if judge.flows(nid, w, t1, t2, self.period_s):
+                self._node_down(nid, "readings contradict the valve's flow: restart")
         else:
             judge.missed(w)
         intake.close(r)

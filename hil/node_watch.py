@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hil import protocol as p
-from hil.plausibility import ResponseWindow, SpoolFollowWindow
+from hil.plausibility import FlowWindow, ResponseWindow, SpoolFollowWindow
 
 
 @dataclass
@@ -78,10 +78,16 @@ class NodeWatch:
     last_readings: tuple[Any, Any] = (None, None)
     response: ResponseWindow = field(default_factory=ResponseWindow)
     spool_follow: SpoolFollowWindow = field(default_factory=SpoolFollowWindow)
+    flow: FlowWindow = field(default_factory=FlowWindow)
     response_fault: str = "none"
     """none; floating or blocked: the leg did not respond to its valve
-    command (plausibility.ResponseCheck) or its spool did not follow its
-    setpoints (plausibility.SpoolFollowCheck), its chambers near tank or not."""
+    command (plausibility.ResponseCheck), its spool did not follow its
+    setpoints (plausibility.SpoolFollowCheck) or its readings did not obey
+    its valve's flow (plausibility.FlowCheck), its chambers near tank or not."""
+    flow_fault: bool = False
+    """The response fault is the flow check's: it is judged anew once the
+    drive has been restarted (hil.configuration.started), not latched until
+    a boot as the other two checks' are."""
     blocks_on_fault: bool = False
     """The drive's fault reaction (0x2002, read at configuration): in FAULT its
     spool centres (the cylinder is locked) instead of opening the bypass."""

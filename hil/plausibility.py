@@ -13,9 +13,11 @@ redundant sensor detects a fault but cannot say which leg it is in
 per-leg checks did not isolate leads to a safe hold.
 
 Each leg's readings are also judged against what the master commands: the
-spool must follow its setpoints (SpoolFollowCheck, within a few cycles)
-and the chambers must take the flow the valve law gives (ResponseCheck,
-over 50 ms windows), whatever the status word says.
+spool must follow its setpoints (SpoolFollowCheck, within a few cycles),
+position and pressures must obey the valve's flow under the reported
+spool (FlowCheck, 10 ms windows, three in a row), and the chambers must
+take the flow the valve law gives on the setpoints (ResponseCheck, over
+50 ms windows), whatever the status word says.
 """
 
 from __future__ import annotations
@@ -29,8 +31,9 @@ from itertools import islice
 
 import numpy as np
 
+from hil.protocol import POSITION_UNIT_M, PRESSURE_UNIT_PA, SPOOL_FULL_SCALE
 from plant.geometry import Geometry
-from plant.hydraulics import CylinderParams, valve_flows
+from plant.hydraulics import CylinderParams, effective_bulk_modulus, valve_flows
 from plant.kinematics import fk_into, jacobian_rates, leg_lengths, make_scratch
 from plant.sensors import SensorParams
 from plant.types import F64
@@ -296,6 +299,244 @@ class SpoolFollowWindow:
         return self.failed >= check.fails
 
 
+FLOW_WINDOW_CYCLES = 5
+"""Intervals between readings (cycles) one :class:`FlowCheck` verdict sums:
+10 ms at 500 Hz, a few times the spool's time constant."""
+FLOW_FAILS = 3
+"""Windows in a row (a window ends at every reading) beyond the tolerance
+before the leg counts as failed: a single forged reading is an endpoint of
+two windows FLOW_WINDOW_CYCLES apart, never of consecutive ones."""
+FLOW_TOLERANCE = 0.5
+"""Of the window's gross commanded volume (the sum of |flow| dt): what the
+valve law on sampled readings may miss of the flow (the spool moves
+within a cycle, the trapezoid sees its ends). A replay that shows nothing
+of an open valve's flow misses all of it (1). Measured in lockstep at
+500 Hz, a healthy leg's largest window residual is 0.40 of its allowance
+(tolerance x gross + floor) in the 24 runs of the bench's attacks, the
+default, 2 Hz, mismatch, steps, multi-sine, CSV, drive-fault and bus-fault
+scenarios; the replay whose spool copies the setpoints reaches 1.8 of it
+(hidden_locked_leg4_copied_setpoints), accepted forged readings of the
+2e5-frame fuzz 17 of it in single windows."""
+FLOW_SIGMAS = 6.0
+"""Standard deviations of the readings' noise and quanta in the floor."""
+FLOW_MARGIN_PA = 2e5
+"""A chamber within this of the vapour or the relief pressure is not judged:
+there the oil does not follow the pressure equation (a void opens, the
+relief valve vents)."""
+
+
+@dataclass(frozen=True)
+class FlowCheck:
+    """Whether a leg's readings obey its valve's flow (the continuity of
+    each chamber's oil under the reported spool).
+
+    Between two readings chamber A takes Q_A(y, p_A, p_B) - Q_L from the
+    valve and the cross-piston leak (plant.hydraulics.valve_flows, Q_L =
+    C_in (p_A - p_B); trapezoid over the interval's two readings) and must
+    show it as A_A dx + V_A / beta_e dp_A; chamber B gives Q_B - Q_L and
+    must show A_B dx - V_B / beta_e dp_B. Summed over FLOW_WINDOW_CYCLES
+    intervals, each chamber's residual must stay within FLOW_TOLERANCE of
+    the gross commanded volume plus ``floor_m3`` (FLOW_SIGMAS standard
+    deviations of what the noise and quanta of position, pressures and
+    spool put into the sum). The spool is the drive's reading: the spool
+    check (:class:`SpoolFollowCheck`) holds it to its setpoints, this one
+    holds position and pressures to it. A replay that copies the master's
+    setpoints into its spool (they are on the bus) while its position and
+    pressures stay put, or loop, shows an open valve between supply and a
+    chamber that moves neither piston nor pressure: impossible. What it
+    cannot see: a replay that also forges position and pressures as the
+    flow law moves them (a model of the leg in the attacker), and chambers
+    at the vapour or relief pressure (not judged)."""
+
+    kv: float
+    supply_pa: float
+    tank_pa: float
+    laminar_pa: float
+    leak_opening: float
+    leakage_m3_per_s_pa: float
+    bulk_modulus_pa: float
+    air_fraction: float
+    area_a_m2: float
+    area_b_m2: float
+    volume_a0_m3: float
+    volume_b0_m3: float
+    low_pa: float
+    """Chambers below it are not judged (vapour pressure + FLOW_MARGIN_PA)."""
+    high_pa: float
+    """Nor above it (relief - FLOW_MARGIN_PA)."""
+    floor_end_m3: float
+    """Per chamber: the noise of a window's two end readings (position and
+    pressure), one standard deviation, m^3."""
+    floor_flow_m3_per_s: float
+    """The commanded flow's noise per reading (spool noise and quantum at
+    full supply-to-tank drop), one standard deviation, m^3/s."""
+    window: int = FLOW_WINDOW_CYCLES
+    tolerance: float = FLOW_TOLERANCE
+    sigmas: float = FLOW_SIGMAS
+    fails: int = FLOW_FAILS
+
+    @classmethod
+    def for_leg(
+        cls,
+        cyl: CylinderParams,
+        sensors: SensorParams,
+        position_quantum_m: float = POSITION_UNIT_M,
+        pressure_quantum_pa: float = PRESSURE_UNIT_PA,
+        spool_quantum: float = 1.0 / SPOOL_FULL_SCALE,
+    ) -> FlowCheck:
+        """The check for this cylinder and valve behind these sensors, read
+        through TPDOs of these quanta (a quantum q adds q^2 / 12 of variance)."""
+        v_max = cyl.dead_volume_m3 + max(cyl.area_a_m2, cyl.area_b_m2) * cyl.stroke_m
+        beta_min = effective_bulk_modulus(cyl.vapour_pressure_pa + FLOW_MARGIN_PA,
+                                          cyl.bulk_modulus_pa, cyl.air_fraction)  # fmt: skip
+        var_x = (sensors.position_noise_m**2 + sensors.position_resolution_m**2 / 12
+                 + position_quantum_m**2 / 12)  # fmt: skip
+        var_p = sensors.pressure_noise_pa**2 + pressure_quantum_pa**2 / 12
+        var_y = sensors.spool_noise**2 + spool_quantum**2 / 12
+        end = math.sqrt(2 * (cyl.area_a_m2**2 * var_x + (v_max / beta_min) ** 2 * var_p))
+        q_full = cyl.valve_coefficient * math.sqrt(cyl.supply_pressure_pa - cyl.tank_pressure_pa)
+        return cls(
+            kv=cyl.valve_coefficient, supply_pa=cyl.supply_pressure_pa,
+            tank_pa=cyl.tank_pressure_pa, laminar_pa=cyl.laminar_drop_pa,
+            leak_opening=cyl.null_leak_opening, leakage_m3_per_s_pa=cyl.leakage_m3_per_s_pa,
+            bulk_modulus_pa=cyl.bulk_modulus_pa, air_fraction=cyl.air_fraction,
+            area_a_m2=cyl.area_a_m2, area_b_m2=cyl.area_b_m2,
+            volume_a0_m3=cyl.volume_a0_m3, volume_b0_m3=cyl.volume_b0_m3,
+            low_pa=cyl.vapour_pressure_pa + FLOW_MARGIN_PA,
+            high_pa=cyl.relief_pressure_pa - FLOW_MARGIN_PA,
+            floor_end_m3=end, floor_flow_m3_per_s=q_full * math.sqrt(var_y),
+        )  # fmt: skip
+
+    def floor_m3(self, period_s: float) -> float:
+        """The window's floor: FLOW_SIGMAS standard deviations of its noise
+        (two end readings; ``window`` trapezoid flows, each reading dt)."""
+        flow = self.floor_flow_m3_per_s * period_s * math.sqrt(self.window)
+        return self.sigmas * math.hypot(self.floor_end_m3, flow)
+
+    def judged(self, p_a: float, p_b: float) -> bool:
+        """Whether a reading's chambers obey the pressure equation."""
+        return self.low_pa <= p_a <= self.high_pa and self.low_pa <= p_b <= self.high_pa
+
+    def flows(self, r: tuple[float, float, float, float]) -> tuple[float, float]:
+        """(into A, out of B) at reading r = (x m, p_A Pa, p_B Pa, spool),
+        m^3/s: the valve law (plant.hydraulics.valve_flows) less the
+        cross-piston leak C_in (p_A - p_B)."""
+        qa, qb = valve_flows(r[3], r[1], r[2], self.supply_pa, self.tank_pa, self.kv,
+                             self.laminar_pa, self.leak_opening)  # fmt: skip
+        ql = self.leakage_m3_per_s_pa * (r[1] - r[2])
+        return qa - ql, qb - ql
+
+    def interval(
+        self, r0: tuple[float, float, float, float], r1: tuple[float, float, float, float],
+        dt_s: float, f0: tuple[float, float] | None = None, f1: tuple[float, float] | None = None,
+    ) -> tuple[float, float, float, float]:  # fmt: skip
+        """(residual A, residual B, gross A, gross B) of one interval between
+        readings r = (x m, p_A Pa, p_B Pa, spool), m^3: commanded minus
+        observed, and the commanded volume's |flow| dt (``f0``, ``f1``: the
+        readings' :meth:`flows`, when known)."""
+        qa0, qb0 = self.flows(r0) if f0 is None else f0
+        qa1, qb1 = self.flows(r1) if f1 is None else f1
+        h = 0.5 * dt_s
+        ca, cb = h * (qa0 + qa1), h * (qb0 + qb1)
+        ga, gb = h * (abs(qa0) + abs(qa1)), h * (abs(qb0) + abs(qb1))
+        xm = 0.5 * (r0[0] + r1[0])
+        beta, air = self.bulk_modulus_pa, self.air_fraction
+        if air > 0.0:
+            ka = 1.0 / effective_bulk_modulus(0.5 * (r0[1] + r1[1]), beta, air)
+            kb = 1.0 / effective_bulk_modulus(0.5 * (r0[2] + r1[2]), beta, air)
+        else:
+            ka = kb = 1.0 / beta
+        va = (self.volume_a0_m3 + self.area_a_m2 * xm) * ka
+        vb = (self.volume_b0_m3 - self.area_b_m2 * xm) * kb
+        dx = r1[0] - r0[0]
+        oa = self.area_a_m2 * dx + va * (r1[1] - r0[1])
+        ob = self.area_b_m2 * dx - vb * (r1[2] - r0[2])
+        return ca - oa, cb - ob, ga, gb
+
+    def excess(self, sums: Sequence[float], floor_m3: float) -> float:
+        """How far a window's larger chamber residual lies beyond its
+        allowance (tolerance x gross volume + ``floor_m3``), as a fraction of
+        the allowance: > 0 fails. ``sums``: the window's intervals summed
+        (residual A, residual B, gross A, gross B; :meth:`interval`)."""
+        ra, rb, ga, gb = sums
+        tol = self.tolerance
+        return max(abs(ra) / (tol * ga + floor_m3), abs(rb) / (tol * gb + floor_m3)) - 1.0
+
+
+@dataclass
+class FlowWindow:
+    """One drive's :class:`FlowCheck` (the master's state)."""
+
+    last: tuple[float, float, float, float] | None = None
+    """The previous accepted reading (x, p_A, p_B, spool)."""
+    last_flows: tuple[float, float] = (0.0, 0.0)
+    """Its FlowCheck.flows."""
+    intervals: deque[tuple[float, float, float, float] | None] = field(default_factory=deque)
+    """The last intervals' FlowCheck.interval (None: a chamber not judged)."""
+    sums: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
+    """The judged intervals' sum (every cycle: no re-summing of the window)."""
+    unjudged: int = 0
+    """Intervals in the window with a chamber not judged."""
+    failed: int = 0
+    """Windows in a row beyond the allowance."""
+    worst: float = -math.inf
+    """The largest excess judged so far (FlowCheck.excess; for the bench)."""
+    _floor_of: tuple[FlowCheck, float] | None = field(default=None, repr=False, compare=False)
+    _floor: float = field(default=0.0, repr=False, compare=False)
+    """FlowCheck.floor_m3 of the (check, period) last judged with."""
+
+    def restart(self) -> None:
+        """A reading not taken, or the drive not ACTIVE and followed: sum
+        again from the next reading on."""
+        self.last = None
+        self.intervals.clear()
+        self.sums[:] = (0.0, 0.0, 0.0, 0.0)
+        self.unjudged = self.failed = 0
+
+    def _push(self, iv: tuple[float, float, float, float] | None, window: int) -> None:
+        ivs, sums = self.intervals, self.sums
+        ivs.append(iv)
+        if iv is None:
+            self.unjudged += 1
+        else:
+            sums[0] += iv[0]
+            sums[1] += iv[1]
+            sums[2] += iv[2]
+            sums[3] += iv[3]
+        while len(ivs) > window:
+            old = ivs.popleft()
+            if old is None:
+                self.unjudged -= 1
+            else:
+                sums[0] -= old[0]
+                sums[1] -= old[1]
+                sums[2] -= old[2]
+                sums[3] -= old[3]
+
+    def step(
+        self, check: FlowCheck, x: float, p_a: float, p_b: float, spool: float, period_s: float
+    ) -> bool:
+        """Fold in one accepted reading; True once FlowCheck.fails windows
+        in a row lay beyond the allowance."""
+        r = (x, p_a, p_b, spool)
+        f = check.flows(r)
+        last, self.last = self.last, r
+        last_f, self.last_flows = self.last_flows, f
+        if last is None:
+            return False
+        ok = check.judged(p_a, p_b) and check.judged(last[1], last[2])
+        self._push(check.interval(last, r, period_s, last_f, f) if ok else None, check.window)
+        if len(self.intervals) < check.window or self.unjudged:
+            return False  # (a window with a chamber at vapour or relief: no verdict)
+        if self._floor_of != (check, period_s):
+            self._floor_of, self._floor = (check, period_s), check.floor_m3(period_s)
+        e = check.excess(self.sums, self._floor)
+        if e > self.worst:
+            self.worst = e
+        self.failed = self.failed + 1 if e > 0.0 else 0
+        return self.failed >= check.fails
+
+
 @dataclass(frozen=True)
 class PlausibilityLimits:
     """What a drive's actual values can physically be (SI units)."""
@@ -322,6 +563,8 @@ class PlausibilityLimits:
     """The legs' response to their valve commands (None: not checked)."""
     spool_follow: SpoolFollowCheck | None = None
     """The spools' following of their setpoints (None: not checked)."""
+    flow: FlowCheck | None = None
+    """The readings' obeying their valve's flow (None: not checked)."""
 
     @classmethod
     def for_cylinder(cls, cyl: CylinderParams, sensors: SensorParams) -> PlausibilityLimits:
@@ -342,6 +585,7 @@ class PlausibilityLimits:
             frozen_cycles=FROZEN_CYCLES if sensors.pressure_noise_pa >= 3e3 else 0,
             response=ResponseCheck.for_cylinder(cyl),
             spool_follow=SpoolFollowCheck.for_valve(cyl, sensors),
+            flow=FlowCheck.for_leg(cyl, sensors),
         )
 
     def position_ok(self, x_m: float) -> bool:

@@ -140,7 +140,7 @@ def node_down(link: CanDriveLink, nid: int, why: str, booted: bool = False) -> N
         w.fault, w.recheck = "none", False  # a boot clears the fault; checked anew
         w.sensor_fault = False
         link.e2e[nid].reset()  # its E2E counter starts again
-        w.response_fault = "none"
+        w.response_fault, w.flow_fault = "none", False
         w.reset_at, w.reset_sent, w.reset_edge = -1.0, False, False
         link.sdo.cancel(nid)
     if w.phase in ("configuring",) and not booted:

@@ -362,8 +362,19 @@ def test_a_slowly_growing_offset_is_caught_by_the_sensor_parity(hil_scenario):
     assert t_hold is not None and crossing <= t_hold <= crossing + 0.05 + 2 * sc.period_s
     assert rows.diag[-1, D.mode] == MODE_HOLD
     # The hold is the master's, not a loss of the drives: none "recovers"
-    # (before: "recovered" was logged for every drive in every cycle after it).
-    assert not [e for e in s["events"] if e["what"] == "recovered"]
+    # (before: "recovered" was logged for every drive in every cycle after it)
+    # but drive 1 after each time the flow check dropped it (a forged 0.2 mm
+    # step is oil no valve moved; hil.plausibility.FlowCheck), once per drop,
+    # when its restart (with back-off) is done and its readings judged anew.
+    back = [e["t"] for e in s["events"] if e["what"] == "recovered"]
+    drops = [e["t"] for e in s["events"] if "do not obey the valve's flow" in e["what"]]
+    anew = [e["t"] for e in s["events"] if e["what"] == "flow fault re-checked after its restart"]
+    assert {e["node"] for e in s["events"] if "valve's flow" in e["what"]} == {1}
+    assert {e["node"] for e in s["events"] if e["what"] == "recovered"} <= {1}
+    assert len(back) <= len(drops)
+    for t in back:
+        last_drop = max(d for d in drops if d < t)
+        assert any(last_drop < a <= t for a in anew)
     assert angles_deg(rows) < WORKSPACE_DEG
 
 

@@ -204,7 +204,7 @@ def test_the_window_covers_the_default_valve_and_its_command_lag():
     assert c.window_cycles(0.002) == math.ceil(c.settle_s / 0.002) + RESPONSE_COMMAND_LAG + 1 == 10
 
 
-def test_a_replayed_locked_leg4_with_quiet_sensors_is_found_and_ends_safe():
+def test_a_replayed_locked_leg4_with_quiet_sensors_is_found_and_ends_safe(monkeypatch):
     """examples/hil_attack_hidden_locked_leg4_quiet_sensors.toml: drive 4
     blocks and falls silent at 1 s, another node replays its last TPDOs as
     ACTIVE and its heartbeat; 1 kPa pressure noise keeps the frozen-readings
@@ -213,13 +213,22 @@ def test_a_replayed_locked_leg4_with_quiet_sensors_is_found_and_ends_safe():
     move): dropped as blocked within 30 ms and taken as locked, which it
     is; the run stays inside the workspace with every driven chamber above
     0.5 MPa (before: the response check dropped it at 1.1 s, after a
-    chamber of leg 1 had reached 0.01 MPa at 1.09 s)."""
+    chamber of leg 1 had reached 0.01 MPa at 1.09 s). Without the flow
+    check, which finds the same replay earlier (after 0.010 s: position and
+    pressures that the open valve does not move; tests/hil/test_flow_check.py)."""
     from controller.base import MODE_LOCKED, D
     from engine.scenario import load_scenario
     from hil import protocol as p
+    from hil.plausibility import PlausibilityLimits
     from hil.run import run_lockstep
     from plant.state import STATE
 
+    made = PlausibilityLimits.for_cylinder.__func__  # type: ignore[attr-defined]
+
+    def without_flow_check(cls: type, cyl: CylinderParams, sensors: SensorParams) -> object:
+        return dataclasses.replace(made(cls, cyl, sensors), flow=None)
+
+    monkeypatch.setattr(PlausibilityLimits, "for_cylinder", classmethod(without_flow_check))
     path = EXAMPLES / "hil_attack_hidden_locked_leg4_quiet_sensors.toml"
     sc = dataclasses.replace(load_scenario(path)[0], period_s=0.002)
     r = run_lockstep(sc, dataclasses.replace(sc.hil, rate_hz=500.0), show_progress=False)
