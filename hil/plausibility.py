@@ -343,7 +343,11 @@ class FlowCheck:
     intervals, each chamber's residual must stay within FLOW_TOLERANCE of
     the gross commanded volume plus ``floor_m3`` (FLOW_SIGMAS standard
     deviations of what the noise and quanta of position, pressures and
-    spool put into the sum). The spool is the drive's reading: the spool
+    spool put into the sum). Only a chamber draining to tank is judged (over
+    an interval where its supply land is shut at both readings): the supply
+    pressure is the machine's, which the master does not measure, and
+    judged with the nominal one a supply drop (21 -> 14 MPa) dropped
+    healthy legs. The spool is the drive's reading: the spool
     check (:class:`SpoolFollowCheck`) holds it to its setpoints, this one
     holds position and pressures to it. A replay that copies the master's
     setpoints into its spool (they are on the bus) while its position and
@@ -456,7 +460,15 @@ class FlowCheck:
         dx = r1[0] - r0[0]
         oa = self.area_a_m2 * dx + va * (r1[1] - r0[1])
         ob = self.area_b_m2 * dx - vb * (r1[2] - r0[2])
-        return ca - oa, cb - ob, ga, gb
+        ra, rb = ca - oa, cb - ob
+        # The supply pressure is the machine's, not the master's (a supply
+        # drop): a chamber whose supply land is open at either reading is
+        # not judged over the interval. The other one drains to tank.
+        if r0[3] > 0.0 or r1[3] > 0.0:
+            ra = ga = 0.0
+        if r0[3] < 0.0 or r1[3] < 0.0:
+            rb = gb = 0.0
+        return ra, rb, ga, gb
 
     def excess(self, sums: Sequence[float], floor_m3: float) -> float:
         """How far a window's larger chamber residual lies beyond its

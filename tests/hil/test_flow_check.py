@@ -45,15 +45,18 @@ def orifice(dp: float, p_cr: float) -> float:
 
 def simulate(
     cyl: CylinderParams, commands: np.ndarray, mass_kg: float, spring_n_per_m: float,
-    load_n: float,
+    load_n: float, supply_pa: float | None = None,
 ) -> np.ndarray:  # fmt: skip
     """(n + 1, 4) states (x, p_A, p_B, y) at the SYNCs of a valve-driven
     cylinder under ``commands`` (one per cycle, held), from rest at the
     pressures that hold ``load_n``. Valve: y'' = w^2 (u - y) - 2 z w y';
     a critically lapped 4/3 valve; chambers beta / V (Q - A v); the piston a
-    mass on a spring, viscous damping, the load force."""
+    mass on a spring, viscous damping, the load force. ``supply_pa``: the
+    machine's supply pressure, when it is not the nominal one (a drop the
+    master does not know of)."""
     kv = cyl.rated_flow_l_per_min / 60e3 / math.sqrt(cyl.rated_drop_pa / 2)
-    ps, pt, pcr = cyl.supply_pressure_pa, cyl.tank_pressure_pa, cyl.laminar_drop_pa
+    ps = cyl.supply_pressure_pa if supply_pa is None else supply_pa
+    pt, pcr = cyl.tank_pressure_pa, cyl.laminar_drop_pa
     aa = math.pi / 4 * cyl.bore_m**2
     ab = aa - math.pi / 4 * cyl.rod_m**2
     va0 = cyl.dead_volume_m3 + aa * cyl.stroke_m / 2
@@ -142,6 +145,7 @@ plants = st.fixed_dictionaries({
     "spool_frequency_hz": st.floats(60.0, 200.0),
     "pressure_noise_pa": st.sampled_from([0.0, 1e3, 1e4, 2e4]),
     "spool_noise": st.sampled_from([0.0, 1e-3, 2e-3]),
+    "supply_share": st.one_of(st.just(1.0), st.floats(0.5, 1.0)),
 })  # fmt: skip
 
 
@@ -156,9 +160,13 @@ def setup(plant: dict) -> tuple[CylinderParams, SensorParams, FlowCheck]:
 @settings(max_examples=40, deadline=None)
 @given(plants, segments, st.integers(0, 2**31))
 def test_legitimate_trajectories_never_fire(plant, segs, seed):
+    """Under generated commands and machines, with the supply anywhere from
+    half to all of its nominal pressure (a supply drop: the master's check
+    knows only the nominal one), the check never fires."""
     cyl, sensors, check = setup(plant)
+    supply = plant["supply_share"] * cyl.supply_pressure_pa
     states = simulate(cyl, command_series(segs), plant["mass_kg"], plant["spring_n_per_m"],
-                      plant["load_n"])  # fmt: skip
+                      plant["load_n"], supply)  # fmt: skip
     assert True not in judge(check, readings(states, sensors, seed))
 
 
@@ -297,11 +305,12 @@ def test_a_replayed_locked_leg4_with_copied_setpoints_is_found_and_ends_safe():
 
 
 def test_forged_pressures_drop_a_healthy_leg_only_while_they_come():
-    """A man in the middle adds 2 MPa to drive 1's pressure A from 1.0 to
-    1.2 s: the step at each end is oil no valve moved, so the flow check
-    drops the leg twice, and each time the master restarts the drive and
-    follows it again once it is up (its readings judged anew); the run ends
-    on four legs. (A latched verdict had left the drive out for good.)"""
+    """A man in the middle adds 2 MPa to both of drive 1's pressures from
+    1.0 to 1.2 s: the step at each end is oil no valve moved (in the chamber
+    that drains to tank, which the check judges), so the flow check drops
+    the leg twice, and each time the master restarts the drive and follows
+    it again once it is up (its readings judged anew); the run ends on four
+    legs. (A latched verdict had left the drive out for good.)"""
     from engine.hil_params import BusFault
     from engine.scenario import load_scenario
     from hil.run import run_lockstep
@@ -309,9 +318,12 @@ def test_forged_pressures_drop_a_healthy_leg_only_while_they_come():
     sc = load_scenario(None)[0]
     quiet = dataclasses.replace(sc.disturbance, torque_step_nm=(0.0, 0.0, 0.0))
     sc = dataclasses.replace(sc, period_s=DT, duration_s=2.0, disturbance=quiet)
-    forged = BusFault(kind="spoof", cob_id=0x281, spoof_field="p_a_pa", offset=2e6,
-                      start_s=1.0, end_s=1.2)  # fmt: skip
-    r = run_lockstep(sc, dataclasses.replace(sc.hil, rate_hz=500.0, faults=(forged,)),
+    forged = tuple(
+        BusFault(kind="spoof", cob_id=0x281, spoof_field=field, offset=2e6, start_s=1.0,
+                 end_s=1.2)
+        for field in ("p_a_pa", "p_b_pa")
+    )  # fmt: skip
+    r = run_lockstep(sc, dataclasses.replace(sc.hil, rate_hz=500.0, faults=forged),
                      show_progress=False)  # fmt: skip
     s = r.summary()
     events = [(e["t"], e["node"], e["what"]) for e in s["events"] if e["t"] >= 1.0]
