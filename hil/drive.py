@@ -190,6 +190,10 @@ class DriveEmulator:
         self.emcy_sent: list[tuple[float, int]] = []
         self.fail_safe_at: list[tuple[float, str]] = []
         """(drive time s, why) of every fail-safe hold the drive's own checks took."""
+        self.fail_safe_since: list[float] = []
+        """Per hold of ``fail_safe_at``: the drive time its expired watchdog
+        counted from (the last setpoint taken; the master's last heartbeat
+        heard), or the hold's own time when no watchdog expired."""
         self.timeout_s = 0.0
         self.consumer_node = 0
         self.consumer_s = 0.0
@@ -334,14 +338,14 @@ class DriveEmulator:
         now = self.now
         if self.timeout_s > 0 and now - self.last_setpoint_t > self.timeout_s + EPS_S:
             self.timed_out = True
-            self._hold(p.EMCY_SETPOINT_TIMEOUT, "setpoint timeout")
+            self._hold(p.EMCY_SETPOINT_TIMEOUT, "setpoint timeout", self.last_setpoint_t)
             return
         # master_alive, inline (twice a cycle per drive)
         t_hb, limit = self.master_heartbeat_t, self.consumer_s
         if not (limit <= 0 or t_hb < 0 or now - t_hb <= limit + EPS_S):
-            self._hold(p.EMCY_HEARTBEAT, "master heartbeat lost")
+            self._hold(p.EMCY_HEARTBEAT, "master heartbeat lost", t_hb)
 
-    def _hold(self, code: int, why: str) -> None:
+    def _hold(self, code: int, why: str, since: float | None = None) -> None:
         """Fail-safe hold: an ACTIVE drive to HOLD with the spool centred now
         (not at the next SYNC, which may never come), and the EMCY saying
         why. A drive already safe stays as it is: DISABLED is not enabled,
@@ -350,6 +354,7 @@ class DriveEmulator:
         self.pending = None
         self._stop_following()
         self.fail_safe_at.append((self.now, why))
+        self.fail_safe_since.append(self.now if since is None else since)
         self.node.emcy.send(code, 0x10)
         self.emcy_sent.append((self.now, code))
 

@@ -152,9 +152,15 @@ class DriveSide:
                     for d in self.drives:
                         d.tick(t)
 
-    def fail_safe_events(self) -> list[tuple[int, float, str]]:
-        """(node, drive clock s, why) of every fail-safe hold the drives took."""
-        return [(d.id, t, why) for d in self.drives for t, why in d.fail_safe_at]
+    def fail_safe_events(self) -> list[tuple[int, float, str, float]]:
+        """(node, drive clock s, why, since) of every fail-safe hold the
+        drives took; ``since``: the drive clock its watchdog counted from
+        (hil.drive.DriveEmulator.fail_safe_since)."""
+        return [
+            (d.id, t, why, since)
+            for d in self.drives
+            for (t, why), since in zip(d.fail_safe_at, d.fail_safe_since, strict=True)
+        ]
 
     def _on_sync(self, can_id: int, data: bytearray, ts: float) -> None:
         try:
@@ -350,8 +356,9 @@ class DriveHistory:
     """(n + 1, 22): the machine's state at each SYNC."""
     u: np.ndarray
     """(n + 1, N_INPUTS): its inputs over each cycle."""
-    holds: list[tuple[int, float, str]]
-    """(node, s from the first SYNC, why) of each fail-safe hold the drives took."""
+    holds: list[tuple[int, float, str, float]]
+    """(node, s from the first SYNC, why, since) of each fail-safe hold the
+    drives took; ``since``: when (same clock) the expired watchdog counted from."""
     final_states: list[int]
     """Each drive's device state at the end (hil.protocol STATE_*)."""
     live_applied: list[dict[str, Any]] = field(default_factory=list)
@@ -366,6 +373,7 @@ def encode_history(side: DriveSide) -> bytes:
              hold_node=np.array([h[0] for h in holds], dtype=np.int64),
              hold_t=np.array([h[1] - side.t_first_sync for h in holds]),
              hold_why=np.array([h[2] for h in holds], dtype=str),
+             hold_since=np.array([h[3] - side.t_first_sync for h in holds]),
              final_state=np.array([d.state for d in side.drives], dtype=np.int64),
              live_applied=np.array([json.dumps(c) for c in side.live_applied],
                                    dtype=str))  # fmt: skip
@@ -377,10 +385,11 @@ def decode_history(data: bytes) -> DriveHistory:
     saying what they are otherwise (cut short, or not an npz archive)."""
     try:
         with np.load(io.BytesIO(data)) as h:
-            cols = h["hold_node"].tolist(), h["hold_t"].tolist(), h["hold_why"].tolist()
+            cols = (h["hold_node"].tolist(), h["hold_t"].tolist(), h["hold_why"].tolist(),
+                    h["hold_since"].tolist())  # fmt: skip
             return DriveHistory(
                 h["x"], h["u"],
-                [(int(n), float(t), str(w)) for n, t, w in zip(*cols, strict=True)],
+                [(int(n), float(t), str(w), float(s)) for n, t, w, s in zip(*cols, strict=True)],
                 [int(s) for s in h["final_state"]],
                 [json.loads(str(c)) for c in h["live_applied"]],
             )  # fmt: skip

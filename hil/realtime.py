@@ -88,9 +88,11 @@ class RealtimeResult:
     """Every frame the master sent or received, stamped with the run's time."""
     final_mode: int
     """The controller's structure mode in the last cycle (controller.base MODE_*)."""
-    drive_holds: list[tuple[int, float, str]]
-    """(node, time s, why) of each fail-safe hold a drive's own watchdogs took,
-    on the drive's clock from the first SYNC it received."""
+    drive_holds: list[tuple[int, float, str, float]]
+    """(node, time s, why, since) of each fail-safe hold a drive's own
+    watchdogs took, on the drive's clock from the first SYNC it received;
+    ``since``: when (same clock) the expired watchdog counted from (the last
+    setpoint the drive took, the master's last heartbeat it heard)."""
     drive_final_states: list[int]
     """Each drive's device state (hil.protocol STATE_*) when the run ended."""
     write_errors: list[Any] = field(default_factory=list)
@@ -132,7 +134,8 @@ class RealtimeResult:
             "unknown_at_controller": st.unknown_frames,
             "frames": len(self.records),
             **self.link.summary(),
-            "drive_fail_safe": [{"node": n, "t": t, "why": w} for n, t, w in self.drive_holds],
+            "drive_fail_safe": [{"node": n, "t": t, "why": w, "since": s}
+                                for n, t, w, s in self.drive_holds],
             "drive_final_states": self.drive_final_states,
             **({"live_changes_at_drives": self.drive_live_changes}
                if self.drive_live_changes else {}),
@@ -235,7 +238,7 @@ def run_realtime(
         assert drive_side is not None
         hx, hu = drive_side.history_x, drive_side.history_u
         t_sync = drive_side.t_first_sync
-        holds = [(n, t - t_sync, w) for n, t, w in drive_side.fail_safe_events()]
+        holds = [(n, t - t_sync, w, s - t_sync) for n, t, w, s in drive_side.fail_safe_events()]
         final_states = [d.state for d in drive_side.drives]
         applied = drive_side.live_applied
     n = rows.n
@@ -256,7 +259,7 @@ def run_realtime(
     return result
 
 
-def _result(master: _Master, rows: _Rows, holds: list[tuple[int, float, str]],
+def _result(master: _Master, rows: _Rows, holds: list[tuple[int, float, str, float]],
             final_states: list[int],
             applied: list[dict[str, Any]] | None = None) -> RealtimeResult:  # fmt: skip
     n = rows.n
@@ -517,6 +520,14 @@ class _Master:
         # of the run (after start-up) it sends nothing, until end_s.
         self.silent = [(f.start_s, f.end_s) for f in hil.faults
                        if f.kind == "silent" and f.node in (0, -1)]  # fmt: skip
+        # A master bus-off (kind "bus_off", node 0), what of it a virtual or
+        # vcan bus can show: its controller neither sends nor receives from
+        # start_s to end_s (what it sends, and every frame received, is
+        # recorded with fate "bus_off" and not handed on), then it is back.
+        # Not modelled: the error frames and error counters that lead to it,
+        # the 128 x 11 recessive bits of the recovery, another node's errors.
+        self.bus_off = [(f.start_s, f.end_s) for f in hil.faults
+                        if f.kind == "bus_off" and f.node in (0, -1)]  # fmt: skip
         self.running = False
         self.t0 = time.perf_counter()
         # Received frames carry the kernel's receive time on the wall clock
@@ -572,10 +583,16 @@ class _Master:
             r.t_end -= shift
         self.t0 = t0
 
+    def _off(self, t: float) -> bool:
+        return self.running and any(a <= t < b for a, b in self.bus_off)
+
     def send(self, cob_id: int, data: bytes) -> None:
         t = self.now()
-        if self.running and any(a <= t < b for a, b in self.silent):
-            self.records.append(FrameRecord(t, t, t, cob_id, bytes(data), 0, "silent"))
+        quiet = "bus_off" if self._off(t) else ""
+        if not quiet and self.running and any(a <= t < b for a, b in self.silent):
+            quiet = "silent"
+        if quiet:
+            self.records.append(FrameRecord(t, t, t, cob_id, bytes(data), 0, quiet))
             return
         msg = protocol_message(cob_id, data, self.fd)
         self.raw.send(msg)
@@ -583,6 +600,10 @@ class _Master:
 
     def receive(self, msg: can.Message) -> str:
         t = self._stamp(msg)
+        if self._off(t):  # a bus-off controller hears nothing
+            self.records.append(FrameRecord(t, t, t, msg.arbitration_id, bytes(msg.data),
+                                            msg.arbitration_id & 0x7F, "bus_off"))  # fmt: skip
+            return "bus_off"
         cls = self.link.receive(msg)
         self.records.append(
             FrameRecord(t, t, t, msg.arbitration_id, bytes(msg.data), msg.arbitration_id & 0x7F,

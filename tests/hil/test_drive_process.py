@@ -181,7 +181,8 @@ def test_hvsc_hil_writes_the_masters_verdict_when_the_drive_history_is_lost(
 @given(
     seed=st.integers(0, 2**32 - 1),
     holds=st.lists(st.tuples(st.integers(1, 4), st.floats(-1e9, 1e9),
-                             st.text(st.characters(blacklist_characters="\0"), max_size=30)),
+                             st.text(st.characters(blacklist_characters="\0"), max_size=30),
+                             st.floats(-1e9, 1e9)),
                    max_size=6),
     cut=st.floats(0.0, 1.0, exclude_max=True),
 )  # fmt: skip
@@ -205,7 +206,7 @@ def test_the_history_round_trips_and_any_cut_of_it_is_one_line(seed, holds, cut)
     data = encode_history(side)  # type: ignore[arg-type]
     h = decode_history(data)
     assert np.array_equal(h.x, side.history_x) and np.array_equal(h.u, side.history_u)
-    assert h.holds == [(n, t - 0.25, w) for n, t, w in holds]
+    assert h.holds == [(n, t - 0.25, w, s - 0.25) for n, t, w, s in holds]
     assert h.final_states == [d.state for d in side.drives]
     assert h.live_applied == side.live_applied
     n = int(cut * len(data))

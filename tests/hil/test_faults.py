@@ -265,6 +265,10 @@ def test_without_the_master_every_drive_holds_on_its_own_clock(hil_scenario, fau
         assert why == "setpoint timeout"
         # The last setpoint came in the cycle before 1.0 s.
         assert 1.0 + WATCHDOG_S - sc.period_s <= t_hold <= 1.0 + WATCHDOG_S + sc.period_s
+        # ... and the hold says so: its watchdog counted from that setpoint.
+        since = d.fail_safe_since[0]
+        assert 1.0 - sc.period_s <= since < 1.0
+        assert WATCHDOG_S - 1e-9 <= t_hold - since <= WATCHDOG_S + sc.period_s + 1e-9
         k = cycle(sc, t_hold)
         quiet_end = cycle(sc, min(fault.end_s, sc.duration_s))
         assert np.all(rows.u[k:quiet_end, d.leg] == 0.0)  # spool centred, from that cycle

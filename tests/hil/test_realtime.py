@@ -116,7 +116,7 @@ def silent_master_checks(holds, frames, final_states, rate_hz: float) -> None:  
     than the heartbeat's) after the configured time, and the master, silent
     but listening, hears its EMCY. (On an emulated machine a drive may
     already hold before 1 s: a stalled master's setpoints came late.)
-    ``holds``: (node, t, why); ``frames``: (cob_id, t, data, node, fate);
+    ``holds``: (node, t, why[, since]); ``frames``: (cob_id, t, data, node, fate);
     ``final_states``: per drive."""
     from hil import protocol as p
     from hil.realtime import SETPOINT_CYCLES
@@ -129,7 +129,7 @@ def silent_master_checks(holds, frames, final_states, rate_hz: float) -> None:  
     safe = {p.STATE_HOLD, p.STATE_FAULT, p.STATE_DISABLED}
     assert set(final_states) <= safe, final_states
     held = [n for n, state in enumerate(final_states, start=1) if state == p.STATE_HOLD]
-    last = {n: (t, why) for n, t, why in holds if n in held}  # time order: the last of each
+    last = {n: (t, why) for n, t, why, *_ in holds if n in held}  # time order: the last of each
     assert sorted(last) == held, holds
     late = {n: tw for n, tw in last.items() if tw[0] >= 1.0 - 1.0 / rate_hz}
     assert late, holds  # at least one drive was following setpoints at 1 s
@@ -161,6 +161,52 @@ def test_a_silent_master_leaves_every_drive_in_its_fail_safe_on_the_wall_clock(t
     sc, base = load_scenario(path)
     r = run_realtime(sc, dc.replace(sc.hil, rate_hz=100), "virtual:silent", base_dir=str(base))
     silent_master_checks(r.drive_holds, frames_of(r.records), r.drive_final_states, 100.0)
+
+
+MASTER_BUS_OFF = """duration_s = 2.0
+[disturbance]
+torque_step_nm = [0, 0, 0]
+[[hil.faults]]
+kind = "bus_off"
+node = 0
+start_s = 1.0
+end_s = 1.5
+"""
+
+
+@pytest.mark.slow
+def test_a_master_bus_off_in_real_time_neither_sends_nor_hears_and_the_drives_hold(tmp_path):
+    """Real time on the virtual bus (threads), 100 Hz: the master is bus-off
+    from 1.0 to 1.5 s. None of its frames goes out then, and every frame the
+    drives send is recorded unheard (fate bus_off, never handed to the
+    link); each drive ACTIVE at 1.0 s holds for the missing setpoints, on
+    its own clock its setpoint timeout after the last setpoint it took (a
+    few 10 ms ticks of slack on a loaded machine); SYNC goes out again after
+    1.5 s."""
+    import dataclasses as dc
+
+    from engine.scenario import load_scenario
+    from hil import protocol as p
+    from hil.realtime import SETPOINT_CYCLES
+
+    path = tmp_path / "bus_off.toml"
+    path.write_text(MASTER_BUS_OFF)
+    sc, base = load_scenario(path)
+    r = run_realtime(sc, dc.replace(sc.hil, rate_hz=100), "virtual:busoff", base_dir=str(base))
+    window = [x for x in r.records if 1.0 + 1e-3 <= x.t_end < 1.5 - 1e-3]
+    assert not any(x.node == 0 and x.fate == "ok" for x in window)
+    assert any(x.node == 0 and x.cob_id == p.SYNC_ID and x.fate == "bus_off" for x in window)
+    heard_off = [x for x in window if x.node in (1, 2, 3, 4)]
+    assert heard_off and all(x.fate == "bus_off" for x in heard_off)
+    assert any(x.node == 0 and x.cob_id == p.SYNC_ID and x.fate == "ok" and x.t_end >= 1.5
+               for x in r.records)  # fmt: skip
+    timeout_s = max(p.SETPOINT_TIMEOUT_MS, 1000 * SETPOINT_CYCLES / 100) / 1000
+    held = {n for n, t, why, since in r.drive_holds
+            if why == "setpoint timeout" and 1.0 - 0.02 <= since < 1.0 + 0.02}  # fmt: skip
+    assert held, r.drive_holds  # at least one drive was following setpoints at 1 s
+    for n, t, why, since in r.drive_holds:
+        if why == "setpoint timeout" and t >= 0.0:  # (in start-up 0x2000 is being written)
+            assert timeout_s - 1e-9 <= t - since <= timeout_s + 0.05, (n, t, since)
 
 
 @pytest.mark.parametrize("fd", [False, True])
