@@ -159,9 +159,14 @@ if ! mount -t overlay overlay -o lowerdir=/host,upperdir=/rw/upper,workdir=/rw/w
   echo "@@HVSC-ERROR overlay@@"; mount --bind /host /newroot
 fi
 for d in proc sys dev; do mount --bind /$d /newroot/$d 2>/dev/null || mount --move /$d /newroot/$d; done
+# POSIX shared memory (a live view's run shares the drive process's history through it)
+mkdir -p /newroot/dev/shm
+mount -t tmpfs -o mode=1777,size=64m shm /newroot/dev/shm || echo "@@HVSC-ERROR shm@@"
 mkdir -p /newroot/var/cache/hvsc-numba
 mount -t 9p -o trans=virtio,version=9p2000.L numbacache /newroot/var/cache/hvsc-numba || echo "@@HVSC-ERROR numba cache@@"
 # mtu 72: CAN FD frames too (docs/can_fd.md); classic frames pass as before.
+# loopback: the live view's WebSocket (a VM test connects a client to it)
+ip link set lo up || echo "@@HVSC-ERROR lo@@"
 ip link add dev vcan0 type vcan && ip link set vcan0 mtu 72 && ip link set up vcan0 || echo "@@HVSC-ERROR vcan@@"
 JOB=$(sed -n 's/.*hvsc_job=\([^ ]*\).*/\1/p' /proc/cmdline)
 echo "@@HVSC-BEGIN@@"
