@@ -150,6 +150,15 @@ def cycle_start_latency_us(t_start: np.ndarray, t_sched: np.ndarray) -> np.ndarr
     return late if late.size else np.zeros(1)
 
 
+STARTUP_POLLS = 60_000
+"""Polls of the bus (each at least 1 ms of wall clock) the start-up may take
+for each of its two steps (boot-up; SDO configuration). A drive that does
+not answer fails its SDO jobs sooner (three tries, 1 + 2 + 4 s); this bounds
+a configuration that goes on slowly: in the VM a drive process on the one
+emulated CPU answers hundreds of ms late (it reads setpoints 0.36 s late in
+a run), and 10 000 polls ended a start-up with "drive(s) [4]: configuration
+did not finish" on a lightly loaded host (the polls went faster) where the
+same run's start-up had finished at load 8."""
 SETPOINT_CYCLES = 5
 """The drives' setpoint timeout in control cycles, at least (see _Master)."""
 
@@ -632,7 +641,7 @@ class _Master:
                 t_last = time.perf_counter()
 
     def start_up(self) -> None:
-        """Configure and enable the drives (up to 10 s of wall clock)."""
+        """Configure and enable the drives (STARTUP_POLLS polls of at least 1 ms each)."""
         self.t0 = time.perf_counter()
 
         def poll() -> float:
@@ -647,7 +656,7 @@ class _Master:
             return self.now()
 
         self.link.now = self.now()
-        self.link.start_up(poll, max_polls=10_000)
+        self.link.start_up(poll, max_polls=STARTUP_POLLS)
         for cw in (p.CW_ENABLE, p.CW_ENABLE | p.CW_ACTIVE):
             self.link.send_control_word(cw)
             for _ in range(10):
