@@ -6,9 +6,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shlex
 import shutil
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -214,9 +216,13 @@ def test_realtime_beside_cangen_logs_on_candumps_clock(tmp_path):
 @needs_can_utils
 @open_in_the_vm(
     "about 4 min",
-    "not yet seen passing in the VM (issue 20): the emulated machine stalls the "
-    "drive side for whole cycles; last VM run (2026-12-24): drive 1 held at 1.55 s, "
-    "0.55 s after the master fell silent (bound 0.35 s)",
+    "not yet seen passing in the VM (issue 20): on the VM's one emulated CPU the "
+    "drive process reads the bus behind the frames (a VM run, 2026-12-25, host load 8: "
+    "its first SYNC taken 0.21 s after it was sent, setpoints 0.36 s (median) to 0.61 s "
+    "after they came, its clock's ticks up to 136 ms apart); its watchdogs count from "
+    "the setpoint it took, so on its clock from its first SYNC the holds come late by "
+    "the backlog's growth: 1.41 s (drives 2, 3), 1.42 s (drive 1, heartbeat), bound "
+    "1.35 s; each within its watchdog time of what it counted from (see the bus-off test)",
 )
 def test_a_silent_master_then_sigint_over_socketcan(tmp_path, monkeypatch):
     """`hvsc hil --mode realtime` over vcan0 at 50 Hz for 20 s; the master
@@ -386,3 +392,282 @@ def test_nmt_stop_sent_with_cansend_mid_run_leaves_the_platform_in_the_workspace
     assert 0.5 <= s["lost_at_s"]["2"] <= 0.51 and s["unrecovered_drives"] == []
     assert s["recovered_at_s"]["2"] < 0.6
     assert np.degrees(np.abs(r.run.rows.x[:, STATE.slice("q")])).max() < 5.5
+
+
+# ------------------------- one real-time run: live view, bus-off, babble
+
+HOSTILE_LIVE = """duration_s = 1.6
+[disturbance]
+torque_step_nm = [0, 0, 0]
+[[hil.faults]]
+kind = "bus_off"
+node = 0
+start_s = 0.5
+end_s = 0.8
+"""
+"""The shared real-time run (50 Hz): the master bus-off from 0.5 to 0.8 s."""
+BABBLE_S = (1.0, 1.3)
+"""Another process (cangen) floods vcan0 with 0x001 from 1.0 to 1.3 s of the run."""
+LAYER = [0.08, 0.08, 0.08]
+"""The boundary layer a live client sets while the run goes (rad/s)."""
+WATCHDOG_SLACK_S = 0.25
+"""A hold may come this late after its watchdog's deadline on the drive's clock:
+the drive clock's ticks (10 ms) are late by up to 140 ms on the VM's one
+emulated CPU (measured, host load 8 on 2 cores: tick gaps p50 16 ms, max 140 ms)."""
+
+
+@pytest.fixture(scope="module")
+def hostile_live_run(tmp_path_factory):
+    """One `hvsc hil --mode realtime --bus socketcan:vcan0 --rate 50 --live
+    127.0.0.1:0` (one start-up of the drive process: VM time) with a
+    Foxglove WebSocket client that sets the boundary layer as the run
+    starts; the master goes bus-off (HOSTILE_LIVE), then another node
+    babbles (BABBLE_S). Returns a namespace of the run's output folder, log,
+    hil.json, client, the scenario, the loop's rows and the babble's times."""
+    from types import SimpleNamespace
+
+    from engine.mcap_log import read_run
+    from hil import realtime
+    from hvsc import hil_cmd
+    from hvsc.cli import main
+    from hvsc.report import compute_metrics
+
+    from ..hvsc.foxglove_client import FoxgloveClient
+    from ..hvsc.test_live import GUARD_S, _wait
+
+    tmp = tmp_path_factory.mktemp("hostile_live")
+    seen: dict[str, object] = {}
+    babble: dict[str, float] = {}
+    timers: list[threading.Timer] = []
+    with pytest.MonkeyPatch.context() as mp:
+        # The report's plots (minutes under emulation): the verdict's metrics only.
+        mp.setattr(hil_cmd, "write_report", lambda logs, out: compute_metrics(logs[0]))
+        loop, rebase = realtime._control_loop, realtime._Master.rebase
+        start_live = hil_cmd.start_live
+
+        def loop_kept(master, controller, scenario, *args, **kwargs):  # type: ignore[no-untyped-def]
+            seen["scenario"] = scenario
+            seen["rows"] = rows = loop(master, controller, scenario, *args, **kwargs)
+            return rows
+
+        # The flood's process is forked now, before the run: forking the
+        # master's process mid-run took long enough under emulation (a
+        # stall of 1.26 s) that cangen was stopped before it sent a frame.
+        # It waits for a line on its stdin, then becomes cangen: 8 bytes at
+        # 0x001, one frame per worst-case frame time at the bus's bit rate
+        # (a babbler at the top priority fills a real bus so); -i: it goes
+        # on when the kernel's queue is full (ENOBUFS).
+        gap_ms = p.frame_bits(8) / HilParams().bitrate * 1e3
+        flood = shlex.join(["cangen", "vcan0", "-I", "001", "-L", "8", "-D", "0" * 16,
+                            "-g", f"{gap_ms:.3f}", "-i"])  # fmt: skip
+        gen = subprocess.Popen(["sh", "-c", f"read go && exec {flood}"], stdin=subprocess.PIPE,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+
+        def rebase_then_babble(self, t0):  # type: ignore[no-untyped-def]
+            rebase(self, t0)
+
+            def start() -> None:
+                assert gen.stdin is not None
+                gen.stdin.write(b"go\n")
+                gen.stdin.flush()
+                babble["start_s"] = time.perf_counter() - t0
+
+            def stop() -> None:
+                gen.send_signal(signal.SIGINT)
+                babble["end_s"] = time.perf_counter() - t0
+
+            for at, what in zip(BABBLE_S, (start, stop), strict=True):
+                timers.append(threading.Timer(t0 + at - time.perf_counter(), what))
+                timers[-1].start()
+
+        def start_live_with_client(*args, **kwargs):  # type: ignore[no-untyped-def]
+            view = start_live(*args, **kwargs)
+            client = FoxgloveClient(f"ws://127.0.0.1:{view.port}").start()
+            seen["client"] = client
+            assert view.wait_for_subscriptions(len(view.channels), GUARD_S)
+
+            # Asked before the cycles start (under emulation the client reads
+            # far behind the run): taken after the first cycle, at its end.
+            client.set_parameter("vsc.boundary_layer_rad_s", LAYER)
+            assert _wait(lambda: not view.requests.empty(), GUARD_S)
+            return view
+
+        mp.setattr(realtime, "_control_loop", loop_kept)
+        mp.setattr(realtime._Master, "rebase", rebase_then_babble)
+        mp.setattr(hil_cmd, "start_live", start_live_with_client)
+        scen = tmp / "s.toml"
+        scen.write_text(HOSTILE_LIVE)
+        out = tmp / "run"
+        w0 = time.monotonic()
+        try:
+            status = main(["hil", str(scen), "--mode", "realtime", "--bus", "socketcan:vcan0",
+                           "--rate", "50", "--live", "127.0.0.1:0", "--out", str(out),
+                           "--no-progress"])  # fmt: skip
+        finally:
+            for t in timers:
+                t.join()
+            if gen.poll() is None:  # (the run ended before the flood's end)
+                gen.send_signal(signal.SIGINT)
+            gen.wait(timeout=10)
+            if "client" in seen:
+                seen["client"].close()  # type: ignore[attr-defined]
+    print(f"hostile live run: {time.monotonic() - w0:.0f} s of wall clock")
+    assert "rows" in seen, f"hvsc hil exited {status} before its cycles (start-up failed)"
+    return SimpleNamespace(
+        status=status, out=out, log=read_run(out / "run.mcap"), client=seen["client"],
+        summary=json.loads((out / "hil.json").read_text()), scenario=seen["scenario"],
+        rows=seen["rows"], babble=babble,
+    )  # fmt: skip
+
+
+def _drives_hold_in_time_on_their_own_clocks(summary) -> None:  # type: ignore[no-untyped-def]
+    """Every fail-safe hold a drive took (hil.json's drive_fail_safe, on its
+    own clock) came once its watchdog's time had passed since what it
+    counted from (the last setpoint taken: 0x2000 as the master configured
+    it, at least SETPOINT_CYCLES cycles at 50 Hz; the master's last
+    heartbeat: 0x1016.1), and at most WATCHDOG_SLACK_S after that. From
+    t = 0 on: before it, in start-up, the master is writing those times (a
+    drive ACTIVE on the default time may hold when the new one is written)."""
+    from hil.realtime import SETPOINT_CYCLES
+
+    limits = {"setpoint timeout": max(p.SETPOINT_TIMEOUT_MS, 1000 * SETPOINT_CYCLES / 50) / 1000,
+              "master heartbeat lost": p.MASTER_HEARTBEAT_TIMEOUT_MS / 1000}  # fmt: skip
+    holds = [h for h in summary["drive_fail_safe"] if h["t"] >= 0.0 and h["why"] in limits]
+    assert holds
+    for h in holds:  # (a second setpoint producer is a hold of its own: no watchdog)
+        late = h["t"] - h["since"] - limits[h["why"]]
+        assert -1e-6 <= late <= WATCHDOG_SLACK_S, h
+
+
+def _in_the_workspace_off_the_end_stops(log, scenario) -> None:  # type: ignore[no-untyped-def]
+    q = np.degrees(log.field("/platform/state", "q"))
+    ws = scenario.plant.workspace
+    for i, axis in enumerate(("psi", "theta", "phi")):
+        lo, hi = ws.bounds_deg(axis)
+        assert lo - 0.5 <= q[:, i].min() and q[:, i].max() <= hi + 0.5, axis
+    half = scenario.plant.cylinder.stroke_m / 2
+    for n in (1, 2, 3, 4):
+        assert np.abs(log.channels[f"/cylinder/{n}"]["position"]).max() < half, n
+
+
+def _master_frames(log):  # type: ignore[no-untyped-def]
+    fr = log.channels["/can/frames"]
+    return list(zip(fr["id"].tolist(), fr["t"].tolist(), fr["node"].tolist(),
+                    [str(f) for f in fr["fate"]], strict=True))  # fmt: skip
+
+
+@needs_can_utils
+def test_a_master_bus_off_over_socketcan_holds_every_drive_on_its_own_clock(hostile_live_run):
+    """The master's bus-off from 0.5 to 0.8 s ([[hil.faults]] kind "bus_off",
+    node 0, hil.realtime): what vcan can show of it is a master controller
+    that neither sends nor hears (a real bus-off cannot happen on vcan, and
+    `ip link set vcan0 down` would take every node off the bus, the drives
+    too). Nothing of the master's reached vcan0 in the window, and what the
+    drives sent then was not heard; the drives, in their own process and on
+    their own clock, hold within their watchdog time, the master's frames go
+    out again after it; the platform stays within its workspace + 0.5 deg,
+    off the end stops. Not modelled: the error frames and counters that
+    lead to a bus-off, the recovery's 128 x 11 recessive bits."""
+    r = hostile_live_run
+    frames = _master_frames(r.log)
+    off = [(i, t, n, f) for i, t, n, f in frames if 0.5 + 1e-3 <= t < 0.8 - 1e-3]
+    assert not any(n == 0 and f == "ok" for _, _, n, f in off)  # nothing sent
+    assert any(n == 0 and f == "bus_off" and i == p.SYNC_ID for i, _, n, f in off)
+    assert any(n in (1, 2, 3, 4) and f == "bus_off" for _, _, n, f in off)  # nothing heard
+    assert any(n == 0 and f == "ok" and i == p.SYNC_ID and t >= 0.8 for i, t, n, f in frames)
+    _drives_hold_in_time_on_their_own_clocks(r.summary)
+    _in_the_workspace_off_the_end_stops(r.log, r.scenario)
+
+
+@needs_can_utils
+@open_in_the_vm(
+    "no time of its own (it reads the bus-off test's run)",
+    "open (issue 20): in three VM runs (2026-12-25) no 0x001 frame of cangen's reached the "
+    "master (unknown_at_controller 0): cangen forked from the master's process at 1.0 s "
+    "with -g 0, then with -g 0.135 -i, then forked before the run and started by a line "
+    "on its stdin at 1.0 s; the same cangen beside a lockstep run (-I 123 -g 10) is heard. "
+    "Not yet understood; the drives' holds of that run are checked by the bus-off test",
+)
+def test_a_babbling_node_on_vcan0_leaves_no_drive_following_a_stale_setpoint(hostile_live_run):
+    """Another process (cangen, a frame every worst-case frame time at 1
+    Mbit/s) floods vcan0 at the top priority, 0x001, from 1.0 to 1.3 s. vcan has no arbitration: the
+    flood takes no wire time, so the master's frames are not blocked on the
+    bus as they are on a real one (that case is the lockstep bus model's,
+    tests/hil/test_faults.py); here it floods the master's socket, which has
+    no filter, and the one emulated CPU (the drives' kernel acceptance
+    filter keeps it from them): the master heard it (unknown frames).
+    Whatever the master managed to send meanwhile, every hold of every drive came within its
+    watchdog time on its own clock, and the platform stayed in its
+    workspace + 0.5 deg, off the end stops."""
+    r = hostile_live_run
+    assert r.babble["end_s"] > r.babble["start_s"] >= BABBLE_S[0] - 1e-3
+    assert r.summary["unknown_at_controller"] > 100  # the flood reached the master
+    flood = [t for i, t, n, f in _master_frames(r.log) if i == 0x001]
+    assert flood and min(flood) >= r.babble["start_s"] - 1e-3
+    _drives_hold_in_time_on_their_own_clocks(r.summary)
+    _in_the_workspace_off_the_end_stops(r.log, r.scenario)
+
+
+@needs_can_utils
+def test_live_view_of_a_real_time_run_over_socketcan(hostile_live_run):
+    """`hvsc hil --mode realtime --bus socketcan:vcan0 --live` (issue 25)
+    with a Foxglove WebSocket client (the tests' own, written from the
+    protocol): it receives the 3D scene (SceneUpdate, FrameTransform), the
+    state and the CAN frames, each message the one the MCAP logged; the
+    boundary layer it set as the run started is the one event in the MCAP,
+    answered with the new value, and applied from its cycle on: the
+    controller replayed over the logged measurements and health, with the
+    change at the event's time, gives the run's diagnostics (its commands
+    among them) bit for bit, and without it does not."""
+    from controller.base import D
+    from engine.closed_loop import EVENTS_TOPIC, make_controller, reference_samples
+    from engine.scene import ENTITIES, PLATFORM_TF
+    from hil.realtime import ControlStep
+
+    from ..hvsc.test_live import _same_frames_as_the_log
+
+    r = hostile_live_run
+    assert r.status in (0, 1)  # a verdict (the emulated machine's stalls may cost drives)
+    client, path = r.client, r.out / "run.mcap"
+    topics = {m.topic for m in client.messages}
+    assert {ENTITIES, PLATFORM_TF, "/platform/state", "/can/frames"} <= topics
+    schemas = {c["topic"]: c["schemaName"] for c in client.channels.values()}
+    assert schemas[ENTITIES] == "foxglove.SceneUpdate"
+    assert schemas[PLATFORM_TF] == "foxglove.FrameTransform"
+    for topic in (ENTITIES, PLATFORM_TF, "/platform/state", "/can/frames"):
+        _same_frames_as_the_log(client, path, topic)
+    frames = [json.loads(m.data) for m in client.messages if m.topic == "/can/frames"]
+    assert any(f["id"] == p.SYNC_ID for f in frames)
+    ev = r.log.channels[EVENTS_TOPIC]
+    assert list(ev["kind"]) == ["parameter"]
+    assert json.loads(ev["detail"][0]) == {"name": "boundary_layer_rad_s", "value": LAYER}
+    t_change = float(ev["t"][0])
+    values = [t for t in client.texts if t["op"] == "parameterValues"]
+    assert any(q["name"] == "vsc.boundary_layer_rad_s" and q["value"] == LAYER
+               for v in values for q in v["parameters"])  # fmt: skip
+    # Applied from the event's cycle on: the replay.
+    sc, rows = r.scenario, r.rows
+    changed = dataclasses.replace(
+        sc, vsc=dataclasses.replace(sc.vsc, boundary_layer_rad_s=tuple(LAYER))
+    )
+    t_grid = reference_samples(sc)[0]
+    k_change = int(np.flatnonzero(np.abs(t_grid - t_change) < 1e-9)[0])
+    n = rows.n
+    assert 0 < k_change < n
+
+    def replay(switch_at: int) -> np.ndarray:
+        """ControlStep's diagnostics rows over the logged measurements and
+        health, with the change at ``switch_at``."""
+        t, ref = reference_samples(sc)
+        step = ControlStep(make_controller(sc), sc, t, ref)
+        diags = np.zeros_like(rows.diag[:n])
+        u, gov = np.zeros(4), np.zeros(2)
+        for k in range(n):
+            if k == switch_at:
+                step.controller = make_controller(changed)
+            step(k, rows.meas[k].copy(), rows.health[k].copy(), u, diags[k], gov)
+        return diags
+
+    logged = rows.diag[:n]
+    assert np.array_equal(replay(k_change), logged)
+    assert not np.array_equal(replay(n)[:, D.u : D.u + 4], logged[:, D.u : D.u + 4])
