@@ -78,6 +78,15 @@ class HoldFields(NamedTuple):
     locked_shift: int = entries(
         1, "N", "preload shift loading a locked leg (slew-limited; 0 when none is locked)"
     )
+    u_last: int = entries(4, "1", "each leg's last valve command")
+    u_fresh: int = entries(
+        4, "1", "each leg's command of the last cycle its position reading changed"
+    )
+    x_prev: int = entries(4, "m", "each leg's previous position reading")
+    stale: int = entries(4, "cycles", "cycles its position reading has not changed")
+    fade_step: int = entries(
+        4, "1", "per-cycle step of a locked leg's command fade to 0 (0: none under way)"
+    )
 
 
 HOLD = Layout(HoldFields)
@@ -111,6 +120,27 @@ the free legs' targets jumped from 3 to 20 kN in one cycle (commands stepped
 by up to 0.27 against a bumpless 0.037; tests/controller/test_rejoin_slew.py).
 Measured at 500 Hz, legs 1/2/3 locked, largest command step: 0.013 / 0.030 /
 0.009 over 0.2 s; over 0.05 s the forces overshot as the blend ended (0.056)."""
+LOCKED_FADE_S = 0.03
+"""A locked leg's valve command fades linearly to 0 over this time, from
+its last good command (that of the last cycle its position reading changed,
+at most FRESH_CYCLES ago; else from 0), instead of stepping to 0 (issue 22).
+Centred at once while extending at ~0.1 m/s, a leg stopped the platform on
+its own oil column and its piston chamber fell from 10.5 MPa to vapour in
+24 ms (node 2's frames dropped at p 0.31, 0.28-1.0 s). Measured on that
+case, lowest chamber of the leg at 0 / 0.02 / 0.03 / 0.04 / 0.06 s: 0.01 /
+1.75 / 3.29 / 3.59 / 3.72 MPa when fading from the last command sent; a
+silent leg moves unseen as it fades (the constraint holds its last reading:
+node 2 silent 0.5-1.0 s 2.60 / 2.19 / 1.99 / - / 0.12 MPa), and fading
+from the last command sent took a command the force loop had raised
+against the stale reading (node 4 silent: 0.33 -> 0.01 MPa, from 0.78 when
+stepped). From the last good one at 0.03 s: 2.42, node 2 silent 3.30, node
+4 silent 0.80 MPa. A drive that hears no setpoints centres on its own
+watchdog (0x2000) whatever it was last sent."""
+FRESH_CYCLES = 4.0
+"""The last good command is the one of the last cycle the leg's position
+reading changed, if that is at most this many cycles ago (the master drops
+a drive after 3 cycles without its TPDOs); older (a leg at rest, its
+reading quantised), the fade starts from 0."""
 BLEND_FROM_HOLD = -1.0
 BLEND_HELD = 4.0
 """H.blend_leg of a rejoin that blends every leg's force target from the force
@@ -421,9 +451,27 @@ def allocate_and_drive(
     for i in range(4):
         pa, pb = meas[MEAS.pa + i], meas[MEAS.pb + i]
         diag[D.fmeas + i] = pa * model[M.aa] - pb * model[M.ab]
-        if mode == MODE_HOLD or health[i] <= 0.0:
-            u_out[i] = 0.0
+        fade = hold_index + H.fade_step + i
+        last = hold_index + H.u_last + i
+        fresh, stale = hold_index + H.u_fresh + i, hold_index + H.stale + i
+        if meas[MEAS.x + i] != state[hold_index + H.x_prev + i]:
+            state[stale] = 0.0
+            state[hold_index + H.x_prev + i] = meas[MEAS.x + i]
         else:
+            state[stale] += 1.0
+        if mode != MODE_HOLD and health[i] < 0.0:
+            # A locked leg's command fades to 0 (LOCKED_FADE_S), from its last good one.
+            if state[fade] == 0.0:
+                start = state[fresh] if state[stale] <= FRESH_CYCLES else 0.0
+                state[last] = start
+                state[fade] = max(abs(start) * period_s / LOCKED_FADE_S, 1e-9)
+            mag = max(0.0, abs(state[last]) - state[fade])
+            u_out[i] = mag if state[last] > 0.0 else -mag
+        elif mode == MODE_HOLD or health[i] <= 0.0:
+            u_out[i] = 0.0
+            state[fade] = 0.0
+        else:
+            state[fade] = 0.0
             v = ff_share * (je[i, 0] * v0 + je[i, 1] * v1 + je[i, 2] * v2)
             if friction_ff != 0.0:
                 v_ref = je[i, 0] * qdot_ref[0] + je[i, 1] * qdot_ref[1] + je[i, 2] * qdot_ref[2]
@@ -431,6 +479,9 @@ def allocate_and_drive(
             u_out[i] = force_command(
                 f_d[i], pressures[i], pressures[4 + i], v, force_gain, feedforward, model
             )
+        state[last] = u_out[i]
+        if state[stale] == 0.0:
+            state[fresh] = u_out[i]
         diag[D.fd + i] = f_d[i]
         diag[D.u + i] = u_out[i]
     diag[D.lambda_] = lam

@@ -17,6 +17,7 @@ from controller.base import (
     REFERENCE,
     D,
 )
+from controller.structure import LOCKED_FADE_S
 from engine.hil_params import BusFault, HilParams
 from engine.scenario import FaultConfig
 from hil import protocol as p
@@ -227,7 +228,7 @@ def test_the_master_says_locked_only_of_legs_the_drives_hold(hil_scenario, fault
         assert np.all(bypass[health[:, k] == 0.0, k] > 0.0)  # passive: floating indeed
         dropped = (health[:, k] != 1.0) & (bypass[:, k] == 0.0)
         assert np.all(health[dropped, k] == -1.0)  # dropped and shut: locked at once
-    settle = int(round(0.02 / sc.period_s))  # the spool's own lag after the last command
+    settle = int(round((LOCKED_FADE_S + 0.02) / sc.period_s))  # the fade and the spool lag
     for k in range(4):
         held = np.convolve(health[:, k] == -1.0, np.ones(settle), "valid") == settle
         assert np.all(np.abs(spool[settle - 1 :, k][held]) < 0.05)
@@ -280,32 +281,31 @@ drops = st.builds(
 
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(fault=drops)
+@example(fault=BusFault(kind="drop", node=2, start_s=0.28, end_s=1.0, probability=0.31))
 def test_a_leg_dropped_for_lost_frames_is_reported_locked(hil_scenario, fault):
     """Any share of a drive's frames lost over any window: every cycle the
     master drops the leg it reports it locked (-1), as the plant has it (its
-    bypass shut; its spool centred once the last command has settled), never
-    passive; no drive trips on over-pressure, no leg floats, and no chamber
-    of the other legs falls below 0.5 MPa. Measured on 16 seeded draws of
-    these ranges (before -> after): 5 -> 0 with a chamber below 0.5 MPa
-    (lowest 0.01 -> 3.14), 2 -> 0 over-pressure trips, highest pressure 23.0
-    -> 19.4 MPa; 80 more drawn here passed. The dropped leg's own piston
-    chamber can still reach vapour when it flickers fast: found by this
-    test, drop p 0.31 on node 2 from 0.28 to 1.0 s, 0.01 MPa at 0.56 s (the
-    same, at 0.55 s, when it was passive for 20 ms; highest 20.6 -> 17.6
-    MPa, largest command step 0.90 -> 0.16)."""
+    bypass shut; its spool centred once the command's fade and the spool's
+    lag are over), never passive; no drive trips on over-pressure, no leg
+    floats, and no chamber of any leg falls below 0.5 MPa. Measured on 16
+    seeded draws of these ranges (passive for 20 ms -> locked at once): 5 ->
+    0 with a chamber of the other legs below 0.5 MPa (lowest 0.01 -> 3.14),
+    2 -> 0 over-pressure trips, highest pressure 23.0 -> 19.4 MPa. The
+    dropped leg's own piston chamber still reached vapour while its command
+    stepped to 0 (the example: drop p 0.31 on node 2 from 0.28 to 1.0 s,
+    0.01 MPa at 0.49 s, the leg centred while extending at 0.1 m/s); with
+    the command faded over LOCKED_FADE_S (0.03 s), 3.29 MPa."""
     sc = dataclasses.replace(hil_scenario, duration_s=fault.end_s + 0.1)
     r = run_lockstep(sc, HilParams(faults=(fault,)), show_progress=False)
     rows, leg = r.run.rows, fault.node - 1
     health, spool = rows.health, rows.x[:, STATE.slice("y")]
     assert not over_pressure_trips(r) and not np.any(rows.bypass)
     assert np.all(health != 0.0)  # dropped and shut: locked, never passive
-    settle = int(round(0.02 / sc.period_s))
+    settle = int(round((LOCKED_FADE_S + 0.02) / sc.period_s))
     held = np.convolve(health[:, leg] == -1.0, np.ones(settle), "valid") == settle
     assert np.all(np.abs(spool[settle - 1 :, leg][held]) < 0.05)
     assert np.all(health[: cycle(sc, fault.start_s), :] == 1.0)
-    others = [k for k in range(4) if k != leg]
-    pa, pb = rows.x[:, STATE.slice("pa")], rows.x[:, STATE.slice("pb")]
-    assert min(pa[:, others].min(), pb[:, others].min()) > 0.5e6
+    assert chamber_min_mpa(r) > 0.5  # the dropped leg's own chambers too
 
 
 def beyond_workspace_deg(sc, rows):  # type: ignore[no-untyped-def]
