@@ -294,7 +294,8 @@ def test_a_leg_dropped_for_lost_frames_is_reported_locked(hil_scenario, fault):
     dropped leg's own piston chamber still reached vapour while its command
     stepped to 0 (the example: drop p 0.31 on node 2 from 0.28 to 1.0 s,
     0.01 MPa at 0.49 s, the leg centred while extending at 0.1 m/s); with
-    the command faded over LOCKED_FADE_S (0.03 s), 3.29 MPa."""
+    the command faded over LOCKED_FADE_S (0.03 s) from its last good one,
+    2.42 MPa; over 80 seeded draws, 1 -> 0 below 0.5 MPa (lowest 0.64)."""
     sc = dataclasses.replace(hil_scenario, duration_s=fault.end_s + 0.1)
     r = run_lockstep(sc, HilParams(faults=(fault,)), show_progress=False)
     rows, leg = r.run.rows, fault.node - 1
