@@ -653,15 +653,19 @@ def _columns(path: Path, topic: str, msgs: list[dict[str, Any]]) -> dict[str, np
     names the channel, the field and the first message wrong."""
     spec = CHANNELS.get(topic, {})
     out: dict[str, np.ndarray] = {}
-    names = dict.fromkeys(msgs[0])  # in the messages' order; a field of some only is refused
-    names.update(dict.fromkeys(k for m in msgs for k in m))
+    # Of a run log's own channel, a field of some messages only is refused;
+    # of another, the first message's fields are read.
+    names = dict.fromkeys(k for m in msgs for k in m) if spec else dict.fromkeys(msgs[0])
     for name in names:
         missing = next((i for i, m in enumerate(msgs) if name not in m), None)
         if missing is not None:
             raise LogFormatError(f"{path}: {topic} message {missing} has no field {name!r}")
         column = [m[name] for m in msgs]
         if name not in spec:
-            out[name] = np.array(column, dtype=object if _ragged(column) else None)
+            try:
+                out[name] = np.array(column)
+            except ValueError:  # lists of different lengths: kept as they are
+                out[name] = np.array(column, dtype=object)
             continue
         size = spec[name][0]
         shape = (len(msgs),) if size == 0 else (len(msgs), size)
@@ -674,14 +678,6 @@ def _columns(path: Path, topic: str, msgs: list[dict[str, Any]]) -> dict[str, np
             raise LogFormatError(f"{path}: {topic} {name} {_first_wrong(column, size, msgs)}")
         out[name] = values
     return out
-
-
-def _ragged(column: list[Any]) -> bool:
-    try:
-        np.array(column)
-    except ValueError:  # numpy refuses lists of different lengths
-        return True
-    return False
 
 
 def _first_wrong(column: list[Any], size: int, msgs: list[dict[str, Any]]) -> str:

@@ -26,6 +26,8 @@ from plant.model import S
 from plant.sensors import MEASUREMENTS
 from plant.state import STATE
 
+from .checks import beyond_workspace_deg
+
 
 def run(sc, *faults):
     r = run_lockstep(sc, HilParams(faults=faults), show_progress=False)
@@ -332,16 +334,6 @@ def test_a_dropped_leg_4_keeps_its_own_chambers_above_vapour(hil_scenario):
     r = run_lockstep(sc, HilParams(faults=(fault,)), show_progress=False)
     assert others_chamber_min_mpa(r, 3) > 0.5
     assert r.run.rows.x[:, [S.pa + 3, S.pb + 3]].min() / 1e6 > 0.5
-
-
-def beyond_workspace_deg(sc, rows):  # type: ignore[no-untyped-def]
-    """How far the platform went beyond its workspace box (deg, worst axis)."""
-    q = np.degrees(rows.x[:, STATE.slice("q")])
-    ws = sc.plant.workspace
-    return max(
-        max(q[:, i].max() - ws.bounds_deg(a)[1], ws.bounds_deg(a)[0] - q[:, i].min())
-        for i, a in enumerate(("psi", "theta", "phi"))
-    )
 
 
 def end_stop_margin_m(sc, rows):  # type: ignore[no-untyped-def]

@@ -26,6 +26,8 @@ from hil.plausibility import FLOW_FAILS, FLOW_WINDOW_CYCLES, FlowCheck, FlowWind
 from plant.hydraulics import CylinderParams
 from plant.sensors import SensorParams
 
+from .checks import beyond_workspace_deg
+
 EXAMPLES = Path(__file__).parents[2] / "examples"
 DT = 0.002
 CATCH_CYCLES = FLOW_WINDOW_CYCLES + FLOW_FAILS + 1
@@ -283,11 +285,7 @@ def test_a_replayed_locked_leg4_with_copied_setpoints_is_found_and_ends_safe():
     assert np.all(rows.diag[k + 1 :, D.mode] == MODE_LOCKED)
     chambers = rows.x[:, STATE.slice("pa", "pb")]
     assert chambers.min() > 0.5e6 and chambers.max() < sc.plant.cylinder.relief_pressure_pa
-    ws = sc.plant.workspace
-    q = np.degrees(rows.x[:, STATE.slice("q")])
-    for i, axis in enumerate(("psi", "theta", "phi")):
-        lo, hi = ws.bounds_deg(axis)
-        assert lo - 0.5 <= q[:, i].min() and q[:, i].max() <= hi + 0.5
+    assert beyond_workspace_deg(sc, rows) <= 0.5
     assert s["unrecovered_drives"] == [4]
     # The replayed spool is the master's last setpoint to drive 4 on the wire.
     from hil import protocol as p

@@ -31,6 +31,8 @@ from hil.protocol import SPOOL_FULL_SCALE
 from plant.hydraulics import CylinderParams
 from plant.sensors import SensorParams
 
+from .checks import beyond_workspace_deg
+
 EXAMPLES = Path(__file__).parents[2] / "examples"
 
 
@@ -244,8 +246,4 @@ def test_a_replayed_locked_leg4_with_quiet_sensors_is_found_and_ends_safe(monkey
     assert np.all(rows.diag[k:, D.mode] == MODE_LOCKED)
     chambers = rows.x[:, STATE.slice("pa", "pb")]
     assert chambers.min() > 0.5e6 and chambers.max() < sc.plant.cylinder.relief_pressure_pa
-    ws = sc.plant.workspace
-    q = np.degrees(rows.x[:, STATE.slice("q")])
-    for i, axis in enumerate(("psi", "theta", "phi")):
-        lo, hi = ws.bounds_deg(axis)
-        assert lo - 0.5 <= q[:, i].min() and q[:, i].max() <= hi + 0.5
+    assert beyond_workspace_deg(sc, rows) <= 0.5
