@@ -450,7 +450,24 @@ class RunLog:
         try:
             return self.channels[topic][name]
         except KeyError:
+            if self.channels.get(topic) == {}:  # the channel was opened, nothing written on it
+                raise LogFormatError(self.no_messages(topic)) from None
             raise LogFormatError(f"{self.path}: no field {name!r} on channel {topic}") from None
+
+    def no_messages(self, topic: str) -> str:
+        """What to say of a channel without messages; of the platform's state
+        that means a run that stopped before its first cycle (a start-up
+        failure leaves such a log)."""
+        what = " (the run logged no cycle)" if topic == "/platform/state" else ""
+        return f"{self.path}: no messages on channel {topic}{what}"
+
+    def require_cycles(self) -> None:
+        """Raise :class:`LogFormatError` unless the log holds at least one cycle."""
+        topic = "/platform/state"
+        if topic not in self.channels:
+            raise LogFormatError(f"{self.path}: not a run log (no channel {topic})")
+        if not self.channels[topic]:
+            raise LogFormatError(self.no_messages(topic))
 
 
 def channels_of_rows(b: LogBlock) -> dict[str, dict[str, np.ndarray]]:

@@ -271,6 +271,7 @@ def report(args: argparse.Namespace) -> int:
                 print(f"{REPORT}: {p}: {state} with {done.messages} messages{kept}",
                       file=sys.stderr)  # fmt: skip
             log = read_run(p)
+            log.require_cycles()
         except LogFormatError as exc:
             print_error(REPORT, str(exc))
             return 2

@@ -507,3 +507,35 @@ def test_a_nan_written_into_a_run_log_is_refused_at_its_time(logged_run, tmp_pat
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0
     assert f"/allocation/forces lambda is null at t = {rows.t[17]:.6f} s" in err
+
+
+def test_a_log_without_cycles_is_refused_as_such(tmp_path, capsys):
+    """A run that stopped before its first cycle (a HIL start-up failure)
+    leaves a log with its channels and no message on them: `hvsc report`
+    says so in one line, exit 2 (before: "no field 't'" from the catch-all,
+    exit 1). A foreign MCAP without the platform's state is no run log."""
+    from mcap.writer import Writer
+
+    from hvsc.cli import main
+
+    empty = tmp_path / "empty.mcap"
+    with RunLogWriter(empty) as log:
+        log.add_metadata("scenario", {"json": "{}"})
+    foreign = tmp_path / "foreign.mcap"
+    with foreign.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        cid = w.register_channel("/other", "json", sid)
+        w.add_message(cid, 0, b'{"t": 0.0}', 0)
+        w.finish()
+    said = {}
+    for path in (empty, foreign):
+        assert main(["report", str(path), "--out", str(tmp_path / path.stem)]) == 2
+        said[path.stem] = capsys.readouterr().err.strip()
+        assert said[path.stem].count("\n") == 0 and str(path) in said[path.stem]
+    assert said["empty"].endswith(
+        "no messages on channel /platform/state (the run logged no cycle)"
+    )
+    assert said["foreign"].endswith("not a run log (no channel /platform/state)")
+    assert not (tmp_path / "empty" / "metrics.json").exists()
