@@ -22,6 +22,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="scenario TOML whose [plant.*] tables configure the FMU (default: the "
                    "documented defaults)")  # fmt: skip
     e.add_argument("--out", type=Path, default=Path("plant.fmu"), help="FMU file to write")
+    e.add_argument("--without-wrapper", action="store_true",
+                   help="export even where the FMU's fmi2Error wrapper cannot be built (no C "
+                   "compiler, not Linux x86_64): that FMU answers a bad parameter with "
+                   "fmi2Fatal and can abort its importer at exit")  # fmt: skip
     e.set_defaults(func=export)
 
 
@@ -37,7 +41,7 @@ def export(args: argparse.Namespace) -> int:
         raise OutputError(f"--out {out}: an FMU file name ends in .fmu")
     prepare_out(out.parent if str(out.parent) else Path("."), "--out")
     try:
-        export_plant_fmu(config, out)
+        export_plant_fmu(config, out, without_wrapper=args.without_wrapper)
     except FmuExportError as exc:
         print_error(args.prog, str(exc))
         return 1

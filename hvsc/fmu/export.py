@@ -44,12 +44,34 @@ class FmuExportError(RuntimeError):
     """The FMU could not be built or did not validate."""
 
 
-def export_plant_fmu(config: PlantConfig, dest: Path) -> list[str]:
-    """Write the plant FMU to ``dest``; returns fmpy's validation problems (empty)."""
+def export_plant_fmu(
+    config: PlantConfig, dest: Path, *, without_wrapper: bool = False
+) -> list[str]:
+    """Write the plant FMU to ``dest``; returns fmpy's validation problems (empty).
+
+    The FMU's fmi2Error answers need its C wrapper (:func:`_build_wrapper`).
+    Where it cannot be built (no C compiler, not Linux x86_64) the export
+    fails with :class:`FmuExportError` before anything is written, unless
+    ``without_wrapper``: then it writes an FMU with pythonfmu's library
+    alone, which ends its instance with fmi2Fatal on a bad parameter and can
+    abort its importer at exit, and says so on stderr."""
     from pythonfmu.builder import FmuBuilder
 
     from hvsc.fmu.platform_plant import CONFIG_ENV, UNITS
 
+    missing = _wrapper_missing()
+    if missing and not without_wrapper:
+        raise FmuExportError(
+            f"{missing}: the FMU's fmi2Error wrapper ({WRAPPER.name}) cannot be built, and "
+            "without it a bad parameter ends the instance with fmi2Fatal; install gcc or set "
+            "CC, or pass --without-wrapper to export it anyway"
+        )
+    if missing:
+        print(
+            f"hvsc fmu export: warning: {missing}, so the FMU is built without its fmi2Error "
+            f"wrapper ({WRAPPER.name}): bad parameters end its instance with fmi2Fatal",
+            file=sys.stderr,
+        )
     with tempfile.TemporaryDirectory(prefix="hvsc-fmu-") as tmp:
         cfg = Path(tmp) / "plant_config.json"
         cfg.write_text(json.dumps(dataclasses.asdict(config), indent=1))
@@ -120,30 +142,35 @@ def _add_units(src: Path, dest: Path, units: dict[str, str], step_s: float) -> N
         write_atomic(dest, write)  # a full disk: no half-written FMU under either name
 
 
+def _compiler() -> str | None:
+    """The C compiler the wrapper is built with: ``$CC``, else cc or gcc."""
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    return cc if cc and shutil.which(cc) else None
+
+
+def _wrapper_missing() -> str:
+    """Why the wrapper cannot be built here ("" when it can)."""
+    if not (sys.platform.startswith("linux") and platform.machine() in ("x86_64", "AMD64")):
+        return f"not Linux x86_64 ({sys.platform} {platform.machine()})"
+    if _compiler() is None:
+        return f"no C compiler ({os.environ.get('CC') or 'cc'} not found)"
+    return ""
+
+
 def _build_wrapper(root: ET.Element, tmp: Path) -> tuple[str, bytes] | None:
     """Compile fmi2_error_wrapper.c for this FMU: (the member it replaces, its bytes).
 
     Compiled here, not shipped prebuilt: 290 lines of C99 need only a C compiler,
-    and a binary in the package would be an unreviewable blob. None when this
-    machine is not Linux x86_64 or has no C compiler (said on stderr): the FMU
-    then carries pythonfmu's library alone."""
+    and a binary in the package would be an unreviewable blob. None when it
+    cannot be built here (:func:`_wrapper_missing`; the export was asked to
+    go on without it): the FMU then carries pythonfmu's library alone."""
     from hvsc.fmu.platform_plant import STATUS_VARIABLE
 
-    if not (sys.platform.startswith("linux") and platform.machine() in ("x86_64", "AMD64")):
+    cc = _compiler()
+    if _wrapper_missing() or cc is None:
         return None
     model = root.find("CoSimulation")
     status = next(v for v in root.iter("ScalarVariable") if v.get("name") == STATUS_VARIABLE)
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if not cc or not shutil.which(cc):
-        # Still an FMU, as on other platforms: an error in it is pythonfmu's
-        # fmi2Discard (a step) or fmi2Fatal, not fmi2Error.
-        print(
-            f"hvsc fmu export: warning: no C compiler ({os.environ.get('CC') or 'cc'} not "
-            f"found), so the FMU is built without its fmi2Error wrapper ({WRAPPER.name}): "
-            "bad parameters end its instance with fmi2Fatal; install gcc or set CC",
-            file=sys.stderr,
-        )
-        return None
     out = tmp / "wrapper.so"
     cmd = [cc, "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall",
            f"-DSTATUS_VR={int(status.get('valueReference', ''))}",

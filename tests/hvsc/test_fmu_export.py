@@ -270,18 +270,26 @@ def test_the_fmu_carries_its_code_and_names_what_it_needs(fmu, tmp_path):
     assert str(index["payload_mass_kg"]) in deps["p_A_1"]
 
 
-def test_without_a_c_compiler_the_export_warns_and_the_fmu_still_runs(
+def test_without_a_c_compiler_the_export_refuses_unless_told_and_the_fmu_still_runs(
     fmu, tmp_path, capsys, monkeypatch
 ):
-    """No compiler: pythonfmu's library alone (as on other platforms), said on
-    stderr; the FMU steps exactly like the one with the fmi2Error wrapper."""
+    """No compiler: the export fails in one line naming the missing compiler
+    and the flag, exit 1, no file (an FMU answering fmi2Fatal is not written
+    unasked). With --without-wrapper: pythonfmu's library alone (as on other
+    platforms), said in one warning line; it steps exactly like the FMU with
+    the fmi2Error wrapper."""
     import zipfile
 
     from hvsc.fmu.export import INNER_NAME
 
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     bare = tmp_path / "bare.fmu"
-    assert main(["fmu", "export", "--out", str(bare)]) == 0
+    assert main(["fmu", "export", "--out", str(bare)]) == 1
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "no-such-cc not found" in err
+    assert "--without-wrapper" in err and "fmi2Fatal" in err
+    assert not bare.exists() and list(tmp_path.iterdir()) == []
+    assert main(["fmu", "export", "--out", str(bare), "--without-wrapper"]) == 0
     err = capsys.readouterr().err
     assert "no C compiler" in err and "fmi2Error wrapper" in err and len(err.splitlines()) == 1
     with zipfile.ZipFile(bare) as z:
