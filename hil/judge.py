@@ -177,7 +177,7 @@ class ReadingJudge:
             return
         u = w.setpoints[-RESPONSE_COMMAND_LAG]
         if w.response.step(check, u, t1.position_m, t2.p_a_pa, t2.p_b_pa, period_s):
-            self._drop_unresponsive(nid, w, t2, check.supply_pa, "response_inconsistent",
+            self._drop_unresponsive(nid, w, t2, check.leg.supply_pa, "response_inconsistent",
                                     "chambers do not follow the valve command")  # fmt: skip
 
     def spool_follows(
@@ -214,7 +214,7 @@ class ReadingJudge:
             return False
         w.flow_fault = True
         w.flow.restart()
-        self._drop_unresponsive(nid, w, t2, check.supply_pa, "flow_inconsistent",
+        self._drop_unresponsive(nid, w, t2, check.leg.supply_pa, "flow_inconsistent",
                                 "position and pressures do not obey the valve's flow")  # fmt: skip
         return True
 

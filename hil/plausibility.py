@@ -66,6 +66,46 @@ the flow of that period, and the spool's lag adds about one more."""
 
 
 @dataclass(frozen=True)
+class LegValve:
+    """What the master knows of one leg's valve and chambers: the nominal
+    constants both flow checks (:class:`ResponseCheck`, :class:`FlowCheck`)
+    judge readings with, taken from the cylinder's parameters in one place."""
+
+    kv: float
+    """Valve coefficient (CylinderParams.valve_coefficient), m^3/(s sqrt(Pa))."""
+    supply_pa: float
+    tank_pa: float
+    laminar_pa: float
+    """The orifice law's laminar transition drop (CylinderParams.laminar_drop_pa)."""
+    leak_opening: float
+    """The valve lands' null-leakage opening (CylinderParams.null_leak_opening)."""
+    bulk_modulus_pa: float
+    area_a_m2: float
+    area_b_m2: float
+    volume_a0_m3: float
+    volume_b0_m3: float
+
+    @classmethod
+    def of(cls, cyl: CylinderParams) -> LegValve:
+        return cls(
+            kv=cyl.valve_coefficient, supply_pa=cyl.supply_pressure_pa,
+            tank_pa=cyl.tank_pressure_pa, laminar_pa=cyl.laminar_drop_pa,
+            leak_opening=cyl.null_leak_opening, bulk_modulus_pa=cyl.bulk_modulus_pa,
+            area_a_m2=cyl.area_a_m2, area_b_m2=cyl.area_b_m2,
+            volume_a0_m3=cyl.volume_a0_m3, volume_b0_m3=cyl.volume_b0_m3,
+        )  # fmt: skip
+
+    def flows(self, u: float, p_a: float, p_b: float) -> tuple[float, float]:
+        """(into A, out of B) at spool u by the valve law (plant.hydraulics.valve_flows), m^3/s."""
+        return valve_flows(u, p_a, p_b, self.supply_pa, self.tank_pa, self.kv, self.laminar_pa,
+                           self.leak_opening)  # fmt: skip
+
+    def volumes_m3(self, x_m: float) -> tuple[float, float]:
+        """(V_A, V_B) of the chambers at piston position x_m."""
+        return self.volume_a0_m3 + self.area_a_m2 * x_m, self.volume_b0_m3 - self.area_b_m2 * x_m
+
+
+@dataclass(frozen=True)
 class ResponseCheck:
     """What a leg's chambers must do under a valve command (flow balance).
 
@@ -75,48 +115,30 @@ class ResponseCheck:
     drive whose valve does not act (bypass open, spool stuck) leaves the
     commanded volume unexplained whatever its status word says."""
 
-    kv: float
-    supply_pa: float
-    tank_pa: float
-    laminar_pa: float
-    bulk_modulus_pa: float
-    area_a_m2: float
-    area_b_m2: float
-    volume_a0_m3: float
-    volume_b0_m3: float
-    leak_opening: float = 0.0
-    """The valve lands' null-leakage opening (CylinderParams.null_leak_opening)."""
+    leg: LegValve
     window_s: float = RESPONSE_WINDOW_S
     tolerance: float = RESPONSE_TOLERANCE
     floor_m3: float = RESPONSE_FLOOR_M3
 
     @classmethod
     def for_cylinder(cls, cyl: CylinderParams) -> ResponseCheck:
-        return cls(
-            kv=cyl.valve_coefficient, supply_pa=cyl.supply_pressure_pa,
-            tank_pa=cyl.tank_pressure_pa, laminar_pa=cyl.laminar_drop_pa,
-            bulk_modulus_pa=cyl.bulk_modulus_pa, area_a_m2=cyl.area_a_m2,
-            area_b_m2=cyl.area_b_m2, volume_a0_m3=cyl.volume_a0_m3,
-            volume_b0_m3=cyl.volume_b0_m3, leak_opening=cyl.null_leak_opening,
-        )  # fmt: skip
+        return cls(LegValve.of(cyl))
 
     def commanded_m3(self, u: float, p_a: float, p_b: float, dt_s: float) -> tuple[float, float]:
         """(into A, out of B) in dt_s by the valve law (plant.hydraulics.valve_flows), m^3."""
-        qa, qb = valve_flows(
-            u, p_a, p_b, self.supply_pa, self.tank_pa, self.kv, self.laminar_pa, self.leak_opening
-        )
+        qa, qb = self.leg.flows(u, p_a, p_b)
         return qa * dt_s, qb * dt_s
 
     def observed_m3(
         self, x0: float, x1: float, pa0: float, pa1: float, pb0: float, pb1: float
     ) -> tuple[float, float]:
         """(into A, out of B) that the readings show between two instants, m^3."""
-        va = self.volume_a0_m3 + self.area_a_m2 * x0
-        vb = self.volume_b0_m3 - self.area_b_m2 * x0
+        leg = self.leg
+        va, vb = leg.volumes_m3(x0)
         dx = x1 - x0
-        beta = self.bulk_modulus_pa
-        return (self.area_a_m2 * dx + va / beta * (pa1 - pa0),
-                self.area_b_m2 * dx - vb / beta * (pb1 - pb0))  # fmt: skip
+        beta = leg.bulk_modulus_pa
+        return (leg.area_a_m2 * dx + va / beta * (pa1 - pa0),
+                leg.area_b_m2 * dx - vb / beta * (pb1 - pb0))  # fmt: skip
 
     def fails(self, cmd: tuple[float, float], seen: tuple[float, float]) -> bool:
         """Whether either chamber's response misses its command."""
@@ -357,18 +379,10 @@ class FlowCheck:
     flow law moves them (a model of the leg in the attacker), and chambers
     at the vapour or relief pressure (not judged)."""
 
-    kv: float
-    supply_pa: float
-    tank_pa: float
-    laminar_pa: float
-    leak_opening: float
+    leg: LegValve
     leakage_m3_per_s_pa: float
-    bulk_modulus_pa: float
+    """The cross-piston leak C_in (CylinderParams.leakage_m3_per_s_pa)."""
     air_fraction: float
-    area_a_m2: float
-    area_b_m2: float
-    volume_a0_m3: float
-    volume_b0_m3: float
     low_pa: float
     """Chambers below it are not judged (vapour pressure + FLOW_MARGIN_PA)."""
     high_pa: float
@@ -405,12 +419,8 @@ class FlowCheck:
         end = math.sqrt(2 * (cyl.area_a_m2**2 * var_x + (v_max / beta_min) ** 2 * var_p))
         q_full = cyl.valve_coefficient * math.sqrt(cyl.supply_pressure_pa - cyl.tank_pressure_pa)
         return cls(
-            kv=cyl.valve_coefficient, supply_pa=cyl.supply_pressure_pa,
-            tank_pa=cyl.tank_pressure_pa, laminar_pa=cyl.laminar_drop_pa,
-            leak_opening=cyl.null_leak_opening, leakage_m3_per_s_pa=cyl.leakage_m3_per_s_pa,
-            bulk_modulus_pa=cyl.bulk_modulus_pa, air_fraction=cyl.air_fraction,
-            area_a_m2=cyl.area_a_m2, area_b_m2=cyl.area_b_m2,
-            volume_a0_m3=cyl.volume_a0_m3, volume_b0_m3=cyl.volume_b0_m3,
+            leg=LegValve.of(cyl), leakage_m3_per_s_pa=cyl.leakage_m3_per_s_pa,
+            air_fraction=cyl.air_fraction,
             low_pa=cyl.vapour_pressure_pa + FLOW_MARGIN_PA,
             high_pa=cyl.relief_pressure_pa - FLOW_MARGIN_PA,
             floor_end_m3=end, floor_flow_m3_per_s=q_full * math.sqrt(var_y),
@@ -430,8 +440,7 @@ class FlowCheck:
         """(into A, out of B) at reading r = (x m, p_A Pa, p_B Pa, spool),
         m^3/s: the valve law (plant.hydraulics.valve_flows) less the
         cross-piston leak C_in (p_A - p_B)."""
-        qa, qb = valve_flows(r[3], r[1], r[2], self.supply_pa, self.tank_pa, self.kv,
-                             self.laminar_pa, self.leak_opening)  # fmt: skip
+        qa, qb = self.leg.flows(r[3], r[1], r[2])
         ql = self.leakage_m3_per_s_pa * (r[1] - r[2])
         return qa - ql, qb - ql
 
@@ -448,18 +457,18 @@ class FlowCheck:
         h = 0.5 * dt_s
         ca, cb = h * (qa0 + qa1), h * (qb0 + qb1)
         ga, gb = h * (abs(qa0) + abs(qa1)), h * (abs(qb0) + abs(qb1))
-        xm = 0.5 * (r0[0] + r1[0])
-        beta, air = self.bulk_modulus_pa, self.air_fraction
+        leg = self.leg
+        beta, air = leg.bulk_modulus_pa, self.air_fraction
         if air > 0.0:
             ka = 1.0 / effective_bulk_modulus(0.5 * (r0[1] + r1[1]), beta, air)
             kb = 1.0 / effective_bulk_modulus(0.5 * (r0[2] + r1[2]), beta, air)
         else:
             ka = kb = 1.0 / beta
-        va = (self.volume_a0_m3 + self.area_a_m2 * xm) * ka
-        vb = (self.volume_b0_m3 - self.area_b_m2 * xm) * kb
+        va, vb = leg.volumes_m3(0.5 * (r0[0] + r1[0]))
+        va, vb = va * ka, vb * kb
         dx = r1[0] - r0[0]
-        oa = self.area_a_m2 * dx + va * (r1[1] - r0[1])
-        ob = self.area_b_m2 * dx - vb * (r1[2] - r0[2])
+        oa = leg.area_a_m2 * dx + va * (r1[1] - r0[1])
+        ob = leg.area_b_m2 * dx - vb * (r1[2] - r0[2])
         ra, rb = ca - oa, cb - ob
         # The supply pressure is the machine's, not the master's (a supply
         # drop): a chamber whose supply land is open at either reading is
