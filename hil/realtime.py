@@ -53,6 +53,7 @@ from hil.buses import open_bus, protocol_message
 from hil.busmodel import FrameRecord
 from hil.drive_side import DriveProcess, DriveProcessError, DriveSide, known_row, logged_states
 from hil.framelog import FrameLog
+from hil.injector import Injector, check_realtime_faults, injected
 from hil.link import CanDriveLink, StartupError  # noqa: F401  (callers catch realtime's)
 from hil.plausibility import ParityCheck, PlausibilityLimits
 from plant.model import Plant
@@ -100,6 +101,11 @@ class RealtimeResult:
     drive_live_changes: list[dict[str, Any]] = field(default_factory=list)
     """Each live change the drive side applied (hil.drive_side.DriveSide.live_change):
     the request with ``t`` (s, when asked to apply) and ``t_applied`` (its SYNC's time)."""
+    injected: list[dict[str, Any]] = field(default_factory=list)
+    """Per injected attack (hil.injector): its fault index and kind, frames
+    sent and skipped, and the run times (s) of the first and last sent."""
+    injector_log: list[tuple[int, float, can.Message, bytes | None]] = field(default_factory=list)
+    """Each frame the injector sent (hil.injector.Injector.log)."""
 
     def summary(self) -> dict[str, Any]:
         jitter = np.abs(self.t_sync - self.t_sched) * 1e6
@@ -139,6 +145,7 @@ class RealtimeResult:
             "drive_final_states": self.drive_final_states,
             **({"live_changes_at_drives": self.drive_live_changes}
                if self.drive_live_changes else {}),
+            **({"injected": self.injected} if self.injected else {}),
         }  # fmt: skip
 
 
@@ -190,6 +197,7 @@ def run_realtime(
     from hil.run import check_loop_over_can, with_rate
 
     check_loop_over_can(scenario)  # before any thread, process or socket
+    check_realtime_faults(hil.faults)
     scenario = with_rate(scenario, hil.rate_hz)
     controller = make_controller(scenario, kind)
     t_grid, ref = reference_samples(scenario, base_dir)
@@ -208,12 +216,15 @@ def run_realtime(
     old_switch = sys.getswitchinterval()
     sys.setswitchinterval(2e-4)  # let the other thread in quickly
     master = _Master(open_bus(bus_spec, fd), scenario, hil)
+    injector: Injector | None = None
     try:
+        if injected(hil.faults):  # the attacks: frames of another node on the bus
+            injector = Injector(bus_spec, hil.faults, fd)
         master.start_up()
         if live is not None:  # hvsc.live: publishes and applies changes after each cycle
             live.watch_frames(master.records)
         rows = _control_loop(master, controller, scenario, t_grid, ref, drive_side, live,
-                             remote)  # fmt: skip
+                             remote, injector)  # fmt: skip
     except BaseException:
         if proc is not None:  # the run failed: end the drive process, keep its output
             with contextlib.suppress(DriveProcessError):
@@ -224,6 +235,8 @@ def run_realtime(
         gc.unfreeze()
         sys.setswitchinterval(old_switch)
         master.raw.shutdown()
+        if injector is not None:
+            injector.close()
         if drive_side is not None:
             drive_side.stop()
         if remote is not None:
@@ -257,6 +270,8 @@ def run_realtime(
         _write_log(log, scenario, master.records, rows, t_grid[:n], ref[:n], hx[:n], hu[:n])
     result = _result(master, rows, holds, final_states, applied)
     result.write_errors = write_errors
+    if injector is not None:
+        result.injected, result.injector_log = injector.summary(), injector.log
     try:
         STOP.check()  # a requested stop ends here, with the log written
     except RunStopped as exc:
@@ -435,6 +450,7 @@ def _control_loop(
     drive_side: DriveSide | None,
     live: Any = None,
     remote: RemoteDriveSide | None = None,
+    injector: Injector | None = None,
 ) -> _Rows:
     """SYNC on an absolute schedule, TPDOs in, controller, setpoints out."""
     n, period, link = scenario.n_cycles, scenario.period_s, master.link
@@ -449,6 +465,8 @@ def _control_loop(
     gc.disable()
     start = time.perf_counter() + 0.05
     master.rebase(start)  # the run's time: 0 at the first SYNC; start-up before it
+    if injector is not None:
+        injector.start(start)
     for k in range(n):
         if STOP.requested:
             rows.n = k  # log the cycles run so far, then stop
@@ -479,6 +497,10 @@ def _control_loop(
             live.realtime_cycle(k, t_grid, ref, rows, drive_side or remote, master, controller)
         if drive_side is not None and drive_side.error is not None:
             raise RuntimeError(f"drive side failed: {drive_side.error!r}")
+        if injector is not None and injector.error is not None:
+            raise RuntimeError(f"fault injector failed: {injector.error!r}")
+    if injector is not None:
+        injector.stop()  # (the frames it sent after the last cycle's reading went unheard)
     link.sync()  # the drives advance the plant over the last cycle
     time.sleep(5 * period)
     if drive_side is not None:  # (a drive process is asked to end: it saves its rows first)
@@ -526,9 +548,10 @@ class _Master:
         self.fd = hil.bus == "fd"
         """A CAN FD bus: the FD PDO mapping (one TPDO per drive, one setpoint frame)."""
         # A silent master ([[hil.faults]] kind "silent", node 0): from start_s
-        # of the run (after start-up) it sends nothing, until end_s.
+        # of the run (after start-up) it sends nothing, until end_s. (Of a
+        # drive, any node or one cob_id, real time refuses it: hil.injector.)
         self.silent = [(f.start_s, f.end_s) for f in hil.faults
-                       if f.kind == "silent" and f.node in (0, -1)]  # fmt: skip
+                       if f.kind == "silent" and f.node == 0]  # fmt: skip
         # A master bus-off (kind "bus_off", node 0), what of it a virtual or
         # vcan bus can show: its controller neither sends nor receives from
         # start_s to end_s (what it sends, and every frame received, is
@@ -536,7 +559,7 @@ class _Master:
         # Not modelled: the error frames and error counters that lead to it,
         # the 128 x 11 recessive bits of the recovery, another node's errors.
         self.bus_off = [(f.start_s, f.end_s) for f in hil.faults
-                        if f.kind == "bus_off" and f.node in (0, -1)]  # fmt: skip
+                        if f.kind == "bus_off" and f.node == 0]  # fmt: skip
         self.running = False
         self.t0 = time.perf_counter()
         # Received frames carry the kernel's receive time on the wall clock

@@ -94,6 +94,13 @@ def _plan(args: argparse.Namespace) -> _HilPlan | int:
         check_loop_over_can(scenario)
     except ParameterError as exc:
         return _fail(str(exc))
+    if args.mode == "realtime":  # no fault a real-time run would not apply (hil.injector)
+        from hil.injector import check_realtime_faults
+
+        try:
+            check_realtime_faults(scenario.hil.faults)
+        except ParameterError as exc:
+            return _fail(f"{Path(args.scenario or default_scenario_path())}: {exc}")
     for warning in scenario.warnings():
         print_warning(PROG, warning)
     hil: HilParams = scenario.hil
