@@ -391,7 +391,7 @@ class Arbiter:
             elif f.kind in ("nmt", "sdo_write") and id(f) not in self._fired:
                 if now <= f.start_s + 1e-12 < until or f.start_s < now:
                     self._fired.add(id(f))
-                    self.submit(None, _one_shot(f), max(now, f.start_s), OUTSIDE_NODE)
+                    self.submit(None, one_shot_frame(f), max(now, f.start_s), OUTSIDE_NODE)
 
     def _periodic(self, f: BusFault, now: float, until: float) -> None:
         t = self._next_inject.get(id(f), f.start_s)
@@ -407,48 +407,12 @@ class Arbiter:
 
     def _foreign_frame(self, f: BusFault, n: int) -> can.Message:
         last = f.cob_id_last if f.cob_id_last >= 0 else f.cob_id
-        k = self._seq % (last - f.cob_id + 1)
-        data = bytes.fromhex(f.payload)
-        fmt = f.frame_format
-        return can.Message(
-            arbitration_id=f.cob_id + k,
-            data=b"" if fmt in ("remote", "error") else data,
-            dlc=len(data),
-            is_extended_id=fmt == "extended",
-            is_remote_frame=fmt == "remote",
-            is_error_frame=fmt == "error",
-            is_fd=fmt == "fd",
-            check=False,
-        )
+        return foreign_frame(f, self._seq % (last - f.cob_id + 1))
 
     def _spoof_frame(self, f: BusFault) -> can.Message | None:
         real = self._last_payload.get(f.cob_id)
-        if real is None:
-            return None
-        fd = self._fd and f.cob_id in p.FD_IDS
-        if f.spoof_copy == "setpoint":
-            setpoint = self._heard_setpoint(f.cob_id & 0x7F)
-            if setpoint is None:
-                return None
-            copy = dataclasses.replace(f, spoof_field="spool", value=setpoint, offset=0.0)
-            real = forge(f.cob_id, real, copy)
-        return can.Message(
-            arbitration_id=f.cob_id, data=forge(f.cob_id, real, f), is_extended_id=False,
-            is_fd=fd, bitrate_switch=fd,
-        )  # fmt: skip
-
-    def _heard_setpoint(self, node: int) -> float | None:
-        """The master's last setpoint to drive ``node`` on the wire (classic
-        RPDO1, or its slot of the FD setpoint frame), None before the first."""
-        if self._fd:
-            data = self._last_payload.get(p.SETPOINTS_FD_ID)
-            if data is None or len(data) != p.SETPOINTS_FD.size:
-                return None
-            return p.unpack_setpoint_fd(data, node)[1]
-        data = self._last_payload.get(p.RPDO1_BASE + node)
-        if data is None or len(data) != p.RPDO1.size:
-            return None
-        return p.unpack_rpdo1(data)[1]
+        setpoint = heard_setpoint(self._last_payload, f.cob_id & 0x7F, self._fd)
+        return second_producer_frame(f, real, setpoint, self._fd)
 
     def _babble(self, f: BusFault, now: float, until: float) -> None:
         if not f.applies(now, f.node if f.node >= 0 else 0, f.babble_id):
@@ -555,7 +519,8 @@ def _has_data(msg: can.Message) -> bool:
     return bool(msg.data) and not msg.is_remote_frame and not msg.is_error_frame
 
 
-def _one_shot(f: BusFault) -> can.Message:
+def one_shot_frame(f: BusFault) -> can.Message:
+    """The frame of an ``nmt`` or ``sdo_write`` fault (an expedited download)."""
     if f.kind == "nmt":
         return can.Message(
             arbitration_id=p.NMT_ID, data=bytes([f.command, f.target]), is_extended_id=False
@@ -564,6 +529,58 @@ def _one_shot(f: BusFault) -> can.Message:
     value = int(f.value or 0).to_bytes(4, "little")
     data = bytes([ccs]) + f.index.to_bytes(2, "little") + bytes([f.subindex]) + value
     return can.Message(arbitration_id=p.SDO_RX_BASE + f.target, data=data, is_extended_id=False)
+
+
+def foreign_frame(f: BusFault, k: int) -> can.Message:
+    """A ``foreign`` fault's frame on identifier ``cob_id + k`` of its range."""
+    data = bytes.fromhex(f.payload)
+    fmt = f.frame_format
+    return can.Message(
+        arbitration_id=f.cob_id + k,
+        data=b"" if fmt in ("remote", "error") else data,
+        dlc=len(data),
+        is_extended_id=fmt == "extended",
+        is_remote_frame=fmt == "remote",
+        is_error_frame=fmt == "error",
+        is_fd=fmt == "fd",
+        check=False,
+    )
+
+
+def second_producer_frame(
+    f: BusFault, real: bytes | None, setpoint: float | None, fd_bus: bool
+) -> can.Message | None:
+    """A ``spoof`` fault's forged copy (``period_s`` > 0) of ``real``, the
+    last real payload of its identifier on the bus; with ``spoof_copy =
+    "setpoint"`` its spool is ``setpoint``, the master's last setpoint to
+    that drive on the bus. None without them (nothing heard yet)."""
+    if real is None:
+        return None
+    if f.spoof_copy == "setpoint":
+        if setpoint is None:
+            return None
+        copy = dataclasses.replace(f, spoof_field="spool", value=setpoint, offset=0.0)
+        real = forge(f.cob_id, real, copy)
+    fd = fd_bus and f.cob_id in p.FD_IDS
+    return can.Message(
+        arbitration_id=f.cob_id, data=forge(f.cob_id, real, f), is_extended_id=False,
+        is_fd=fd, bitrate_switch=fd,
+    )  # fmt: skip
+
+
+def heard_setpoint(last_payload: Any, node: int, fd_bus: bool) -> float | None:
+    """The master's last setpoint to drive ``node`` in ``last_payload`` (the
+    last payload on the bus by identifier: classic RPDO1, or its slot of the
+    FD setpoint frame on an FD bus), None before the first."""
+    if fd_bus:
+        data = last_payload.get(p.SETPOINTS_FD_ID)
+        if data is None or len(data) != p.SETPOINTS_FD.size:
+            return None
+        return p.unpack_setpoint_fd(data, node)[1]
+    data = last_payload.get(p.RPDO1_BASE + node)
+    if data is None or len(data) != p.RPDO1.size:
+        return None
+    return p.unpack_rpdo1(data)[1]
 
 
 def forge(cob_id: int, data: bytes, f: BusFault) -> bytes:

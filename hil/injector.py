@@ -38,7 +38,7 @@ import can
 from engine.hil_params import BusFault
 from hil import protocol as p
 from hil.buses import open_bus
-from hil.busmodel import _one_shot, forge
+from hil.busmodel import foreign_frame, heard_setpoint, one_shot_frame, second_producer_frame
 from plant.config import ParameterError
 
 INJECTED_KINDS = ("foreign", "nmt", "sdo_write", "spoof")
@@ -235,7 +235,7 @@ class Injector:
                 return  # nothing heard yet to forge
             msg = spoofed
         else:
-            msg = _one_shot(f)
+            msg = one_shot_frame(f)
         t = time.perf_counter() - self.t0
         self.bus.send(msg)
         s = self.sent[i]
@@ -247,40 +247,8 @@ class Injector:
     @staticmethod
     def _foreign_frame(f: BusFault, n: int) -> can.Message:
         last = f.cob_id_last if f.cob_id_last >= 0 else f.cob_id
-        data = bytes.fromhex(f.payload)
-        fmt = f.frame_format
-        return can.Message(
-            arbitration_id=f.cob_id + n % (last - f.cob_id + 1),
-            data=b"" if fmt in ("remote", "error") else data,
-            dlc=len(data),
-            is_extended_id=fmt == "extended",
-            is_remote_frame=fmt == "remote",
-            is_error_frame=fmt == "error",
-            is_fd=fmt == "fd",
-            check=False,
-        )
+        return foreign_frame(f, n % (last - f.cob_id + 1))
 
     def _spoof_frame(self, f: BusFault, real: bytes | None) -> can.Message | None:
-        """As the lockstep bus model's second producer (hil.busmodel.Arbiter._spoof_frame)."""
-        if real is None:
-            return None
-        if f.spoof_copy == "setpoint":
-            setpoint = self._heard_setpoint(f.cob_id & 0x7F)
-            if setpoint is None:
-                return None
-            copy = dataclasses.replace(f, spoof_field="spool", value=setpoint, offset=0.0)
-            real = forge(f.cob_id, real, copy)
-        fd = self.fd_bus and f.cob_id in p.FD_IDS
-        return can.Message(arbitration_id=f.cob_id, data=forge(f.cob_id, real, f),
-                           is_extended_id=False, is_fd=fd, bitrate_switch=fd)  # fmt: skip
-
-    def _heard_setpoint(self, node: int) -> float | None:
-        if self.fd_bus:
-            data = self.heard.get(p.SETPOINTS_FD_ID)
-            if data is None or len(data) != p.SETPOINTS_FD.size:
-                return None
-            return p.unpack_setpoint_fd(data, node)[1]
-        data = self.heard.get(p.RPDO1_BASE + node)
-        if data is None or len(data) != p.RPDO1.size:
-            return None
-        return p.unpack_rpdo1(data)[1]
+        setpoint = heard_setpoint(self.heard, f.cob_id & 0x7F, self.fd_bus)
+        return second_producer_frame(f, real, setpoint, self.fd_bus)
