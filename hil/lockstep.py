@@ -345,11 +345,13 @@ class LockstepSegment:
         engine.closed_loop.LiveControl.nmt): the frame a scenario ``nmt``
         fault sends, submitted by the outside node."""
         from engine.hil_params import BusFault
-        from hil.busmodel import _one_shot
+        from hil.busmodel import one_shot_frame
 
         if not self.in_process and self._raw_outside is None:
             return "nmt: over a real bus only with an outside node (a scenario nmt fault)"
-        msg = _one_shot(BusFault(kind="nmt", command=command, target=node, start_s=max(t, 0.0)))
+        msg = one_shot_frame(
+            BusFault(kind="nmt", command=command, target=node, start_s=max(t, 0.0))
+        )
         self.arbiter.submit(None, msg, t, OUTSIDE_NODE)
         return None
 
