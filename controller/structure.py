@@ -87,6 +87,10 @@ class HoldFields(NamedTuple):
     fade_step: int = entries(
         4, "1", "per-cycle step of a locked leg's command fade to 0 (0: none under way)"
     )
+    spool_prev: int = entries(4, "1", "each leg's previous spool reading")
+    held: int = entries(
+        4, "cycles", "cycles in a row a healthy leg's readings repeated bit for bit (held)"
+    )
 
 
 HOLD = Layout(HoldFields)
@@ -141,6 +145,22 @@ FRESH_CYCLES = 4.0
 reading changed, if that is at most this many cycles ago (the master drops
 a drive after 3 cycles without its TPDOs); older (a leg at rest, its
 reading quantised), the fade starts from 0."""
+HELD_PREDICT_CYCLES = 2.0
+"""A healthy leg that moved and whose position and spool readings then
+repeat the last cycle's bit for bit has its readings held by the link (a CAN master keeps a drive's
+last TPDOs for the cycles it misses them: 2 before it drops the drive, at
+its 3rd miss; the spool reading carries the sensor's noise, so a fresh one
+all but never repeats). For up to this many cycles in a row, the forward
+kinematics take that leg's length predicted from the estimate (the pose
+advanced by its rate over a period) instead of the held one (issue 22).
+The held reading froze the pose along the leg: for leg 4, the only leg
+with a yaw lever, the yaw estimate stood still, its rate fell and then
+jumped as the fresh reading stepped by the motion missed, and the sliding
+surface's torque swung the leg's force target by +-20 kN within three
+cycles (command steps 0.52 per cycle, the leg between 41 and 97 mm/s on
+its 4160 kg of reflected yaw inertia, whose oil column rings at ~20 Hz):
+its piston chamber fell to vapour (drop p 0.375 on node 4, bursts of 3,
+0.5625-1.0 s: 0.01 MPa at 0.654 s; predicted, 2.86 MPa, steps 0.04)."""
 BLEND_FROM_HOLD = -1.0
 BLEND_HELD = 4.0
 """H.blend_leg of a rejoin that blends every leg's force target from the force
@@ -270,7 +290,8 @@ def observe_into(
     mode_index: int, hold_index: int,
 ) -> int:  # fmt: skip
     """The task-space controllers' common front: update the estimate from the
-    measured piston positions, leave R(q), E(q), J(q) and J E(q) in
+    measured piston positions (a healthy leg's held readings replaced by the
+    length the estimate predicts, HELD_PREDICT_CYCLES), leave R(q), E(q), J(q) and J E(q) in
     ``scratch`` (slots 0, 1, 5, 6) and switch the structure. Returns the mode."""
     r, e, b, ln, un, jac, je = (
         scratch[0],
@@ -288,6 +309,33 @@ def observe_into(
     was_locked = -1
     if int(state[mode_index]) == MODE_LOCKED:
         was_locked = int(state[hold_index + H.blend_leg])
+    positions = meas[MEAS.x : MEAS.x + 4].copy()
+    predict = False
+    for i in range(4):
+        held = hold_index + H.held + i
+        repeat = (
+            meas[MEAS.x + i] == state[hold_index + H.x_prev + i]
+            and meas[MEAS.spool + i] == state[hold_index + H.spool_prev + i]
+        )
+        state[hold_index + H.spool_prev + i] = meas[MEAS.spool + i]
+        # Held: a repeat of a healthy leg that moved the cycle before (or is
+        # held already); a leg at rest repeats its quantised reading anyway.
+        moving = state[held] > 0.0 or state[hold_index + H.stale + i] == 0.0
+        state[held] = state[held] + 1.0 if repeat and moving and health[i] > 0.0 else 0.0
+        predict = predict or 0.0 < state[held] <= HELD_PREDICT_CYCLES
+    if predict and state[E.init] != 0.0:
+        # Held readings (HELD_PREDICT_CYCLES): the lengths of the pose the
+        # estimate predicts for this cycle stand in for them.
+        rotation_into(
+            state[E.q] + state[E.qdot] * period_s,
+            state[E.q + 1] + state[E.qdot + 1] * period_s,
+            state[E.q + 2] + state[E.qdot + 2] * period_s,
+            r,
+        )
+        ik_into(base, plat, r, b, ln, un, jac)
+        for i in range(4):
+            if 0.0 < state[hold_index + H.held + i] <= HELD_PREDICT_CYCLES:
+                positions[i] = ln[i] - model[M.lhome + i]
     for i in range(4):
         weights[i] = max(abs(health[i]), PASSIVE_SENSOR_WEIGHT)
         # The link may hold a locked drive's last position and give the
@@ -296,7 +344,7 @@ def observe_into(
         if health[i] < 0.0 or i == was_locked:
             may_be_held[i] = 1.0
     estimate_into(
-        base, plat, model[M.lhome : M.lhome + 4], meas[MEAS.x : MEAS.x + 4], weights, may_be_held,
+        base, plat, model[M.lhome : M.lhome + 4], positions, weights, may_be_held,
         period_s, filter_a, state, lengths, qn, scratch,
     )  # fmt: skip
     rotation_into(state[E.q], state[E.q + 1], state[E.q + 2], r)

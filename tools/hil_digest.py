@@ -45,6 +45,14 @@ slew-limited shift that loads a locked leg (issue 20), which changed the
 five cases with a locked leg (hil_bus_faults, hil_hostile_bus,
 hil_attack_rpdo_injection and both hidden_locked_leg4: rows, frames and
 log); the other four cases' frames, log and summary were still equal.
+It was written again when the controller began to predict a healthy leg's
+held readings (issue 22, controller.structure.HELD_PREDICT_CYCLES): the
+five cases in which a drive's TPDOs go missing or are replayed for a cycle
+or two while the master still reports it healthy changed (hil_bus_faults,
+hil_hostile_bus and both hidden_locked_leg4: rows, frames and log;
+hil_attack_babble: rows only); default, hil_attack_rpdo_injection,
+hil_attack_sdo_write_0x1800 and hil_attack_nmt_stop_then_start_all were
+equal, and every summary.
 """
 
 from __future__ import annotations

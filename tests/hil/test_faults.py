@@ -300,8 +300,10 @@ def test_a_leg_dropped_for_lost_frames_is_reported_locked(hil_scenario, fault):
     the command faded over LOCKED_FADE_S (0.03 s) from its last good one,
     2.42 MPa; over 80 seeded draws, 1 -> 0 below 0.5 MPa (lowest 0.64).
     Not for every draw: the clean-clone CI's hypothesis run found leg 4's own
-    chamber at 0.01 MPa (the strict xfail below), so the dropped leg's own
-    chambers are asserted only there; every other leg's here."""
+    chamber at 0.01 MPa (held readings froze its yaw estimate; fixed by
+    predicting them, test_a_dropped_leg_4_keeps_its_own_chambers_above_vapour);
+    the dropped leg's own chambers are held to a lower floor below, every
+    other leg's here."""
     sc = dataclasses.replace(hil_scenario, duration_s=fault.end_s + 0.1)
     r = run_lockstep(sc, HilParams(faults=(fault,)), show_progress=False)
     rows, leg = r.run.rows, fault.node - 1
@@ -323,17 +325,52 @@ def others_chamber_min_mpa(r, leg: int) -> float:  # type: ignore[no-untyped-def
     )
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "open (issue 22): a dropped leg 4's own piston chamber still reaches vapour pressure "
-    "with the command faded over LOCKED_FADE_S (found by hypothesis in the clean-clone CI, "
-    "2026-12-25: 0.01 MPa at 0.654 s; legs 1-3 stay at >= 5.09 MPa)"
-))  # fmt: skip
+OWN_CHAMBER_FLOOR_MPA = 0.1
+"""The dropped leg's own chambers stay above this (ten times the vapour
+pressure, 0.01 MPa) for every node; measured over 320 seeded draws of drop
+faults (node 1-4, p 0.2-0.9, bursts 1-5) with the held readings predicted,
+lowest 0.133 MPa (node 3, as it rejoined after the window; 0.066 before)."""
+
+
+def own_chamber_min_mpa(r, leg: int) -> float:  # type: ignore[no-untyped-def]
+    """The lowest chamber pressure of leg ``leg`` (index 0-3), MPa."""
+    return float(r.run.rows.x[:, [S.pa + leg, S.pb + leg]].min()) / 1e6
+
+
 def test_a_dropped_leg_4_keeps_its_own_chambers_above_vapour(hil_scenario):
+    """Found by hypothesis in the clean-clone CI (issue 22): node 4's frames
+    dropped at p 0.375 in bursts of 3 from 0.5625 to 1.0 s. The master holds
+    a drive's last readings for the two cycles it misses them before it drops
+    it; the held position froze the yaw estimate (leg 4 is the only leg with
+    a yaw lever), the yaw loop's torque swung leg 4's force target by +-20 kN
+    within three cycles (command steps 0.52), and its piston chamber reached
+    vapour (0.01 MPa at 0.654 s; legs 1-3 >= 5.09 MPa). With the held
+    readings' lengths predicted from the estimate (HELD_PREDICT_CYCLES):
+    2.86 MPa, largest command step 0.039, peak tracking error 0.289 -> 0.197
+    deg."""
     fault = BusFault(kind="drop", node=4, start_s=0.5625, end_s=1.0, probability=0.375, burst=3)
     sc = dataclasses.replace(hil_scenario, duration_s=fault.end_s + 0.1)
     r = run_lockstep(sc, HilParams(faults=(fault,)), show_progress=False)
     assert others_chamber_min_mpa(r, 3) > 0.5
-    assert r.run.rows.x[:, [S.pa + 3, S.pb + 3]].min() / 1e6 > 0.5
+    assert own_chamber_min_mpa(r, 3) > 2.0
+    assert np.abs(np.diff(r.run.rows.u, axis=0)).max() < 0.1
+
+
+@pytest.mark.parametrize("node", [1, 2, 3, 4])
+@settings(max_examples=3, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(fault=drops)
+@example(
+    fault=BusFault(kind="drop", node=3, start_s=0.2974, end_s=0.8976, probability=0.4611, burst=2)
+)
+def test_a_dropped_leg_keeps_its_own_chambers_above_a_floor(hil_scenario, node, fault):
+    """Each node's frames dropped at any rate over any window: the dropped
+    leg's own chambers stay above OWN_CHAMBER_FLOOR_MPA. The example is the
+    lowest of the measured draws (node 3, 0.133 MPa
+    at 0.978 s, as the leg rejoins after the window), here on every node."""
+    fault = dataclasses.replace(fault, node=node)
+    sc = dataclasses.replace(hil_scenario, duration_s=fault.end_s + 0.1)
+    r = run_lockstep(sc, HilParams(faults=(fault,)), show_progress=False)
+    assert own_chamber_min_mpa(r, fault.node - 1) > OWN_CHAMBER_FLOOR_MPA
 
 
 def end_stop_margin_m(sc, rows):  # type: ignore[no-untyped-def]
