@@ -88,6 +88,8 @@ class HoldFields(NamedTuple):
         4, "1", "per-cycle step of a locked leg's command fade to 0 (0: none under way)"
     )
     spool_prev: int = entries(4, "1", "each leg's previous spool reading")
+    pa_prev: int = entries(4, "Pa", "each leg's previous p_A reading")
+    pb_prev: int = entries(4, "Pa", "each leg's previous p_B reading")
     held: int = entries(
         4, "cycles", "cycles in a row a healthy leg's readings repeated bit for bit (held)"
     )
@@ -146,11 +148,13 @@ reading changed, if that is at most this many cycles ago (the master drops
 a drive after 3 cycles without its TPDOs); older (a leg at rest, its
 reading quantised), the fade starts from 0."""
 HELD_PREDICT_CYCLES = 2.0
-"""A healthy leg that moved and whose position and spool readings then
-repeat the last cycle's bit for bit has its readings held by the link (a CAN master keeps a drive's
-last TPDOs for the cycles it misses them: 2 before it drops the drive, at
-its 3rd miss; the spool reading carries the sensor's noise, so a fresh one
-all but never repeats). For up to this many cycles in a row, the forward
+"""A healthy leg that moved and whose readings then all repeat the last
+cycle's bit for bit (position, spool, p_A and p_B) has them held by the
+link (a CAN master keeps a drive's last TPDOs for the cycles it misses
+them: 2 before it drops the drive, at its 3rd miss; the pressures and the
+spool carry the sensors' noise, so fresh ones all but never repeat
+together, and an interface without a spool reading, an FMU's, still has
+the pressures). For up to this many cycles in a row, the forward
 kinematics take that leg's length predicted from the estimate (the pose
 advanced by its rate over a period) instead of the held one (issue 22).
 The held reading froze the pose along the leg: for leg 4, the only leg
@@ -316,10 +320,15 @@ def observe_into(
         repeat = (
             meas[MEAS.x + i] == state[hold_index + H.x_prev + i]
             and meas[MEAS.spool + i] == state[hold_index + H.spool_prev + i]
+            and meas[MEAS.pa + i] == state[hold_index + H.pa_prev + i]
+            and meas[MEAS.pb + i] == state[hold_index + H.pb_prev + i]
         )
         state[hold_index + H.spool_prev + i] = meas[MEAS.spool + i]
-        # Held: a repeat of a healthy leg that moved the cycle before (or is
-        # held already); a leg at rest repeats its quantised reading anyway.
+        state[hold_index + H.pa_prev + i] = meas[MEAS.pa + i]
+        state[hold_index + H.pb_prev + i] = meas[MEAS.pb + i]
+        # Held: a repeat of all its readings by a healthy leg that moved the
+        # cycle before (or is held already); a leg at rest repeats its
+        # quantised position anyway.
         moving = state[held] > 0.0 or state[hold_index + H.stale + i] == 0.0
         state[held] = state[held] + 1.0 if repeat and moving and health[i] > 0.0 else 0.0
         predict = predict or 0.0 < state[held] <= HELD_PREDICT_CYCLES
