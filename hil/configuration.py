@@ -132,6 +132,7 @@ def started(link: CanDriveLink, nid: int) -> None:
     # not see restarted it): the first frame after the start is the reference.
     link.e2e[nid].reset()
     w.phase = "up"
+    w.started_at = link.now
     w.misses = 0
     w.recheck = w.fault == "confirmed"
     # A sensor fault is judged anew, as after a boot: readings that still
@@ -199,14 +200,21 @@ def start_up(
     for _ in range(max_polls):
         link.sdo.poll(link.now)
         link.now = poll()
+        # A drive taken down meanwhile (a boot-up) is configured again after
+        # its back-off, as in the run: before, it stayed down to the end of
+        # the budget ("configuration did not finish").
+        link._restart_due()
         if all(w.phase in ("up", "failed") for w in link.nodes.values()):
             break
     bad = {n: w for n, w in link.nodes.items() if w.phase != "up"}
     if bad:
         why = [e for _, n, e in link.stats.events if n in bad and "failed" in e]
-        raise StartupError(
-            f"drive(s) {sorted(bad)}: {why[-1] if why else 'configuration did not finish'}"
-        )
+        if not why:  # where each one stands, and the last thing the master did with it
+            last = {n: e for _, n, e in link.stats.events if n in bad}
+            where = "; ".join(f"{n}: {w.phase}" + (f", last '{last[n]}'" if n in last else "")
+                              for n, w in sorted(bad.items()))  # fmt: skip
+            why = [f"configuration did not finish within {max_polls} polls ({where})"]
+        raise StartupError(f"drive(s) {sorted(bad)}: {why[-1]}")
     for w in link.nodes.values():
         w.recoveries = 0
     link.running = True

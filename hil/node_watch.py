@@ -64,6 +64,10 @@ class NodeWatch:
     booted: bool = False
     nmt_state: int = -1
     last_heartbeat: float = -1.0
+    started_at: float | None = None
+    """When the master sent the drive its NMT start (s), until a heartbeat
+    of the drive says OPERATIONAL (then None): a heartbeat the drive sent
+    before it took the start still says PRE-OPERATIONAL (hil.recovery)."""
     status: int = 0
     fault: str = "none"  # none, suspect, confirmed
     fault_cycles: int = 0

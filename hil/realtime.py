@@ -158,7 +158,12 @@ a configuration that goes on slowly: in the VM a drive process on the one
 emulated CPU answers hundreds of ms late (it reads setpoints 0.36 s late in
 a run), and 10 000 polls ended a start-up with "drive(s) [4]: configuration
 did not finish" on a lightly loaded host (the polls went faster) where the
-same run's start-up had finished at load 8."""
+same run's start-up had finished at load 8. That was not the drive's pace
+but its heartbeat: one it sent before it took the NMT start took it down,
+and it was configured again, and again (hil.recovery.on_heartbeat passes
+over such a heartbeat now). Measured in the VM before that fix: start-ups
+of 6 and 19 s with 3 and 8 such restarts; the SDO answers came 20-50 ms
+after their requests (medians per drive; at most 0.57 s), none retried."""
 SETPOINT_CYCLES = 5
 """The drives' setpoint timeout in control cycles, at least (see _Master)."""
 

@@ -126,7 +126,18 @@ def on_heartbeat(link: CanDriveLink, cob_id: int, data: bytes) -> str:
         if w.phase not in ("starting",):
             link.event(nid, "boot-up")
             node_down(link, nid, "boot-up", booted=True)
-    elif state != p.NMT_OPERATIONAL and w.phase == "up":
+    elif state == p.NMT_OPERATIONAL:
+        w.started_at = None  # it took the start: what it reports from now on is current
+    elif w.phase == "up":
+        if w.started_at is not None and link.now - w.started_at <= link.sdo.patience_s():
+            # Sent before the drive took the NMT start (a heartbeat on its
+            # way, or a drive reading the bus behind it), as late as an SDO
+            # answer may come: not a fall from OPERATIONAL. Before, the drive
+            # was taken down and configured again, and again (the VM: one
+            # start-up of 19 s configured a drive five times; one ended with
+            # it down on its back-off, "configuration did not finish").
+            link.stats.count("heartbeat_before_start")
+            return "valid"
         name = p.NMT_STATE_NAMES[state]
         node_down(link, nid, f"heartbeat reports {name}")
     return "valid"

@@ -124,6 +124,11 @@ class SdoClient:
             if q and node not in self._active:
                 self._start(q.popleft(), now)
 
+    def patience_s(self) -> float:
+        """How long a request waits for its answer over all its tries, s: how
+        late a server may answer before it is given up."""
+        return sum(self.window_s(k) for k in range(1, self.retries + 2))
+
     def window_s(self, tries: int) -> float:
         """How long the ``tries``-th try of a request waits for its answer, s."""
         return self.timeout_s * self.backoff ** max(0, tries - 1)

@@ -9,6 +9,8 @@ import dataclasses
 import can
 import numpy as np
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from hil import protocol as p
 from hil.link import CanDriveLink
@@ -122,3 +124,35 @@ def test_readings_that_repeat_bit_for_bit_drop_the_drive_as_locked():
     assert link.stats.counters["readings_frozen"] == 4
     noiseless = dataclasses.replace(CFG.sensors, pressure_noise_pa=1e3)
     assert PlausibilityLimits.for_cylinder(CFG.cylinder, noiseless).frozen_cycles == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(0.0, 3.0), st.booleans())
+@example(1.0, False)
+@example(1.0 + 1e-9, False)
+def test_a_pre_operational_heartbeat_after_the_start_is_stale_within_the_sdo_patience(
+    late, took_it
+):
+    """After the NMT start (hil.configuration.started) a heartbeat that says
+    PRE-OPERATIONAL may have been sent before the drive took the start: it
+    is counted and passed over for as long as an SDO answer may come late
+    (SdoClient.patience_s), then it takes the drive down; once a heartbeat
+    said OPERATIONAL (``took_it``), the next one that does not is a fall at
+    once. ``late``: its time after the start, in patiences."""
+    from hil.configuration import started
+
+    link = master()
+    link.now = 0.0
+    started(link, 2)
+    patience = link.sdo.patience_s()
+    assert patience == pytest.approx(3 * link.sdo.timeout_s)  # three tries (hil.sdo)
+    if took_it:
+        link.receive(frame(p.HEARTBEAT_BASE + 2, bytes([p.NMT_OPERATIONAL])))
+    link.now = late * patience
+    link.receive(frame(p.HEARTBEAT_BASE + 2, bytes([p.NMT_PREOP_STATE])))
+    stale = not took_it and late <= 1.0
+    downs = [(n, e) for _, n, e in link.stats.events if e.startswith("down")]
+    # (taken down, it is configured again at once: its first restart)
+    assert downs == ([] if stale else [(2, "down: heartbeat reports PRE-OPERATIONAL")])
+    assert link.nodes[2].phase == ("up" if stale else "configuring")
+    assert link.stats.counters.get("heartbeat_before_start", 0) == int(stale)

@@ -68,6 +68,64 @@ def test_startup_brings_every_drive_to_active(hil_scenario):
     assert 0 < s["sync_to_tpdo_median_us"] < 2000
 
 
+def _heartbeat_before_the_start(monkeypatch, node: int) -> None:
+    """Drive ``node`` sends a heartbeat right after its answer to the read-back
+    of the last configured object, before the master's NMT start can reach it:
+    the heartbeat says PRE-OPERATIONAL and is on the bus after the start. So
+    it went in the VM, where the drive process reads the bus hundreds of ms
+    behind and heartbeats every 50 ms (hil.drive_side)."""
+    from hil.configuration import configured_objects
+    from hil.drive import DriveEmulator
+
+    last = list(configured_objects(node, p.HEARTBEAT_MS, p.SETPOINT_TIMEOUT_MS))[-1]
+    answer = DriveEmulator._on_sdo_request
+
+    def and_a_heartbeat(self, can_id, data, timestamp):  # type: ignore[no-untyped-def]
+        answer(self, can_id, data, timestamp)
+        mux = (int.from_bytes(bytes(data[1:3]), "little"), data[3])
+        if self.id == node and data[0] == 0x40 and mux == last:  # the last read-back
+            self.network.send_message(p.HEARTBEAT_BASE + node, bytes([self.node.nmt._state]))
+
+    monkeypatch.setattr(DriveEmulator, "_on_sdo_request", and_a_heartbeat)
+
+
+def test_a_heartbeat_sent_before_the_nmt_start_does_not_take_the_drive_down(
+    hil_scenario, monkeypatch
+):
+    # Before: the master took it for a drive fallen out of OPERATIONAL, took
+    # it down and configured it again, which ended with the same heartbeat;
+    # its second restart within RESTART_CALM_S waited on a back-off that the
+    # start-up never ran: "drive(s) [3]: configuration did not finish" (VM,
+    # 2026-12-25; one VM start-up configured a drive five times so).
+    from hil.configuration import configured_objects
+    from hil.drive import DriveEmulator
+
+    _heartbeat_before_the_start(monkeypatch, 3)
+    sent = []
+    answer = DriveEmulator._on_sdo_request
+
+    def record(self, can_id, data, timestamp):  # type: ignore[no-untyped-def]
+        sent.append((self.id, self.node.nmt._state, bytes(data)))
+        answer(self, can_id, data, timestamp)
+
+    monkeypatch.setattr(DriveEmulator, "_on_sdo_request", record)
+    sc = dataclasses.replace(hil_scenario, duration_s=0.05)
+    r = run_lockstep(sc, HilParams(), show_progress=False)
+    link = r.segment.link
+    assert link.stats.counters.get("heartbeat_before_start") == 1  # it came, and was seen
+    events = [(n, e) for _, n, e in link.stats.events if n == 3]
+    assert events.count((3, "configured and started")) == 1
+    assert not any(e.startswith("down") for _, e in events)
+    assert all(d.state == p.STATE_ACTIVE for d in r.segment.drives)
+    assert np.all(r.run.rows.health == 1.0)
+    # Configured once: the drive heard the three checks, each object's write
+    # and its read-back once while pre-operational (0x1008's segments aside;
+    # the run's audits come after, in OPERATIONAL).
+    pre_op = [d for n, s, d in sent if n == 3 and s == p.NMT_PREOP_STATE and d[0] & 0xE0 != 0x60]
+    assert len(pre_op) == 3 + 2 * len(configured_objects(3, p.HEARTBEAT_MS,
+                                                         p.SETPOINT_TIMEOUT_MS))  # fmt: skip
+
+
 def test_drive_fault_emcy_drops_the_leg(hil_scenario):
     from controller.base import MODE_THREE_LEGS, D
     from engine.scenario import FaultConfig
