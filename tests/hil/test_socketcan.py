@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shlex
 import shutil
 import signal
 import subprocess
@@ -416,16 +415,6 @@ the drive clock's ticks (10 ms) are late by up to 140 ms on the VM's one
 emulated CPU (measured, host load 8 on 2 cores: tick gaps p50 16 ms, max 140 ms)."""
 
 
-SHARED_RUN_OPEN = (
-    "open (issue 20/25): the shared real-time run's start-up failed in 1 of 4 VM runs "
-    "(2026-12-25: 'drive(s) [3]: configuration did not finish', after the start-up budget "
-    "went from 10 000 to 60 000 polls), and one earlier run stalled the master through the "
-    "whole bus-off window; passed in the other VM runs"
-)
-"""Why the tests of the shared real-time run are not run by default (their
-run costs 48-72 s of the VM phase)."""
-
-
 @pytest.fixture(scope="module")
 def hostile_live_run(tmp_path_factory):
     """One `hvsc hil --mode realtime --bus socketcan:vcan0 --rate 50 --live
@@ -460,30 +449,43 @@ def hostile_live_run(tmp_path_factory):
             seen["rows"] = rows = loop(master, controller, scenario, *args, **kwargs)
             return rows
 
-        # The flood's process is forked now, before the run: forking the
-        # master's process mid-run took long enough under emulation (a
-        # stall of 1.26 s) that cangen was stopped before it sent a frame.
-        # It waits for a line on its stdin, then becomes cangen: 8 bytes at
-        # 0x001, one frame per worst-case frame time at the bus's bit rate
-        # (a babbler at the top priority fills a real bus so); -i: it goes
-        # on when the kernel's queue is full (ENOBUFS).
+        # The flood's process runs before the run and is stopped (SIGSTOP)
+        # once its first frame is on vcan0, before the master's socket opens;
+        # the window's timers continue it (SIGCONT) and stop it again: no
+        # process starts in the window. Before, it was forked (or exec'd from a
+        # waiting shell) at 1.0 s and interrupted at 1.3 s; in the VM its
+        # start took the window (an idle VM: 77 frames in 0.3 s exec'd from
+        # the shell, 158 started directly; three runs of the test: none).
+        # cangen: 8 bytes at 0x001, one frame per worst-case frame time at
+        # the bus's bit rate (a babbler at the top priority fills a real bus
+        # so); -i: it goes on when the kernel's queue is full (ENOBUFS).
         gap_ms = p.frame_bits(8) / HilParams().bitrate * 1e3
-        flood = shlex.join(["cangen", "vcan0", "-I", "001", "-L", "8", "-D", "0" * 16,
-                            "-g", f"{gap_ms:.3f}", "-i"])  # fmt: skip
-        gen = subprocess.Popen(["sh", "-c", f"read go && exec {flood}"], stdin=subprocess.PIPE,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+        flood = ["cangen", "vcan0", "-I", "001", "-L", "8", "-D", "0" * 16,
+                 "-g", f"{gap_ms:.3f}", "-i"]  # fmt: skip
+        only = [{"can_id": 0x001, "can_mask": 0x7FF, "extended": False}]
+        probe = can.Bus(interface="socketcan", channel="vcan0", can_filters=only)
+        gen = subprocess.Popen(flood, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            first = probe.recv(GUARD_S)
+        finally:
+            gen.send_signal(signal.SIGSTOP)
+            probe.shutdown()
+        if first is None:
+            gen.kill()
+            gen.wait(timeout=10)
+            pytest.fail(f"cangen sent nothing within {GUARD_S:g} s")
 
         def rebase_then_babble(self, t0):  # type: ignore[no-untyped-def]
             rebase(self, t0)
 
             def start() -> None:
-                assert gen.stdin is not None
-                gen.stdin.write(b"go\n")
-                gen.stdin.flush()
+                # Taken before: cangen's first frames came 30 ms before this
+                # thread went on after the signal (VM, 2026-12-25).
                 babble["start_s"] = time.perf_counter() - t0
+                gen.send_signal(signal.SIGCONT)
 
             def stop() -> None:
-                gen.send_signal(signal.SIGINT)
+                gen.send_signal(signal.SIGSTOP)
                 babble["end_s"] = time.perf_counter() - t0
 
             for at, what in zip(BABBLE_S, (start, stop), strict=True):
@@ -515,17 +517,22 @@ def hostile_live_run(tmp_path_factory):
                            "--no-progress"])  # fmt: skip
         finally:
             for t in timers:
+                t.cancel()  # (a run that failed before the window)
                 t.join()
-            if gen.poll() is None:  # (the run ended before the flood's end)
-                gen.send_signal(signal.SIGINT)
+            gen.kill()  # (stopped or not)
             gen.wait(timeout=10)
             if "client" in seen:
                 seen["client"].close()  # type: ignore[attr-defined]
     print(f"hostile live run: {time.monotonic() - w0:.0f} s of wall clock")
     assert "rows" in seen, f"hvsc hil exited {status} before its cycles (start-up failed)"
+    summary = json.loads((out / "hil.json").read_text())
+    print(
+        f"babble {babble}, unknown at the master {summary['unknown_at_controller']}, "
+        f"master counters {summary['master_counters']}"
+    )
     return SimpleNamespace(
         status=status, out=out, log=read_run(out / "run.mcap"), client=seen["client"],
-        summary=json.loads((out / "hil.json").read_text()), scenario=seen["scenario"],
+        summary=summary, scenario=seen["scenario"],
         rows=seen["rows"], babble=babble,
     )  # fmt: skip
 
@@ -567,7 +574,6 @@ def _master_frames(log):  # type: ignore[no-untyped-def]
 
 
 @needs_can_utils
-@open_in_the_vm("48-72 s, the shared run", SHARED_RUN_OPEN)
 def test_a_master_bus_off_over_socketcan_holds_every_drive_on_its_own_clock(hostile_live_run):
     """The master's bus-off from 0.5 to 0.8 s ([[hil.faults]] kind "bus_off",
     node 0, hil.realtime): what vcan can show of it is a master controller
@@ -593,14 +599,6 @@ def test_a_master_bus_off_over_socketcan_holds_every_drive_on_its_own_clock(host
 
 
 @needs_can_utils
-@open_in_the_vm(
-    "no time of its own (it reads the bus-off test's run)",
-    "open (issue 20): in three VM runs (2026-12-25) no 0x001 frame of cangen's reached the "
-    "master (unknown_at_controller 0): cangen forked from the master's process at 1.0 s "
-    "with -g 0, then with -g 0.135 -i, then forked before the run and started by a line "
-    "on its stdin at 1.0 s; the same cangen beside a lockstep run (-I 123 -g 10) is heard. "
-    "Not yet understood; the drives' holds of that run are checked by the bus-off test",
-)
 def test_a_babbling_node_on_vcan0_leaves_no_drive_following_a_stale_setpoint(hostile_live_run):
     """Another process (cangen, a frame every worst-case frame time at 1
     Mbit/s) floods vcan0 at the top priority, 0x001, from 1.0 to 1.3 s. vcan has no arbitration: the
@@ -622,7 +620,6 @@ def test_a_babbling_node_on_vcan0_leaves_no_drive_following_a_stale_setpoint(hos
 
 
 @needs_can_utils
-@open_in_the_vm("48-72 s, the shared run", SHARED_RUN_OPEN)
 def test_live_view_of_a_real_time_run_over_socketcan(hostile_live_run):
     """`hvsc hil --mode realtime --bus socketcan:vcan0 --live` (issue 25)
     with a Foxglove WebSocket client (the tests' own, written from the
