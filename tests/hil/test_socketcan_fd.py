@@ -112,9 +112,10 @@ REALTIME_FD_50HZ = (
 
 OPEN_REALTIME = open_in_the_vm(
     "about 5 min",
-    "open (issue 26): in the VM the real-time start-up over vcan0 fails: before the "
-    "SDO-timeout fix 'no SDO response from node N to 3 tries within 7000 ms', after it "
-    "(2026-12-24) 'drive(s) [2]: configuration did not finish' (10 000 polls of >= 1 ms)",
+    "open (issue 26): in the VM (2026-12-25, after the stale-heartbeat fix) the start-up "
+    "and the 25 cycles go through, but psi tracked at 80.7 % of its amplitude RMS (bound "
+    "70.7 %), cycle latencies up to 170 ms; before, the start-up failed: 'no SDO response "
+    "from node N to 3 tries within 7000 ms', then 'drive(s) [2]: configuration did not finish'",
 )
 
 
