@@ -530,6 +530,17 @@ class DriveProcess:
         return None
 
 
+SYNC_GONE_S = 5.0
+"""Wall-clock time without a SYNC, once SYNCs came, after which the drive
+process ends (the master ended the run without asking, or was stopped)."""
+
+
+def _master_gone(report: select.poll) -> bool:
+    """Whether the master closed its end of the report pipe (it ended or
+    died): the write end of a pipe without a reader polls POLLERR."""
+    return any(ev & (select.POLLERR | select.POLLHUP) for _, ev in report.poll(0))
+
+
 def _send(report: io.BufferedWriter, data: bytes) -> bool:
     """Write to the master's report pipe; False when the master is gone."""
     try:
@@ -578,16 +589,21 @@ def _drives_main(argv: list[str]) -> int:
     signal.signal(signal.SIGTERM, lambda *_: side.done.set())
     side.start()
     _send(report, READY)
+    # Before the first SYNC the drives wait as long as their master is there:
+    # its start-up has its own bound (hil.realtime.STARTUP_POLLS), which a
+    # fixed wait here (it was 30 s) could undercut on a slow machine.
+    master = select.poll()
+    master.register(report.fileno(), select.POLLOUT)
     last = time.monotonic()
     seen = 0
     while not side.done.is_set():
         time.sleep(0.05)
         if side.k != seen:
             seen, last = side.k, time.monotonic()
-        elif time.monotonic() - last > 5.0 and seen > 0:
+        elif time.monotonic() - last > SYNC_GONE_S and seen > 0:
             break
-        elif time.monotonic() - last > 30.0:
-            print_error(PROG, "no SYNC within 30 s")
+        elif _master_gone(master):
+            print_error(PROG, f"the master closed its report pipe after {side.k} SYNC(s)")
             break
     side.stop()
     sent = _send(report, encode_history(side))

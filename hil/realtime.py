@@ -170,7 +170,10 @@ but its heartbeat: one it sent before it took the NMT start took it down,
 and it was configured again, and again (hil.recovery.on_heartbeat passes
 over such a heartbeat now). Measured in the VM before that fix: start-ups
 of 6 and 19 s with 3 and 8 such restarts; the SDO answers came 20-50 ms
-after their requests (medians per drive; at most 0.57 s), none retried."""
+after their requests (medians per drive; at most 0.57 s), none retried.
+A drive process waits for its first SYNC as long as its master holds the
+report pipe open (hil.drive_side), not a fixed 30 s as it did, which a
+start-up within this bound could outlast."""
 SETPOINT_CYCLES = 5
 """The drives' setpoint timeout in control cycles, at least (see _Master)."""
 

@@ -90,6 +90,22 @@ def test_a_drive_process_killed_mid_run_is_one_line_with_its_status(tmp_path, sc
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_drive_process_ends_when_its_master_is_gone_and_not_on_a_timer(tmp_path, scenario_file):
+    """Before its first SYNC the drive process waits while its master is
+    there (the master bounds its own start-up; a fixed 30 s here undercut a
+    slow start-up in the VM), and ends at once, in one line, when the
+    master's end of the report pipe closes (the master ended or died)."""
+    sc, _ = load_scenario(scenario_file)
+    proc = DriveProcess(sc, "virtual", scenario_file)
+    proc.wait_ready()
+    assert proc.proc.poll() is None  # ready, no SYNC, and still waiting
+    os.close(proc._report)  # the master's end, as its death closes it
+    proc._report = -1
+    assert proc.proc.wait() == 1  # (the old wait ended with "no SYNC within 30 s")
+    proc._reader.join()
+    assert proc.last_line().endswith("error: the master closed its report pipe after 0 SYNC(s)")
+
+
 def test_a_drive_process_that_cannot_start_says_why_in_one_line(tmp_path, scenario_file):
     """A bus it cannot open: the start-up error is one line with the drive
     process's own last words (here the bus's error), not just a status."""
