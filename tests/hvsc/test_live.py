@@ -317,7 +317,9 @@ def test_hil_lockstep_runs_live(tmp_path, capsys):
 
 class _NmtView(LiveView):
     """Changes wait for the first block at 0.3 s or later (until then the
-    view only publishes), and that block waits until the client's call has
+    view only publishes), and that block (only that one: the run drains the
+    view's events, so a wait on every later block took GUARD_S each, and a
+    CI run sat in it for 20 minutes) waits until the client's call has
     reached the server: when it applies is simulation time, not the load.
     Unpaced, and every block's row is sent (not one per 20 ms of wall time
     within a CPU budget): what the client gets does not depend on the load,
@@ -326,11 +328,15 @@ class _NmtView(LiveView):
     def _fast_turn(self):
         return True
 
+    waited = False
+
     def after_block(self, rows, a, b, control):
         if control.t < 0.3:
             self._publish(rows, a, b)  # (not paced: pace=False)
             return
-        _wait(lambda: not self.requests.empty() or self.events, GUARD_S)
+        if not self.waited:  # the first such block only: the run takes its events away
+            _wait(lambda: not self.requests.empty() or self.events, GUARD_S)
+            self.waited = True
         super().after_block(rows, a, b, control)
 
 
