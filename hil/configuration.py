@@ -9,6 +9,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from hil import protocol as p
+from hil import recovery
 from hil.sdo import SdoJob
 
 if TYPE_CHECKING:
@@ -203,7 +204,7 @@ def start_up(
         # A drive taken down meanwhile (a boot-up) is configured again after
         # its back-off, as in the run: before, it stayed down to the end of
         # the budget ("configuration did not finish").
-        link._restart_due()
+        recovery.restart_due(link)
         if all(w.phase in ("up", "failed") for w in link.nodes.values()):
             break
     bad = {n: w for n, w in link.nodes.items() if w.phase != "up"}
