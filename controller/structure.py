@@ -313,7 +313,7 @@ def observe_into(
     was_locked = -1
     if int(state[mode_index]) == MODE_LOCKED:
         was_locked = int(state[hold_index + H.blend_leg])
-    positions = meas[MEAS.x : MEAS.x + 4].copy()
+    positions = meas[MEAS.x : MEAS.x + 4]  # a view: copied only when a held leg's is replaced
     predict = False
     for i in range(4):
         held = hold_index + H.held + i
@@ -335,6 +335,7 @@ def observe_into(
     if predict and state[E.init] != 0.0:
         # Held readings (HELD_PREDICT_CYCLES): the lengths of the pose the
         # estimate predicts for this cycle stand in for them.
+        positions = positions.copy()  # the measurement vector keeps what was read
         rotation_into(
             state[E.q] + state[E.qdot] * period_s,
             state[E.q + 1] + state[E.qdot + 1] * period_s,
