@@ -96,10 +96,6 @@ class GainFields(NamedTuple):
         1, "cycles", "periods the force loops' chamber pressures are predicted over (0: off)"
     )
     pp_steps: int = entries(1, "", "RK4 steps per period of that prediction")
-    mrf_a: int = entries(1, "1", "model-rate filter pole exp(-2 pi f_m T) (0: off)")
-    mrf_z: int = entries(1, "1", "model-rate filter zero (0, or the estimator's pole: lead)")
-    mrf_c: int = entries(1, "1", "model_rate_weight c")
-    mrf_ci: int = entries(1, "1", "model_integral_weight")
 
 
 GAINS = Layout(GainFields)
@@ -133,8 +129,6 @@ class StateFields(NamedTuple):
     dob: int = entries(OBS_SIZE, "", "disturbance observer (OBSERVER)")
     st: int = entries(3, "N m", "super-twisting integrator v")
     pp: int = entries(PREDICTOR_SIZE, "", "pressure predictor (controller.pressure_prediction)")
-    mrf: int = entries(3, "rad/s", "the model term's filtered edot (model_rate_filter_hz)")
-    mrx: int = entries(3, "rad/s", "the last cycle's edot (the filter's zero)")
 
 
 STATE = Layout(StateFields)
@@ -219,22 +213,6 @@ class VscGains:
     """Where the reaching term starts, rad/s (its slope at s = 0 is 0)."""
     reaching_outer_rad_s: float = 0.1
     """Where the reaching term reaches its full gain, rad/s (> inner)."""
-    model_rate_filter_hz: float = 0.0
-    """EXPERIMENT (issue 21 item 1; measured, not kept): pole f_m of a
-    first-order filter on the edot of the model term M(q) (qddot_d - Lambda
-    edot - Lambda_I e) only (s keeps the raw edot), Hz; 0: off. Exact
-    exponential discretisation per the controller's period:
-    y_k = a y_{k-1} + (1 - a) / (1 - z) (edot_k - z edot_{k-1}),
-    a = exp(-2 pi f_m T), z = 0 (a low-pass) or, with ``model_rate_lead``,
-    the estimator's pole (the model term's velocity at bandwidth f_m instead
-    of ``derivative_cutoff_hz``: a lead above it)."""
-    model_rate_lead: bool = False
-    """EXPERIMENT: the filter's zero at the estimator's derivative pole."""
-    model_rate_weight: float = 1.0
-    """EXPERIMENT: c in edot_m = c edot + (1 - c) filtered (filter off:
-    c edot), the weight of the model term's Lambda edot."""
-    model_integral_weight: float = 1.0
-    """EXPERIMENT: the weight of the model term's Lambda_I e."""
     force_loop: ForceLoopGains = field(default_factory=ForceLoopGains)
 
     RANGES: ClassVar[dict[str, Range]] = {
@@ -258,9 +236,6 @@ class VscGains:
         "derivative_cutoff_hz": Range(
             0.1, 5000.0, "Hz", "below the Nyquist rate of the fastest controller"
         ),
-        "model_rate_filter_hz": Range(0.0, 5000.0, "Hz", "0 (off) or the filter's pole"),
-        "model_rate_weight": Range(0.0, 1.0, "", "weight of the model term's Lambda edot"),
-        "model_integral_weight": Range(0.0, 1.0, "", "weight of the model term's Lambda_I e"),
     }
 
     def __post_init__(self) -> None:
@@ -306,20 +281,7 @@ def pack_gains(g: VscGains, period_s: float) -> F64:
             prediction_cycles(g.latency_compensation_s, period_s) if g.pressure_prediction else 0
         ),
         pp_steps=prediction_steps(period_s),
-        mrf_a=model_rate_coefficient(g.model_rate_filter_hz, period_s),
-        mrf_z=(
-            derivative_filter_coefficient(g.derivative_cutoff_hz, period_s)
-            if g.model_rate_lead
-            else 0.0
-        ),
-        mrf_c=g.model_rate_weight,
-        mrf_ci=g.model_integral_weight,
     )
-
-
-def model_rate_coefficient(cutoff_hz: float, period_s: float) -> float:
-    """a = exp(-2 pi f_m T) of the model term's edot low-pass (0.0: off)."""
-    return math.exp(-2.0 * math.pi * cutoff_hz * period_s) if cutoff_hz > 0.0 else 0.0
 
 
 def observer_coefficient(cutoff_hz: float, period_s: float) -> float:
@@ -421,7 +383,6 @@ def vsc_cycle(
     h = np.empty(3)
     nominal_dynamics_into(q, qdot, model, r, e, m, h)
     lim = gains[G.ilim]
-    mrf_a, c_m = gains[G.mrf_a], gains[G.mrf_c]
     for k in range(3):
         err[k] = q[k] - ref[REF.q + k]
         edot = qdot[k] - ref[REF.qd + k]
@@ -430,22 +391,7 @@ def vsc_cycle(
                 state[CS.int_ + k], err[k], gains[G.period], lim, state[CS.sat] != 0.0
             )
         s[k] = edot + gains[G.lambda_ + k] * err[k] + gains[G.lambda_i + k] * state[CS.int_ + k]
-        edot_m = edot
-        if mrf_a > 0.0:
-            z = gains[G.mrf_z]
-            ef = mrf_a * state[CS.mrf + k] + (1.0 - mrf_a) / (1.0 - z) * (
-                edot - z * state[CS.mrx + k]
-            )
-            state[CS.mrf + k] = ef
-            state[CS.mrx + k] = edot
-            edot_m = c_m * edot + (1.0 - c_m) * ef if c_m != 1.0 else ef
-        elif c_m != 1.0:
-            edot_m = c_m * edot
-        w3[k] = (
-            ref[REF.qdd + k]
-            - gains[G.lambda_ + k] * edot_m
-            - gains[G.mrf_ci] * gains[G.lambda_i + k] * err[k]
-        )
+        w3[k] = ref[REF.qdd + k] - gains[G.lambda_ + k] * edot - gains[G.lambda_i + k] * err[k]
     obs = gains[G.obs_gain]
     if obs > 0.0:
         observe_disturbance(

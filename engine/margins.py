@@ -57,10 +57,7 @@ def continuous_states(kind: str, ctl: CompiledController) -> list[int]:
         n_pred = int(ctl.kernel_args()[3][G.pp_cycles])
         pred = [*range(CS.pp + PP.spool, CS.pp + PP.spool + 8)] if n_pred > 0 else []
         sent = [*range(CS.pp + PP.commands, CS.pp + PP.commands + 4 * n_pred)]
-        on = g.model_rate_filter_hz > 0.0
-        mrf = [*range(CS.mrf, CS.mrf + 3), *range(CS.mrx, CS.mrx + 3)] if on else []
-        core = [*range(E.q, E.qdot + 3), *range(CS.int_, CS.int_ + 3)]
-        return [*core, *obs, *st, *pred, *sent, *mrf]
+        return [*range(E.q, E.qdot + 3), *range(CS.int_, CS.int_ + 3), *obs, *st, *pred, *sent]
     if kind == "pd":
         from controller.baselines import PD
 
