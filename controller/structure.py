@@ -93,6 +93,7 @@ class HoldFields(NamedTuple):
     held: int = entries(
         4, "cycles", "cycles in a row a healthy leg's readings repeated bit for bit (held)"
     )
+    locked_cycles: int = entries(1, "cycles", "cycles of the current or last locked phase")
 
 
 HOLD = Layout(HoldFields)
@@ -118,6 +119,22 @@ three legs that fix the pose, but a floating leg 4 is the only one that sees
 yaw (legs 1-3 are radial), and without it the estimate of yaw is singular."""
 REJOIN_S = 0.2
 """A drive that comes back takes over its share of the forces over this time."""
+REJOIN_PER_LOCKED = 10.0
+REJOIN_MAX_S = 0.4
+"""After a locked phase of length T_l the blend from the held forces lasts
+clip(REJOIN_PER_LOCKED T_l, REJOIN_S, REJOIN_MAX_S) (issue 22): short locks
+(a flickering drive) keep REJOIN_S, locks of 40 ms and more get
+REJOIN_MAX_S. The blend f_d = (1 - r) f_alloc + r f_held scales the force
+loops' gain by 1 - r; after a long lock the reference's return (a quintic
+over up to 1 s) moves the platform while that gain is still low, the
+sliding surface and its integral wind up, and the gain coming back over
+0.2 s released them: the leg that rejoined overshot and decelerated on
+its own piston chamber (node 3's frames dropped at p 0.461, bursts of 2,
+0.297-0.898 s: 22 locked cycles, 0.133 MPa at 0.978 s, leg 3 at 108 mm/s;
+2.53 MPa with this, 2.97 with the fade by the command, locked_fade_s). A
+0.4 s blend after every lock cost the flickering yaw leg 4 tracking (+15 %:
+0.197 -> 0.227 deg, drop p 0.375 on node 4); the integral held (only
+unwinding) during the blend, 0.369 -> 0.463 deg on the node-3 case."""
 LOCK_ENTRY_S = 0.2
 """Entering the locked-leg structure, the legs' force targets blend from the
 forces they hold (measured) to the locked-leg allocation's over this time:
@@ -142,6 +159,21 @@ against the stale reading (node 4 silent: 0.33 -> 0.01 MPa, from 0.78 when
 stepped). From the last good one at 0.03 s: 2.42, node 2 silent 3.30, node
 4 silent 0.80 MPa. A drive that hears no setpoints centres on its own
 watchdog (0x2000) whatever it was last sent."""
+LOCKED_FADE_RATE_PER_S = 2.0
+LOCKED_FADE_MAX_S = 0.1
+"""The fade lasts clip(|u_0| / LOCKED_FADE_RATE_PER_S, LOCKED_FADE_S,
+LOCKED_FADE_MAX_S) for a fade from u_0 (issue 22): the leg's flow, and so
+its velocity, falls with its command, and a leg that was commanded fast is
+decelerated by its own oil column as the command fades. Leg 4, yaw's only
+lever (4160 kg of reflected yaw inertia), locked while extending at 52 mm/s
+(u_0 0.134, node 4's frames dropped at p 0.359, bursts of 5), still sped up
+to 64 mm/s and stopped within the 30 ms fade: its piston chamber fell from
+6.1 to 1.07 MPa; faded over 67 ms, 2.00 MPa. The fade is bounded because
+a leg that moves unseen (a silent drive: the constraint holds its last
+reading) moves further the longer it fades (node 2 silent 0.5-1.0 s, every
+fade over 60 ms: 0.12 MPa; by its command, small there: 4.05 MPa). A fade
+by the leg's speed from the estimate (J E qdot) instead missed the
+flickering leg 4's (its yaw rate estimate lagged: 1.54 MPa at 1 m/s^2)."""
 FRESH_CYCLES = 4.0
 """The last good command is the one of the last cycle the leg's position
 reading changed, if that is at most this many cycles ago (the master drops
@@ -191,6 +223,18 @@ def hold_return_s(ref: F64) -> float:
     for k in range(3):
         fastest = max(fastest, abs(ref[REF.qd + k]))
     return min(RETURN_MAX_S, fastest / HOLD_RETURN_ACC_RAD_S2)
+
+
+@njit(cache=True)
+def rejoin_s(locked_s: float) -> float:
+    """The length of the force blend after a locked phase of ``locked_s``, s."""
+    return min(REJOIN_MAX_S, max(REJOIN_S, REJOIN_PER_LOCKED * locked_s))
+
+
+@njit(cache=True)
+def locked_fade_s(u0: float) -> float:
+    """The length of a locked leg's command fade from ``u0``, s."""
+    return min(LOCKED_FADE_MAX_S, max(LOCKED_FADE_S, abs(u0) / LOCKED_FADE_RATE_PER_S))
 
 
 @dataclass(frozen=True)
@@ -271,6 +315,8 @@ def update_mode(state: F64, health: F64, je: F64, mode_index: int, hold_index: i
     elif n_lost == 1 and locked:
         if mode != MODE_LOCKED:
             state[blend] = 1.0  # entering: blend in from the held forces (allocate_and_drive)
+            state[hold_index + H.locked_cycles] = 0.0
+        state[hold_index + H.locked_cycles] += 1.0
         mode = MODE_LOCKED
         state[leg] = lost
     elif n_lost == 1 and three_leg_rank_ok(je, lost):
@@ -469,8 +515,11 @@ def allocate_and_drive(
                 f_d[i] = (1.0 - r) * f_d[i] + r * f_held
         if mode == MODE_FOUR_LEGS and state[blend] > 0.0:
             r = state[blend]
-            state[blend] = max(0.0, r - period_s / REJOIN_S)
             from_held = state[hold_index + H.blend_leg]
+            blend_s = REJOIN_S
+            if from_held >= BLEND_HELD:  # after a locked phase: by its length
+                blend_s = rejoin_s(state[hold_index + H.locked_cycles] * period_s)
+            state[blend] = max(0.0, r - period_s / blend_s)
             if from_held < 0.0 or from_held >= BLEND_HELD:
                 # Out of the safe hold or a locked phase: from the forces the
                 # legs hold (measured) to the allocation's, so no force error
@@ -517,11 +566,11 @@ def allocate_and_drive(
         else:
             state[stale] += 1.0
         if mode != MODE_HOLD and health[i] < 0.0:
-            # A locked leg's command fades to 0 (LOCKED_FADE_S), from its last good one.
+            # A locked leg's command fades to 0 (locked_fade_s), from its last good one.
             if state[fade] == 0.0:
                 start = state[fresh] if state[stale] <= FRESH_CYCLES else 0.0
                 state[last] = start
-                state[fade] = max(abs(start) * period_s / LOCKED_FADE_S, 1e-9)
+                state[fade] = max(abs(start) * period_s / locked_fade_s(start), 1e-9)
             mag = max(0.0, abs(state[last]) - state[fade])
             u_out[i] = mag if state[last] > 0.0 else -mag
         elif mode == MODE_HOLD or health[i] <= 0.0:

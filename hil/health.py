@@ -17,7 +17,7 @@ def dropped_drive_is_locked(w: NodeWatch) -> bool:
     its chambers were near tank. Any other dropped drive is locked from the
     cycle it is dropped, whatever the reason (HOLD or DISABLED, a boot, its
     sensor, or merely quiet): the controller fades a locked leg's command to
-    0 (centred) within 30 ms (controller.structure.LOCKED_FADE_S) and a
+    0 (centred) within 100 ms (controller.structure.locked_fade_s) and a
     drive that no longer hears its setpoints centres its spool within its
     watchdog time (0x2000). A drive that faults to float while none of
     its frames reach the master cannot be told from a centred one.

@@ -53,6 +53,14 @@ hil_hostile_bus and both hidden_locked_leg4: rows, frames and log;
 hil_attack_babble: rows only); default, hil_attack_rpdo_injection,
 hil_attack_sdo_write_0x1800 and hil_attack_nmt_stop_then_start_all were
 equal, and every summary.
+It was written again when a locked leg's command fade came to last by the
+command it fades from and the force blend after a locked phase by the
+lock's length (issue 22, controller.structure.locked_fade_s, rejoin_s): the
+three cases with a leg locked and back changed (hil_bus_faults,
+hil_hostile_bus, hil_attack_rpdo_injection: rows, frames and log; peak
+tracking error 0.825 -> 0.813, 0.620 -> 0.628, 1.189 -> 1.192 deg, chambers
+3.61-16.52 -> 3.38-16.89, 2.92-16.08 -> 2.92-16.09, 4.63-16.39 ->
+4.63-16.21 MPa); the other six cases and every summary were equal.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ from controller.base import (
     REFERENCE,
     D,
 )
-from controller.structure import LOCKED_FADE_S
+from controller.structure import LOCKED_FADE_MAX_S
 from engine.hil_params import BusFault, HilParams
 from engine.scenario import FaultConfig
 from hil import protocol as p
@@ -231,7 +231,7 @@ def test_the_master_says_locked_only_of_legs_the_drives_hold(hil_scenario, fault
         assert np.all(bypass[health[:, k] == 0.0, k] > 0.0)  # passive: floating indeed
         dropped = (health[:, k] != 1.0) & (bypass[:, k] == 0.0)
         assert np.all(health[dropped, k] == -1.0)  # dropped and shut: locked at once
-    settle = int(round((LOCKED_FADE_S + 0.02) / sc.period_s))  # the fade and the spool lag
+    settle = int(round((LOCKED_FADE_MAX_S + 0.02) / sc.period_s))  # the fade and the spool lag
     for k in range(4):
         held = np.convolve(health[:, k] == -1.0, np.ones(settle), "valid") == settle
         assert np.all(np.abs(spool[settle - 1 :, k][held]) < 0.05)
@@ -310,7 +310,7 @@ def test_a_leg_dropped_for_lost_frames_is_reported_locked(hil_scenario, fault):
     health, spool = rows.health, rows.x[:, STATE.slice("y")]
     assert not over_pressure_trips(r) and not np.any(rows.bypass)
     assert np.all(health != 0.0)  # dropped and shut: locked, never passive
-    settle = int(round((LOCKED_FADE_S + 0.02) / sc.period_s))
+    settle = int(round((LOCKED_FADE_MAX_S + 0.02) / sc.period_s))
     held = np.convolve(health[:, leg] == -1.0, np.ones(settle), "valid") == settle
     assert np.all(np.abs(spool[settle - 1 :, leg][held]) < 0.05)
     assert np.all(health[: cycle(sc, fault.start_s), :] == 1.0)
@@ -354,6 +354,38 @@ def test_a_dropped_leg_4_keeps_its_own_chambers_above_vapour(hil_scenario):
     assert others_chamber_min_mpa(r, 3) > 0.5
     assert own_chamber_min_mpa(r, 3) > 2.0
     assert np.abs(np.diff(r.run.rows.u, axis=0)).max() < 0.1
+
+
+def test_a_leg_back_from_a_long_lock_keeps_its_own_chambers(hil_scenario):
+    """Node 3's frames dropped at p 0.461 in bursts of 2 from 0.297 to 0.898
+    s: at its last rejoin (0.900 s, after 22 locked cycles, the reference
+    returning from 0.24 deg off) the force loops' gain came back over the
+    0.2 s blend while the platform lagged the return; the sliding surface
+    wound up, its release drove leg 3 to 108 mm/s and it decelerated on its
+    own piston chamber: 0.133 MPa at 0.978 s. With the blend lasting by the
+    lock's length (controller.structure.rejoin_s: 0.4 s here): 2.97 MPa,
+    peak tracking error 0.369 -> 0.323 deg."""
+    fault = BusFault(kind="drop", node=3, start_s=0.2974, end_s=0.8976, probability=0.4611, burst=2)
+    sc = dataclasses.replace(hil_scenario, duration_s=fault.end_s + 0.1)
+    r, _, _, err = run(sc, fault)
+    assert own_chamber_min_mpa(r, 2) > 2.0
+    assert others_chamber_min_mpa(r, 2) > 0.5
+    assert err < 0.369
+
+
+def test_a_fast_leg_4_locked_is_not_stopped_on_its_own_oil_column(hil_scenario):
+    """Node 4's frames dropped at p 0.359 in bursts of 5 from 0.324 to 1.075
+    s: locked at 0.510 s while extending at 52 mm/s (command 0.134), the
+    30 ms fade stopped leg 4 (yaw's only lever, 4160 kg of reflected yaw
+    inertia) on its own oil column, its piston chamber from 6.1 to 1.07 MPa.
+    Faded over |u0| / LOCKED_FADE_RATE_PER_S (67 ms): 2.00 MPa, the other
+    legs' 3.16 -> 3.05 MPa, peak tracking error 1.885 -> 1.088 deg."""
+    fault = BusFault(kind="drop", node=4, start_s=0.3238, end_s=1.0748, probability=0.3589, burst=5)
+    sc = dataclasses.replace(hil_scenario, duration_s=fault.end_s + 0.1)
+    r, _, _, err = run(sc, fault)
+    assert own_chamber_min_mpa(r, 3) > 1.5
+    assert others_chamber_min_mpa(r, 3) > 0.5
+    assert err < 1.885
 
 
 @pytest.mark.parametrize("node", [1, 2, 3, 4])
