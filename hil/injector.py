@@ -110,9 +110,15 @@ class _Sent:
     kind: str
     frames: int = 0
     skipped: int = 0
-    """Periodic frames not sent: the thread woke more than a period late."""
+    """Periodic frames not sent: the thread woke more than a period late, or after ``end_s``."""
     first_s: float | None = None
     last_s: float | None = None
+    """Run times (s, the wall clock from t = 0: frames.log's) of the first and last frame sent."""
+    first_cycle_s: float | None = None
+    last_cycle_s: float | None = None
+    """The cycles they went out in (the time of the cycle's SYNC on the run's
+    schedule, which hil.json's events use): behind ``first_s``/``last_s``
+    by the schedule's slips (a machine that stalled the master)."""
 
     def summary(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -130,8 +136,9 @@ class Injector:
 
     Periodic frames (foreign, spoof) go out every ``period_s`` from
     ``start_s`` until ``end_s``; a frame the thread could send only more
-    than a period late is skipped and counted (the schedule is kept, not
-    caught up in a burst). ``nmt`` and ``sdo_write`` go out once at
+    than a period late, or at ``end_s`` or after, is skipped and counted
+    (the schedule is kept, not caught up in a burst, and the window ends
+    when it says). ``nmt`` and ``sdo_write`` go out once at
     ``start_s``. A foreign range sends its identifiers in turn; a spoof
     forges the last real frame of its identifier the injector heard (with
     ``spoof_copy = "setpoint"`` also the master's last setpoint to that
@@ -160,6 +167,8 @@ class Injector:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.t0 = 0.0
+        self.cycle_s = 0.0
+        """The run's current cycle (its SYNC's time on the schedule), set by the control loop."""
 
     def _listened_ids(self) -> set[int]:
         ids: set[int] = set()
@@ -206,6 +215,9 @@ class Injector:
                     if f.kind in ("foreign", "spoof"):
                         total = _frames_in_window(f)
                         late_by = int((now - t) // f.period_s)
+                        if now >= f.end_s:  # the window is over: the rest is skipped
+                            self.sent[i].skipped += total - n
+                            continue
                         if late_by > 0:  # more than a period late: skip to the next
                             self.sent[i].skipped += min(late_by, total - n)
                             if n + late_by < total:
@@ -240,8 +252,9 @@ class Injector:
         self.bus.send(msg)
         s = self.sent[i]
         s.frames += 1
-        s.first_s = t if s.first_s is None else s.first_s
-        s.last_s = t
+        if s.first_s is None:
+            s.first_s, s.first_cycle_s = t, self.cycle_s
+        s.last_s, s.last_cycle_s = t, self.cycle_s
         self.log.append((i, t, msg, real))
 
     @staticmethod

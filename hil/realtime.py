@@ -103,7 +103,9 @@ class RealtimeResult:
     the request with ``t`` (s, when asked to apply) and ``t_applied`` (its SYNC's time)."""
     injected: list[dict[str, Any]] = field(default_factory=list)
     """Per injected attack (hil.injector): its fault index and kind, frames
-    sent and skipped, and the run times (s) of the first and last sent."""
+    sent and skipped, and the run times (s) of the first and last sent
+    (the wall clock from t = 0) and of the cycles they went out in (the
+    schedule's, as the events': behind after a slip)."""
     injector_log: list[tuple[int, float, can.Message, bytes | None]] = field(default_factory=list)
     """Each frame the injector sent (hil.injector.Injector.log)."""
 
@@ -237,12 +239,12 @@ def run_realtime(
         if proc is not None:  # the run failed: end the drive process, keep its output
             with contextlib.suppress(DriveProcessError):
                 proc.finish(out_dir)
+        master.raw.shutdown()
         raise
     finally:
         gc.enable()
         gc.unfreeze()
         sys.setswitchinterval(old_switch)
-        master.raw.shutdown()
         if injector is not None:
             injector.close()
         if drive_side is not None:
@@ -250,18 +252,24 @@ def run_realtime(
         if remote is not None:
             remote.close()
     write_errors: list[Any] = []
+    try:
+        if proc is not None:
+            # The drive process would wait 5 s for another SYNC: the run is over.
+            try:
+                history = proc.finish(out_dir)
+            except DriveProcessError as exc:
+                master.record_unread()
+                # No plant to log, but the master's own figures and frames stand:
+                # they go with the error to whoever writes hil.json and frames.log.
+                exc.hil_summary = _result(master, rows, [], []).summary()  # type: ignore[attr-defined]
+                exc.hil_records = master.records  # type: ignore[attr-defined]
+                exc.write_errors = [e for e in (proc.log_error,) if e]  # type: ignore[attr-defined]
+                raise
+            write_errors = [e for e in (proc.log_error,) if e]
+        master.record_unread()  # the other nodes on the bus have stopped: the rest of it
+    finally:
+        master.raw.shutdown()
     if proc is not None:
-        # The drive process would wait 5 s for another SYNC: the run is over.
-        try:
-            history = proc.finish(out_dir)
-        except DriveProcessError as exc:
-            # No plant to log, but the master's own figures and frames stand:
-            # they go with the error to whoever writes hil.json and frames.log.
-            exc.hil_summary = _result(master, rows, [], []).summary()  # type: ignore[attr-defined]
-            exc.hil_records = master.records  # type: ignore[attr-defined]
-            exc.write_errors = [e for e in (proc.log_error,) if e]  # type: ignore[attr-defined]
-            raise
-        write_errors = [e for e in (proc.log_error,) if e]
         hx, hu, holds, final_states = history.x, history.u, history.holds, history.final_states
         applied = history.live_applied
     else:
@@ -472,9 +480,6 @@ def _control_loop(
     gc.freeze()
     gc.disable()
     start = time.perf_counter() + 0.05
-    master.rebase(start)  # the run's time: 0 at the first SYNC; start-up before it
-    if injector is not None:
-        injector.start(start)
     for k in range(n):
         if STOP.requested:
             rows.n = k  # log the cycles run so far, then stop
@@ -489,6 +494,22 @@ def _control_loop(
             rows.t_sched[k] += behind
         master.receive_until(None)  # heartbeats, EMCY and stragglers since the last cycle
         sleep_until(rows.t_sched[k])
+        if k == 0:
+            # The run's time: 0 at the first SYNC (start-up before it), for the
+            # master's clock and the injector's. Taken here, just before it: a
+            # stall before the first SYNC moves it (taken before the loop, in
+            # a VM run the first SYNC came between 0.49 and 0.80 s of it, and
+            # forged setpoints of 0.3-0.5 s went out before it).
+            late = time.perf_counter() - start
+            if late > period:
+                rows.slips.append(late)
+                start += late
+                rows.t_sched[0] += late
+            master.rebase(start)
+            if injector is not None:
+                injector.start(start)
+        if injector is not None:
+            injector.cycle_s = float(t_grid[k])  # (what it sends from now on: this cycle's)
         link.begin_cycle(t_grid[k])
         rows.t_sync[k] = time.perf_counter()
         link.sync()
@@ -651,6 +672,21 @@ class _Master:
                         msg.is_fd, msg.is_error_frame, msg.dlc if msg.is_remote_frame else -1)
         )  # fmt: skip
         return cls
+
+    def record_unread(self) -> None:
+        """Record the frames still queued in the socket after the run's last
+        cycle (fate ``unread``, not handed to the link): frames.log is the
+        bus while the master was on it (issue 26), the drives' answers to
+        the last SYNC and what a drive process that read the bus behind it
+        sent until it ended (VM: three cycles' TPDOs) included."""
+        while (msg := self.raw.recv(0.0)) is not None:
+            t = self._stamp(msg)
+            self.records.append(
+                FrameRecord(t, t, t, msg.arbitration_id, bytes(msg.data),
+                            msg.arbitration_id & 0x7F, "unread", msg.is_extended_id,
+                            msg.is_remote_frame, msg.is_fd, msg.is_error_frame,
+                            msg.dlc if msg.is_remote_frame else -1)
+            )  # fmt: skip
 
     def receive_until(self, deadline: float | None) -> tuple[int, float]:
         """Dispatch frames: until all TPDOs of the cycle are in (or the

@@ -274,3 +274,40 @@ def test_the_wall_clock_offset_ignores_a_pre_empted_reading(monkeypatch):
 
     assert abs(offset_from(4) - true_offset_s) <= 1e-7
     assert offset_from(1) - true_offset_s == pytest.approx(0.5 * stall_s)
+
+
+def test_frames_queued_after_the_last_cycle_are_recorded_unread_and_logged(hil_scenario, tmp_path):
+    """The master's socket after the run's last cycle: what another node sent
+    meanwhile (a TPDO, an NMT command) is recorded in order with its fate
+    ``unread`` and its bus stamp, not handed to the link (its counts and
+    events stay as the run left them), and frames.log holds it (before,
+    the drives' answers to the final SYNC, and in the VM three cycles'
+    TPDOs of a drive process reading behind, were on vcan0 but not in
+    frames.log)."""
+    import can
+
+    from hil import protocol as p
+    from hil.framelog import write_candump
+    from hil.realtime import _Master
+
+    master = _Master(can.Bus(interface="virtual", channel="unread"), hil_scenario, HilParams())
+    other = can.Bus(interface="virtual", channel="unread")
+    try:
+        sent = [(p.TPDO1_BASE + 2, p.pack_tpdo1(0x0637, 0.01, 0.0)), (p.NMT_ID, bytes([2, 3]))]
+        for cob, data in sent:
+            other.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False))
+        counts, events = dict(master.link.stats.frames), list(master.link.stats.events)
+        master.record_unread()
+        master.record_unread()  # (nothing more queued: nothing more recorded)
+    finally:
+        other.shutdown()
+        master.raw.shutdown()
+    assert [(r.cob_id, r.data, r.fate) for r in master.records] == [
+        (cob, data, "unread") for cob, data in sent
+    ]
+    assert master.records[0].t_end <= master.records[1].t_end
+    assert dict(master.link.stats.frames) == counts and master.link.stats.events == events
+    assert master.link.stats.counters.get("foreign_nmt") is None
+    assert write_candump(master.records, tmp_path / "frames.log", "vcan0") == 2
+    lines = (tmp_path / "frames.log").read_text().splitlines()
+    assert [x.split()[2] for x in lines] == [f"{c:03X}#{d.hex().upper()}" for c, d in sent]

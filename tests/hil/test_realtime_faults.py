@@ -226,6 +226,51 @@ def test_a_late_injector_skips_frame_times_instead_of_a_burst(monkeypatch):
     assert len(got) == s["frames"]
 
 
+def test_no_periodic_frame_goes_out_after_its_window():
+    """A foreign attack every 50 ms from 0 to 0.07 s (frame times 0 and
+    0.05) whose thread starts at 0.08 s of the run: frame time 0 is more
+    than a period late, 0.05 less than one but after the window's end
+    (0.07); both are skipped, nothing is sent (before, 0.05's went out at
+    0.08: the VM's last forged setpoint came 0.1 ms after its window)."""
+    listener = can.Bus(interface="virtual", channel="window", receive_own_messages=False)
+    attack = BusFault(kind="foreign", cob_id=0x300, period_s=0.05, end_s=0.07, payload="01")
+    inj = Injector("virtual:window", (attack,), fd_bus=False)
+    try:
+        inj.start(time.perf_counter() - 0.08)
+        time.sleep(0.1)
+        inj.stop()
+        (s,) = inj.summary()
+        got = listener.recv(0.05)
+    finally:
+        inj.close()
+        listener.shutdown()
+    assert (s["frames"], s["skipped"], s["first_s"]) == (0, 2, None) and got is None
+
+
+def test_the_injector_names_the_cycle_each_attack_went_out_in():
+    """hil.json's ``injected`` gives, beside the wall-clock times, the cycle
+    (its time on the schedule, the events' clock) the control loop was in
+    when the first and last frame went out: what it set last."""
+    faults = (BusFault(kind="nmt", command=p.NMT_STOP, target=2, start_s=0.0),
+              BusFault(kind="nmt", command=p.NMT_START, target=2, start_s=0.06))  # fmt: skip
+    listener = can.Bus(interface="virtual", channel="cycles", receive_own_messages=False)
+    inj = Injector("virtual:cycles", faults, fd_bus=False)
+    try:
+        inj.cycle_s = 0.25
+        inj.start(time.perf_counter())
+        assert _heard(listener, 1)
+        inj.cycle_s = 0.5
+        assert _heard(listener, 1)
+        inj.stop()
+        first, second = inj.summary()
+    finally:
+        inj.close()
+        listener.shutdown()
+    assert (first["first_cycle_s"], first["last_cycle_s"]) == (0.25, 0.25)
+    assert (second["first_cycle_s"], second["last_cycle_s"]) == (0.5, 0.5)
+    assert 0.0 <= first["first_s"] < second["first_s"] and second["first_s"] >= 0.06
+
+
 # -- a real-time run against a lockstep run ------------------------------------
 
 ATTACKS = [
@@ -272,6 +317,16 @@ def test_injected_attacks_in_real_time_reach_the_master_as_in_lockstep(tmp_path)
     assert foreign_rt == inj[0]["frames"]
     assert rs["frames_by_class"]["unknown"] == foreign_rt
     assert ls["frames_by_class"]["unknown"] == foreign_lock == 25
+    # What came after the final SYNC (the drives' answers to it) is recorded,
+    # unread (frames.log is the bus while the master was on it, issue 26).
+    last_sync = max(i for i, r in enumerate(rt.records) if r.cob_id == p.SYNC_ID)
+    after = rt.records[last_sync + 1 :]
+    assert after and all(r.fate == "unread" for r in after)
+    assert sum(1 for r in rt.records if r.fate == "unread") == len(after)
+    # the master logs the NMT command in the cycle hil.json says it went out
+    # in, or the next (it reads what came after a cycle's TPDOs at the next)
+    (t_nmt,) = [e["t"] for e in rs["events"] if e["what"] == "NMT 0x02 from another node"]
+    assert inj[3]["first_cycle_s"] - 1e-9 <= t_nmt <= inj[3]["first_cycle_s"] + 0.01 + 1e-9
     for s in (ls, rs):
         assert s["master_counters"]["foreign_nmt"] == 1
         assert s["master_counters"]["foreign_sdo"] == 1
@@ -314,3 +369,38 @@ def test_hvsc_hil_realtime_reports_the_injected_attacks(tmp_path):
     lines = Path(out / "frames.log").read_text().splitlines()
     assert sum(1 for x in lines if " 123#0102" in x) == foreign
     assert s["master_counters"]["foreign_nmt"] == 1
+
+
+def test_a_stall_before_the_first_sync_moves_the_runs_zero_and_the_injectors(tmp_path, monkeypatch):
+    """The machine stalls 0.3 s just before the first SYNC (as the VM did,
+    0.76 s): t = 0 is still that SYNC (within a cycle), on the master's clock
+    (frames.log's) and the injector's, so an NMT command due at 0.1 s goes
+    out after it (before, the zero was taken
+    before the loop: the first SYNC came at 0.3 s and the attack before it,
+    where a drive without a SYNC yet judges no setpoint period)."""
+    from hil import realtime
+
+    sleep, stalled = realtime.sleep_until, []
+
+    def stall_once(t: float) -> None:
+        if not stalled:
+            stalled.append(t)
+            time.sleep(0.3)
+        sleep(t)
+
+    monkeypatch.setattr(realtime, "sleep_until", stall_once)
+    path = tmp_path / "late.toml"
+    nmt = BusFault(kind="nmt", command=p.NMT_START, target=2, start_s=0.1)
+    path.write_text(scenario_text([nmt], duration_s=0.4))
+    sc, base = load_scenario(path)
+    hil = dataclasses.replace(sc.hil, rate_hz=100.0)
+    rt = realtime.run_realtime(sc, hil, "virtual:stall", base_dir=str(base))
+    s = rt.summary()
+    syncs = [r.t_end for r in rt.records if r.cob_id == p.SYNC_ID and r.t_end >= -1e-3]
+    assert stalled and abs(syncs[0]) < 0.01
+    ((i, t_sent, msg, _),) = rt.injector_log
+    (t_rec,) = [r.t_end for r in rt.records if r.cob_id == p.NMT_ID and r.fate == "intruding"]
+    assert 0.1 <= t_sent and syncs[0] < t_rec
+    # (its cycle: at most its wall time, behind by the slips after the zero)
+    assert 0.0 <= s["injected"][0]["first_cycle_s"] <= t_sent
+    assert s["schedule_slips"] >= 1
