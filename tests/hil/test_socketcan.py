@@ -685,3 +685,189 @@ def test_live_view_of_a_real_time_run_over_socketcan(hostile_live_run):
     # hold, as one VM run ended, its commands do not depend on the layer).
     if np.any(logged[k_change:, D.mode] != MODE_HOLD):
         assert not np.array_equal(replay(n), logged)
+
+
+# ---------------- one real-time run with the injector's attacks on vcan0
+
+INJECTED_RPDO = p.pack_rpdo1(p.CW_ENABLE | p.CW_ACTIVE, 1.0).hex().upper()
+"""The forged setpoint: drive 2's RPDO1 at +100 %, enabled and active."""
+INJECTED = f"""duration_s = 1.4
+[disturbance]
+torque_step_nm = [0, 0, 0]
+[[hil.faults]]
+kind = "foreign"
+cob_id = 0x202
+payload = "{INJECTED_RPDO}"
+period_s = 0.02
+start_s = 0.3
+end_s = 0.5
+[[hil.faults]]
+kind = "nmt"
+command = {p.NMT_STOP}
+target = 3
+start_s = 0.8
+"""
+"""The shared injected run (50 Hz): another node (hil.injector, its own
+socket) sends drive 2's setpoint at +100 % every cycle from 0.3 to 0.5 s
+(ten frame times) and stops drive 3 by NMT at 0.8 s."""
+
+
+DRIVE_CLOCK_BEHIND_S = 0.25
+"""How far the drive process's clock (zero: the first SYNC it took) may be
+behind the run's (zero: the first SYNC sent) in the VM: it took its first
+SYNC 0.12-0.21 s after it was sent (measured, host load 8)."""
+
+
+@pytest.fixture(scope="module")
+def injected_run(tmp_path_factory):
+    """One `hvsc hil --mode realtime --bus socketcan:vcan0 --rate 50` of
+    INJECTED (one start-up of the drive process: VM time) with candump -L
+    recording vcan0 from before it; without the report's plots (the
+    verdict's metrics, kept). Returns a namespace of the exit status, the
+    output folder, hil.json, the metrics, the log and the candump file."""
+    from types import SimpleNamespace
+
+    from engine.mcap_log import read_run
+    from engine.scenario import load_scenario
+    from hvsc import hil_cmd
+    from hvsc.cli import main
+    from hvsc.report import compute_metrics
+
+    tmp = tmp_path_factory.mktemp("injected")
+    scen = tmp / "s.toml"
+    scen.write_text(INJECTED)
+    out, dump = tmp / "run", tmp / "candump.log"
+    kept: dict[str, object] = {}
+
+    def metrics_only(logs, out):  # type: ignore[no-untyped-def]
+        kept["metrics"] = compute_metrics(logs[0])
+        return kept["metrics"]
+
+    w0 = time.monotonic()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(hil_cmd, "write_report", metrics_only)
+        rec = Background("candump", "-L", "-r", RCVBUF, "vcan0", out=dump)
+        try:
+            status = main(["hil", str(scen), "--mode", "realtime", "--bus", "socketcan:vcan0",
+                           "--rate", "50", "--out", str(out), "--no-progress"])  # fmt: skip
+            time.sleep(0.3)
+        finally:
+            rec.stop()
+    print(f"injected run: {time.monotonic() - w0:.0f} s of wall clock, exit {status}")
+    summary = json.loads((out / "hil.json").read_text())
+    for k in ("injected", "master_counters", "unrecovered_drives", "schedule_slips"):
+        print(f"{k}: {summary.get(k)}")
+    assert "metrics" in kept, f"hvsc hil exited {status} before its report"
+    return SimpleNamespace(
+        status=status, out=out, summary=summary, metrics=kept["metrics"], dump=dump,
+        log=read_run(out / "run.mcap"), scenario=load_scenario(scen)[0],
+    )  # fmt: skip
+
+
+def _frames(path: Path) -> list[tuple[float, str]]:
+    """A candump -L log's (stamp, frame) lines."""
+    out = []
+    for line in path.read_text().splitlines():
+        stamp, _, frame = line.split()
+        out.append((float(stamp.strip("()")), frame))
+    return out
+
+
+@needs_can_utils
+def test_the_injectors_frames_are_on_vcan0_and_in_frames_log(injected_run):
+    """What the injector sent (hil.json's ``injected``) is what candump saw
+    on vcan0 from another socket: the ten forged setpoints at 0x202 (sent
+    and skipped frame times ten), the one NMT stop of drive 3, at their run
+    times on candump's clock, in the cycles hil.json names; and frames.log,
+    the bus as the master heard it (issue 26), holds each of them with
+    candump's stamp. Every other frame candump saw while the master was on
+    the bus is in frames.log too, as many of each identifier."""
+    r = injected_run
+    foreign, nmt = r.summary["injected"]
+    assert (foreign["kind"], nmt["kind"]) == ("foreign", "nmt")
+    assert foreign["frames"] + foreign["skipped"] == 10 and foreign["frames"] >= 1
+    assert nmt["frames"] == 1
+    forged, stop = f"202#{INJECTED_RPDO}", f"000#{p.NMT_STOP:02X}03"
+    dump, log = _frames(r.dump), _frames(r.out / "frames.log")
+    on_bus = [t for t, f in dump if f == forged]
+    in_log = [t for t, f in log if f == forged]
+    assert len(on_bus) == len(in_log) == foreign["frames"]
+    (stop_bus,) = [t for t, f in dump if f == stop]
+    (stop_log,) = [t for t, f in log if f == stop]
+    # with candump's stamp (the kernel's receive time, as the master read it;
+    # to the microsecond candump prints, the log's epoch plus run time rounded)
+    assert np.abs(np.array(on_bus) - np.array(in_log)).max() <= 2e-6
+    assert abs(stop_bus - stop_log) <= 2e-6
+    # at their run times (the wall clock from t = 0, the first SYNC, on
+    # candump's clock), within the window, none after its end
+    epoch = int(r.log.metadata["clock"]["start_epoch_ns"]) / 1e9
+    t_bus = np.array(on_bus) - epoch
+    assert abs(t_bus[0] - foreign["first_s"]) < 0.05 and abs(t_bus[-1] - foreign["last_s"]) < 0.05
+    assert 0.3 - 1e-3 <= foreign["first_s"] and foreign["last_s"] < 0.5
+    assert 0.8 - 1e-3 <= nmt["first_s"] < 0.8 + 0.02
+    # in the cycles hil.json names (the schedule's time, which a slip puts
+    # behind the wall clock): as many SYNCs on vcan0 before them as that
+    # cycle's number, or one more (its SYNC went out first)
+    syncs = np.array([t for t, f in dump if f == "080#"])
+    for first, t_first in ((foreign, on_bus[0]), (nmt, stop_bus)):
+        k = round(first["first_cycle_s"] / 0.02)
+        print(
+            f"{first['kind']}: sent at {first['first_s']:.3f} s, in cycle {k} "
+            f"({first['first_cycle_s']:.2f} s), after {int(np.sum(syncs < t_first))} SYNCs"
+        )
+        assert int(np.sum(syncs < t_first)) in (k, k + 1)
+    # the rest of the bus, identifier by identifier, from the master's first
+    # frame on (before it, its socket was not open): its own frames and every
+    # other node's, the drives' answers to the last SYNC and what the drive
+    # process sent until it ended included (recorded unread)
+    count_bus: dict[str, int] = {}
+    count_log: dict[str, int] = {}
+    for frames, count in ((dump, count_bus), (log, count_log)):
+        for t, f in frames:
+            if t >= log[0][0] - 2e-6:  # (either stamp rounded to the microsecond)
+                count[f.split("#")[0]] = count.get(f.split("#")[0], 0) + 1
+    diff = {k: v - count_log.get(k, 0) for k, v in count_bus.items() if v != count_log.get(k, 0)}
+    print(f"{len(log)} frames in frames.log; on vcan0 and not in it: {diff}")
+    assert count_log == count_bus and sum(count_log.values()) == len(log)
+
+
+@needs_can_utils
+def test_injected_setpoints_and_nmt_stop_over_socketcan_get_their_reaction(injected_run):
+    """The master counts each forged setpoint it heard (a second producer of
+    its own RPDO) and the one NMT command, and takes drive 3 down for it;
+    drive 2, which sees two setpoints in a SYNC period, holds for it (a
+    fail-safe of its own, on its clock, after the attack began), never
+    following +100 %; drive 3 is restarted or stays safe (not ACTIVE).
+    The platform stays in its workspace + 0.5 deg, off the end stops; the
+    exit status is the run's verdict (hvsc.hil_cmd's rules)."""
+    from controller.base import MODE_HOLD
+
+    r = injected_run
+    s = r.summary
+    foreign, nmt = s["injected"]
+    assert s["master_counters"]["foreign_rpdo"] == foreign["frames"]
+    assert s["master_counters"]["foreign_nmt"] == 1
+    what = [(e["node"], e["what"]) for e in s["events"]]
+    assert (3, "NMT 0x02 from another node") in what
+    assert (3, "down: NMT 0x02 from another node") in what
+    # heard in the cycle it went out in or the next (read before the next SYNC)
+    (t_nmt,) = [e["t"] for e in s["events"] if e["what"] == "NMT 0x02 from another node"]
+    assert nmt["first_cycle_s"] - 1e-9 <= t_nmt <= nmt["first_cycle_s"] + 0.02 + 1e-9
+    holds = [h for h in s["drive_fail_safe"] if h["why"] == "second setpoint producer"]
+    assert holds and all(h["node"] == 2 for h in holds)
+    # (on the drive's clock, from the first SYNC it took: in the VM it takes
+    # it up to 0.21 s after it was sent, so its clock is behind the run's)
+    assert holds[0]["t"] >= foreign["first_s"] - DRIVE_CLOCK_BEHIND_S
+    # never +100 % on its valve (the master never sent it: frames.log has the
+    # forged frame as often as the injector sent it, the other test)
+    assert not np.any(r.log.channels["/cylinder/2"]["command"] == 1.0)
+    # drive 3: configured and started again after the stop, or not ACTIVE at the end
+    t_stop = next(e["t"] for e in s["events"] if e["what"] == "down: NMT 0x02 from another node")
+    restarted = any(e["node"] == 3 and e["what"] == "configured and started" and e["t"] > t_stop
+                    for e in s["events"])  # fmt: skip
+    assert restarted or s["drive_final_states"][2] != p.STATE_ACTIVE
+    _in_the_workspace_off_the_end_stops(r.log, r.scenario)
+    unsafe = not r.metrics.get("safety", {}).get("safe", True)
+    held = int(r.log.field("/controller/sliding_surface", "mode")[-1]) == MODE_HOLD
+    lost = s.get("unrecovered_drives") or []
+    assert r.status == int(unsafe or held or bool(lost)), (r.status, unsafe, held, lost)
