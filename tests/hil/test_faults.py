@@ -397,8 +397,9 @@ def test_a_fast_leg_4_locked_is_not_stopped_on_its_own_oil_column(hil_scenario):
 def test_a_dropped_leg_keeps_its_own_chambers_above_a_floor(hil_scenario, node, fault):
     """Each node's frames dropped at any rate over any window: the dropped
     leg's own chambers stay above OWN_CHAMBER_FLOOR_MPA. The example is the
-    lowest of the measured draws (node 3, 0.133 MPa
-    at 0.978 s, as the leg rejoins after the window), here on every node."""
+    lowest of the measured draws before the blend by the lock's length
+    (node 3, 0.133 MPa at 0.978 s, as the leg rejoins after the window; 2.97
+    MPa with it), here on every node."""
     fault = dataclasses.replace(fault, node=node)
     sc = dataclasses.replace(hil_scenario, duration_s=fault.end_s + 0.1)
     r = run_lockstep(sc, HilParams(faults=(fault,)), show_progress=False)
