@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -51,3 +53,60 @@ def test_phases_stop_at_the_first_failure_and_print_each_time():
     assert "phase a: 0 s" in lines and "phase b: 0 s (exit 3)" in lines
     assert "never" not in r.stdout
     assert lines[-1].startswith("time per phase: a 0 s, b 0 s; total")
+
+
+def test_margin_search_finds_the_least_damped_pair_of_a_known_loop():
+    # A discrete loop built from its continuous poles (z = e^(sT)): a 21.7 Hz
+    # pair at damping 0.01, a 6 Hz pair at 0.5, a 0.5 Hz pair at 0.001 (below
+    # the 1 Hz floor: a slow mode, not an oscillation the search looks at) and
+    # a real pole; the least damped oscillation is the 21.7 Hz pair.
+    import control
+    import numpy as np
+
+    ms = tool("margin_search")
+    period = 2e-3
+    blocks = []
+    for f_hz, zeta in ((21.7, 0.01), (6.0, 0.5), (0.5, 0.001)):
+        wn = 2 * np.pi * f_hz / np.sqrt(1 - zeta**2)
+        s = complex(-zeta * wn, 2 * np.pi * f_hz)
+        z = np.exp(s * period)
+        blocks.append(np.array([[z.real, -z.imag], [z.imag, z.real]]))
+    a = np.zeros((7, 7))
+    for i, b in enumerate(blocks):
+        a[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = b
+    a[6, 6] = 0.9
+    sys_ = control.ss(a, np.ones((7, 1)), np.ones((1, 7)), 0.0, period)
+    f, zeta = ms.least_damped_mode(sys_, period)
+    assert f == pytest.approx(21.7, rel=1e-9)
+    assert zeta == pytest.approx(0.01, rel=1e-9)
+
+
+def test_margin_search_sees_the_mismatch_pair_the_simulation_shows():
+    # README: on the mismatch machine the default VSC's linearised loop has a
+    # pair at 21.7 Hz with damping 0.0002 (disk margin 0.003), and the valve
+    # activity of the nonlinear run peaks at 21.5 Hz all run long. The
+    # screen's least damped mode must be that pair, and the simulation's
+    # valve spectrum must peak within a Hz of it; a Lambda of 80 (not 60)
+    # takes the pair's damping below zero and the screen reports no margin.
+    import math
+
+    import numpy as np
+    from scipy.signal import welch
+
+    from engine.closed_loop import make_controller, run_closed_loop
+
+    ms = tool("margin_search")
+    today = ms.screen({}, "mismatch", n_freq=300)
+    assert today["stable"] and 0.0 < today["disk"] < 0.01
+    assert 0.0 < today["zeta"] < 1e-3
+    sc = ms.ablation.scenario("mismatch")
+    res = run_closed_loop(sc, make_controller(sc, None), show_progress=False)
+    u = np.asarray(res.rows.u)
+    f, p = welch(u - u.mean(axis=0), fs=1.0 / sc.period_s, nperseg=2048, axis=0)
+    band = (f > 10.0) & (f < 100.0)
+    peaks_hz = f[band][np.argmax(p[band], axis=0)]  # per leg, 0.24 Hz bins
+    # the run moves through poses around the one linearised (q = 0, at rest):
+    # its legs peak at 20.5-21.5 Hz (the loop's two pairs: 21.0 and 21.7 Hz)
+    assert np.all(np.abs(peaks_hz - today["freq_hz"]) < 1.5), peaks_hz
+    worse = ms.screen({"lambda_per_s": [80.0, 80.0, 80.0]}, "mismatch", n_freq=300)
+    assert not worse["stable"] and math.isnan(worse["disk"]) and worse["zeta"] < 0.0
