@@ -567,6 +567,12 @@ def _write_log(
     frames.flush_frames()
 
 
+UNREAD_MAX_S = 1.0
+"""The longest the master reads frames left in its socket after the run's
+last cycle (``_Master.record_unread``), s: bounds it on a bus whose frames
+carry no receive stamp."""
+
+
 class _Master:
     """The master's socket and link: sends and receives, records both with
     the run's time (the wall clock from the first SYNC), and runs the
@@ -678,8 +684,14 @@ class _Master:
         cycle (fate ``unread``, not handed to the link): frames.log is the
         bus while the master was on it (issue 26), the drives' answers to
         the last SYNC and what a drive process that read the bus behind it
-        sent until it ended (VM: three cycles' TPDOs) included."""
+        sent until it ended (VM: three cycles' TPDOs) included. Only frames
+        the bus delivered before the call are taken: another node that keeps
+        sending (a flood) cannot hold the run's end in this loop, and what it
+        sends afterwards is not the run's."""
+        end = time.time()  # the receive stamps' clock (CLOCK_REALTIME)
         while (msg := self.raw.recv(0.0)) is not None:
+            if msg.timestamp > end or time.time() > end + UNREAD_MAX_S:
+                break  # sent after the run was over (or a bus that stamps nothing)
             t = self._stamp(msg)
             self.records.append(
                 FrameRecord(t, t, t, msg.arbitration_id, bytes(msg.data),

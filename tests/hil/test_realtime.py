@@ -6,6 +6,8 @@ import dataclasses
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from engine.hil_params import HilParams
 from engine.mcap_log import RunLogWriter, read_run
@@ -311,3 +313,49 @@ def test_frames_queued_after_the_last_cycle_are_recorded_unread_and_logged(hil_s
     assert write_candump(master.records, tmp_path / "frames.log", "vcan0") == 2
     lines = (tmp_path / "frames.log").read_text().splitlines()
     assert [x.split()[2] for x in lines] == [f"{c:03X}#{d.hex().upper()}" for c, d in sent]
+
+
+@settings(max_examples=10, deadline=None)
+@given(
+    queued=st.lists(
+        st.tuples(st.integers(0, 0x7FF), st.binary(min_size=0, max_size=8)), max_size=20
+    )
+)
+def test_a_node_that_keeps_sending_does_not_hold_the_runs_end(hil_scenario, queued):
+    """Another node flooding the bus as the run ends (cangen -g 0 goes on):
+    the master's read of what is left in its socket takes the frames the bus
+    delivered before it and stops at the first one stamped after (before, it
+    read for as long as the flood lasted: a run that never ended)."""
+    import time
+
+    import can
+
+    from hil.realtime import _Master
+
+    class Flood:
+        """A socket with ``queued`` waiting (stamped before the call) and a
+        new frame from another node at every read after them, for ever."""
+
+        def __init__(self) -> None:
+            before = time.time() - 1e-3
+            self.waiting = [
+                can.Message(arbitration_id=c, data=d, is_extended_id=False, timestamp=before)
+                for c, d in queued
+            ]
+            self.reads = 0
+
+        def recv(self, timeout: float) -> can.Message:
+            self.reads += 1
+            if self.waiting:
+                return self.waiting.pop(0)
+            return can.Message(arbitration_id=0x001, data=b"\xff" * 8, timestamp=time.time())
+
+    master = _Master(can.Bus(interface="virtual", channel="flood"), hil_scenario, HilParams())
+    master.raw.shutdown()
+    flood = Flood()
+    master.raw = flood  # type: ignore[assignment]
+    master.record_unread()
+    assert [(r.cob_id, r.data, r.fate) for r in master.records] == [
+        (c, d, "unread") for c, d in queued
+    ]
+    assert flood.reads == len(queued) + 1
