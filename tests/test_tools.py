@@ -4,12 +4,16 @@ first failing phase."""
 
 from __future__ import annotations
 
+import functools
 import importlib.util
+import json
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -110,3 +114,51 @@ def test_margin_search_sees_the_mismatch_pair_the_simulation_shows():
     assert np.all(np.abs(peaks_hz - today["freq_hz"]) < 1.5), peaks_hz
     worse = ms.screen({"lambda_per_s": [80.0, 80.0, 80.0]}, "mismatch", n_freq=300)
     assert not worse["stable"] and math.isnan(worse["disk"]) and worse["zeta"] < 0.0
+
+
+@functools.cache
+def margin_search():  # type: ignore[no-untyped-def]
+    return tool("margin_search")
+
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-10, 10) | st.floats(allow_nan=False)
+    | st.text(max_size=5),
+    lambda inner: st.lists(inner, max_size=3)
+    | st.dictionaries(st.sampled_from(["lambda_per_s", "force_loop", "gain_per_kn", "nope"]), inner,
+                      max_size=2),
+    max_leaves=6,
+)  # fmt: skip
+
+
+@settings(max_examples=60, deadline=None)
+@given(text=st.text(max_size=30) | json_values.map(json.dumps))
+def test_margin_search_refuses_what_is_not_a_vsc_table_in_one_line(text):
+    # Any argument: a list of override tables each scenario takes, or a
+    # ValueError of one line naming the candidate (JSON that is not an object,
+    # '[]' or 'null' among them, ran as today's defaults before; bad JSON, an
+    # unknown key or a value out of range was a traceback).
+    try:
+        (over,) = margin_search().parse_candidates([text])
+    except ValueError as exc:
+        msg = str(exc)
+        assert msg.startswith("candidate0: ") and "\n" not in msg
+    else:
+        assert isinstance(over, dict)
+        for machine in margin_search().MACHINES:
+            margin_search().ablation.scenario(machine, over or None)
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [(["{bad"], "candidate0: not JSON"), (["{}", "[1, 2]"], "candidate1: must be a JSON object"),
+     (['{"nope": 1}'], "candidate0: vsc.nope: unknown key"),
+     (['{"lambda_per_s": [-40, 40, 40]}'], "candidate0: vsc.lambda_per_s[0]: -40 1/s is outside"),
+     (["--n-freq", "0", "{}"], "--n-freq must be at least 2")],
+)  # fmt: skip
+def test_margin_search_bad_input_is_one_line_and_exit_2(argv, says, capsys):
+    with pytest.raises(SystemExit) as stop:
+        margin_search().main(argv)
+    out = capsys.readouterr()
+    assert stop.value.code == 2 and out.out == ""
+    assert out.err.startswith(f"margin_search: error: {says}") and out.err.count("\n") == 1

@@ -22,6 +22,10 @@ payload, 14 MPa supply, supply drop) with the overrides, prints each row as
 the ablation does, and a last line ``NAME_worst_axis_ratio: R x`` with the
 largest of the eight worst-axis RMS errors over today's defaults' (run in
 the same call).
+
+An argument that is not a JSON object of overrides the scenario takes (bad
+JSON, ``[]``, an unknown key, a value out of range), or ``--n-freq`` below 2,
+is one line on stderr naming the candidate, exit status 2, before anything runs.
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ import controllers as ablation  # noqa: E402  (bench/controllers.py)
 
 from engine.batch import headline_error_pct  # noqa: E402
 from engine.margins import loop_gain, loop_margins  # noqa: E402
+from plant.config import ConfigError, ParameterError  # noqa: E402
 
 MACHINES = ("mismatch", "default")
 
@@ -86,13 +91,40 @@ def nonlinear(over: dict[str, Any], name: str) -> dict[str, float]:
     return worst
 
 
+def parse_candidates(texts: list[str]) -> list[dict[str, Any]]:
+    """The candidates' ``[vsc]`` override tables, each checked against both
+    machines' scenarios; ValueError (one line naming the candidate) for text
+    that is not a JSON object or a table the scenario refuses."""
+    out = []
+    for i, text in enumerate(texts):
+        try:
+            over = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"candidate{i}: not JSON ({exc}): {text!r}") from None
+        if not isinstance(over, dict):
+            raise ValueError(f"candidate{i}: must be a JSON object of [vsc] overrides: {text!r}")
+        for machine in MACHINES:
+            try:
+                ablation.scenario(machine, over or None)
+            except (ConfigError, ParameterError) as exc:
+                raise ValueError(f"candidate{i}: {exc.field}: {exc.message}") from None
+        out.append(over)
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("overrides", nargs="+", help="a JSON table of [vsc] overrides per candidate")
     ap.add_argument("--nonlinear", action="store_true", help="also run the eight scenarios")
     ap.add_argument("--n-freq", type=int, default=1500, help="frequencies of the disk margin")
     args = ap.parse_args(argv)
-    candidates = [json.loads(text) for text in args.overrides]
+    try:
+        if args.n_freq < 2:
+            raise ValueError(f"--n-freq must be at least 2, got {args.n_freq}")
+        candidates = parse_candidates(args.overrides)
+    except ValueError as exc:
+        print(f"margin_search: error: {exc}".replace("\n", "\\n"), file=sys.stderr)
+        sys.exit(2)
     for i, over in enumerate(candidates):
         name = f"candidate{i}"
         print(f"{name}: {json.dumps(over)}")
