@@ -506,13 +506,16 @@ def _control_loop(
                 start += late
                 rows.t_sched[0] += late
             master.rebase(start)
-            if injector is not None:
-                injector.start(start)
         if injector is not None:
             injector.cycle_s = float(t_grid[k])  # (what it sends from now on: this cycle's)
         link.begin_cycle(t_grid[k])
         rows.t_sync[k] = time.perf_counter()
         link.sync()
+        if k == 0 and injector is not None:
+            # After the first SYNC, not before it: starting the thread held
+            # that SYNC back 2-5 ms at 500 Hz, and an attack due at t = 0
+            # went out before it.
+            injector.start(start)
         n_tpdo, t_last = master.receive_until(rows.t_sync[k] + 0.6 * period)
         got = n_tpdo >= master.expected
         if got:

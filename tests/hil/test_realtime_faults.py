@@ -404,3 +404,29 @@ def test_a_stall_before_the_first_sync_moves_the_runs_zero_and_the_injectors(tmp
     # (its cycle: at most its wall time, behind by the slips after the zero)
     assert 0.0 <= s["injected"][0]["first_cycle_s"] <= t_sent
     assert s["schedule_slips"] >= 1
+
+
+@pytest.mark.parametrize("kind", ["nmt", "foreign"])
+def test_an_attack_due_at_the_runs_zero_goes_out_after_the_first_sync(tmp_path, kind):
+    """t = 0 is the first SYNC: an attack due then goes out after it, and the
+    first SYNC is where the schedule has it (before, the injector's thread
+    was started between the zero and that SYNC: at 500 Hz the SYNC went out
+    2.4-5.2 ms late and an NMT due at 0 before it, in each of four runs)."""
+    from hil import realtime
+
+    attack = (
+        BusFault(kind="nmt", command=p.NMT_START, target=2, start_s=0.0)
+        if kind == "nmt"
+        else BusFault(kind="foreign", cob_id=0x7E5, start_s=0.0, end_s=0.1, period_s=0.01)
+    )
+    path = tmp_path / "zero.toml"
+    path.write_text(scenario_text([attack], duration_s=0.2))
+    sc, base = load_scenario(path)
+    rt = realtime.run_realtime(sc, sc.hil, "virtual:zero", base_dir=str(base))
+    syncs = [r.t_end for r in rt.records if r.cob_id == p.SYNC_ID and r.t_end >= -1e-3]
+    first_attack = min(t for _, t, _, _ in rt.injector_log)
+    cob_id = rt.injector_log[0][2].arbitration_id
+    first_heard = min(
+        r.t_end for r in rt.records if r.cob_id == cob_id and r.t_end >= -1e-3 and r.fate != "ok"
+    )
+    assert syncs[0] < first_attack and syncs[0] < first_heard
