@@ -27,7 +27,13 @@ from hvsc.outputs import (
     write_text_atomic,
 )
 from hvsc.report import write_report
-from hvsc.run_cmd import print_summary, report_failure, run_metadata, verdict_status
+from hvsc.run_cmd import (
+    print_summary,
+    report_failure,
+    run_metadata,
+    stopped_status,
+    verdict_status,
+)
 from plant.model import SimulationError
 
 
@@ -310,7 +316,7 @@ def run_hil(args: argparse.Namespace) -> int:
     except (LogFormatError, OSError) as exc:
         if log_error is not None or failed:  # the disk's failures in their order, each once
             return _fail(report_failure(log_error, res.error, exc, *failed), 1)
-        return _fail(one_line(res.error, exc), 1)
+        return _fail(one_line(res.error, exc), stopped_status(res.stop, None))
     print_summary(metrics)
     _print_bus_summary(res.summary)
     if log_error is not None or failed:

@@ -172,6 +172,13 @@ def report_failure(
     return one_line(log_error or error, *also, exc)
 
 
+def stopped_status(stop: RunStopped | None, log_error: LogWriterError | None) -> int:
+    """The exit status of a run whose report could not be written: a run
+    stopped by a signal before its first cycle (nothing to report on) still
+    ends with its signal's status, unless its log failed too (1)."""
+    return stop.exit_status if stop is not None and log_error is None else 1
+
+
 def run(args: argparse.Namespace) -> int:
     scenario, base_dir = load_scenario(args.scenario)
     for warning in scenario.warnings() + scenario_envelope_warnings(scenario, str(base_dir)):
@@ -191,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
         metrics = write_report([read_run(path)], args.out, margins)
     except (LogFormatError, OSError) as exc:  # a full disk: metrics.json was written first
         print_error(RUN, report_failure(log_error, error, exc))
-        return 1
+        return stopped_status(stop, log_error)
     print_summary(metrics)
     print(
         f"wrote {path}, {args.out / 'metrics.json'}, {args.out / 'report.md'}, "

@@ -160,3 +160,39 @@ def test_a_full_disk_during_the_run_is_one_line_and_exit_1(tmp_path):
     # No half-written report under its final name.
     for png in out.glob("*.png"):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(
+    ("argv", "module"),
+    [
+        (["run"], "hvsc.run_cmd"),
+        (["hil", "--mode", "lockstep"], "hvsc.hil_cmd"),
+        (["hil", "--mode", "realtime", "--bus", "virtual:stopped"], "hvsc.hil_cmd"),
+    ],
+    ids=["run", "hil-lockstep", "hil-realtime"],
+)
+def test_a_signal_before_the_first_cycle_ends_with_its_status(
+    tmp_path, capsys, monkeypatch, argv, module
+):
+    """SIGTERM after the command started but before the run's first cycle (in
+    real time: while the kernels load, before any socket opens; found by a
+    stranger's attack, exit 1): there is no cycle to report on, so the one
+    line says so, and the exit status is still the signal's (143)."""
+    import importlib
+
+    from engine.signals import STOP
+
+    cmd = importlib.import_module(module)
+    start_live = cmd.start_live
+
+    def signalled(*args, **kwargs):  # the signal's handler, as it lands here
+        STOP.signal_name = "SIGTERM"
+        return start_live(*args, **kwargs)
+
+    monkeypatch.setattr(cmd, "start_live", signalled)
+    scen = tmp_path / "short.toml"
+    scen.write_text("duration_s = 0.2\n")
+    status = main([*argv, str(scen), "--out", str(tmp_path / "out"), "--no-progress"])
+    line = one_line_error(capsys)
+    assert status == 143, line
+    assert "stopped by SIGTERM" in line and "no cycle" in line
