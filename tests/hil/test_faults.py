@@ -356,6 +356,16 @@ def test_a_dropped_leg_4_keeps_its_own_chambers_above_vapour(hil_scenario):
     assert np.abs(np.diff(r.run.rows.u, axis=0)).max() < 0.1
 
 
+def dropped_leg_figures(hil_scenario, fault):  # type: ignore[no-untyped-def]
+    """A lockstep run with ``fault`` on one drive, to 0.1 s past its window:
+    the dropped leg's own lowest chamber (MPa), the other legs' (MPa) and the
+    peak tracking error (deg)."""
+    sc = dataclasses.replace(hil_scenario, duration_s=fault.end_s + 0.1)
+    r, _, _, err = run(sc, fault)
+    leg = fault.node - 1
+    return own_chamber_min_mpa(r, leg), others_chamber_min_mpa(r, leg), err
+
+
 def test_a_leg_back_from_a_long_lock_keeps_its_own_chambers(hil_scenario):
     """Node 3's frames dropped at p 0.461 in bursts of 2 from 0.297 to 0.898
     s: at its last rejoin (0.900 s, after 22 locked cycles, the reference
@@ -366,10 +376,9 @@ def test_a_leg_back_from_a_long_lock_keeps_its_own_chambers(hil_scenario):
     lock's length (controller.structure.rejoin_s: 0.4 s here): 2.97 MPa,
     peak tracking error 0.369 -> 0.323 deg."""
     fault = BusFault(kind="drop", node=3, start_s=0.2974, end_s=0.8976, probability=0.4611, burst=2)
-    sc = dataclasses.replace(hil_scenario, duration_s=fault.end_s + 0.1)
-    r, _, _, err = run(sc, fault)
-    assert own_chamber_min_mpa(r, 2) > 2.0
-    assert others_chamber_min_mpa(r, 2) > 0.5
+    own, others, err = dropped_leg_figures(hil_scenario, fault)
+    assert own > 2.0
+    assert others > 0.5
     assert err < 0.369
 
 
@@ -381,10 +390,9 @@ def test_a_fast_leg_4_locked_is_not_stopped_on_its_own_oil_column(hil_scenario):
     Faded over |u0| / LOCKED_FADE_RATE_PER_S (67 ms): 2.00 MPa, the other
     legs' 3.16 -> 3.05 MPa, peak tracking error 1.885 -> 1.088 deg."""
     fault = BusFault(kind="drop", node=4, start_s=0.3238, end_s=1.0748, probability=0.3589, burst=5)
-    sc = dataclasses.replace(hil_scenario, duration_s=fault.end_s + 0.1)
-    r, _, _, err = run(sc, fault)
-    assert own_chamber_min_mpa(r, 3) > 1.5
-    assert others_chamber_min_mpa(r, 3) > 0.5
+    own, others, err = dropped_leg_figures(hil_scenario, fault)
+    assert own > 1.5
+    assert others > 0.5
     assert err < 1.885
 
 
